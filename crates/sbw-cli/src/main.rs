@@ -1,0 +1,48 @@
+//! `sbw`: the command-line front end over `sbw-hil`.
+//!
+//! This is the only place that uses `anyhow`; every subcommand maps its
+//! errors to a message and a non-zero exit code.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+mod model_cmd;
+
+/// Steer-by-wire force-feedback control daemon and tools.
+#[derive(Debug, Parser)]
+#[command(name = "sbw", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print every subsystem's parameters, continuous and discrete
+    /// state-space matrices, eigenvalues and steady-state gains.
+    Model(model_cmd::ModelArgs),
+}
+
+/// Writes text to stdout; a closed pipe (`sbw model | head`) is not an error.
+pub(crate) fn emit(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result: Result<()> = match cli.command {
+        Command::Model(a) => model_cmd::run(&a).context("sbw model"),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}

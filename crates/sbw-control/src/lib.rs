@@ -1,0 +1,2 @@
+//! Steer-by-wire control (placeholder until the sbw-control issue).
+#![no_std]

@@ -1,0 +1,306 @@
+//! Model inspection for `sbw model`: every subsystem's parameters,
+//! continuous and discrete matrices, eigenvalues and steady-state gains, as
+//! one serializable report (the JSON schema is documented in
+//! `docs/model.md`).
+
+use nalgebra::SMatrix;
+use sbw_model::{
+    eps::EpsReference,
+    motor::SteeringWheel,
+    plant::{Operating, RoadWheelPlant},
+    Discrete, ParamError, Params, StateSpace,
+};
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// A matrix as an array of rows.
+pub type Rows = Vec<Vec<f64>>;
+
+/// Converts a fixed-size matrix to rows.
+pub fn rows<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> Rows {
+    (0..R)
+        .map(|i| (0..C).map(|j| m[(i, j)]).collect())
+        .collect()
+}
+
+/// One subsystem of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct Subsystem {
+    /// The parameters used, as they appear in the preset (a table of
+    /// numbers, which serializes to a JSON object).
+    pub params: toml::Value,
+    /// State names with units, in matrix order.
+    pub states: Vec<&'static str>,
+    /// Input names with units, in matrix order.
+    pub inputs: Vec<&'static str>,
+    /// Continuous state matrix.
+    #[serde(rename = "A")]
+    pub a: Rows,
+    /// Continuous input matrix.
+    #[serde(rename = "B")]
+    pub b: Rows,
+    /// Discrete (ZOH) state matrix at the period.
+    #[serde(rename = "Ad")]
+    pub ad: Rows,
+    /// Discrete (ZOH) input matrix at the period.
+    #[serde(rename = "Bd")]
+    pub bd: Rows,
+    /// Eigenvalues of `A`, `[re, im]`, 1/s.
+    pub eigenvalues: Vec<[f64; 2]>,
+    /// Named steady-state gains (units in the name's doc, docs/model.md).
+    pub steady_state_gain: BTreeMap<&'static str, f64>,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelReport {
+    /// Preset name or path.
+    pub preset: String,
+    /// Vehicle speed, km/h.
+    pub speed_kmh: f64,
+    /// Road friction.
+    pub mu: f64,
+    /// Discretization period, ms.
+    pub period_ms: f64,
+    /// The SBW steering ratio.
+    pub steering_ratio: f64,
+    /// Subsystems by name.
+    pub subsystems: BTreeMap<&'static str, Subsystem>,
+}
+
+/// Why a report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum InspectError {
+    /// A parameter or operating value is out of range.
+    #[error("{0}")]
+    Param(#[from] ParamError),
+    /// A numerical step failed.
+    #[error("{0}")]
+    Numeric(&'static str),
+}
+
+fn to_value<T: Serialize>(t: &T) -> toml::Value {
+    toml::Value::try_from(t).unwrap_or(toml::Value::String("unserializable".into()))
+}
+
+fn subsystem<const N: usize, const M: usize>(
+    params: toml::Value,
+    states: &[&'static str],
+    inputs: &[&'static str],
+    ss: &StateSpace<N, M>,
+    d: &Discrete<N, M>,
+    eig: Option<[(f64, f64); N]>,
+    gains: &[(&'static str, f64)],
+) -> Result<Subsystem, InspectError> {
+    let eig = eig.ok_or(InspectError::Numeric(
+        "eigenvalue iteration did not converge",
+    ))?;
+    Ok(Subsystem {
+        params,
+        states: states.to_vec(),
+        inputs: inputs.to_vec(),
+        a: rows(&ss.a),
+        b: rows(&ss.b),
+        ad: rows(&d.ad),
+        bd: rows(&d.bd),
+        eigenvalues: eig.iter().map(|&(r, i)| [r, i]).collect(),
+        steady_state_gain: gains.iter().copied().collect(),
+    })
+}
+
+/// Builds the report for a parameter set at a speed (km/h), friction and
+/// period (s).
+pub fn model_report(
+    preset: &str,
+    p: &Params,
+    speed_kmh: f64,
+    mu: f64,
+    dt: f64,
+) -> Result<ModelReport, InspectError> {
+    p.validate()?;
+    ParamError::range("period", dt, 1e-5, 0.1)?;
+    let op = Operating {
+        speed: sbw_model::kmh_to_ms(speed_kmh),
+        mu,
+    };
+    op.validate()?;
+    let disc_err = |_| InspectError::Numeric("discretization failed");
+    let mut subsystems = BTreeMap::new();
+
+    // Steering wheel
+    let sw = SteeringWheel::new(p.steering_wheel, dt)?;
+    let (w_per_v, i_per_v) = p.steering_wheel.steady_state_per_volt();
+    subsystems.insert(
+        "steering_wheel",
+        subsystem(
+            to_value(&p.steering_wheel),
+            &["angle_rad", "rate_rad_s", "current_a"],
+            &["voltage_v", "hand_torque_nm"],
+            sw.state_space(),
+            sw.discrete(),
+            sw.state_space().eigenvalues(),
+            &[
+                ("rate_per_volt", w_per_v),
+                ("current_per_volt", i_per_v),
+                ("rate_per_hand_torque", {
+                    // V = 0: the shorted winding adds k^2 / R of damping.
+                    let m = &p.steering_wheel;
+                    m.resistance / (m.resistance * m.damping + m.motor_constant.powi(2))
+                }),
+                ("stall_torque_nm", p.steering_wheel.stall_torque()),
+                (
+                    "electrical_time_constant_s",
+                    p.steering_wheel.electrical_time_constant(),
+                ),
+            ],
+        )?,
+    );
+
+    // Front axle alone
+    let fa = p.front_axle.state_space();
+    let fad = fa.discretize(dt).map_err(disc_err)?;
+    let (wn, zeta) = p.front_axle.rack_mode();
+    subsystems.insert(
+        "front_axle",
+        subsystem(
+            to_value(&p.front_axle),
+            &[
+                "motor_angle_rad",
+                "motor_rate_rad_s",
+                "motor_current_a",
+                "rack_position_m",
+                "rack_velocity_m_s",
+                "road_wheel_angle_rad",
+                "road_wheel_rate_rad_s",
+            ],
+            &["voltage_v", "road_wheel_torque_nm"],
+            &fa,
+            &fad,
+            fa.eigenvalues(),
+            &[
+                (
+                    "road_wheel_per_motor_angle_unloaded",
+                    p.front_axle.kinematic_ratio(),
+                ),
+                (
+                    "road_wheel_per_motor_angle_paper_eq9_11",
+                    p.front_axle.paper_static_gain(),
+                ),
+                ("rack_mode_hz", wn / (2.0 * core::f64::consts::PI)),
+                ("rack_mode_damping_ratio", zeta),
+                ("motor_stall_torque_nm", p.front_axle.motor.stall_torque()),
+            ],
+        )?,
+    );
+
+    // Vehicle
+    let vm = p.vehicle.state_space(op.speed);
+    let vmd = vm.discretize(dt).map_err(disc_err)?;
+    let v = op.speed;
+    let mut vgains = vec![
+        ("yaw_rate_per_road_wheel_angle", p.vehicle.yaw_rate_gain(v)),
+        ("sideslip_per_road_wheel_angle", p.vehicle.sideslip_gain(v)),
+        (
+            "lateral_acceleration_per_road_wheel_angle",
+            v * p.vehicle.yaw_rate_gain(v),
+        ),
+        (
+            "understeer_gradient_rad_per_m_s2",
+            p.vehicle.understeer_gradient(),
+        ),
+    ];
+    if let Some(vc) = p.vehicle.characteristic_speed() {
+        let name = if p.vehicle.understeer_gradient() > 0.0 {
+            "characteristic_speed_kmh"
+        } else {
+            "critical_speed_kmh"
+        };
+        vgains.push((name, vc * 3.6));
+    }
+    subsystems.insert(
+        "vehicle",
+        subsystem(
+            to_value(&p.vehicle),
+            &["yaw_rate_rad_s", "sideslip_rad"],
+            &["road_wheel_angle_rad"],
+            &vm,
+            &vmd,
+            vm.eigenvalues(),
+            &vgains,
+        )?,
+    );
+
+    // Coupled road-wheel plant
+    let plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, dt)?;
+    let mut pg = vec![(
+        "aligning_stiffness_nm_per_rad",
+        p.vehicle.c_f * p.tire.total_trail() * mu,
+    )];
+    if let Some(g) = plant.held_motor_gain(true) {
+        pg.push(("road_wheel_per_motor_angle_loaded", g));
+    }
+    if let Some(g) = plant.held_motor_gain(false) {
+        pg.push(("road_wheel_per_motor_angle_unloaded", g));
+    }
+    subsystems.insert(
+        "road_wheel_plant",
+        subsystem(
+            to_value(&p.tire),
+            &[
+                "motor_angle_rad",
+                "motor_rate_rad_s",
+                "motor_current_a",
+                "rack_position_m",
+                "rack_velocity_m_s",
+                "road_wheel_angle_rad",
+                "road_wheel_rate_rad_s",
+                "yaw_rate_rad_s",
+                "sideslip_rad",
+            ],
+            &["voltage_v", "road_wheel_torque_nm"],
+            plant.state_space(),
+            plant.discrete(),
+            plant.state_space().eigenvalues(),
+            &pg,
+        )?,
+    );
+
+    // EPS reference, linearized
+    let eps = EpsReference::new(p.eps, p.vehicle, p.tire, op, dt)?;
+    let el = eps.linearized();
+    let eld = el.discretize(dt).map_err(disc_err)?;
+    let mut eg = vec![("assist_gain", p.eps.assist_gain_at(v))];
+    if let Some(k) = eps.small_angle_stiffness() {
+        eg.push(("driver_torque_per_wheel_angle_nm_per_rad", k));
+        eg.push((
+            "driver_torque_per_wheel_angle_nm_per_deg",
+            k * core::f64::consts::PI / 180.0,
+        ));
+    }
+    subsystems.insert(
+        "eps",
+        subsystem(
+            to_value(&p.eps),
+            &[
+                "column_angle_rad",
+                "column_rate_rad_s",
+                "yaw_rate_rad_s",
+                "sideslip_rad",
+            ],
+            &["wheel_angle_rad", "wheel_rate_rad_s"],
+            &el,
+            &eld,
+            el.eigenvalues(),
+            &eg,
+        )?,
+    );
+
+    Ok(ModelReport {
+        preset: preset.to_string(),
+        speed_kmh,
+        mu,
+        period_ms: dt * 1e3,
+        steering_ratio: p.steering_ratio,
+        subsystems,
+    })
+}

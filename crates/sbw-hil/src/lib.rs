@@ -1,0 +1,11 @@
+//! The std side of `sbw`: loading presets and configurations, and (in later
+//! issues) the deterministic 1 ms loop, its backends, telemetry and logging.
+//!
+//! This crate is where files, clocks and threads live; the physics
+//! (`sbw-model`) and the control law (`sbw-control`) stay no_std and know
+//! nothing of them.
+
+pub mod inspect;
+pub mod preset;
+
+pub use preset::{load_preset, PresetError, BUILTIN_PRESETS};

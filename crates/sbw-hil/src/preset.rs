@@ -1,0 +1,169 @@
+//! Parameter presets: the TOML files under `configs/presets/`, compiled into
+//! the binary so that `--preset NAME` works from any directory, and any
+//! other TOML file by path.
+//!
+//! Loading never panics: unknown keys, missing fields, wrong types and
+//! out-of-range values are errors naming the file, the key and (for ranges)
+//! the value and what is allowed.
+
+use sbw_model::{ParamError, Params};
+use std::path::Path;
+
+/// The built-in presets: name and TOML text.
+pub const BUILTIN_PRESETS: &[(&str, &str)] = &[
+    (
+        "passenger",
+        include_str!("../../../configs/presets/passenger.toml"),
+    ),
+    ("paper", include_str!("../../../configs/presets/paper.toml")),
+    (
+        "paper-printed",
+        include_str!("../../../configs/presets/paper-printed.toml"),
+    ),
+];
+
+/// The preset used when none is named.
+pub const DEFAULT_PRESET: &str = "passenger";
+
+/// Why a preset did not load.
+#[derive(Debug, thiserror::Error)]
+pub enum PresetError {
+    /// Neither a built-in name nor a readable file.
+    #[error("unknown preset `{name}`: not a built-in ({builtins}) and not a readable file: {io}")]
+    Unknown {
+        /// What was asked for.
+        name: String,
+        /// The built-in names, comma separated.
+        builtins: String,
+        /// The I/O error of trying it as a path.
+        io: std::io::Error,
+    },
+    /// The TOML did not parse into the parameter schema (unknown key,
+    /// missing field, wrong type). The message names the key and line.
+    #[error("{source_name}: {message}")]
+    Parse {
+        /// File path or `builtin:NAME`.
+        source_name: String,
+        /// The parser's message, with the key path and location.
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("{source_name}: {error}")]
+    Invalid {
+        /// File path or `builtin:NAME`.
+        source_name: String,
+        /// The failing field, value and range.
+        error: ParamError,
+    },
+}
+
+/// Parses and validates preset TOML text; `source_name` is used in errors.
+pub fn parse_preset(text: &str, source_name: &str) -> Result<Params, PresetError> {
+    let params: Params = toml::from_str(text).map_err(|e| PresetError::Parse {
+        source_name: source_name.to_string(),
+        message: e.to_string().trim_end().to_string(),
+    })?;
+    params.validate().map_err(|error| PresetError::Invalid {
+        source_name: source_name.to_string(),
+        error,
+    })?;
+    Ok(params)
+}
+
+/// Loads a preset by built-in name or by path to a TOML file.
+pub fn load_preset(name_or_path: &str) -> Result<Params, PresetError> {
+    if let Some((name, text)) = BUILTIN_PRESETS.iter().find(|(n, _)| *n == name_or_path) {
+        return parse_preset(text, &format!("builtin:{name}"));
+    }
+    let path = Path::new(name_or_path);
+    match std::fs::read_to_string(path) {
+        Ok(text) => parse_preset(&text, &path.display().to_string()),
+        Err(io) => Err(PresetError::Unknown {
+            name: name_or_path.to_string(),
+            builtins: BUILTIN_PRESETS
+                .iter()
+                .map(|(n, _)| *n)
+                .collect::<Vec<_>>()
+                .join(", "),
+            io,
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_builtin_loads_and_validates() {
+        for (name, _) in BUILTIN_PRESETS {
+            load_preset(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
+
+    #[test]
+    fn paper_preset_is_table_values() {
+        let p = load_preset("paper").unwrap();
+        assert_eq!(p.steering_wheel.resistance, 5.64);
+        assert_eq!(p.front_axle.motor.resistance, 4.64);
+        assert_eq!(p.front_axle.rack_mass, 0.032);
+        assert_eq!(p.vehicle.c_f, 40000.0);
+        let printed = load_preset("paper-printed").unwrap();
+        assert_eq!((printed.vehicle.l_f, printed.vehicle.l_r), (1.4, 1.0));
+        assert_eq!((p.vehicle.l_f, p.vehicle.l_r), (1.0, 1.4));
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let text = BUILTIN_PRESETS[0].1.replace("[tire]", "[tire]\ngrip = 3.0");
+        let e = parse_preset(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains("grip"), "{e}");
+    }
+
+    #[test]
+    fn missing_field_is_named() {
+        let text = BUILTIN_PRESETS[0].1.replace("rack_mass = 8.0", "");
+        let e = parse_preset(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("rack_mass"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_name_field_value_and_range() {
+        let cases = [
+            (
+                "rack_mass = 8.0",
+                "rack_mass = -8.0",
+                "front_axle.rack_mass",
+                "-8",
+            ),
+            ("mass = 1535.0", "mass = 0.0", "vehicle.mass", "0"),
+            (
+                "resistance = 0.25",
+                "resistance = nan",
+                "steering_wheel.resistance",
+                "NaN",
+            ),
+            (
+                "inductance = 0.00015",
+                "inductance = -1e-3",
+                "front_axle.motor.inductance",
+                "-0.001",
+            ),
+            (
+                "inertia = 0.045",
+                "inertia = inf",
+                "steering_wheel.inertia",
+                "inf",
+            ),
+        ];
+        for (from, to, field, value) in cases {
+            let text = BUILTIN_PRESETS[0].1.replacen(from, to, 1);
+            assert_ne!(text, BUILTIN_PRESETS[0].1, "fixture edit {from}");
+            let e = parse_preset(&text, "x.toml").unwrap_err().to_string();
+            assert!(
+                e.contains(field) && e.contains(value) && e.contains("expected"),
+                "{e}"
+            );
+        }
+    }
+}

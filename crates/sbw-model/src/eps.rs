@@ -1,0 +1,314 @@
+//! Column-type electric power steering (EPS): the reference the paper judges
+//! every result against (its ref. [15], Ancha et al. 2007).
+//!
+//! The driver's wheel angle is prescribed (the same angle input the SBW
+//! system gets); the model returns the torque the driver would feel. A
+//! torsion bar joins the steering wheel to the column; an assist motor on
+//! the column adds torque along a speed-dependent boost curve; the column,
+//! the reflected assist motor, the rack and the road wheels are one body at
+//! the pinion (a rigid rack and pinion with overall ratio `G`); the road
+//! wheels carry the self-aligning torque of the same single-track vehicle.
+//!
+//! ```text
+//! tau_tb  = k_tb (th_sw - th_c) + c_tb (w_sw - w_c)
+//! T_a     = T_max tanh(K(V) (tau_tb - tau_0 tanh(tau_tb / tau_0)) / T_max),  K(V) = K_0 / (1 + V / V_ref)
+//! J_c w_c' = tau_tb + T_a - B_c w_c + tau_a / G,   delta_f = th_c / G
+//! tau_driver = tau_tb + J_sw a_sw + B_sw w_sw
+//! ```
+//!
+//! The boost curve is nonlinear, so this model is integrated with
+//! fourth-order Runge-Kutta on sub-steps of at most 0.25 ms, with the
+//! driver's angle moving linearly inside a period (tested against a
+//! fine-step reference).
+
+use crate::{
+    tire::{self, TireParams},
+    vehicle::VehicleParams,
+    ParamError, StepError,
+};
+use nalgebra::Vector4;
+
+/// Parameters of the EPS reference model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct EpsParams {
+    /// Overall steering ratio G: column angle per road-wheel angle.
+    pub steering_ratio: f64,
+    /// Steering-wheel (rim) inertia above the torsion bar J_sw, kg m^2.
+    pub wheel_inertia: f64,
+    /// Steering-wheel viscous damping B_sw, Nm s/rad.
+    pub wheel_damping: f64,
+    /// Torsion-bar stiffness k_tb, Nm/rad.
+    pub torsion_bar_stiffness: f64,
+    /// Torsion-bar damping c_tb, Nm s/rad.
+    pub torsion_bar_damping: f64,
+    /// Equivalent inertia at the pinion J_c (column, reflected assist motor,
+    /// rack, road wheels), kg m^2.
+    pub column_inertia: f64,
+    /// Equivalent viscous damping at the pinion B_c, Nm s/rad.
+    pub column_damping: f64,
+    /// Assist gain K_0 at standstill (assist torque per torsion-bar torque
+    /// beyond the dead band), dimensionless.
+    pub assist_gain: f64,
+    /// Speed V_ref at which the assist gain has halved, km/h.
+    pub assist_speed_ref_kmh: f64,
+    /// Assist dead band tau_0 of torsion-bar torque, Nm.
+    pub assist_deadband: f64,
+    /// Largest assist torque at the column T_max, Nm.
+    pub assist_limit: f64,
+}
+
+impl EpsParams {
+    /// Checks every field, naming it as `eps.<field>`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        ParamError::range("eps.steering_ratio", self.steering_ratio, 1.0, 100.0)?;
+        ParamError::positive("eps.wheel_inertia", self.wheel_inertia)?;
+        ParamError::non_negative("eps.wheel_damping", self.wheel_damping)?;
+        ParamError::positive("eps.torsion_bar_stiffness", self.torsion_bar_stiffness)?;
+        ParamError::non_negative("eps.torsion_bar_damping", self.torsion_bar_damping)?;
+        ParamError::positive("eps.column_inertia", self.column_inertia)?;
+        ParamError::non_negative("eps.column_damping", self.column_damping)?;
+        ParamError::non_negative("eps.assist_gain", self.assist_gain)?;
+        ParamError::positive("eps.assist_speed_ref_kmh", self.assist_speed_ref_kmh)?;
+        ParamError::non_negative("eps.assist_deadband", self.assist_deadband)?;
+        ParamError::non_negative("eps.assist_limit", self.assist_limit)?;
+        Ok(())
+    }
+
+    /// Assist gain K(V) at speed `v` (m/s).
+    pub fn assist_gain_at(&self, v: f64) -> f64 {
+        self.assist_gain / (1.0 + v * 3.6 / self.assist_speed_ref_kmh)
+    }
+
+    /// The boost curve: assist torque for a torsion-bar torque at speed `v`.
+    ///
+    /// A smooth (C-infinity) form of the classic dead band, linear gain and
+    /// limit: `T_max tanh(K(V) (tau - tau_0 tanh(tau / tau_0)) / T_max)`.
+    /// Near zero it grows as `tau^3`, well past the dead band it is
+    /// `K(V) (tau - tau_0 sgn tau)`, and it never exceeds `T_max`. Smooth,
+    /// because RK4 loses its order at a kink (a piecewise-linear curve cost
+    /// two orders of magnitude of accuracy in the fine-step test).
+    pub fn assist_torque(&self, torsion_bar_torque: f64, v: f64) -> f64 {
+        let tau = torsion_bar_torque;
+        let excess = if self.assist_deadband > 0.0 {
+            tau - self.assist_deadband * libm::tanh(tau / self.assist_deadband)
+        } else {
+            tau
+        };
+        let raw = self.assist_gain_at(v) * excess;
+        if self.assist_limit > 0.0 {
+            self.assist_limit * libm::tanh(raw / self.assist_limit)
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Driver input for one period: wheel angle, rate and acceleration at the
+/// start of the period.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct WheelMotion {
+    /// Steering-wheel angle, rad.
+    pub angle: f64,
+    /// Steering-wheel rate, rad/s.
+    pub rate: f64,
+    /// Steering-wheel acceleration, rad/s^2.
+    pub acceleration: f64,
+}
+
+/// What the EPS reference reports after a step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpsOutputs {
+    /// Torque the driver applies to the wheel, Nm.
+    pub driver_torque: f64,
+    /// Torsion-bar torque, Nm.
+    pub torsion_bar_torque: f64,
+    /// Assist torque at the column, Nm.
+    pub assist_torque: f64,
+    /// Column (pinion) angle, rad.
+    pub column_angle: f64,
+    /// Road-wheel angle, rad.
+    pub road_wheel_angle: f64,
+    /// Self-aligning torque on the road wheels, Nm.
+    pub aligning_torque: f64,
+    /// Lateral acceleration, m/s^2.
+    pub lateral_acceleration: f64,
+}
+
+/// Sub-step length bound for the RK4 integration, s.
+pub const MAX_SUBSTEP: f64 = 0.25e-3;
+
+/// The EPS reference stepper. State `[column angle, column rate, r, beta]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpsReference {
+    p: EpsParams,
+    vehicle: VehicleParams,
+    tire: TireParams,
+    speed: f64,
+    mu: f64,
+    dt: f64,
+    substeps: u32,
+    x: Vector4<f64>,
+    last: EpsOutputs,
+}
+
+impl EpsReference {
+    /// Validates and builds the stepper at period `dt` seconds.
+    pub fn new(
+        p: EpsParams,
+        vehicle: VehicleParams,
+        tire: TireParams,
+        op: crate::plant::Operating,
+        dt: f64,
+    ) -> Result<Self, ParamError> {
+        p.validate()?;
+        vehicle.validate()?;
+        tire.validate()?;
+        op.validate()?;
+        ParamError::range("period", dt, 1e-6, 0.1)?;
+        let substeps = libm::ceil(dt / MAX_SUBSTEP) as u32;
+        Ok(EpsReference {
+            p,
+            vehicle,
+            tire,
+            speed: op.speed,
+            mu: op.mu,
+            dt,
+            substeps: substeps.max(1),
+            x: Vector4::zeros(),
+            last: EpsOutputs::default(),
+        })
+    }
+
+    /// Raw state `[column angle, column rate, r, beta]`.
+    pub fn state(&self) -> Vector4<f64> {
+        self.x
+    }
+
+    /// Sets the raw state (initial conditions, tests).
+    pub fn set_state(&mut self, x: Vector4<f64>) {
+        self.x = x;
+    }
+
+    /// Derivative of the state for a driver wheel angle and rate.
+    fn derivative(&self, x: &Vector4<f64>, th_sw: f64, w_sw: f64) -> Vector4<f64> {
+        let p = &self.p;
+        let tb = p.torsion_bar_stiffness * (th_sw - x[0]) + p.torsion_bar_damping * (w_sw - x[1]);
+        let ta = p.assist_torque(tb, self.speed);
+        let delta = x[0] / p.steering_ratio;
+        let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
+        let sat = tire::aligning_torque(self.vehicle.c_f, self.tire.total_trail(), self.mu, alpha);
+        let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio) / p.column_inertia;
+        let vm = self.vehicle.state_space(self.speed);
+        let rb = vm.a * nalgebra::Vector2::new(x[2], x[3]) + vm.b * delta;
+        Vector4::new(x[1], wdot, rb[0], rb[1])
+    }
+
+    fn outputs(&self, th_sw: f64, m: &WheelMotion) -> EpsOutputs {
+        let p = &self.p;
+        let x = &self.x;
+        let tb = p.torsion_bar_stiffness * (th_sw - x[0]) + p.torsion_bar_damping * (m.rate - x[1]);
+        let delta = x[0] / p.steering_ratio;
+        let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
+        EpsOutputs {
+            driver_torque: tb + p.wheel_inertia * m.acceleration + p.wheel_damping * m.rate,
+            torsion_bar_torque: tb,
+            assist_torque: p.assist_torque(tb, self.speed),
+            column_angle: x[0],
+            road_wheel_angle: delta,
+            aligning_torque: tire::aligning_torque(
+                self.vehicle.c_f,
+                self.tire.total_trail(),
+                self.mu,
+                alpha,
+            ),
+            lateral_acceleration: self
+                .vehicle
+                .lateral_acceleration(self.speed, x[2], x[3], delta),
+        }
+    }
+
+    /// Last outputs.
+    pub fn last(&self) -> EpsOutputs {
+        self.last
+    }
+
+    /// Advances one period from driver motion `m` (the angle moves at
+    /// `m.rate` through the period). Returns the outputs at the end.
+    pub fn step(&mut self, m: WheelMotion) -> Result<EpsOutputs, StepError> {
+        if !(m.angle.is_finite() && m.rate.is_finite() && m.acceleration.is_finite()) {
+            return Err(StepError::NonFiniteInput);
+        }
+        let h = self.dt / self.substeps as f64;
+        let mut x = self.x;
+        for k in 0..self.substeps {
+            let t0 = k as f64 * h;
+            // The derivative closure sees the angle at the start of the sub-step
+            // plus the rate times the RK4 stage offset: evaluate stages explicitly.
+            let th0 = m.angle + m.rate * t0;
+            let k1 = self.derivative(&x, th0, m.rate);
+            let k2 = self.derivative(&(x + k1 * (h / 2.0)), th0 + m.rate * h / 2.0, m.rate);
+            let k3 = self.derivative(&(x + k2 * (h / 2.0)), th0 + m.rate * h / 2.0, m.rate);
+            let k4 = self.derivative(&(x + k3 * h), th0 + m.rate * h, m.rate);
+            x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
+        }
+        if !x
+            .iter()
+            .all(|s| s.is_finite() && s.abs() < crate::motor::STATE_BOUND)
+        {
+            return Err(StepError::Diverged);
+        }
+        self.x = x;
+        let end = WheelMotion {
+            angle: m.angle + m.rate * self.dt,
+            ..m
+        };
+        self.last = self.outputs(end.angle, &end);
+        Ok(self.last)
+    }
+
+    /// Small-signal model around straight ahead with the assist in its
+    /// linear range (dead band and limit ignored): state `[column angle,
+    /// column rate, r, beta]`, inputs `[wheel angle, wheel rate]`.
+    pub fn linearized(&self) -> crate::StateSpace<4, 2> {
+        let p = &self.p;
+        let g = p.steering_ratio;
+        let k1 = 1.0 + p.assist_gain_at(self.speed);
+        let (ktb, ctb, j) = (
+            p.torsion_bar_stiffness,
+            p.torsion_bar_damping,
+            p.column_inertia,
+        );
+        let veh = &self.vehicle;
+        let v = self.speed;
+        let cs = veh.c_f * self.tire.total_trail() * self.mu; // aligning stiffness
+        let vm = veh.state_space(v);
+        let mut a = nalgebra::SMatrix::<f64, 4, 4>::zeros();
+        a[(0, 1)] = 1.0;
+        a[(1, 0)] = (-k1 * ktb - cs / (g * g)) / j;
+        a[(1, 1)] = (-k1 * ctb - p.column_damping) / j;
+        a[(1, 2)] = cs * veh.l_f / (v * g * j);
+        a[(1, 3)] = cs / (g * j);
+        a[(2, 0)] = vm.b[0] / g;
+        a[(3, 0)] = vm.b[1] / g;
+        a.fixed_view_mut::<2, 2>(2, 2).copy_from(&vm.a);
+        let mut b = nalgebra::SMatrix::<f64, 4, 2>::zeros();
+        b[(1, 0)] = k1 * ktb / j;
+        b[(1, 1)] = k1 * ctb / j;
+        crate::StateSpace { a, b }
+    }
+
+    /// Steady-state driver torque per steering-wheel angle for small angles
+    /// inside the assist's linear range, Nm/rad, from the linearization.
+    /// `None` if it is singular.
+    pub fn small_angle_stiffness(&self) -> Option<f64> {
+        let ss = self.linearized();
+        let x = ss.a.lu().solve(&(-ss.b.column(0)))?;
+        // tau_tb = k_tb (1 - th_c) per unit wheel angle
+        Some(self.p.torsion_bar_stiffness * (1.0 - x[0]))
+    }
+}

@@ -1,0 +1,249 @@
+//! Permanent-magnet DC motor with a rigid load: the steering-wheel actuator
+//! (paper eqs. (1)-(4), Table 1) and the electrical/mechanical core of the
+//! front-axle actuator (eqs. (5)-(8), Table 2).
+//!
+//! As implemented (state `[angle, rate, current]`, inputs `[voltage, torque]`):
+//!
+//! ```text
+//! angle'   = rate
+//! rate'    = (k i - b rate + tau_ext) / J
+//! current' = (V - R i - k rate) / L
+//! ```
+//!
+//! One motor constant `k` serves as torque constant (Nm/A) and back-EMF
+//! constant (V s/rad): in SI units they are the same number, and only then
+//! does the energy balance close. The paper's (2) adds the back-EMF with a +
+//! sign and its (1) uses the "lumped torque stiffness" as torque constant;
+//! see `docs/model.md`.
+
+use crate::{linear::StateSpace, ParamError, StepError};
+use nalgebra::{Matrix3, Matrix3x2, SVector, Vector2, Vector3};
+
+/// Parameters of a DC motor with its rigidly attached load, referred to the
+/// motor shaft.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct DcMotorParams {
+    /// Armature resistance R, ohm.
+    pub resistance: f64,
+    /// Armature inductance L, henry.
+    pub inductance: f64,
+    /// Motor constant k: torque per current, Nm/A, equal to back-EMF per
+    /// speed, V s/rad.
+    pub motor_constant: f64,
+    /// Rotor plus rigid load inertia J, kg m^2.
+    pub inertia: f64,
+    /// Viscous damping b, Nm s/rad.
+    pub damping: f64,
+    /// Supply voltage limit: the drive can apply at most +/- this, V.
+    pub voltage_limit: f64,
+}
+
+impl DcMotorParams {
+    /// Checks every field; `fields` gives the dotted names used in errors
+    /// (see [`motor_fields!`](crate::motor_fields)).
+    pub fn validate(&self, fields: &MotorFieldNames) -> Result<(), ParamError> {
+        ParamError::positive(fields.resistance, self.resistance)?;
+        ParamError::positive(fields.inductance, self.inductance)?;
+        ParamError::positive(fields.motor_constant, self.motor_constant)?;
+        ParamError::positive(fields.inertia, self.inertia)?;
+        ParamError::non_negative(fields.damping, self.damping)?;
+        ParamError::positive(fields.voltage_limit, self.voltage_limit)?;
+        Ok(())
+    }
+
+    /// Continuous model, state `[angle, rate, current]`, inputs
+    /// `[voltage, external torque]`.
+    pub fn state_space(&self) -> StateSpace<3, 2> {
+        let (r, l, k, j, b) = (
+            self.resistance,
+            self.inductance,
+            self.motor_constant,
+            self.inertia,
+            self.damping,
+        );
+        StateSpace {
+            a: Matrix3::new(
+                0.0,
+                1.0,
+                0.0, //
+                0.0,
+                -b / j,
+                k / j, //
+                0.0,
+                -k / l,
+                -r / l,
+            ),
+            b: Matrix3x2::new(
+                0.0,
+                0.0, //
+                0.0,
+                1.0 / j, //
+                1.0 / l,
+                0.0,
+            ),
+        }
+    }
+
+    /// Steady state under a constant voltage with no external torque:
+    /// `(rate, current)` per volt, from the closed form
+    /// `rate = k V / (R b + k^2)`, `i = b V / (R b + k^2)`.
+    pub fn steady_state_per_volt(&self) -> (f64, f64) {
+        let den = self.resistance * self.damping + self.motor_constant * self.motor_constant;
+        (self.motor_constant / den, self.damping / den)
+    }
+
+    /// Stall torque at the voltage limit, Nm: `k V_max / R`.
+    pub fn stall_torque(&self) -> f64 {
+        self.motor_constant * self.voltage_limit / self.resistance
+    }
+
+    /// Electrical time constant `L / R`, s.
+    pub fn electrical_time_constant(&self) -> f64 {
+        self.inductance / self.resistance
+    }
+}
+
+/// Dotted field names used when validating a [`DcMotorParams`] in context.
+#[derive(Debug, Clone, Copy)]
+pub struct MotorFieldNames {
+    /// Name of `resistance`.
+    pub resistance: &'static str,
+    /// Name of `inductance`.
+    pub inductance: &'static str,
+    /// Name of `motor_constant`.
+    pub motor_constant: &'static str,
+    /// Name of `inertia`.
+    pub inertia: &'static str,
+    /// Name of `damping`.
+    pub damping: &'static str,
+    /// Name of `voltage_limit`.
+    pub voltage_limit: &'static str,
+}
+
+/// Builds a [`MotorFieldNames`] with the fields under a literal prefix.
+#[macro_export]
+macro_rules! motor_fields {
+    ($prefix:literal) => {
+        $crate::motor::MotorFieldNames {
+            resistance: concat!($prefix, ".resistance"),
+            inductance: concat!($prefix, ".inductance"),
+            motor_constant: concat!($prefix, ".motor_constant"),
+            inertia: concat!($prefix, ".inertia"),
+            damping: concat!($prefix, ".damping"),
+            voltage_limit: concat!($prefix, ".voltage_limit"),
+        }
+    };
+}
+
+/// Largest magnitude of an external (driver hand) torque the steering-wheel
+/// stepper accepts, Nm; larger inputs are clamped. No person steers with more.
+pub const HAND_TORQUE_LIMIT: f64 = 200.0;
+
+/// Sanity bound on any state of a stepper; beyond it the step reports
+/// [`StepError::Diverged`] instead of marching towards infinity.
+pub const STATE_BOUND: f64 = 1.0e12;
+
+/// Discrete steering-wheel motor (the driver's wheel and its feedback motor
+/// as one rigid body), stepped by exact ZOH at a fixed period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SteeringWheel {
+    params: DcMotorParams,
+    ss: StateSpace<3, 2>,
+    disc: crate::linear::Discrete<3, 2>,
+    x: Vector3<f64>,
+}
+
+/// Snapshot of the steering-wheel motor state.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MotorState {
+    /// Angle, rad.
+    pub angle: f64,
+    /// Angular rate, rad/s.
+    pub rate: f64,
+    /// Armature current, A.
+    pub current: f64,
+}
+
+impl SteeringWheel {
+    /// Builds the stepper at period `dt`; validates the parameters.
+    pub fn new(params: DcMotorParams, dt: f64) -> Result<Self, ParamError> {
+        params.validate(&motor_fields!("steering_wheel"))?;
+        ParamError::positive("period", dt)?;
+        let ss = params.state_space();
+        let disc = ss.discretize(dt).map_err(|_| ParamError {
+            field: "period",
+            value: dt,
+            requirement: crate::Requirement::Positive,
+        })?;
+        Ok(SteeringWheel {
+            params,
+            ss,
+            disc,
+            x: Vector3::zeros(),
+        })
+    }
+
+    /// The parameters in use.
+    pub fn params(&self) -> &DcMotorParams {
+        &self.params
+    }
+
+    /// The continuous model.
+    pub fn state_space(&self) -> &StateSpace<3, 2> {
+        &self.ss
+    }
+
+    /// The discrete model at the stepper's period.
+    pub fn discrete(&self) -> &crate::linear::Discrete<3, 2> {
+        &self.disc
+    }
+
+    /// Current state.
+    pub fn state(&self) -> MotorState {
+        MotorState {
+            angle: self.x[0],
+            rate: self.x[1],
+            current: self.x[2],
+        }
+    }
+
+    /// Raw state vector `[angle, rate, current]`.
+    pub fn state_vector(&self) -> SVector<f64, 3> {
+        self.x
+    }
+
+    /// Sets the state (for initial conditions and tests).
+    pub fn set_state(&mut self, s: MotorState) {
+        self.x = Vector3::new(s.angle, s.rate, s.current);
+    }
+
+    /// Acceleration `rate'` for the present state and inputs, rad/s^2.
+    pub fn acceleration(&self, hand_torque: f64) -> f64 {
+        let p = &self.params;
+        (p.motor_constant * self.x[2] - p.damping * self.x[1] + hand_torque) / p.inertia
+    }
+
+    /// Advances one period with `voltage` (clamped to the supply limit) and
+    /// the driver's `hand_torque` (clamped to [`HAND_TORQUE_LIMIT`]) held
+    /// constant. Non-finite inputs or a diverged state leave the state as it
+    /// was and return an error.
+    pub fn step(&mut self, voltage: f64, hand_torque: f64) -> Result<MotorState, StepError> {
+        if !(voltage.is_finite() && hand_torque.is_finite()) {
+            return Err(StepError::NonFiniteInput);
+        }
+        let v = voltage.clamp(-self.params.voltage_limit, self.params.voltage_limit);
+        let t = hand_torque.clamp(-HAND_TORQUE_LIMIT, HAND_TORQUE_LIMIT);
+        let next = self.disc.step(&self.x, &Vector2::new(v, t));
+        if next.iter().all(|s| s.is_finite() && s.abs() < STATE_BOUND) {
+            self.x = next;
+            Ok(self.state())
+        } else {
+            Err(StepError::Diverged)
+        }
+    }
+}

@@ -1,0 +1,266 @@
+//! The road-wheel plant: front axle ([`crate::front_axle`]), single-track
+//! vehicle ([`crate::vehicle`]) and self-aligning torque ([`crate::tire`])
+//! coupled into one linear system, stepped by exact ZOH.
+//!
+//! State (9): `[motor angle, motor rate, motor current, rack position, rack
+//! velocity, road-wheel angle, road-wheel rate, yaw rate, sideslip]`.
+//! Inputs (2): `[motor voltage, external torque on the road wheels]`.
+//! The vehicle is driven by the road-wheel angle; the aligning torque,
+//! linear in `(delta_f, r, beta)`, loads the road wheels. Speed and friction
+//! are constant for a plant (the paper's assumption); a new speed means a
+//! new plant, built outside the real-time path.
+
+use crate::{
+    front_axle::FrontAxleParams,
+    linear::Discrete,
+    motor::STATE_BOUND,
+    tire::{self, TireParams},
+    vehicle::{VehicleParams, MAX_SPEED, MIN_SPEED},
+    ParamError, StateSpace, StepError,
+};
+use nalgebra::{SMatrix, SVector, Vector2};
+
+/// Number of plant states.
+pub const N: usize = 9;
+
+/// Indices into the plant state.
+pub mod idx {
+    /// Front-axle motor angle, rad.
+    pub const MOTOR_ANGLE: usize = 0;
+    /// Front-axle motor rate, rad/s.
+    pub const MOTOR_RATE: usize = 1;
+    /// Front-axle motor current, A.
+    pub const MOTOR_CURRENT: usize = 2;
+    /// Rack position, m.
+    pub const RACK_POSITION: usize = 3;
+    /// Rack velocity, m/s.
+    pub const RACK_VELOCITY: usize = 4;
+    /// Road-wheel angle delta_f, rad.
+    pub const ROAD_WHEEL_ANGLE: usize = 5;
+    /// Road-wheel rate, rad/s.
+    pub const ROAD_WHEEL_RATE: usize = 6;
+    /// Yaw rate r, rad/s.
+    pub const YAW_RATE: usize = 7;
+    /// Sideslip beta, rad.
+    pub const SIDESLIP: usize = 8;
+}
+
+/// The operating point of a plant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Operating {
+    /// Vehicle speed, m/s.
+    pub speed: f64,
+    /// Road friction coefficient mu (dimensionless).
+    pub mu: f64,
+}
+
+impl Operating {
+    /// Checks speed and friction, naming them `speed` and `mu`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        ParamError::range("speed", self.speed, MIN_SPEED, MAX_SPEED)?;
+        ParamError::range("mu", self.mu, 0.05, 2.0)?;
+        Ok(())
+    }
+}
+
+/// Builds the coupled continuous model.
+pub fn coupled_state_space(
+    axle: &FrontAxleParams,
+    vehicle: &VehicleParams,
+    tire: &TireParams,
+    op: Operating,
+) -> StateSpace<N, 2> {
+    let fa = axle.state_space();
+    let vm = vehicle.state_space(op.speed);
+    let mut a = SMatrix::<f64, N, N>::zeros();
+    a.fixed_view_mut::<7, 7>(0, 0).copy_from(&fa.a);
+    a.fixed_view_mut::<2, 2>(7, 7).copy_from(&vm.a);
+    // vehicle driven by the road-wheel angle
+    a[(7, idx::ROAD_WHEEL_ANGLE)] = vm.b[0];
+    a[(8, idx::ROAD_WHEEL_ANGLE)] = vm.b[1];
+    // aligning torque = c (beta + l_f r / V - delta_f) on the road wheels
+    let c = vehicle.c_f * tire.total_trail() * op.mu / axle.wheel_inertia;
+    a[(idx::ROAD_WHEEL_RATE, idx::SIDESLIP)] += c;
+    a[(idx::ROAD_WHEEL_RATE, idx::YAW_RATE)] += c * vehicle.l_f / op.speed;
+    a[(idx::ROAD_WHEEL_RATE, idx::ROAD_WHEEL_ANGLE)] -= c;
+    let mut b = SMatrix::<f64, N, 2>::zeros();
+    b.fixed_view_mut::<7, 2>(0, 0).copy_from(&fa.b);
+    StateSpace { a, b }
+}
+
+/// Everything an observer of the road-wheel plant may want after a step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RoadWheelOutputs {
+    /// Front-axle motor angle, rad.
+    pub motor_angle: f64,
+    /// Front-axle motor rate, rad/s.
+    pub motor_rate: f64,
+    /// Front-axle motor current i_a2, A.
+    pub motor_current: f64,
+    /// Rack position, m.
+    pub rack_position: f64,
+    /// Road-wheel angle delta_f, rad.
+    pub road_wheel_angle: f64,
+    /// Yaw rate r, rad/s.
+    pub yaw_rate: f64,
+    /// Sideslip beta, rad.
+    pub sideslip: f64,
+    /// Front slip angle alpha_f, rad.
+    pub front_slip: f64,
+    /// Self-aligning torque tau_a on the road wheels, Nm.
+    pub aligning_torque: f64,
+    /// Lateral acceleration a_y = V (beta' + r), m/s^2.
+    pub lateral_acceleration: f64,
+}
+
+/// Largest magnitude of the external road-wheel torque input, Nm; larger
+/// inputs are clamped.
+pub const WHEEL_TORQUE_LIMIT: f64 = 1.0e4;
+
+/// The discrete road-wheel plant at a fixed period, speed and friction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoadWheelPlant {
+    axle: FrontAxleParams,
+    vehicle: VehicleParams,
+    tire: TireParams,
+    op: Operating,
+    ss: StateSpace<N, 2>,
+    disc: Discrete<N, 2>,
+    x: SVector<f64, N>,
+}
+
+impl RoadWheelPlant {
+    /// Validates everything and discretizes at period `dt` seconds.
+    pub fn new(
+        axle: FrontAxleParams,
+        vehicle: VehicleParams,
+        tire: TireParams,
+        op: Operating,
+        dt: f64,
+    ) -> Result<Self, ParamError> {
+        axle.validate()?;
+        vehicle.validate()?;
+        tire.validate()?;
+        op.validate()?;
+        ParamError::positive("period", dt)?;
+        let ss = coupled_state_space(&axle, &vehicle, &tire, op);
+        let disc = ss.discretize(dt).map_err(|_| ParamError {
+            field: "period",
+            value: dt,
+            requirement: crate::Requirement::Positive,
+        })?;
+        Ok(RoadWheelPlant {
+            axle,
+            vehicle,
+            tire,
+            op,
+            ss,
+            disc,
+            x: SVector::zeros(),
+        })
+    }
+
+    /// The continuous coupled model.
+    pub fn state_space(&self) -> &StateSpace<N, 2> {
+        &self.ss
+    }
+
+    /// The discrete coupled model.
+    pub fn discrete(&self) -> &Discrete<N, 2> {
+        &self.disc
+    }
+
+    /// Operating point.
+    pub fn operating(&self) -> Operating {
+        self.op
+    }
+
+    /// Front-axle parameters.
+    pub fn axle(&self) -> &FrontAxleParams {
+        &self.axle
+    }
+
+    /// Vehicle parameters.
+    pub fn vehicle(&self) -> &VehicleParams {
+        &self.vehicle
+    }
+
+    /// Raw state.
+    pub fn state(&self) -> &SVector<f64, N> {
+        &self.x
+    }
+
+    /// Sets the raw state (initial conditions, tests).
+    pub fn set_state(&mut self, x: SVector<f64, N>) {
+        self.x = x;
+    }
+
+    /// Outputs of the present state.
+    pub fn outputs(&self) -> RoadWheelOutputs {
+        let x = &self.x;
+        let v = self.op.speed;
+        let d = x[idx::ROAD_WHEEL_ANGLE];
+        let (r, beta) = (x[idx::YAW_RATE], x[idx::SIDESLIP]);
+        let alpha = tire::front_slip_angle(beta, r, self.vehicle.l_f, v, d);
+        RoadWheelOutputs {
+            motor_angle: x[idx::MOTOR_ANGLE],
+            motor_rate: x[idx::MOTOR_RATE],
+            motor_current: x[idx::MOTOR_CURRENT],
+            rack_position: x[idx::RACK_POSITION],
+            road_wheel_angle: d,
+            yaw_rate: r,
+            sideslip: beta,
+            front_slip: alpha,
+            aligning_torque: tire::aligning_torque(
+                self.vehicle.c_f,
+                self.tire.total_trail(),
+                self.op.mu,
+                alpha,
+            ),
+            lateral_acceleration: self.vehicle.lateral_acceleration(v, r, beta, d),
+        }
+    }
+
+    /// Advances one period with `voltage` (clamped to the motor's supply
+    /// limit) and an external road-wheel torque (clamped to
+    /// [`WHEEL_TORQUE_LIMIT`]) held constant.
+    pub fn step(&mut self, voltage: f64, wheel_torque: f64) -> Result<RoadWheelOutputs, StepError> {
+        if !(voltage.is_finite() && wheel_torque.is_finite()) {
+            return Err(StepError::NonFiniteInput);
+        }
+        let lim = self.axle.motor.voltage_limit;
+        let u = Vector2::new(
+            voltage.clamp(-lim, lim),
+            wheel_torque.clamp(-WHEEL_TORQUE_LIMIT, WHEEL_TORQUE_LIMIT),
+        );
+        let next = self.disc.step(&self.x, &u);
+        if next.iter().all(|s| s.is_finite() && s.abs() < STATE_BOUND) {
+            self.x = next;
+            Ok(self.outputs())
+        } else {
+            Err(StepError::Diverged)
+        }
+    }
+
+    /// Static gain from a held motor angle to the road-wheel angle, with
+    /// the aligning torque of this operating point acting (`loaded`) or not.
+    /// Solves the rack, wheel and vehicle equations at equilibrium; `None`
+    /// if singular.
+    pub fn held_motor_gain(&self, loaded: bool) -> Option<f64> {
+        let ss = if loaded {
+            self.ss
+        } else {
+            let tire0 = TireParams {
+                pneumatic_trail: 0.0,
+                mechanical_trail: 0.0,
+            };
+            coupled_state_space(&self.axle, &self.vehicle, &tire0, self.op)
+        };
+        // States 3..9 at equilibrium with motor angle = 1, rate = 0.
+        let arr = ss.a.fixed_view::<6, 6>(3, 3).into_owned();
+        let a_th = ss.a.fixed_view::<6, 1>(3, 0).into_owned();
+        let x = arr.lu().solve(&(-a_th))?;
+        let g = x[idx::ROAD_WHEEL_ANGLE - 3];
+        g.is_finite().then_some(g)
+    }
+}

@@ -1,0 +1,590 @@
+//! Physics of the plant models, checked against closed forms and against an
+//! independent fine-step integration, never against the code's own output.
+
+use nalgebra::{SVector, Vector1, Vector2};
+use sbw_model::{
+    eps::{EpsReference, WheelMotion},
+    kmh_to_ms,
+    motor::{MotorState, SteeringWheel},
+    plant::{Operating, RoadWheelPlant},
+    vehicle::VehicleParams,
+    ParamError, StateSpace, StepError,
+};
+use sbw_tests::{max_abs, preset, preset_names, rk4_reference};
+
+const DT: f64 = 1e-3;
+
+// ---------------------------------------------------------------- vehicle
+
+#[test]
+fn yaw_rate_gain_matches_closed_form() {
+    // Closed form r/delta = V / (L + K V^2), with K from the parameters
+    // (written out here, not taken from the crate), against the simulated
+    // steady state of the discrete model under a held road-wheel angle.
+    for name in ["passenger", "paper"] {
+        let p = preset(name).vehicle;
+        let l = p.l_f + p.l_r;
+        let k = p.mass * (p.l_r * p.c_r - p.l_f * p.c_f) / (l * p.c_f * p.c_r);
+        for kmh in [10.0, 50.0, 80.0, 120.0] {
+            let v = kmh_to_ms(kmh);
+            let d = p.state_space(v).discretize(DT).unwrap();
+            let delta = 0.01;
+            let mut x = Vector2::zeros();
+            for _ in 0..30_000 {
+                x = d.step(&x, &Vector1::new(delta));
+            }
+            let want = v / (l + k * v * v) * delta;
+            let rel = (x[0] - want).abs() / want.abs();
+            // 30 s is > 20 time constants of the slowest pole; the remaining
+            // transient and rounding are far below 1e-6.
+            assert!(rel < 1e-6, "{name} {kmh} km/h: r = {} want {want}", x[0]);
+        }
+    }
+}
+
+#[test]
+fn default_presets_are_stable_at_paper_speeds() {
+    for name in ["passenger", "paper"] {
+        let p = preset(name).vehicle;
+        for kmh in [10.0, 80.0, 120.0] {
+            let ev = p.state_space(kmh_to_ms(kmh)).eigenvalues().unwrap();
+            assert!(
+                ev.iter().all(|&(re, _)| re < 0.0),
+                "{name} at {kmh} km/h: {ev:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn printed_table3_is_unstable_above_critical_speed() {
+    let p = preset("paper-printed").vehicle;
+    // Critical speed sqrt(-L/K) from the raw numbers: 56.9 km/h.
+    let l = p.l_f + p.l_r;
+    let k = p.mass * (p.l_r * p.c_r - p.l_f * p.c_f) / (l * p.c_f * p.c_r);
+    assert!(k < 0.0, "printed Table 3 oversteers");
+    let vcrit = (-l / k).sqrt();
+    assert!((vcrit * 3.6 - 56.9).abs() < 0.2);
+    let max_re = |v: f64| {
+        p.state_space(v)
+            .eigenvalues()
+            .unwrap()
+            .iter()
+            .fold(f64::MIN, |m, e| m.max(e.0))
+    };
+    assert!(max_re(vcrit * 0.95) < 0.0);
+    assert!(max_re(vcrit * 1.05) > 0.0);
+    for kmh in [80.0, 120.0] {
+        assert!(max_re(kmh_to_ms(kmh)) > 0.0, "{kmh} km/h must be unstable");
+    }
+    // The crate reports the same critical speed.
+    assert!((p.characteristic_speed().unwrap() - vcrit).abs() < 1e-9);
+}
+
+#[test]
+fn sideslip_and_lateral_acceleration_steady_state() {
+    // In steady cornering a_y = V r (beta' = 0), and beta follows the
+    // textbook closed form (Gillespie): beta/delta = (l_r - m l_f V^2/(L C_r)) / (L + K V^2).
+    let p = preset("passenger").vehicle;
+    let v = kmh_to_ms(80.0);
+    let d = p.state_space(v).discretize(DT).unwrap();
+    let delta = 0.01;
+    let mut x = Vector2::zeros();
+    for _ in 0..30_000 {
+        x = d.step(&x, &Vector1::new(delta));
+    }
+    let l = p.l_f + p.l_r;
+    let k = p.mass * (p.l_r * p.c_r - p.l_f * p.c_f) / (l * p.c_f * p.c_r);
+    let beta = (p.l_r - p.mass * p.l_f * v * v / (l * p.c_r)) / (l + k * v * v) * delta;
+    assert!((x[1] - beta).abs() < 1e-6 * beta.abs().max(1e-6));
+    let ay = p.lateral_acceleration(v, x[0], x[1], delta);
+    assert!((ay - v * x[0]).abs() < 1e-6 * ay.abs());
+}
+
+#[test]
+fn estimation_helpers_of_eqs_18_to_22() {
+    // (21) with static axle loads is m l_f l_r; (22) is proportional to axle
+    // load, which makes any car neutral-steer (K = 0): a property of (22).
+    let (mf, mr) = sbw_model::vehicle::axle_masses(1535.0, 1.0, 1.4);
+    assert!((mf + mr - 1535.0).abs() < 1e-9);
+    assert!((mf * 1.0 - mr * 1.4).abs() < 1e-9); // moment balance about the CoG
+    let i = sbw_model::vehicle::two_mass_yaw_inertia(mf, mr, 1.0, 1.4);
+    assert!((i - 1535.0 * 1.4).abs() < 1e-9);
+    let cf = sbw_model::vehicle::cornering_stiffness_from_load(mf);
+    let cr = sbw_model::vehicle::cornering_stiffness_from_load(mr);
+    // 0.165 N/deg per N of load: 895.4 kg * 9.80665 * 0.165 * 57.2958
+    assert!((cf - 895.416_666 * 9.80665 * 0.165 * 57.295_779_5).abs() < 1.0);
+    let car = VehicleParams {
+        mass: 1535.0,
+        yaw_inertia: i,
+        l_f: 1.0,
+        l_r: 1.4,
+        c_f: cf,
+        c_r: cr,
+    };
+    assert!(car.understeer_gradient().abs() < 1e-12);
+}
+
+// ---------------------------------------------------------------- DC motor
+
+#[test]
+fn motor_steady_state_matches_closed_form() {
+    for name in ["passenger", "paper"] {
+        let m = preset(name).steering_wheel;
+        let mut sw = SteeringWheel::new(m, DT).unwrap();
+        let v = 0.5 * m.voltage_limit;
+        // slowest mechanical time constant J R / (R b + k^2)
+        let tau = m.inertia * m.resistance
+            / (m.resistance * m.damping + m.motor_constant * m.motor_constant);
+        let steps = ((30.0 * tau) / DT).ceil() as usize;
+        let mut s = MotorState::default();
+        for _ in 0..steps {
+            s = sw.step(v, 0.0).unwrap();
+        }
+        let den = m.resistance * m.damping + m.motor_constant * m.motor_constant;
+        let w = m.motor_constant * v / den;
+        let i = m.damping * v / den;
+        assert!(
+            (s.rate - w).abs() < 1e-9 * w,
+            "{name}: rate {} want {w}",
+            s.rate
+        );
+        assert!(
+            (s.current - i).abs() < 1e-9 * i,
+            "{name}: current {} want {i}",
+            s.current
+        );
+    }
+}
+
+#[test]
+fn motor_energy_balance_closes() {
+    // Input energy = copper loss + friction loss + change of stored energy.
+    // The state is exact at the samples (ZOH); the power integrals are taken
+    // by Simpson's rule on 64 exact sub-samples per period, so the balance
+    // closes to the quadrature error, far below 1e-6 of the input energy.
+    for name in ["passenger", "paper"] {
+        let m = preset(name).steering_wheel;
+        let sub = 64;
+        let h = DT / sub as f64;
+        let fine = m.state_space().discretize(h).unwrap();
+        let mut x = SVector::<f64, 3>::zeros();
+        let stored =
+            |x: &SVector<f64, 3>| 0.5 * m.inertia * x[1] * x[1] + 0.5 * m.inductance * x[2] * x[2];
+        let e0 = stored(&x);
+        let (mut e_in, mut e_cu, mut e_fr) = (0.0, 0.0, 0.0);
+        for k in 0..2000 {
+            let t = k as f64 * DT;
+            let v = m.voltage_limit * 0.7 * (2.0 * core::f64::consts::PI * 3.0 * t).sin();
+            let u = Vector2::new(v, 0.0);
+            let mut pts = Vec::with_capacity(sub + 1);
+            pts.push(x);
+            for _ in 0..sub {
+                x = fine.step(&x, &u);
+                pts.push(x);
+            }
+            let simpson = |f: &dyn Fn(&SVector<f64, 3>) -> f64| {
+                let mut s = f(&pts[0]) + f(&pts[sub]);
+                for (j, p) in pts.iter().enumerate().take(sub).skip(1) {
+                    s += if j % 2 == 1 { 4.0 } else { 2.0 } * f(p);
+                }
+                s * h / 3.0
+            };
+            e_in += simpson(&|p| v * p[2]);
+            e_cu += simpson(&|p| m.resistance * p[2] * p[2]);
+            e_fr += simpson(&|p| m.damping * p[1] * p[1]);
+        }
+        let residual = e_in - e_cu - e_fr - (stored(&x) - e0);
+        assert!(
+            residual.abs() < 1e-6 * e_in.abs(),
+            "{name}: in {e_in} cu {e_cu} fr {e_fr} residual {residual}"
+        );
+    }
+}
+
+// ---------------------------------------------------------- discretization
+
+/// Runs the ZOH model and the RK4 reference side by side for 10 s under a
+/// piecewise-constant input sequence and returns the worst error relative
+/// to the largest state magnitude seen.
+fn zoh_vs_rk4<const N: usize, const M: usize>(
+    ss: &StateSpace<N, M>,
+    input: impl Fn(usize) -> SVector<f64, M>,
+    sub: usize,
+) -> f64 {
+    let d = ss.discretize(DT).unwrap();
+    let (mut xz, mut xr) = (SVector::<f64, N>::zeros(), SVector::<f64, N>::zeros());
+    let (mut worst, mut scale) = (0.0f64, 0.0f64);
+    for k in 0..10_000 {
+        let u = input(k);
+        xz = d.step(&xz, &u);
+        xr = rk4_reference(ss, &xr, &u, DT, sub);
+        scale = scale.max(max_abs(&xr));
+        worst = worst.max(max_abs(&(xz - xr)));
+    }
+    worst / scale
+}
+
+/// Per-state relative error: each state scaled by its own peak, since the
+/// states differ by orders of magnitude (rack metres vs motor radians).
+fn zoh_vs_rk4_per_state<const N: usize, const M: usize>(
+    ss: &StateSpace<N, M>,
+    input: impl Fn(usize) -> SVector<f64, M>,
+    sub: usize,
+) -> [f64; N] {
+    let d = ss.discretize(DT).unwrap();
+    let (mut xz, mut xr) = (SVector::<f64, N>::zeros(), SVector::<f64, N>::zeros());
+    let mut err = [0.0f64; N];
+    let mut peak = [0.0f64; N];
+    for k in 0..10_000 {
+        let u = input(k);
+        xz = d.step(&xz, &u);
+        xr = rk4_reference(ss, &xr, &u, DT, sub);
+        for i in 0..N {
+            peak[i] = peak[i].max(xr[i].abs());
+            err[i] = err[i].max((xz[i] - xr[i]).abs());
+        }
+    }
+    let mut out = [0.0; N];
+    for i in 0..N {
+        out[i] = if peak[i] > 0.0 {
+            err[i] / peak[i]
+        } else {
+            err[i]
+        };
+    }
+    out
+}
+
+fn square_wave(k: usize, period_ticks: usize, amp: f64) -> f64 {
+    if (k / period_ticks) % 2 == 0 {
+        amp
+    } else {
+        -amp
+    }
+}
+
+// Tolerance for ZOH vs RK4 at 1/50 of the period: RK4's own error at
+// |lambda h| <= 0.05 is ~1e-7 per unit time in the worst mode, so the two
+// must agree to 1e-5 of the peak over 10 s; a wrong exponential (or Euler)
+// misses this by orders of magnitude.
+const ZOH_TOL: f64 = 1e-5;
+
+#[test]
+fn zoh_matches_fine_reference_for_every_subsystem() {
+    for name in preset_names() {
+        let p = preset(name);
+        let sw = p.steering_wheel.state_space();
+        let e = zoh_vs_rk4(
+            &sw,
+            |k| Vector2::new(square_wave(k, 700, 3.0), square_wave(k, 1300, 0.5)),
+            50,
+        );
+        assert!(e < ZOH_TOL, "{name} steering wheel: {e}");
+
+        let fa = p.front_axle.state_space();
+        let e = zoh_vs_rk4_per_state(
+            &fa,
+            |k| Vector2::new(square_wave(k, 900, 2.0), square_wave(k, 2100, 1.0)),
+            100,
+        );
+        assert!(e.iter().all(|&v| v < ZOH_TOL), "{name} front axle: {e:?}");
+
+        for kmh in [10.0, 80.0, 120.0] {
+            let v = kmh_to_ms(kmh);
+            if name == "paper-printed" && kmh > 56.0 {
+                continue; // diverges by design; stability is tested above
+            }
+            let vm = p.vehicle.state_space(v);
+            let e = zoh_vs_rk4(&vm, |k| Vector1::new(square_wave(k, 1500, 0.02)), 50);
+            assert!(e < ZOH_TOL, "{name} vehicle {kmh}: {e}");
+
+            let plant = RoadWheelPlant::new(
+                p.front_axle,
+                p.vehicle,
+                p.tire,
+                Operating { speed: v, mu: 1.0 },
+                DT,
+            )
+            .unwrap();
+            let e = zoh_vs_rk4_per_state(
+                plant.state_space(),
+                |k| Vector2::new(square_wave(k, 900, 2.0), 0.0),
+                100,
+            );
+            assert!(
+                e.iter().all(|&v| v < ZOH_TOL),
+                "{name} road-wheel plant {kmh}: {e:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn explicit_euler_would_fail_the_rack_mode() {
+    // The paper's rack mode (87 Hz, zeta 0.0004) under explicit Euler at
+    // 1 ms grows by |1 + lambda dt| = 1.14 per step: the test above is able
+    // to tell an unfit integrator apart. Closed-form check of that claim.
+    let p = preset("paper").front_axle;
+    let (wn, zeta) = p.rack_mode();
+    assert!((wn / (2.0 * core::f64::consts::PI) - 87.2).abs() < 0.1);
+    assert!((zeta - 0.00043).abs() < 0.00001);
+    let re = -zeta * wn * DT;
+    let im = wn * (1.0 - zeta * zeta).sqrt() * DT;
+    let growth = ((1.0 + re).powi(2) + im * im).sqrt();
+    assert!(growth > 1.1);
+}
+
+#[test]
+fn eps_rk4_matches_fine_step_reference() {
+    // The EPS reference integrates RK4 on 0.25 ms sub-steps; against the
+    // same model stepped at 1/16 of that, a weave input, 10 s.
+    let p = preset("passenger");
+    for kmh in [10.0, 80.0, 120.0] {
+        let op = Operating {
+            speed: kmh_to_ms(kmh),
+            mu: 1.0,
+        };
+        let mut coarse = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT).unwrap();
+        let mut fine = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT / 64.0).unwrap();
+        let (mut worst, mut peak) = (0.0f64, 0.0f64);
+        for k in 0..10_000 {
+            let t = k as f64 * DT;
+            let w = 2.0 * core::f64::consts::PI * 0.5;
+            let amp = 0.8;
+            let m = WheelMotion {
+                angle: amp * (w * t).sin(),
+                rate: amp * w * (w * t).cos(),
+                acceleration: -amp * w * w * (w * t).sin(),
+            };
+            let c = coarse.step(m).unwrap();
+            // the fine model follows the same linear-in-period angle
+            let mut f = Default::default();
+            for j in 0..64 {
+                let tj = j as f64 * DT / 64.0;
+                f = fine
+                    .step(WheelMotion {
+                        angle: m.angle + m.rate * tj,
+                        ..m
+                    })
+                    .unwrap();
+            }
+            let f: sbw_model::eps::EpsOutputs = f;
+            peak = peak.max(f.driver_torque.abs());
+            worst = worst.max((c.driver_torque - f.driver_torque).abs());
+        }
+        assert!(worst < 1e-6 * peak, "{kmh} km/h: {worst} of {peak}");
+    }
+}
+
+#[test]
+fn eps_linear_stiffness_matches_static_closed_form() {
+    // Static balance written out by hand: the steady-state front slip per
+    // road-wheel angle from the bicycle closed forms, the aligning torque
+    // reflected through G, and the torsion bar with (1 + K) assist in series.
+    let p = preset("passenger");
+    for kmh in [10.0, 80.0, 120.0] {
+        let v = kmh_to_ms(kmh);
+        let op = Operating { speed: v, mu: 1.0 };
+        let eps = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT).unwrap();
+        let veh = &p.vehicle;
+        let l = veh.l_f + veh.l_r;
+        let k = veh.mass * (veh.l_r * veh.c_r - veh.l_f * veh.c_f) / (l * veh.c_f * veh.c_r);
+        let yaw = v / (l + k * v * v);
+        let beta = (veh.l_r - veh.mass * veh.l_f * v * v / (l * veh.c_r)) / (l + k * v * v);
+        let alpha_per_delta = beta + veh.l_f * yaw / v - 1.0;
+        let g = p.eps.steering_ratio;
+        let kr = -veh.c_f * p.tire.total_trail() * alpha_per_delta / (g * g);
+        let boost = 1.0 + p.eps.assist_gain / (1.0 + kmh / p.eps.assist_speed_ref_kmh);
+        let ktb = p.eps.torsion_bar_stiffness;
+        // series springs: ktb and kr / boost
+        let want = ktb * (kr / boost) / (ktb + kr / boost);
+        let got = eps.small_angle_stiffness().unwrap();
+        assert!((got - want).abs() < 1e-9 * want, "{kmh}: {got} vs {want}");
+    }
+}
+
+// ------------------------------------------------------------- coupling
+
+#[test]
+fn road_load_reaches_the_front_axle_motor_current() {
+    // Under a constant voltage the plant settles with the motor at rest, so
+    // i = V / R, and the static torque balance through pinion and linkage
+    // (written out by hand) says the aligning torque carries it all:
+    //   k i = k_s2 (th - y / r_p) = -(r_p / r_L) tau_a.
+    // This only holds if the springs load the motor back (two-way coupling).
+    // The current needed per degree of road-wheel angle rises with speed:
+    // the road load is in the motor current (the premise of eq. (27)).
+    let p = preset("passenger");
+    let fa = &p.front_axle;
+    let volts = 0.5;
+    let mut prev = 0.0;
+    for kmh in [40.0, 80.0, 120.0] {
+        let op = Operating {
+            speed: kmh_to_ms(kmh),
+            mu: 1.0,
+        };
+        let mut plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+        let mut out = plant.outputs();
+        for _ in 0..60_000 {
+            out = plant.step(volts, 0.0).unwrap();
+        }
+        let i = volts / fa.motor.resistance;
+        assert!(
+            (out.motor_current - i).abs() < 1e-6 * i,
+            "{kmh}: {}",
+            out.motor_current
+        );
+        let tau_a = -fa.motor.motor_constant * i * fa.steering_arm / fa.pinion_radius;
+        assert!(
+            (out.aligning_torque - tau_a).abs() < 1e-6 * tau_a.abs(),
+            "{kmh}: tau_a {} want {tau_a}",
+            out.aligning_torque
+        );
+        // restoring: opposes the steer
+        assert!(out.aligning_torque * out.road_wheel_angle < 0.0);
+        let amps_per_deg = i / out.road_wheel_angle.to_degrees();
+        assert!(amps_per_deg > prev, "{kmh}: {amps_per_deg} A/deg");
+        prev = amps_per_deg;
+    }
+}
+
+// ------------------------------------------------------------- robustness
+
+#[test]
+fn bad_parameters_are_rejected_with_the_field_name() {
+    let p = preset("passenger");
+    let mut m = p.steering_wheel;
+    m.resistance = -1.0;
+    let e = SteeringWheel::new(m, DT).unwrap_err();
+    assert_eq!(e.field, "steering_wheel.resistance");
+    m = p.steering_wheel;
+    m.inductance = 0.0;
+    assert_eq!(
+        SteeringWheel::new(m, DT).unwrap_err().field,
+        "steering_wheel.inductance"
+    );
+    m = p.steering_wheel;
+    m.inertia = f64::NAN;
+    let e = SteeringWheel::new(m, DT).unwrap_err();
+    assert_eq!(e.field, "steering_wheel.inertia");
+    assert!(e.to_string().contains("NaN"), "{e}");
+    let mut v = p.vehicle;
+    v.mass = 0.0;
+    let op = Operating {
+        speed: 20.0,
+        mu: 1.0,
+    };
+    let e = RoadWheelPlant::new(p.front_axle, v, p.tire, op, DT).unwrap_err();
+    assert_eq!(e.field, "vehicle.mass");
+    let mut fa = p.front_axle;
+    fa.motor.resistance = 0.0;
+    let e = RoadWheelPlant::new(fa, p.vehicle, p.tire, op, DT).unwrap_err();
+    assert_eq!(e.field, "front_axle.motor.resistance");
+    let mut fa = p.front_axle;
+    fa.wheel_inertia = -3.0;
+    let e = RoadWheelPlant::new(fa, p.vehicle, p.tire, op, DT).unwrap_err();
+    assert_eq!(e.field, "front_axle.wheel_inertia");
+    let e = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, 0.0).unwrap_err();
+    assert_eq!(e.field, "period");
+    let bad_op = Operating {
+        speed: f64::INFINITY,
+        mu: 1.0,
+    };
+    let e = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, bad_op, DT).unwrap_err();
+    assert_eq!(e.field, "speed");
+    let mut eps = p.eps;
+    eps.column_inertia = -0.1;
+    let e = EpsReference::new(eps, p.vehicle, p.tire, op, DT).unwrap_err();
+    assert_eq!(e.field, "eps.column_inertia");
+    assert!(matches!(
+        ParamError::positive("x", -0.0),
+        Err(ParamError { field: "x", .. })
+    ));
+}
+
+#[test]
+fn non_finite_inputs_are_refused_and_state_kept() {
+    let p = preset("passenger");
+    let mut sw = SteeringWheel::new(p.steering_wheel, DT).unwrap();
+    sw.step(1.0, 0.0).unwrap();
+    let before = sw.state();
+    assert_eq!(sw.step(f64::NAN, 0.0), Err(StepError::NonFiniteInput));
+    assert_eq!(sw.step(0.0, f64::INFINITY), Err(StepError::NonFiniteInput));
+    assert_eq!(sw.state(), before);
+    let op = Operating {
+        speed: 20.0,
+        mu: 1.0,
+    };
+    let mut plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+    let x0 = *plant.state();
+    assert_eq!(plant.step(f64::NAN, 0.0), Err(StepError::NonFiniteInput));
+    assert_eq!(*plant.state(), x0);
+}
+
+#[test]
+fn unstable_printed_car_reports_divergence_instead_of_infinity() {
+    // With the steering held (the EPS column ties the road wheels to the
+    // driver's fixed wheel) the printed Table 3 car at 120 km/h diverges;
+    // the stepper must say so rather than return an infinity. (With free
+    // castoring road wheels, as in the SBW road-wheel plant without
+    // control, the same car is stable: the wheels align with the flow.)
+    let p = preset("paper-printed");
+    let op = Operating {
+        speed: kmh_to_ms(120.0),
+        mu: 1.0,
+    };
+    let mut eps = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT).unwrap();
+    eps.set_state(nalgebra::Vector4::new(0.0, 0.0, 0.0, 1e-3));
+    let mut diverged = false;
+    for _ in 0..200_000 {
+        match eps.step(WheelMotion::default()) {
+            Ok(o) => assert!(o.driver_torque.is_finite()),
+            Err(StepError::Diverged) => {
+                diverged = true;
+                break;
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(
+        diverged,
+        "the printed car at 120 km/h must diverge with the wheel held"
+    );
+    assert!(eps.state().iter().all(|v| v.is_finite()));
+}
+
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn steps_stay_finite_for_any_finite_input(
+            volts in proptest::collection::vec(-1e300f64..1e300, 1..400),
+            torques in proptest::collection::vec(-1e300f64..1e300, 1..400),
+            kmh in 1.0f64..200.0,
+            mu in 0.1f64..1.9,
+            preset_ix in 0usize..2,
+        ) {
+            let p = preset(["passenger", "paper"][preset_ix]);
+            let mut sw = SteeringWheel::new(p.steering_wheel, DT).unwrap();
+            let op = Operating { speed: kmh_to_ms(kmh), mu };
+            let mut plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+            let mut eps = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT).unwrap();
+            for (k, v) in volts.iter().enumerate() {
+                let t = torques[k % torques.len()];
+                let s = sw.step(*v, t).unwrap();
+                prop_assert!(s.angle.is_finite() && s.rate.is_finite() && s.current.is_finite());
+                let o = plant.step(*v, t).unwrap();
+                prop_assert!(o.road_wheel_angle.is_finite() && o.aligning_torque.is_finite()
+                    && o.motor_current.is_finite() && o.lateral_acceleration.is_finite());
+                let angle = (v / 1e300).clamp(-1.0, 1.0) * 7.0; // any wheel angle within +/- 405 deg
+                let e = eps.step(WheelMotion { angle, rate: 0.0, acceleration: 0.0 }).unwrap();
+                prop_assert!(e.driver_torque.is_finite());
+            }
+        }
+    }
+}
