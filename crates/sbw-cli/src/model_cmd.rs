@@ -1,8 +1,8 @@
 //! `sbw model`: model inspection.
 
 use anyhow::Result;
-use sbw_hil::inspect::{model_report, Rows};
 use core::fmt::Write as _;
+use sbw_hil::inspect::{model_report, Rows};
 
 /// Arguments of `sbw model`.
 #[derive(Debug, clap::Args)]
