@@ -206,7 +206,12 @@ mod tests {
             };
             let d = ss.discretize(1e-3).unwrap();
             let e = libm::exp(a * 1e-3);
-            let f = if a == 0.0 { 1e-3 } else { (e - 1.0) / a };
+            // expm1: (e - 1) / a would cancel catastrophically for tiny a
+            let f = if a == 0.0 {
+                1e-3
+            } else {
+                libm::expm1(a * 1e-3) / a
+            };
             assert!((d.ad[0] - e).abs() <= 1e-15 * e.abs().max(1.0), "a={a}");
             assert!((d.bd[0] - f).abs() <= 1e-14 * f.abs(), "a={a}");
         }
