@@ -1,2 +1,38 @@
-//! Steer-by-wire control (placeholder until the sbw-control issue).
+//! The steer-by-wire control law of Fahami, Zamzuri and Mazlan (2015),
+//! Section 3, eqs. (24)-(33) and Table 4, with the interpretations written
+//! down in `docs/control.md`.
+//!
+//! This crate owns: LQR design by Bryson's rule with a discrete Riccati
+//! solver ([`lqr`]); the 5 Hz current filter and the filtered differentiator
+//! ([`filter`]); the torque map ([`torque_map`]); the Table 4 gain schedule
+//! ([`schedule`]); the force-feedback torque law of eq. (24) ([`feedback`]);
+//! the steering-wheel torque (current) loop ([`torque_loop`]); wheel
+//! synchronization of the front axle ([`wheel_sync`]); the output safety
+//! envelope ([`envelope`]); and the per-tick [`Controller`] that runs them in
+//! order.
+//!
+//! What it must never do: allocate (no `extern crate alloc`), perform I/O,
+//! read a clock, or panic in a step. Time arrives as the period `dt`, fixed
+//! at construction; design (Riccati solves, discretization) happens at
+//! construction or on a parameter change, never inside
+//! [`Controller::step`], which is O(1).
 #![no_std]
+#![forbid(unsafe_code)]
+
+#[cfg(test)]
+extern crate std;
+
+pub mod config;
+pub mod controller;
+pub mod envelope;
+pub mod feedback;
+pub mod filter;
+pub mod lqr;
+pub mod schedule;
+pub mod torque_loop;
+pub mod torque_map;
+pub mod wheel_sync;
+
+pub use config::ControlConfig;
+pub use controller::{Controller, DesignError, Inputs, Outputs};
+pub use envelope::Faults;

@@ -1,0 +1,169 @@
+//! The controller configuration: every tunable of the control law, with
+//! defaults, serde (behind the `serde` feature) and range checks that name
+//! the field.
+
+use crate::{
+    envelope::EnvelopeParams, feedback::CompensationParams, schedule::Schedule,
+    torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
+};
+use sbw_model::ParamError;
+
+/// How the steering-wheel motor is commanded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(rename_all = "snake_case")
+)]
+pub enum Actuation {
+    /// We drive the motor voltage and close the torque (current) loop.
+    #[default]
+    Voltage,
+    /// The drive closes its own current loop; we send the torque.
+    Torque,
+}
+
+/// Which gains the controller uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(rename_all = "snake_case")
+)]
+pub enum Scheduling {
+    /// Table 4 gain scheduling by speed (LQR + GS).
+    #[default]
+    Table4,
+    /// Fixed gains (the paper's "LQR" comparison).
+    Fixed,
+}
+
+/// Gains used with [`Scheduling::Fixed`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct FixedGains {
+    /// k_feel.
+    pub k_feel: f64,
+    /// Bryson maximum torque error of the torque loop, Nm.
+    pub max_torque_error: f64,
+}
+
+impl Default for FixedGains {
+    fn default() -> Self {
+        FixedGains {
+            k_feel: 1.0,
+            max_torque_error: 0.3,
+        }
+    }
+}
+
+/// Torque-loop settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct TorqueLoopTuning {
+    /// Horizon of the integral weight, s (Bryson: max integral =
+    /// max error x this).
+    pub integral_time: f64,
+}
+
+impl Default for TorqueLoopTuning {
+    fn default() -> Self {
+        TorqueLoopTuning {
+            integral_time: 0.01,
+        }
+    }
+}
+
+/// The full controller configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields, default)
+)]
+pub struct ControlConfig {
+    /// How the steering-wheel motor is commanded.
+    pub actuation: Actuation,
+    /// Table 4 scheduling or fixed gains.
+    pub scheduling: Scheduling,
+    /// Gains for fixed scheduling.
+    pub fixed: FixedGains,
+    /// Table 4.
+    pub schedule: Schedule,
+    /// Current low-pass cut-off, Hz (Section 4.2: 5 Hz).
+    pub current_filter_hz: f64,
+    /// Time constant of the signed-RMS mean of eq. (24), s.
+    pub signed_rms_time: f64,
+    /// Torque map, eqs. (25)-(26).
+    pub torque_map: TorqueMapParams,
+    /// Compensation torques, eqs. (29)-(30).
+    pub compensation: CompensationParams,
+    /// Steering-wheel torque loop.
+    pub torque_loop: TorqueLoopTuning,
+    /// Front-axle wheel synchronization.
+    pub wheel_sync: WheelSyncTuning,
+    /// Output safety envelope.
+    pub envelope: EnvelopeParams,
+    /// Largest physically possible steering-wheel angle, deg (the paper's
+    /// 405); beyond it the angle input is a fault.
+    pub max_wheel_angle_deg: f64,
+    /// Largest plausible motor current magnitude, A; beyond it a fault.
+    pub max_current: f64,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            actuation: Actuation::Voltage,
+            scheduling: Scheduling::Table4,
+            fixed: FixedGains::default(),
+            schedule: Schedule::default(),
+            current_filter_hz: 5.0,
+            signed_rms_time: 0.01,
+            torque_map: TorqueMapParams::default(),
+            compensation: CompensationParams::default(),
+            torque_loop: TorqueLoopTuning::default(),
+            wheel_sync: WheelSyncTuning::default(),
+            envelope: EnvelopeParams::default(),
+            max_wheel_angle_deg: 450.0,
+            max_current: 500.0,
+        }
+    }
+}
+
+impl ControlConfig {
+    /// Checks every field; the error names the first offending one.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        self.schedule.validate()?;
+        ParamError::range("fixed.k_feel", self.fixed.k_feel, 0.1, 1.0)?;
+        ParamError::range(
+            "fixed.max_torque_error",
+            self.fixed.max_torque_error,
+            1e-3,
+            100.0,
+        )?;
+        ParamError::range("current_filter_hz", self.current_filter_hz, 0.1, 200.0)?;
+        ParamError::range("signed_rms_time", self.signed_rms_time, 0.0, 1.0)?;
+        self.torque_map.validate()?;
+        self.compensation.validate()?;
+        ParamError::range(
+            "torque_loop.integral_time",
+            self.torque_loop.integral_time,
+            1e-4,
+            10.0,
+        )?;
+        self.wheel_sync.validate()?;
+        self.envelope.validate()?;
+        ParamError::range("max_wheel_angle_deg", self.max_wheel_angle_deg, 1.0, 3600.0)?;
+        ParamError::range("max_current", self.max_current, 1e-3, 1e4)?;
+        Ok(())
+    }
+}

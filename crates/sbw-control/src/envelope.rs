@@ -1,0 +1,195 @@
+//! The output safety envelope, applied last to the steering-wheel motor
+//! torque: saturation, a speed-dependent maximum, a slew-rate limit per
+//! tick, and a ramp to zero on request or on a fault. A non-finite demand
+//! never reaches the output: the envelope ramps the last safe output
+//! towards zero and raises [`Faults::NON_FINITE`].
+
+use sbw_model::ParamError;
+
+/// Fault and status flags (a small bitset, `Copy`, no allocation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Faults(pub u16);
+
+impl Faults {
+    /// No fault.
+    pub const NONE: Faults = Faults(0);
+    /// A non-finite input or intermediate value was seen.
+    pub const NON_FINITE: Faults = Faults(1 << 0);
+    /// An input was outside its physical range (speed, angle, current).
+    pub const OUT_OF_RANGE: Faults = Faults(1 << 1);
+    /// A ramp to zero was requested.
+    pub const RAMP_REQUESTED: Faults = Faults(1 << 2);
+
+    /// Whether any flag in `other` is set.
+    #[inline]
+    pub fn contains(self, other: Faults) -> bool {
+        self.0 & other.0 != 0
+    }
+
+    /// Whether no flag is set.
+    #[inline]
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// Sets the flags of `other`.
+    #[inline]
+    pub fn insert(&mut self, other: Faults) {
+        self.0 |= other.0;
+    }
+}
+
+/// Envelope parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct EnvelopeParams {
+    /// Absolute torque limit, Nm.
+    pub max_torque: f64,
+    /// Speed-dependent limit: `[speed km/h, limit Nm]` points, ascending
+    /// speed, linearly interpolated and held beyond the ends.
+    pub speed_limit: [[f64; 2]; 3],
+    /// Slew-rate limit, Nm/s.
+    pub slew_rate: f64,
+    /// Time to ramp from `max_torque` to zero on a stop or fault, s.
+    pub ramp_time: f64,
+}
+
+impl Default for EnvelopeParams {
+    fn default() -> Self {
+        EnvelopeParams {
+            max_torque: 15.0,
+            speed_limit: [[0.0, 8.0], [60.0, 12.0], [120.0, 15.0]],
+            slew_rate: 500.0,
+            ramp_time: 0.2,
+        }
+    }
+}
+
+impl EnvelopeParams {
+    /// Checks every field, naming it as `envelope.<field>`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        ParamError::range("envelope.max_torque", self.max_torque, 0.0, 100.0)?;
+        ParamError::range("envelope.slew_rate", self.slew_rate, 1e-3, 1e6)?;
+        ParamError::range("envelope.ramp_time", self.ramp_time, 1e-3, 10.0)?;
+        let mut prev = f64::NEG_INFINITY;
+        for p in &self.speed_limit {
+            ParamError::range("envelope.speed_limit[].speed", p[0], prev.max(0.0), 400.0)?;
+            ParamError::range("envelope.speed_limit[].torque", p[1], 0.0, self.max_torque)?;
+            prev = p[0];
+        }
+        Ok(())
+    }
+
+    /// The torque limit at `v_kmh`, Nm.
+    pub fn limit_at(&self, v_kmh: f64) -> f64 {
+        let t = &self.speed_limit;
+        let v = if v_kmh.is_finite() { v_kmh } else { 0.0 };
+        let lim = if v <= t[0][0] {
+            t[0][1]
+        } else if v >= t[2][0] {
+            t[2][1]
+        } else {
+            let i = if v < t[1][0] { 0 } else { 1 };
+            let span = t[i + 1][0] - t[i][0];
+            let w = if span > 0.0 {
+                (v - t[i][0]) / span
+            } else {
+                1.0
+            };
+            t[i][1] + w * (t[i + 1][1] - t[i][1])
+        };
+        lim.min(self.max_torque)
+    }
+}
+
+/// What the envelope did this tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EnvelopeReport {
+    /// The demand was clipped by a torque limit.
+    pub saturated: bool,
+    /// The change was clipped by the slew limit.
+    pub slew_limited: bool,
+    /// The output is ramping to zero.
+    pub ramping: bool,
+}
+
+/// Envelope state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Envelope {
+    p: EnvelopeParams,
+    dt: f64,
+    out: f64,
+}
+
+impl Envelope {
+    /// Builds the envelope at period `dt`.
+    pub fn new(p: EnvelopeParams, dt: f64) -> Result<Self, ParamError> {
+        p.validate()?;
+        ParamError::positive("period", dt)?;
+        Ok(Envelope { p, dt, out: 0.0 })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &EnvelopeParams {
+        &self.p
+    }
+
+    /// Last output, Nm.
+    pub fn output(&self) -> f64 {
+        self.out
+    }
+
+    /// Largest change per tick, Nm.
+    pub fn slew_step(&self) -> f64 {
+        self.p.slew_rate * self.dt
+    }
+
+    /// Largest change per tick while ramping to zero, Nm.
+    pub fn ramp_step(&self) -> f64 {
+        (self.p.max_torque / self.p.ramp_time * self.dt).max(f64::MIN_POSITIVE)
+    }
+
+    /// Applies the envelope to `demand` at `v_kmh`. With `ramp` set (a stop
+    /// or a fault) or a non-finite demand, the output moves towards zero by
+    /// at most the ramp step. Always returns a finite value within the
+    /// limits.
+    #[inline]
+    pub fn step(&mut self, demand: f64, v_kmh: f64, ramp: bool) -> (f64, EnvelopeReport) {
+        let mut rep = EnvelopeReport::default();
+        if ramp || !demand.is_finite() {
+            rep.ramping = true;
+            let s = self.ramp_step().max(self.slew_step());
+            self.out = if self.out.abs() <= s {
+                0.0
+            } else {
+                self.out - libm::copysign(s, self.out)
+            };
+            return (self.out, rep);
+        }
+        let lim = self.p.limit_at(v_kmh);
+        let clipped = demand.clamp(-lim, lim);
+        rep.saturated = clipped != demand;
+        let s = self.slew_step();
+        let delta = clipped - self.out;
+        let next = if delta.abs() > s {
+            rep.slew_limited = true;
+            self.out + libm::copysign(s, delta)
+        } else {
+            clipped
+        };
+        // A falling limit (speed change) must not leave the output outside it
+        // faster than the slew allows: clamp, which only reduces |out|.
+        self.out = next.clamp(-lim, lim);
+        (self.out, rep)
+    }
+
+    /// Resets the output to zero.
+    pub fn reset(&mut self) {
+        self.out = 0.0;
+    }
+}

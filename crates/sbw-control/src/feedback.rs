@@ -1,0 +1,193 @@
+//! The force-feedback torque law, eq. (24), with its inputs (25)-(30).
+//!
+//! All torques here are in the *reaction* sense the paper's formulas use: a
+//! positive value resists a positive (counter-clockwise) steer. The motor
+//! torque command is its negative.
+//!
+//! ```text
+//! tau_sm = k_sm LP(i_a1)                       (28)  steering-wheel motor, motor sign
+//! tau_fm = k_fm LP(i_a2)                       (27)  front-axle motor
+//! tau_map = tau_1(V) tau_2(delta_sw)           (25)-(26)
+//! s = tau_sm + tau_fm + tau_map
+//! M+ = M + a (s |s| - M)                       moving mean of the signed square
+//! S = sgn(M) sqrt(|M|)                         signed RMS
+//! tau_damp = k_damp w,  tau_inertia = k_inertia alpha   (29)-(30), filtered derivatives
+//! tau_total = k_feel (S + tau_inertia + tau_damp)       (24)
+//! ```
+//!
+//! Interpretation of `sqrt(mean(tau_sm + tau_fm + tau_map))`: the square
+//! root of a signed torque is not defined and is not a torque; the paper
+//! means an RMS-like smoothing. `S` is the signed RMS over an exponential
+//! window: for a constant `s` it is `s` (units and sign kept), it weights
+//! large excursions like an RMS, and it passes through zero continuously
+//! when the road feel changes sign (a plain RMS would lose the sign; the
+//! sign of the mean times the RMS would jump at every zero crossing).
+//!
+//! `tau_sm` is the steering-wheel motor's own torque with its physical sign
+//! (positive current turns the wheel positive). The motor produces
+//! `-tau_total`, so `tau_sm` closes a negative feedback loop on the
+//! command through the 5 Hz filter; its loop gain is `k_feel`, which is why
+//! `k_feel` well above 1 destabilizes the torque (the paper reports it at 5).
+
+use crate::filter::{Derivatives, Differentiator, LowPass2};
+use crate::torque_map::TorqueMapParams;
+use sbw_model::ParamError;
+
+/// Compensation-torque settings, eqs. (29)-(30).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct CompensationParams {
+    /// Whether the compensation torques are added.
+    pub enabled: bool,
+    /// Damping gain k_damp, Nm s/rad.
+    pub k_damp: f64,
+    /// Inertia gain k_inertia, Nm s^2/rad.
+    pub k_inertia: f64,
+    /// Differentiator natural frequency, Hz.
+    pub differentiator_hz: f64,
+    /// Differentiator damping ratio.
+    pub differentiator_zeta: f64,
+}
+
+impl Default for CompensationParams {
+    fn default() -> Self {
+        CompensationParams {
+            enabled: true,
+            k_damp: 0.08,
+            k_inertia: 0.004,
+            differentiator_hz: 15.0,
+            differentiator_zeta: 1.0,
+        }
+    }
+}
+
+impl CompensationParams {
+    /// Checks every field, naming it as `compensation.<field>`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        ParamError::range("compensation.k_damp", self.k_damp, 0.0, 10.0)?;
+        ParamError::range("compensation.k_inertia", self.k_inertia, 0.0, 1.0)?;
+        Ok(())
+    }
+}
+
+/// Every term of eq. (24) at one tick, in the reaction sense (Nm).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
+pub struct Terms {
+    /// tau_map, eqs. (25)-(26).
+    pub tau_map: f64,
+    /// tau_sm, eq. (28), filtered current.
+    pub tau_sm: f64,
+    /// tau_fm, eq. (27), filtered current.
+    pub tau_fm: f64,
+    /// Signed RMS `S` of their sum.
+    pub tau_rms: f64,
+    /// tau_damp, eq. (29).
+    pub tau_damp: f64,
+    /// tau_inertia, eq. (30).
+    pub tau_inertia: f64,
+    /// k_feel in force.
+    pub k_feel: f64,
+    /// tau_total, eq. (24), before the envelope.
+    pub tau_total: f64,
+    /// Filtered steering-wheel rate, rad/s.
+    pub wheel_rate: f64,
+    /// Filtered steering-wheel acceleration, rad/s^2.
+    pub wheel_acceleration: f64,
+}
+
+/// State of the feedback law.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedbackLaw {
+    map: TorqueMapParams,
+    comp: CompensationParams,
+    k_sm: f64,
+    k_fm: f64,
+    lp1: LowPass2,
+    lp2: LowPass2,
+    diff: Differentiator,
+    mean_a: f64,
+    mean: f64,
+}
+
+impl FeedbackLaw {
+    /// Builds the law. `k_sm`, `k_fm` are the motor constants (Nm/A),
+    /// `filter_hz` the current filter cut-off, `rms_time` the mean's time
+    /// constant (s).
+    pub fn new(
+        map: TorqueMapParams,
+        comp: CompensationParams,
+        k_sm: f64,
+        k_fm: f64,
+        filter_hz: f64,
+        rms_time: f64,
+        dt: f64,
+    ) -> Result<Self, ParamError> {
+        map.validate()?;
+        comp.validate()?;
+        ParamError::range("signed_rms_time", rms_time, 0.0, 1.0)?;
+        Ok(FeedbackLaw {
+            map,
+            comp,
+            k_sm,
+            k_fm,
+            lp1: LowPass2::new(filter_hz, dt, "current_filter_hz")?,
+            lp2: LowPass2::new(filter_hz, dt, "current_filter_hz")?,
+            diff: Differentiator::new(comp.differentiator_hz, comp.differentiator_zeta, dt)?,
+            mean_a: if rms_time > 0.0 {
+                1.0 - libm::exp(-dt / rms_time)
+            } else {
+                1.0
+            },
+            mean: 0.0,
+        })
+    }
+
+    /// Filtered derivatives of the last step (for the back-EMF feed-forward).
+    pub fn derivatives(&mut self, angle: f64) -> Derivatives {
+        self.diff.step(angle)
+    }
+
+    /// One tick of eq. (24) given the steering-wheel derivatives `d`.
+    #[inline]
+    pub fn step(
+        &mut self,
+        d: &Derivatives,
+        angle: f64,
+        v_kmh: f64,
+        i_a1: f64,
+        i_a2: f64,
+        k_feel: f64,
+    ) -> Terms {
+        let tau_sm = self.k_sm * self.lp1.step(i_a1);
+        let tau_fm = self.k_fm * self.lp2.step(i_a2);
+        let tau_map = self.map.torque(v_kmh, angle);
+        let s = tau_sm + tau_fm + tau_map;
+        self.mean += self.mean_a * (s * libm::fabs(s) - self.mean);
+        let tau_rms = libm::copysign(libm::sqrt(libm::fabs(self.mean)), self.mean);
+        let (tau_damp, tau_inertia) = if self.comp.enabled {
+            (
+                self.comp.k_damp * d.rate,
+                self.comp.k_inertia * d.acceleration,
+            )
+        } else {
+            (0.0, 0.0)
+        };
+        Terms {
+            tau_map,
+            tau_sm,
+            tau_fm,
+            tau_rms,
+            tau_damp,
+            tau_inertia,
+            k_feel,
+            tau_total: k_feel * (tau_rms + tau_inertia + tau_damp),
+            wheel_rate: d.rate,
+            wheel_acceleration: d.acceleration,
+        }
+    }
+}
