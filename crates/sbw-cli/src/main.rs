@@ -6,6 +6,7 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
+mod gains_cmd;
 mod model_cmd;
 
 /// Steer-by-wire force-feedback control daemon and tools.
@@ -21,6 +22,9 @@ enum Command {
     /// Print every subsystem's parameters, continuous and discrete
     /// state-space matrices, eigenvalues and steady-state gains.
     Model(model_cmd::ModelArgs),
+    /// Print the LQR designs of every Table 4 band: design matrices,
+    /// Bryson's Q and R, the gain and the closed-loop poles.
+    Gains(gains_cmd::GainsArgs),
 }
 
 /// Writes text to stdout; a closed pipe (`sbw model | head`) is not an error.
@@ -37,6 +41,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: Result<()> = match cli.command {
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
+        Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,6 +1,11 @@
 //! The output safety envelope, applied last to the steering-wheel motor
 //! torque: saturation, a speed-dependent maximum, a slew-rate limit per
-//! tick, and a ramp to zero on request or on a fault. A non-finite demand
+//! tick, and a ramp to zero on request or on a fault.
+//!
+//! The output is always within `max_torque` and never moves by more than
+//! the slew step in a tick. The speed-dependent limit is itself slewed: when
+//! the speed reading drops (a real car does not, a sensor can), the limit in
+//! force follows at the slew rate, so bound and rate limit never conflict. A non-finite demand
 //! never reaches the output: the envelope ramps the last safe output
 //! towards zero and raises [`Faults::NON_FINITE`].
 
@@ -75,7 +80,13 @@ impl EnvelopeParams {
     pub fn validate(&self) -> Result<(), ParamError> {
         ParamError::range("envelope.max_torque", self.max_torque, 0.0, 100.0)?;
         ParamError::range("envelope.slew_rate", self.slew_rate, 1e-3, 1e6)?;
-        ParamError::range("envelope.ramp_time", self.ramp_time, 1e-3, 10.0)?;
+        // the ramp may not be faster than the slew limit allows
+        ParamError::range(
+            "envelope.ramp_time",
+            self.ramp_time,
+            (self.max_torque / self.slew_rate).max(1e-3),
+            10.0,
+        )?;
         let mut prev = f64::NEG_INFINITY;
         for p in &self.speed_limit {
             ParamError::range("envelope.speed_limit[].speed", p[0], prev.max(0.0), 400.0)?;
@@ -124,6 +135,7 @@ pub struct Envelope {
     p: EnvelopeParams,
     dt: f64,
     out: f64,
+    limit: f64,
 }
 
 impl Envelope {
@@ -131,7 +143,12 @@ impl Envelope {
     pub fn new(p: EnvelopeParams, dt: f64) -> Result<Self, ParamError> {
         p.validate()?;
         ParamError::positive("period", dt)?;
-        Ok(Envelope { p, dt, out: 0.0 })
+        Ok(Envelope {
+            p,
+            dt,
+            out: 0.0,
+            limit: p.limit_at(0.0),
+        })
     }
 
     /// The parameters.
@@ -144,12 +161,20 @@ impl Envelope {
         self.out
     }
 
+    /// The speed-dependent limit in force (slewed towards
+    /// [`EnvelopeParams::limit_at`]), Nm.
+    pub fn limit(&self) -> f64 {
+        self.limit
+    }
+
     /// Largest change per tick, Nm.
     pub fn slew_step(&self) -> f64 {
         self.p.slew_rate * self.dt
     }
 
-    /// Largest change per tick while ramping to zero, Nm.
+    /// Largest change per tick while ramping to zero, Nm (never more than
+    /// the slew step: validation demands `ramp_time >= max_torque /
+    /// slew_rate`).
     pub fn ramp_step(&self) -> f64 {
         (self.p.max_torque / self.p.ramp_time * self.dt).max(f64::MIN_POSITIVE)
     }
@@ -161,9 +186,12 @@ impl Envelope {
     #[inline]
     pub fn step(&mut self, demand: f64, v_kmh: f64, ramp: bool) -> (f64, EnvelopeReport) {
         let mut rep = EnvelopeReport::default();
+        let s = self.slew_step();
+        let target = self.p.limit_at(v_kmh);
+        self.limit += (target - self.limit).clamp(-s, s);
         if ramp || !demand.is_finite() {
             rep.ramping = true;
-            let s = self.ramp_step().max(self.slew_step());
+            let s = self.ramp_step();
             self.out = if self.out.abs() <= s {
                 0.0
             } else {
@@ -171,10 +199,9 @@ impl Envelope {
             };
             return (self.out, rep);
         }
-        let lim = self.p.limit_at(v_kmh);
+        let lim = self.limit;
         let clipped = demand.clamp(-lim, lim);
         rep.saturated = clipped != demand;
-        let s = self.slew_step();
         let delta = clipped - self.out;
         let next = if delta.abs() > s {
             rep.slew_limited = true;
@@ -182,8 +209,8 @@ impl Envelope {
         } else {
             clipped
         };
-        // A falling limit (speed change) must not leave the output outside it
-        // faster than the slew allows: clamp, which only reduces |out|.
+        // |out| <= old limit and the limit fell by at most s: clamping moves
+        // the output by at most s as well.
         self.out = next.clamp(-lim, lim);
         (self.out, rep)
     }
@@ -191,5 +218,11 @@ impl Envelope {
     /// Resets the output to zero.
     pub fn reset(&mut self) {
         self.out = 0.0;
+    }
+
+    /// Sets the limit in force at once to the limit at `v_kmh` (start-up,
+    /// before any torque is produced).
+    pub fn preset_limit(&mut self, v_kmh: f64) {
+        self.limit = self.p.limit_at(v_kmh);
     }
 }

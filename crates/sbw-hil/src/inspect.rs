@@ -77,6 +77,9 @@ pub enum InspectError {
     /// A numerical step failed.
     #[error("{0}")]
     Numeric(&'static str),
+    /// The controller design failed.
+    #[error("{0}")]
+    Design(sbw_control::DesignError),
 }
 
 fn to_value<T: Serialize>(t: &T) -> toml::Value {
@@ -302,5 +305,178 @@ pub fn model_report(
         period_ms: dt * 1e3,
         steering_ratio: p.steering_ratio,
         subsystems,
+    })
+}
+
+/// One LQR design for `sbw gains`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LqrReport {
+    /// State names of the design model.
+    pub states: Vec<&'static str>,
+    /// Discrete design model.
+    #[serde(rename = "Ad")]
+    pub ad: Rows,
+    /// Discrete input matrix.
+    #[serde(rename = "Bd")]
+    pub bd: Rows,
+    /// Bryson state weight.
+    #[serde(rename = "Q")]
+    pub q: Rows,
+    /// Bryson input weight.
+    #[serde(rename = "R")]
+    pub r: Rows,
+    /// Gain, `u = -K x`.
+    #[serde(rename = "K")]
+    pub k: Rows,
+    /// Eigenvalues of `Ad - Bd K`, `[re, im]`.
+    pub closed_loop_poles: Vec<[f64; 2]>,
+    /// Largest pole modulus.
+    pub spectral_radius: f64,
+}
+
+/// One Table 4 band for `sbw gains`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BandReport {
+    /// Speed band, km/h.
+    pub speed_kmh: [f64; 2],
+    /// Steering-angle band, deg.
+    pub angle_deg: [f64; 2],
+    /// Steering-feel gain.
+    pub k_feel: f64,
+    /// The paper's printed k_1..k_3 (not used, see docs/control.md).
+    pub paper_gains: [f64; 3],
+    /// Bryson maximum torque error, Nm.
+    pub max_torque_error: f64,
+    /// The torque-loop design: `Ad`, `Bd`, `Q`, `R`, `K`, poles.
+    #[serde(flatten)]
+    pub torque_loop: LqrReport,
+    /// Spectral radius of wheel sync around the full plant at 10, 80 and
+    /// 120 km/h.
+    pub wheel_sync_spectral_radius_on_plant: BTreeMap<String, f64>,
+}
+
+/// The `sbw gains` report.
+#[derive(Debug, Clone, Serialize)]
+pub struct GainsReport {
+    /// Preset name or path.
+    pub preset: String,
+    /// Period, ms.
+    pub period_ms: f64,
+    /// Table 4 bands.
+    pub bands: Vec<BandReport>,
+    /// The fixed-gain torque loop ("LQR" without scheduling).
+    pub fixed: LqrReport,
+    /// The wheel-synchronization design.
+    pub wheel_sync: LqrReport,
+}
+
+fn lqr_report<const N: usize>(
+    states: &[&'static str],
+    ad: &SMatrix<f64, N, N>,
+    bd: &SMatrix<f64, N, 1>,
+    q: &SMatrix<f64, N, N>,
+    r: f64,
+    k: &SMatrix<f64, 1, N>,
+) -> Result<LqrReport, InspectError>
+where
+    nalgebra::Const<N>: nalgebra::DimSub<nalgebra::U1>,
+    nalgebra::DefaultAllocator: nalgebra::allocator::Allocator<
+            nalgebra::Const<N>,
+            nalgebra::DimDiff<nalgebra::Const<N>, nalgebra::U1>,
+        > + nalgebra::allocator::Allocator<nalgebra::DimDiff<nalgebra::Const<N>, nalgebra::U1>>,
+{
+    let cl = ad - bd * k;
+    let poles = sbw_model::linear::eigenvalues(&cl).ok_or(InspectError::Numeric(
+        "closed-loop eigenvalues did not converge",
+    ))?;
+    Ok(LqrReport {
+        states: states.to_vec(),
+        ad: rows(ad),
+        bd: rows(bd),
+        q: rows(q),
+        r: vec![vec![r]],
+        k: rows(k),
+        spectral_radius: poles.iter().fold(0.0f64, |m, p| m.max(p.0.hypot(p.1))),
+        closed_loop_poles: poles.iter().map(|&(a, b)| [a, b]).collect(),
+    })
+}
+
+fn torque_loop_report(
+    g: &sbw_control::torque_loop::TorqueLoopGains,
+) -> Result<LqrReport, InspectError> {
+    let k = nalgebra::RowVector2::new(g.k_i, -g.k_z);
+    lqr_report(
+        &["current_error_a", "current_error_integral_a_s"],
+        &g.ad,
+        &g.bd,
+        &g.q,
+        g.r[0],
+        &k,
+    )
+}
+
+/// Builds the `sbw gains` report.
+pub fn gains_report(
+    preset: &str,
+    p: &Params,
+    cfg: &sbw_control::ControlConfig,
+    dt: f64,
+) -> Result<GainsReport, InspectError> {
+    let c = sbw_control::Controller::new(p, cfg, dt).map_err(|e| match e {
+        sbw_control::DesignError::Param(pe) => InspectError::Param(pe),
+        _ => InspectError::Design(e),
+    })?;
+    let ws = c.wheel_sync_design();
+    let mut radius = BTreeMap::new();
+    for kmh in [10.0, 80.0, 120.0] {
+        let plant = RoadWheelPlant::new(
+            p.front_axle,
+            p.vehicle,
+            p.tire,
+            Operating {
+                speed: sbw_model::kmh_to_ms(kmh),
+                mu: 1.0,
+            },
+            dt,
+        )?;
+        let cl = sbw_control::wheel_sync::closed_loop_with_plant(ws, plant.discrete(), dt);
+        let rho = sbw_control::lqr::spectral_radius(&cl)
+            .ok_or(InspectError::Numeric("eigenvalues did not converge"))?;
+        radius.insert(format!("{kmh}_kmh"), rho);
+    }
+    let mut bands = Vec::new();
+    for (cell, g) in cfg.schedule.cells.iter().zip(c.torque_loop_designs()) {
+        bands.push(BandReport {
+            speed_kmh: cell.speed_kmh,
+            angle_deg: cell.angle_deg,
+            k_feel: cell.k_feel,
+            paper_gains: cell.paper_gains,
+            max_torque_error: cell.max_torque_error,
+            torque_loop: torque_loop_report(g)?,
+            wheel_sync_spectral_radius_on_plant: radius.clone(),
+        });
+    }
+    Ok(GainsReport {
+        preset: preset.to_string(),
+        period_ms: dt * 1e3,
+        bands,
+        fixed: torque_loop_report(c.fixed_torque_loop_design())?,
+        wheel_sync: lqr_report(
+            &[
+                "motor_angle_rad",
+                "motor_rate_rad_s",
+                "motor_current_a",
+                "rack_position_m",
+                "rack_velocity_m_s",
+                "road_wheel_angle_rad",
+                "road_wheel_rate_rad_s",
+                "road_wheel_error_integral_rad_s",
+            ],
+            &ws.ad,
+            &ws.bd,
+            &ws.q,
+            ws.r[0],
+            &ws.k,
+        )?,
     })
 }

@@ -7,5 +7,6 @@
 
 pub mod inspect;
 pub mod preset;
+pub mod sim;
 
 pub use preset::{load_preset, PresetError, BUILTIN_PRESETS};

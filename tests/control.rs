@@ -1,0 +1,299 @@
+//! The control law against the plant: closed-loop stability of every design,
+//! wheel synchronization, the torque loop, schedule transitions, and the
+//! safety envelope under any input.
+
+use nalgebra::Matrix2;
+use proptest::prelude::*;
+use sbw_control::{
+    config::Scheduling, envelope::Faults, lqr::spectral_radius, wheel_sync, ControlConfig,
+    Controller, Inputs,
+};
+use sbw_hil::sim::{ClosedLoop, DriverInput, DriverParams, SimOptions};
+use sbw_model::{
+    eps::WheelMotion,
+    plant::{Operating, RoadWheelPlant},
+};
+use sbw_tests::preset;
+
+const DT: f64 = 1e-3;
+
+fn opts(kmh: f64) -> SimOptions {
+    SimOptions {
+        speed_kmh: kmh,
+        mu: 1.0,
+        dt: DT,
+        encoder_counts: 0,
+        driver: DriverParams::default(),
+        eps: false,
+    }
+}
+
+#[test]
+fn every_design_is_stable_in_every_band_at_paper_speeds() {
+    for name in ["passenger", "paper"] {
+        let p = preset(name);
+        let c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+        let mut loops: Vec<_> = c.torque_loop_designs().to_vec();
+        loops.push(*c.fixed_torque_loop_design());
+        for (band, g) in loops.iter().enumerate() {
+            let k = Matrix2::new(g.k_i, -g.k_z, 0.0, 0.0);
+            let cl = g.ad - Matrix2::from_columns(&[g.bd, nalgebra::Vector2::zeros()]) * k;
+            let rho = spectral_radius(&cl).unwrap();
+            assert!(rho < 1.0, "{name} torque loop band {band}: {rho}");
+        }
+        for kmh in [10.0, 80.0, 120.0] {
+            let plant = RoadWheelPlant::new(
+                p.front_axle,
+                p.vehicle,
+                p.tire,
+                Operating {
+                    speed: sbw_model::kmh_to_ms(kmh),
+                    mu: 1.0,
+                },
+                DT,
+            )
+            .unwrap();
+            let cl =
+                wheel_sync::closed_loop_with_plant(c.wheel_sync_design(), plant.discrete(), DT);
+            let rho = spectral_radius(&cl).unwrap();
+            assert!(
+                rho < 1.0,
+                "{name} wheel sync on the full plant at {kmh}: {rho}"
+            );
+        }
+    }
+}
+
+#[test]
+fn road_wheel_follows_the_steering_wheel_with_zero_steady_state_error() {
+    // Step of 15 deg at the steering wheel, held by the driver: the road
+    // wheels must settle at 1 deg (15:1), integral action removing the
+    // aligning torque's effect. Ideal encoder, so the target is exact.
+    let p = preset("passenger");
+    for kmh in [10.0, 80.0, 120.0] {
+        let mut cl = ClosedLoop::new(&p, &ControlConfig::default(), opts(kmh)).unwrap();
+        let target = 15f64.to_radians();
+        let mut r = *cl.last();
+        for _ in 0..5000 {
+            r = cl
+                .step(DriverInput::Angle(WheelMotion {
+                    angle: target,
+                    rate: 0.0,
+                    acceleration: 0.0,
+                }))
+                .unwrap();
+        }
+        let want = r.steering_angle / p.steering_ratio;
+        let err = (r.road.road_wheel_angle - want).abs();
+        assert!(err < 1e-6 * want.abs(), "{kmh} km/h: error {err} rad");
+        assert!(r.road.aligning_torque.abs() > 1.0, "the load is real");
+    }
+}
+
+#[test]
+fn torque_loop_delivers_the_commanded_torque() {
+    // Wheel held still by the driver: in steady state the motor current
+    // must be exactly the commanded torque over the motor constant.
+    let p = preset("passenger");
+    let mut cl = ClosedLoop::new(&p, &ControlConfig::default(), opts(80.0)).unwrap();
+    let mut r = *cl.last();
+    for _ in 0..5000 {
+        r = cl
+            .step(DriverInput::Angle(WheelMotion {
+                angle: 0.5,
+                rate: 0.0,
+                acceleration: 0.0,
+            }))
+            .unwrap();
+    }
+    let delivered = r.steering_current * p.steering_wheel.motor_constant;
+    assert!(r.control.motor_torque.abs() > 1.0);
+    assert!(
+        (delivered - r.control.motor_torque).abs() < 1e-6 * r.control.motor_torque.abs(),
+        "delivered {delivered} commanded {}",
+        r.control.motor_torque
+    );
+}
+
+fn inputs(angle: f64, kmh: f64, i1: f64, i2: f64) -> Inputs {
+    let mut fa = [0.0; 7];
+    fa[2] = i2;
+    fa[5] = angle / 15.0;
+    fa[0] = angle;
+    Inputs {
+        steering_angle: angle,
+        steering_current: i1,
+        front_axle: fa,
+        speed_kmh: kmh,
+        ramp_down: false,
+    }
+}
+
+#[test]
+fn crossing_a_band_boundary_moves_the_output_by_at_most_the_slew_limit() {
+    let p = preset("passenger");
+    for jump in [false, true] {
+        let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+        let slew = c.envelope().slew_step();
+        // settle at 20 km/h with a steady load
+        let mut prev = 0.0;
+        for _ in 0..3000 {
+            prev = c.step(&inputs(0.6, 20.0, 0.0, 8.0)).motor_torque;
+        }
+        let speeds: Vec<f64> = if jump {
+            // instantaneous jumps across both boundaries
+            [20.0, 40.0, 40.0, 90.0, 110.0, 110.0, 25.0]
+                .iter()
+                .flat_map(|&v| core::iter::repeat_n(v, 500))
+                .collect()
+        } else {
+            (0..4000).map(|k| 20.0 + k as f64 * 0.025).collect()
+        };
+        let mut crossed = 0.0f64;
+        for v in speeds {
+            let o = c.step(&inputs(0.6, v, 0.0, 8.0));
+            let d = (o.motor_torque - prev).abs();
+            assert!(d <= slew * (1.0 + 1e-12), "jump={jump} v={v}: {d} > {slew}");
+            crossed = crossed.max(d);
+            prev = o.motor_torque;
+            assert!(o.faults.is_empty());
+        }
+        assert!(crossed > 0.0);
+    }
+}
+
+#[test]
+fn ramp_request_brings_the_torque_to_zero_within_the_ramp_time() {
+    let p = preset("passenger");
+    let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+    for _ in 0..2000 {
+        c.step(&inputs(1.0, 120.0, 0.0, 20.0));
+    }
+    let t0 = c.last().motor_torque;
+    assert!(t0.abs() > 1.0);
+    let ramp_time = c.envelope().params().ramp_time;
+    let ticks = (ramp_time / DT).ceil() as usize;
+    let mut prev = t0.abs();
+    for k in 0..=ticks {
+        let mut i = inputs(1.0, 120.0, 0.0, 20.0);
+        i.ramp_down = true;
+        let o = c.step(&i);
+        assert!(o.motor_torque.abs() <= prev);
+        prev = o.motor_torque.abs();
+        if k == ticks {
+            assert_eq!(o.motor_torque, 0.0);
+        }
+    }
+    assert!(c.faults().contains(Faults::RAMP_REQUESTED));
+}
+
+#[test]
+fn bad_configuration_names_the_field() {
+    let p = preset("passenger");
+    let mut cfg = ControlConfig::default();
+    cfg.schedule.cells[2].k_feel = 5.0;
+    let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
+    assert!(
+        e.contains("schedule.cells[2].k_feel") && e.contains('5') && e.contains("[0.1, 1]"),
+        "{e}"
+    );
+    let cfg = ControlConfig {
+        current_filter_hz: f64::NAN,
+        ..Default::default()
+    };
+    let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
+    assert!(e.contains("current_filter_hz") && e.contains("NaN"), "{e}");
+    let mut cfg = ControlConfig::default();
+    cfg.envelope.slew_rate = -1.0;
+    let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
+    assert!(e.contains("envelope.slew_rate"), "{e}");
+    assert!(Controller::new(&p, &ControlConfig::default(), 0.0).is_err());
+}
+
+#[test]
+fn fixed_gains_variant_uses_its_k_feel() {
+    let p = preset("passenger");
+    let cfg = ControlConfig {
+        scheduling: Scheduling::Fixed,
+        ..Default::default()
+    };
+    let mut c = Controller::new(&p, &cfg, DT).unwrap();
+    let o = c.step(&inputs(0.5, 80.0, 0.0, 5.0));
+    assert_eq!(o.terms.k_feel, cfg.fixed.k_feel);
+    let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+    assert_eq!(c.step(&inputs(0.5, 80.0, 0.0, 5.0)).terms.k_feel, 0.60);
+}
+
+fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, [f64; 7])> {
+    (
+        -7.0f64..7.0,
+        0.0f64..250.0,
+        -400.0f64..400.0,
+        -400.0f64..400.0,
+        proptest::array::uniform7(-1e3f64..1e3),
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    #[test]
+    fn finite_bounded_inputs_give_finite_outputs_inside_the_envelope(
+        seq in proptest::collection::vec(bounded_input(), 1..300),
+        preset_ix in 0usize..2,
+    ) {
+        let p = preset(["passenger", "paper"][preset_ix]);
+        let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+        let slew = c.envelope().slew_step();
+        let mut prev = 0.0;
+        for (angle, kmh, i1, i2, mut fa) in seq {
+            fa[2] = i2;
+            let o = c.step(&Inputs { steering_angle: angle, steering_current: i1, front_axle: fa, speed_kmh: kmh, ramp_down: false });
+            for v in [o.motor_torque, o.steering_voltage, o.front_axle_voltage, o.terms.tau_total] {
+                prop_assert!(v.is_finite());
+            }
+            let env = c.envelope();
+            prop_assert!(o.motor_torque.abs() <= env.limit() + 1e-12);
+            prop_assert!(env.limit() <= env.params().max_torque);
+            prop_assert!((o.motor_torque - prev).abs() <= slew * (1.0 + 1e-12));
+            prop_assert!(o.steering_voltage.abs() <= p.steering_wheel.voltage_limit);
+            prop_assert!(o.front_axle_voltage.abs() <= p.front_axle.motor.voltage_limit);
+            prop_assert!(o.faults.is_empty());
+            prev = o.motor_torque;
+        }
+    }
+
+    #[test]
+    fn non_finite_inputs_raise_a_fault_and_ramp_the_torque_to_zero(
+        warmup in 1usize..500,
+        field in 0usize..10,
+        bad in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), Just(f64::NEG_INFINITY)],
+    ) {
+        let p = preset("passenger");
+        let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+        for _ in 0..warmup {
+            c.step(&inputs(0.8, 100.0, 0.0, 15.0));
+        }
+        let mut i = inputs(0.8, 100.0, 0.0, 15.0);
+        match field {
+            0 => i.steering_angle = bad,
+            1 => i.steering_current = bad,
+            2 => i.speed_kmh = bad,
+            k => i.front_axle[k - 3] = bad,
+        }
+        let before = c.last().motor_torque.abs();
+        let o = c.step(&i);
+        prop_assert!(o.faults.contains(Faults::NON_FINITE));
+        prop_assert!(o.motor_torque.is_finite() && o.motor_torque.abs() <= before);
+        let ticks = (c.envelope().params().ramp_time / DT).ceil() as usize + 1;
+        let mut last = o.motor_torque.abs();
+        for _ in 0..ticks {
+            // the fault is latched even when inputs recover
+            let o = c.step(&inputs(0.8, 100.0, 0.0, 15.0));
+            prop_assert!(o.motor_torque.abs() <= last);
+            prop_assert!(o.steering_voltage.is_finite() && o.front_axle_voltage.is_finite());
+            last = o.motor_torque.abs();
+        }
+        prop_assert_eq!(last, 0.0);
+    }
+}
