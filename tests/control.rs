@@ -5,8 +5,10 @@
 use nalgebra::Matrix2;
 use proptest::prelude::*;
 use sbw_control::{
-    config::Scheduling, envelope::Faults, lqr::spectral_radius, wheel_sync, ControlConfig,
-    Controller, Inputs,
+    config::{Actuation, Scheduling},
+    envelope::Faults,
+    lqr::spectral_radius,
+    wheel_sync, ControlConfig, Controller, Inputs,
 };
 use sbw_hil::sim::{ClosedLoop, DriverInput, DriverParams, SimOptions};
 use sbw_model::{
@@ -115,6 +117,125 @@ fn torque_loop_delivers_the_commanded_torque() {
     );
 }
 
+#[test]
+fn torque_actuation_runs_the_same_law() {
+    // Torque mode (a drive closing its own current loop, emulated ideal):
+    // the same feedback law, so the same feedback torque as voltage mode up
+    // to the torque-loop dynamics; the wheel held still, so in steady state
+    // both deliver k i = motor_torque.
+    let p = preset("passenger");
+    let hold = DriverInput::Angle(WheelMotion {
+        angle: 0.5,
+        rate: 0.0,
+        acceleration: 0.0,
+    });
+    let mut results = Vec::new();
+    for act in [Actuation::Voltage, Actuation::Torque] {
+        let cfg = ControlConfig {
+            actuation: act,
+            ..Default::default()
+        };
+        let mut cl = ClosedLoop::new(&p, &cfg, opts(80.0)).unwrap();
+        let mut r = *cl.last();
+        for _ in 0..5000 {
+            r = cl.step(hold).unwrap();
+        }
+        let delivered = r.steering_current * p.steering_wheel.motor_constant;
+        assert!(
+            (delivered - r.control.motor_torque).abs() < 1e-6 * r.control.motor_torque.abs(),
+            "{act:?}: delivered {delivered} commanded {}",
+            r.control.motor_torque
+        );
+        if act == Actuation::Torque {
+            assert_eq!(r.control.steering_voltage, 0.0);
+        }
+        results.push(r.control.terms.tau_total);
+    }
+    assert!(
+        (results[0] - results[1]).abs() < 1e-6 * results[0].abs(),
+        "{results:?}"
+    );
+}
+
+/// The steering-wheel loop of eq. (24): tau_sm feeds the motor's own torque
+/// back through the 5 Hz filter and the signed-RMS mean, the torque loop and
+/// the motor. Built from the real components, with k_feel free (the
+/// controller itself rejects k_feel > 1), the wheel held still.
+fn feel_loop_response(k_feel: f64, ticks: usize) -> Vec<f64> {
+    use sbw_control::{feedback::FeedbackLaw, torque_loop};
+    let p = preset("passenger");
+    let cfg = ControlConfig::default();
+    let sw = p.steering_wheel;
+    let mut law = FeedbackLaw::new(
+        cfg.torque_map,
+        cfg.compensation,
+        sw.motor_constant,
+        p.front_axle.motor.motor_constant,
+        cfg.current_filter_hz,
+        cfg.signed_rms_time,
+        DT,
+    )
+    .unwrap();
+    let g = torque_loop::design(&sw, DT, 0.3, cfg.torque_loop.integral_time).unwrap();
+    let mut tl = torque_loop::TorqueLoop::default();
+    let mut wheel = sbw_model::motor::SteeringWheel::new(sw, DT).unwrap();
+    let i_a2 = 5.0; // a steady road load: tau_fm = 4.5 Nm
+    let mut out = Vec::with_capacity(ticks);
+    for _ in 0..ticks {
+        let s = wheel.state();
+        let d = law.derivatives(0.0);
+        let terms = law.step(&d, 0.0, 80.0, s.current, i_a2, k_feel);
+        let (v, _) = tl.step(&g, &sw, DT, -terms.tau_total, s.current, s.rate);
+        // the driver's hand holds the wheel: a stiff spring to zero
+        let hand = -2000.0 * s.angle - 50.0 * s.rate;
+        wheel.step(v, hand).unwrap();
+        out.push(terms.tau_total);
+    }
+    out
+}
+
+#[test]
+fn feel_loop_settles_at_the_closed_form_and_goes_unstable_only_well_above_one() {
+    // Steady state of tau_total = k_feel (tau_fm + tau_map - tau_total):
+    // tau_total = k_feel X / (1 + k_feel), X = k_fm i_a2 (angle 0: no map).
+    let p = preset("passenger");
+    let x = p.front_axle.motor.motor_constant * 5.0;
+    for kf in [0.1, 0.14, 0.6, 0.95, 1.0] {
+        let y = feel_loop_response(kf, 4000);
+        let want = kf * x / (1.0 + kf);
+        let last = *y.last().unwrap();
+        assert!(
+            (last - want).abs() < 1e-6 * want,
+            "k_feel {kf}: {last} vs {want}"
+        );
+    }
+    // Instability: the oscillation over the last second no longer decays.
+    let unstable = |kf: f64| {
+        let y = feel_loop_response(kf, 6000);
+        let swing = |a: &[f64]| {
+            let (lo, hi) = a
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(l, h), v| (l.min(*v), h.max(*v)));
+            hi - lo
+        };
+        swing(&y[5000..]) > 0.5 * swing(&y[3000..4000]).max(1e-9) && swing(&y[5000..]) > 1e-3
+    };
+    assert!(!unstable(1.0));
+    let mut lo = 1.0;
+    let mut hi = 64.0;
+    assert!(unstable(hi), "the loop must go unstable at some gain");
+    for _ in 0..12 {
+        let mid = 0.5 * (lo + hi);
+        if unstable(mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    println!("feel loop: critical k_feel between {lo:.3} and {hi:.3}");
+    assert!(lo > 1.5, "stability margin at k_feel = 1: critical {lo}");
+}
+
 fn inputs(angle: f64, kmh: f64, i1: f64, i2: f64) -> Inputs {
     let mut fa = [0.0; 7];
     fa[2] = i2;
@@ -152,6 +273,11 @@ fn crossing_a_band_boundary_moves_the_output_by_at_most_the_slew_limit() {
         let mut crossed = 0.0f64;
         for v in speeds {
             let o = c.step(&inputs(0.6, v, 0.0, 8.0));
+            if !jump {
+                // a slow speed ramp across the boundaries: the schedule
+                // itself must be smooth, the slew limiter never needed
+                assert!(!o.envelope.slew_limited, "v={v}");
+            }
             let d = (o.motor_torque - prev).abs();
             assert!(d <= slew * (1.0 + 1e-12), "jump={jump} v={v}: {d} > {slew}");
             crossed = crossed.max(d);
@@ -230,8 +356,16 @@ fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, [f64; 7])> {
         0.0f64..250.0,
         -400.0f64..400.0,
         -400.0f64..400.0,
-        proptest::array::uniform7(-1e3f64..1e3),
+        proptest::array::uniform7(-1.0f64..1.0),
     )
+        .prop_map(|(a, v, i1, i2, unit)| {
+            // front-axle states anywhere inside their physical ranges
+            let mut fa = [0.0; 7];
+            for k in 0..7 {
+                fa[k] = unit[k] * sbw_control::controller::FRONT_AXLE_RANGE[k];
+            }
+            (a, v, i1, i2, fa)
+        })
 }
 
 proptest! {
@@ -296,4 +430,36 @@ proptest! {
         }
         prop_assert_eq!(last, 0.0);
     }
+}
+
+#[test]
+fn a_wild_finite_sample_is_clamped_flagged_and_forgotten_after_clearing() {
+    let p = preset("passenger");
+    let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+    for _ in 0..1000 {
+        c.step(&inputs(0.5, 80.0, 0.0, 5.0));
+    }
+    let o = c.step(&inputs(0.5, 80.0, 1e200, 5.0));
+    assert!(o.faults.contains(Faults::OUT_OF_RANGE));
+    for _ in 0..500 {
+        let o = c.step(&inputs(0.5, 80.0, 0.0, 5.0));
+        for v in [
+            o.terms.tau_total,
+            o.terms.tau_rms,
+            o.terms.tau_sm,
+            o.motor_torque,
+            o.steering_voltage,
+            o.front_axle_voltage,
+        ] {
+            assert!(v.is_finite());
+        }
+    }
+    assert_eq!(c.last().motor_torque, 0.0, "latched fault ramps to zero");
+    c.clear_faults();
+    let mut o = c.step(&inputs(0.5, 80.0, 0.0, 5.0));
+    for _ in 0..2000 {
+        o = c.step(&inputs(0.5, 80.0, 0.0, 5.0));
+    }
+    assert!(o.faults.is_empty());
+    assert!(o.terms.tau_total.is_finite() && o.motor_torque.abs() > 1.0);
 }

@@ -6,8 +6,10 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
+mod bench_cmd;
 mod gains_cmd;
 mod model_cmd;
+mod sim_cmd;
 
 /// Steer-by-wire force-feedback control daemon and tools.
 #[derive(Debug, Parser)]
@@ -25,6 +27,10 @@ enum Command {
     /// Print the LQR designs of every Table 4 band: design matrices,
     /// Bryson's Q and R, the gain and the closed-loop poles.
     Gains(gains_cmd::GainsArgs),
+    /// Run a scenario file on the simulated clock: metrics, CSV, figures.
+    Sim(sim_cmd::SimArgs),
+    /// Benchmarks that print figures.
+    Bench(bench_cmd::BenchArgs),
 }
 
 /// Writes text to stdout; a closed pipe (`sbw model | head`) is not an error.
@@ -42,6 +48,8 @@ fn main() -> std::process::ExitCode {
     let result: Result<()> = match cli.command {
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
         Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
+        Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),
+        Command::Bench(a) => bench_cmd::run(&a).context("sbw bench"),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

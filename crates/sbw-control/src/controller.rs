@@ -51,6 +51,11 @@ impl From<ParamError> for DesignError {
     }
 }
 
+/// Physical range of each front-axle state (magnitude): motor angle rad,
+/// rate rad/s, current (replaced by `max_current`), rack m, m/s, road-wheel
+/// angle rad (about 57 deg), rate rad/s.
+pub const FRONT_AXLE_RANGE: [f64; NX] = [100.0, 1.0e3, 0.0, 0.5, 10.0, 1.0, 50.0];
+
 /// Measurements for one tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Inputs {
@@ -219,39 +224,48 @@ impl Controller {
         self.faults
     }
 
-    /// Clears latched faults (an operator action, never automatic).
+    /// Clears latched faults (an operator action, never automatic) and
+    /// restarts every filter and integrator from rest, so nothing of the
+    /// faulty period survives. The torque restarts from zero.
     pub fn clear_faults(&mut self) {
         self.faults = Faults::NONE;
+        self.law.reset();
+        self.torque_loop.reset();
+        self.sync.reset();
+        self.envelope.reset();
     }
 
     /// Checks and sanitizes inputs: a non-finite value is replaced by the
-    /// last good one and raises a fault; an out-of-range one raises a fault.
+    /// last good one and raises [`Faults::NON_FINITE`]; a finite value
+    /// outside its physical range is clamped to it and raises
+    /// [`Faults::OUT_OF_RANGE`]. Only sanitized values reach the filters and
+    /// integrators, so one wild sample cannot poison their state.
     fn sanitize(&mut self, i: &Inputs) -> Inputs {
         let mut s = *i;
         let mut fault = Faults::NONE;
-        let mut fix = |v: &mut f64, good: f64, max: f64| {
+        let mut fix = |v: &mut f64, good: f64, lo: f64, hi: f64| {
             if !v.is_finite() {
                 *v = good;
                 fault.insert(Faults::NON_FINITE);
-            } else if v.abs() > max {
+            } else if *v < lo || *v > hi {
+                *v = v.clamp(lo, hi);
                 fault.insert(Faults::OUT_OF_RANGE);
             }
         };
         let g = self.last_good;
         let max_angle = self.cfg.max_wheel_angle_deg.to_radians();
-        fix(&mut s.steering_angle, g.steering_angle, max_angle);
+        let max_i = self.cfg.max_current;
         fix(
-            &mut s.steering_current,
-            g.steering_current,
-            self.cfg.max_current,
+            &mut s.steering_angle,
+            g.steering_angle,
+            -max_angle,
+            max_angle,
         );
-        fix(&mut s.speed_kmh, g.speed_kmh, 300.0);
-        for k in 0..NX {
-            let max = if k == 2 { self.cfg.max_current } else { 1e6 };
-            fix(&mut s.front_axle[k], g.front_axle[k], max);
-        }
-        if s.speed_kmh < 0.0 {
-            fault.insert(Faults::OUT_OF_RANGE);
+        fix(&mut s.steering_current, g.steering_current, -max_i, max_i);
+        fix(&mut s.speed_kmh, g.speed_kmh, 0.0, 300.0);
+        for (k, (v, range)) in s.front_axle.iter_mut().zip(FRONT_AXLE_RANGE).enumerate() {
+            let m = if k == 2 { max_i } else { range };
+            fix(v, g.front_axle[k], -m, m);
         }
         self.faults.insert(fault);
         self.last_good = s;
@@ -262,7 +276,7 @@ impl Controller {
     pub fn step(&mut self, raw: &Inputs) -> Outputs {
         let inp = self.sanitize(raw);
         let v = inp.speed_kmh.clamp(0.0, 300.0);
-        let sched = self.cfg.schedule.at(v);
+        let sched = self.cfg.schedule.at(v, inp.steering_angle.to_degrees());
         let (k_feel, gains) = match self.cfg.scheduling {
             Scheduling::Table4 => {
                 let a = &self.loops[sched.lower];

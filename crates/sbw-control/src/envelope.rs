@@ -192,11 +192,13 @@ impl Envelope {
         if ramp || !demand.is_finite() {
             rep.ramping = true;
             let s = self.ramp_step();
-            self.out = if self.out.abs() <= s {
+            let next = if self.out.abs() <= s {
                 0.0
             } else {
                 self.out - libm::copysign(s, self.out)
             };
+            // the limit in force still applies while ramping
+            self.out = next.clamp(-self.limit, self.limit);
             return (self.out, rep);
         }
         let lim = self.limit;

@@ -147,6 +147,15 @@ impl FeedbackLaw {
         })
     }
 
+    /// Restarts the filters, the differentiator and the mean from rest;
+    /// each primes itself on its next sample.
+    pub fn reset(&mut self) {
+        self.lp1.unprime();
+        self.lp2.unprime();
+        self.diff.unprime();
+        self.mean = 0.0;
+    }
+
     /// Filtered derivatives of the last step (for the back-EMF feed-forward).
     pub fn derivatives(&mut self, angle: f64) -> Derivatives {
         self.diff.step(angle)

@@ -5,10 +5,9 @@
 //! bilinear transform with the cut-off pre-warped, so its -3 dB point is at
 //! the design frequency exactly at any period (5 Hz at 1 ms in the paper).
 //!
-//! [`Differentiator`] is a critically-tuned second-order state-variable
-//! filter (`p'' = w^2 (theta - p) - 2 zeta w p'`), discretized by exact ZOH:
-//! its states are the filtered angle and rate, and its acceleration output
-//! is `w^2 (theta - p) - 2 zeta w p'`. A raw difference of a 500-line
+//! [`Differentiator`] is a third-order state-variable filter, discretized
+//! by exact ZOH, whose outputs are the filtered angle, rate and
+//! acceleration (see its doc). A raw difference of a 500-line
 //! encoder (2000 counts per turn with quadrature) at 1 ms jumps by 3.1 rad/s
 //! per count; the filter does not.
 
@@ -56,6 +55,11 @@ impl LowPass2 {
         self.z2 = x * (self.b2 - self.a2);
         self.z1 = x * (self.b1 - self.a1) + self.z2;
         self.primed = true;
+    }
+
+    /// Forgets the state; the next sample primes the filter again.
+    pub fn unprime(&mut self) {
+        self.primed = false;
     }
 
     /// Filters one sample. The first sample primes the filter at its steady
@@ -135,6 +139,11 @@ impl Differentiator {
             x: nalgebra::Vector3::zeros(),
             primed: false,
         })
+    }
+
+    /// Forgets the state; the next sample primes it again.
+    pub fn unprime(&mut self) {
+        self.primed = false;
     }
 
     /// Resets to rest at angle `theta`.

@@ -98,8 +98,9 @@ impl TorqueLoop {
         let sat = v.abs() > lim;
         let v_out = v.clamp(-lim, lim);
         // integrate unless saturated and the integral would push further out
+        // (integrating dz changes v by k_z dz)
         let dz = -dt * e;
-        if !(sat && dz * v > 0.0) {
+        if !(sat && g.k_z * dz * v > 0.0) {
             self.z += dz;
         }
         (v_out, sat)

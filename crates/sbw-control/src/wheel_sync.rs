@@ -2,6 +2,10 @@
 //! that the road-wheel angle follows the steering-wheel angle through the
 //! steering ratio, rejecting the self-aligning torque.
 //!
+//! It feeds back the full 7-state front axle. In the paper's HIL set-up the
+//! front axle is simulated, so every state is available; a real road-wheel
+//! actuator would need an observer, which this crate does not provide.
+//!
 //! Design model: the 7-state front axle of `sbw_model::front_axle` with the
 //! aligning stiffness `C_f (t_p + t_m) mu_design` on the road wheels (the
 //! part of the aligning torque that depends on the road-wheel angle; the
@@ -117,6 +121,19 @@ pub enum WheelSyncError {
     /// The design model's equilibrium is singular.
     SingularEquilibrium,
 }
+
+impl core::fmt::Display for WheelSyncError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            WheelSyncError::Lqr(e) => write!(f, "{e}"),
+            WheelSyncError::SingularEquilibrium => {
+                f.write_str("design model has a singular equilibrium")
+            }
+        }
+    }
+}
+
+impl core::error::Error for WheelSyncError {}
 
 /// Designs the controller at period `dt`.
 pub fn design(

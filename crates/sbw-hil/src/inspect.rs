@@ -274,9 +274,16 @@ pub fn model_report(
     let eld = el.discretize(dt).map_err(disc_err)?;
     let mut eg = vec![("assist_gain", p.eps.assist_gain_at(v))];
     if let Some(k) = eps.small_angle_stiffness() {
-        eg.push(("driver_torque_per_wheel_angle_nm_per_rad", k));
+        eg.push(("driver_torque_per_wheel_angle_assisted_nm_per_rad", k));
         eg.push((
-            "driver_torque_per_wheel_angle_nm_per_deg",
+            "driver_torque_per_wheel_angle_assisted_nm_per_deg",
+            k * core::f64::consts::PI / 180.0,
+        ));
+    }
+    if let Some(k) = eps.stiffness_with_assist(0.0) {
+        eg.push(("driver_torque_per_wheel_angle_unassisted_nm_per_rad", k));
+        eg.push((
+            "driver_torque_per_wheel_angle_unassisted_nm_per_deg",
             k * core::f64::consts::PI / 180.0,
         ));
     }

@@ -6,7 +6,11 @@
 //! nothing of them.
 
 pub mod inspect;
+pub mod metrics;
+pub mod plot;
 pub mod preset;
+pub mod runner;
+pub mod scenario;
 pub mod sim;
 
 pub use preset::{load_preset, PresetError, BUILTIN_PRESETS};

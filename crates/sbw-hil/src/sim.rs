@@ -7,7 +7,7 @@
 //! Deterministic: the same parameters and input sequence give bit-identical
 //! records (plain `f64` arithmetic in a fixed order, no clock, no threads).
 
-use sbw_control::{ControlConfig, Controller, DesignError, Inputs, Outputs};
+use sbw_control::{config::Actuation, ControlConfig, Controller, DesignError, Inputs, Outputs};
 use sbw_model::{
     eps::{EpsOutputs, EpsReference, WheelMotion},
     motor::SteeringWheel,
@@ -181,6 +181,19 @@ impl ClosedLoop {
         &self.last
     }
 
+    /// A current-controlled drive (an ODrive in torque mode) emulated as
+    /// ideal: the voltage that brings the current to `torque / k` by the end
+    /// of the period (deadbeat on the exact electrical model, back-EMF at
+    /// the present rate), within the supply.
+    fn ideal_drive(&self, torque: f64, current: f64, rate: f64) -> f64 {
+        let m = &self.params.steering_wheel;
+        let a = (-m.resistance * self.opts.dt / m.inductance).exp();
+        let b = (1.0 - a) / m.resistance;
+        let i_ref = torque / m.motor_constant;
+        ((i_ref - a * current) / b + m.motor_constant * rate)
+            .clamp(-m.voltage_limit, m.voltage_limit)
+    }
+
     fn encoder(&self, angle: f64) -> f64 {
         if self.opts.encoder_counts == 0 {
             angle
@@ -222,10 +235,11 @@ impl ClosedLoop {
             ),
         };
         let err = |error| SimError::Step { t, error };
-        let s = self
-            .wheel
-            .step(control.steering_voltage, hand)
-            .map_err(err)?;
+        let volts = match self.controller.config().actuation {
+            Actuation::Voltage => control.steering_voltage,
+            Actuation::Torque => self.ideal_drive(control.motor_torque, sw.current, sw.rate),
+        };
+        let s = self.wheel.step(volts, hand).map_err(err)?;
         let road = self
             .plant
             .step(control.front_axle_voltage, 0.0)

@@ -271,13 +271,19 @@ impl EpsReference {
         Ok(self.last)
     }
 
-    /// Small-signal model around straight ahead with the assist in its
-    /// linear range (dead band and limit ignored): state `[column angle,
+    /// Small-signal model with the assist at its asymptotic gain `K(V)`
+    /// (well past the dead band, below the limit): state `[column angle,
     /// column rate, r, beta]`, inputs `[wheel angle, wheel rate]`.
     pub fn linearized(&self) -> crate::StateSpace<4, 2> {
+        self.linearized_with_assist(self.p.assist_gain_at(self.speed))
+    }
+
+    /// Small-signal model with assist gain `k` (0: inside the dead band,
+    /// where the smooth boost curve gives no assist to first order).
+    pub fn linearized_with_assist(&self, k: f64) -> crate::StateSpace<4, 2> {
         let p = &self.p;
         let g = p.steering_ratio;
-        let k1 = 1.0 + p.assist_gain_at(self.speed);
+        let k1 = 1.0 + k;
         let (ktb, ctb, j) = (
             p.torsion_bar_stiffness,
             p.torsion_bar_damping,
@@ -302,11 +308,17 @@ impl EpsReference {
         crate::StateSpace { a, b }
     }
 
-    /// Steady-state driver torque per steering-wheel angle for small angles
-    /// inside the assist's linear range, Nm/rad, from the linearization.
-    /// `None` if it is singular.
+    /// Steady-state driver torque per steering-wheel angle with the assist
+    /// at its asymptotic gain, Nm/rad, from the linearization. `None` if it
+    /// is singular.
     pub fn small_angle_stiffness(&self) -> Option<f64> {
-        let ss = self.linearized();
+        self.stiffness_with_assist(self.p.assist_gain_at(self.speed))
+    }
+
+    /// Steady-state driver torque per steering-wheel angle at assist gain
+    /// `k`, Nm/rad.
+    pub fn stiffness_with_assist(&self, k: f64) -> Option<f64> {
+        let ss = self.linearized_with_assist(k);
         let x = ss.a.lu().solve(&(-ss.b.column(0)))?;
         // tau_tb = k_tb (1 - th_c) per unit wheel angle
         Some(self.p.torsion_bar_stiffness * (1.0 - x[0]))

@@ -1,0 +1,127 @@
+//! `sbw sim`: run a scenario file on the simulated clock.
+
+use anyhow::{bail, Context, Result};
+use core::fmt::Write as _;
+use sbw_hil::{runner, scenario::Study};
+use std::path::{Path, PathBuf};
+
+/// Arguments of `sbw sim`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct SimArgs {
+    /// Scenario (study) file, TOML; see docs/scenarios.md.
+    scenario: PathBuf,
+    /// Write the time series as CSV. With several runs, one file per run:
+    /// `NAME_<run>.csv`.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Draw the study's figure (.png or .svg).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+    /// Run only this run of the file.
+    #[arg(long)]
+    run: Option<String>,
+}
+
+fn csv_path(out: &Path, run: &str, many: bool) -> PathBuf {
+    if !many {
+        return out.to_path_buf();
+    }
+    let stem = out.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
+    out.with_file_name(format!("{stem}_{run}.csv"))
+}
+
+pub(crate) fn run(a: &SimArgs) -> Result<()> {
+    let mut study = Study::load(&a.scenario)?;
+    if let Some(name) = &a.run {
+        study.runs.retain(|r| &r.name == name);
+        if study.runs.is_empty() {
+            bail!("no run named `{name}` in {}", a.scenario.display());
+        }
+        study.expect.clear();
+    }
+    let mut outs = Vec::new();
+    for spec in &study.runs {
+        outs.push(runner::run(spec, &study.dir)?);
+    }
+    if let Some(out) = &a.out {
+        let many = outs.len() > 1;
+        for o in &outs {
+            let p = csv_path(out, &o.spec.name, many);
+            let f = std::fs::File::create(&p).with_context(|| format!("create {}", p.display()))?;
+            let mut w = std::io::BufWriter::new(f);
+            runner::write_csv(&mut w, &o.records)
+                .with_context(|| format!("write {}", p.display()))?;
+        }
+    }
+    if let Some(p) = &a.plot {
+        let title = if study.description.is_empty() {
+            a.scenario.display().to_string()
+        } else {
+            study.description.clone()
+        };
+        sbw_hil::plot::plot(p, &title, study.figure, &outs)?;
+    }
+    let verdicts = runner::check(&study, &outs);
+    if a.json {
+        let runs: Vec<_> = outs
+            .iter()
+            .map(|o| {
+                serde_json::json!({
+                    "name": o.spec.name,
+                    "speed_kmh": o.spec.speed_kmh,
+                    "mu": o.spec.mu,
+                    "controller": o.spec.controller,
+                    "compensation": o.spec.compensation,
+                    "ticks": o.records.len(),
+                    "metrics": o.metrics,
+                })
+            })
+            .collect();
+        let v: Vec<_> = verdicts
+            .iter()
+            .map(|v| serde_json::json!({"expect": v.what, "ok": v.ok}))
+            .collect();
+        let doc = serde_json::json!({
+            "scenario": a.scenario.display().to_string(),
+            "description": study.description,
+            "runs": runs,
+            "expectations": v,
+        });
+        crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"))?;
+    } else {
+        let mut s = String::new();
+        let _ = writeln!(s, "{}: {}", a.scenario.display(), study.description);
+        for o in &outs {
+            let _ = writeln!(
+                s,
+                "\n== {} ({} km/h, mu {}, {:?}, compensation {}, {} ticks)",
+                o.spec.name,
+                o.spec.speed_kmh,
+                o.spec.mu,
+                o.spec.controller,
+                o.spec.compensation,
+                o.records.len()
+            );
+            for (k, v) in &o.metrics {
+                let _ = writeln!(s, "  {k:<34} {v:>12.5}");
+            }
+        }
+        if !verdicts.is_empty() {
+            let _ = writeln!(s, "\nexpectations:");
+            for v in &verdicts {
+                let _ = writeln!(s, "  [{}] {}", if v.ok { " ok " } else { "FAIL" }, v.what);
+            }
+        }
+        crate::emit(&s)?;
+    }
+    if verdicts.iter().any(|v| !v.ok) {
+        bail!(
+            "{} expectation(s) failed",
+            verdicts.iter().filter(|v| !v.ok).count()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,232 @@
+//! Steering-feel metrics of one run, the way vehicle-dynamics engineers
+//! judge on-centre handling (Norman, SAE 840069; ISO 13674-1 weave test),
+//! computed from the steering-torque / lateral-acceleration / steering-angle
+//! cross plots, plus returnability, peak and RMS torque and the RMS error
+//! against the EPS reference. Definitions: `docs/scenarios.md`.
+
+use crate::sim::TickRecord;
+use std::collections::BTreeMap;
+
+/// 1 g, m/s^2.
+pub const G: f64 = 9.80665;
+
+/// Named metrics of one run (stable names, documented units).
+pub type Metrics = BTreeMap<&'static str, f64>;
+
+/// Zero crossings of `y` (linearly interpolated), returning the value of
+/// `x` at each. A crossing counts only after `y` has been beyond
+/// `threshold` (in magnitude) with the other sign since the last one, so
+/// quantization chatter around zero is not counted many times.
+pub fn crossings(y: &[f64], x: &[f64], threshold: f64) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut armed_sign = 0.0f64; // sign y must cross from
+    for i in 1..y.len() {
+        if y[i - 1].abs() >= threshold {
+            armed_sign = y[i - 1].signum();
+        }
+        if armed_sign != 0.0 && y[i].signum() == -armed_sign && y[i] != y[i - 1] {
+            let f = y[i - 1] / (y[i - 1] - y[i]);
+            out.push(x[i - 1] + f * (x[i] - x[i - 1]));
+            armed_sign = 0.0;
+        }
+    }
+    out
+}
+
+/// Least-squares slope of `y` on `x` over the samples where `keep` holds
+/// (`None` with fewer than 3 samples or no spread).
+pub fn slope(x: &[f64], y: &[f64], keep: impl Fn(usize) -> bool) -> Option<f64> {
+    let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..x.len() {
+        if keep(i) {
+            n += 1.0;
+            sx += x[i];
+            sy += y[i];
+            sxx += x[i] * x[i];
+            sxy += x[i] * y[i];
+        }
+    }
+    let den = n * sxx - sx * sx;
+    if n < 3.0 || den.abs() < 1e-300 {
+        None
+    } else {
+        Some((n * sxy - sx * sy) / den)
+    }
+}
+
+fn mean_abs(v: &[f64]) -> Option<f64> {
+    if v.is_empty() {
+        None
+    } else {
+        Some(v.iter().map(|x| x.abs()).sum::<f64>() / v.len() as f64)
+    }
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0.0);
+    for x in v {
+        s += x * x;
+        n += 1.0;
+    }
+    if n > 0.0 {
+        (s / n).sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// Computes the metrics. `release` is the hands-off time of a release
+/// profile; `settle` skips the start-up of the first `settle` seconds.
+pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metrics {
+    let mut m = Metrics::new();
+    let recs: Vec<&TickRecord> = recs.iter().filter(|r| r.t >= settle).collect();
+    if recs.len() < 3 {
+        return m;
+    }
+    let tq: Vec<f64> = recs.iter().map(|r| r.hand_torque).collect();
+    let ay: Vec<f64> = recs.iter().map(|r| r.road.lateral_acceleration).collect();
+    let ang: Vec<f64> = recs.iter().map(|r| r.steering_angle.to_degrees()).collect();
+    let peak_t = tq.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let peak_ay = ay.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let peak_ang = ang.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    m.insert("peak_torque_nm", peak_t);
+    m.insert("rms_torque_nm", rms(tq.iter().copied()));
+    m.insert(
+        "rms_feedback_torque_nm",
+        rms(recs.iter().map(|r| r.control.terms.tau_total)),
+    );
+    m.insert("peak_lateral_acc_g", peak_ay / G);
+    m.insert("peak_angle_deg", peak_ang);
+    m.insert(
+        "rms_road_wheel_error_deg",
+        rms(recs
+            .iter()
+            .map(|r| (r.road.road_wheel_angle - r.control.road_wheel_target).to_degrees())),
+    );
+    if recs.iter().any(|r| r.eps.driver_torque != 0.0) {
+        m.insert(
+            "rms_eps_torque_nm",
+            rms(recs.iter().map(|r| r.eps.driver_torque)),
+        );
+        m.insert(
+            "rms_error_vs_eps_nm",
+            rms(recs.iter().map(|r| r.hand_torque - r.eps.driver_torque)),
+        );
+    }
+    // Average steering stiffness: least-squares torque per angle, Nm/deg.
+    if let Some(s) = slope(&ang, &tq, |_| true) {
+        m.insert("steering_stiffness_nm_per_deg", s);
+    }
+    // On-centre metrics need a manoeuvre through the centre with enough
+    // lateral acceleration (a weave).
+    let ay_g: Vec<f64> = ay.iter().map(|a| a / G).collect();
+    if peak_ay / G >= 0.12 {
+        // torque gradient at 0 g and 0.1 g, Nm/g (both branches together)
+        if let Some(s) = slope(&ay_g, &tq, |i| ay_g[i].abs() <= 0.02) {
+            m.insert("torque_gradient_0g_nm_per_g", s);
+        }
+        if let Some(s) = slope(&ay_g, &tq, |i| (ay_g[i].abs() - 0.1).abs() <= 0.02) {
+            m.insert("torque_gradient_0p1g_nm_per_g", s);
+        }
+        // torque at 0.1 g: torque at the crossings of |a_y| = 0.1 g
+        let shifted: Vec<f64> = ay_g.iter().map(|a| a.abs() - 0.1).collect();
+        let tq_abs: Vec<f64> = tq.iter().map(|t| t.abs()).collect();
+        if let Some(t) = mean_abs(&crossings(&shifted, &tq_abs, 0.005)) {
+            m.insert("torque_at_0p1g_nm", t);
+        }
+    }
+    let thr_t = 0.05 * peak_t;
+    if peak_t > 0.0 {
+        // lateral acceleration at zero torque (hysteresis), g
+        if let Some(a) = mean_abs(&crossings(&tq, &ay_g, thr_t)) {
+            m.insert("lateral_acc_at_zero_torque_g", a);
+        }
+        // steering-angle hysteresis at zero torque: full width, deg
+        if let Some(a) = mean_abs(&crossings(&tq, &ang, thr_t)) {
+            m.insert("angle_hysteresis_deg", 2.0 * a);
+        }
+    }
+    if peak_ang > 0.0 {
+        // steering friction: torque at zero angle, Nm
+        if let Some(t) = mean_abs(&crossings(&ang, &tq, 0.05 * peak_ang)) {
+            m.insert("torque_at_zero_angle_nm", t);
+        }
+    }
+    if let Some(tr) = release {
+        let at = recs
+            .iter()
+            .rev()
+            .find(|r| r.t <= tr)
+            .map(|r| r.steering_angle);
+        let end = recs.last().map(|r| r.steering_angle);
+        if let (Some(a0), Some(a1)) = (at, end) {
+            m.insert("angle_at_release_deg", a0.to_degrees());
+            m.insert("returnability_residual_deg", a1.to_degrees());
+            if a0 != 0.0 {
+                m.insert("returnability_fraction_left", a1 / a0);
+            }
+        }
+    }
+    // step response of the road wheels (wheel synchronization)
+    m
+}
+
+/// Rise time (10-90 %), overshoot (%) and steady-state error (% of the
+/// final target) of `y` following a step to `target` (last value).
+pub fn step_response(t: &[f64], y: &[f64], target: f64, t0: f64) -> Option<(f64, f64, f64)> {
+    if target == 0.0 || y.is_empty() {
+        return None;
+    }
+    let norm: Vec<f64> = y.iter().map(|v| v / target).collect();
+    let first = |lvl: f64| {
+        t.iter()
+            .zip(&norm)
+            .find(|(tt, v)| **tt >= t0 && **v >= lvl)
+            .map(|(tt, _)| *tt)
+    };
+    let rise = first(0.9)? - first(0.1)?;
+    let peak = norm.iter().fold(f64::MIN, |a, b| a.max(*b));
+    let last = *norm.last()?;
+    Some((rise, (peak - 1.0).max(0.0) * 100.0, (1.0 - last) * 100.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crossings_and_slope_on_known_signals() {
+        // y = sin(t), x = t: zero crossings at k pi
+        let t: Vec<f64> = (0..10_000).map(|i| i as f64 * 1e-3).collect();
+        let y: Vec<f64> = t.iter().map(|v| v.sin()).collect();
+        let c = crossings(&y, &t, 0.1);
+        assert_eq!(c.len(), 3);
+        for (k, v) in c.iter().enumerate() {
+            assert!((v - (k + 1) as f64 * core::f64::consts::PI).abs() < 1e-6);
+        }
+        let s = slope(
+            &t,
+            &t.iter().map(|v| 3.0 * v + 1.0).collect::<Vec<_>>(),
+            |_| true,
+        );
+        assert!((s.unwrap() - 3.0).abs() < 1e-9);
+        // an ellipse y = sin, x = sin(t + phi): x at y = 0 is +/- sin(phi)
+        let phi = 0.3f64;
+        let x: Vec<f64> = t.iter().map(|v| (v + phi).sin()).collect();
+        let c = crossings(&y, &x, 0.1);
+        assert!(c.iter().all(|v| (v.abs() - phi.sin()).abs() < 1e-5));
+    }
+
+    #[test]
+    fn step_response_of_a_first_order_lag() {
+        // 1 - exp(-t/tau): rise 10-90 % = tau ln 9, no overshoot; after
+        // 10 tau the residual is exp(-10) = 0.0045 %
+        let tau = 0.1;
+        let t: Vec<f64> = (0..=10_000).map(|i| i as f64 * 1e-4).collect();
+        let y: Vec<f64> = t.iter().map(|v| 2.0 * (1.0 - (-v / tau).exp())).collect();
+        let (rise, os, ess) = step_response(&t, &y, 2.0, 0.0).unwrap();
+        assert!((rise - tau * 9f64.ln()).abs() < 2e-4);
+        assert_eq!(os, 0.0);
+        assert!(ess.abs() < 0.01);
+    }
+}

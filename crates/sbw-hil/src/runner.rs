@@ -1,0 +1,234 @@
+//! The scenario runner: steps [`crate::sim::ClosedLoop`] (the code the
+//! daemon steps) on the simulated clock, as fast as it can, and collects
+//! records, metrics and the verdicts of a study's expectations.
+
+use crate::{
+    metrics::{self, Metrics},
+    scenario::{DriverCommand, Expect, RunSpec, Study},
+    sim::{ClosedLoop, DriverInput, DriverParams, SimError, SimOptions, TickRecord},
+};
+use std::io::Write;
+
+/// The result of one run.
+#[derive(Debug, Clone)]
+pub struct RunOutput {
+    /// The run.
+    pub spec: RunSpec,
+    /// One record per tick.
+    pub records: Vec<TickRecord>,
+    /// The metrics.
+    pub metrics: Metrics,
+}
+
+/// Why a run failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The preset did not load.
+    #[error("run `{run}`: {error}")]
+    Preset {
+        /// Run name.
+        run: String,
+        /// Error.
+        error: crate::preset::PresetError,
+    },
+    /// The closed loop could not be built or stepped.
+    #[error("run `{run}`: {error}")]
+    Sim {
+        /// Run name.
+        run: String,
+        /// Error.
+        error: SimError,
+    },
+}
+
+/// Runs one scenario. Presets named by a relative path are looked up next
+/// to the study file.
+pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError> {
+    let preset = if crate::preset::BUILTIN_PRESETS
+        .iter()
+        .any(|(n, _)| *n == spec.preset)
+    {
+        spec.preset.clone()
+    } else {
+        dir.join(&spec.preset).display().to_string()
+    };
+    let params = crate::load_preset(&preset).map_err(|error| RunError::Preset {
+        run: spec.name.clone(),
+        error,
+    })?;
+    let opts = SimOptions {
+        speed_kmh: spec.speed_kmh,
+        mu: spec.mu,
+        dt: spec.period_ms * 1e-3,
+        encoder_counts: spec.encoder_counts,
+        driver: DriverParams::default(),
+        eps: spec.eps,
+    };
+    let sim_err = |error| RunError::Sim {
+        run: spec.name.clone(),
+        error,
+    };
+    let mut cl = ClosedLoop::new(&params, &spec.control_config(), opts).map_err(sim_err)?;
+    let n = spec.ticks();
+    let mut records = Vec::with_capacity(n as usize);
+    for k in 0..n {
+        let t = k as f64 * opts.dt;
+        let input = match spec.input.at(t) {
+            DriverCommand::Angle(m) => DriverInput::Angle(m),
+            DriverCommand::Torque(h) => DriverInput::HandTorque(h),
+        };
+        records.push(cl.step(input).map_err(sim_err)?);
+    }
+    let metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
+    Ok(RunOutput {
+        spec: spec.clone(),
+        records,
+        metrics,
+    })
+}
+
+/// A checked expectation.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    /// What was expected, in words.
+    pub what: String,
+    /// Whether it held.
+    pub ok: bool,
+}
+
+fn metric(outs: &[RunOutput], run: &str, name: &str) -> Result<f64, String> {
+    let o = outs
+        .iter()
+        .find(|o| o.spec.name == run)
+        .ok_or_else(|| format!("no run `{run}`"))?;
+    o.metrics
+        .get(name)
+        .copied()
+        .ok_or_else(|| format!("run `{run}` has no metric `{name}`"))
+}
+
+/// Evaluates the study's expectations against its runs.
+pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
+    let mut v = Vec::new();
+    for e in &study.expect {
+        let r: Result<Verdict, String> = (|| {
+            Ok(match e {
+                Expect::Bound {
+                    run,
+                    metric: mname,
+                    min,
+                    max,
+                } => {
+                    let x = metric(outs, run, mname)?;
+                    let ok = min.is_none_or(|m| x >= m) && max.is_none_or(|m| x <= m);
+                    Verdict {
+                        what: format!("{run}.{mname} = {x:.6} in [{min:?}, {max:?}]"),
+                        ok,
+                    }
+                }
+                Expect::Increasing {
+                    metric: mname,
+                    runs,
+                } => {
+                    let xs: Result<Vec<f64>, String> =
+                        runs.iter().map(|r| metric(outs, r, mname)).collect();
+                    let xs = xs?;
+                    let ok = xs.windows(2).all(|w| w[1] > w[0]);
+                    Verdict {
+                        what: format!("{mname} increases along {runs:?}: {xs:.4?}"),
+                        ok,
+                    }
+                }
+                Expect::Less {
+                    metric: mname,
+                    lower,
+                    higher,
+                    margin,
+                } => {
+                    let a = metric(outs, lower, mname)?;
+                    let b = metric(outs, higher, mname)?;
+                    Verdict {
+                        what: format!(
+                            "{mname}: {lower} ({a:.4}) < {higher} ({b:.4}) by {margin} at least"
+                        ),
+                        ok: a + margin < b,
+                    }
+                }
+                Expect::Ratio {
+                    metric: mname,
+                    run,
+                    base,
+                    min,
+                    max,
+                } => {
+                    let a = metric(outs, run, mname)?;
+                    let b = metric(outs, base, mname)?;
+                    let q = a / b;
+                    Verdict {
+                        what: format!("{mname}: {run}/{base} = {q:.4} in [{min}, {max}]"),
+                        ok: q >= *min && q <= *max,
+                    }
+                }
+            })
+        })();
+        v.push(r.unwrap_or_else(|msg| Verdict {
+            what: msg,
+            ok: false,
+        }));
+    }
+    v
+}
+
+/// The CSV header (units in the names).
+pub const CSV_HEADER: &str = "t_s,angle_ref_deg,steering_angle_deg,steering_rate_rad_s,hand_torque_nm,\
+motor_torque_nm,tau_total_nm,tau_map_nm,tau_sm_nm,tau_fm_nm,tau_rms_nm,tau_damp_nm,tau_inertia_nm,\
+k_feel,steering_current_a,steering_voltage_v,front_axle_voltage_v,front_axle_motor_angle_deg,\
+front_axle_current_a,road_wheel_angle_deg,road_wheel_target_deg,yaw_rate_rad_s,sideslip_rad,\
+lateral_acc_m_s2,aligning_torque_nm,eps_driver_torque_nm,eps_lateral_acc_m_s2,eps_road_wheel_deg,faults";
+
+/// Writes the records as CSV (one row per tick; `{:e}`-free plain decimal
+/// with enough digits to round-trip).
+pub fn write_csv(w: &mut impl Write, recs: &[TickRecord]) -> std::io::Result<()> {
+    writeln!(w, "{CSV_HEADER}")?;
+    for r in recs {
+        let c = &r.control;
+        let t = &c.terms;
+        let vals = [
+            r.t,
+            r.angle_ref.to_degrees(),
+            r.steering_angle.to_degrees(),
+            r.steering_rate,
+            r.hand_torque,
+            c.motor_torque,
+            t.tau_total,
+            t.tau_map,
+            t.tau_sm,
+            t.tau_fm,
+            t.tau_rms,
+            t.tau_damp,
+            t.tau_inertia,
+            t.k_feel,
+            r.steering_current,
+            c.steering_voltage,
+            c.front_axle_voltage,
+            r.road.motor_angle.to_degrees(),
+            r.road.motor_current,
+            r.road.road_wheel_angle.to_degrees(),
+            c.road_wheel_target.to_degrees(),
+            r.road.yaw_rate,
+            r.road.sideslip,
+            r.road.lateral_acceleration,
+            r.road.aligning_torque,
+            r.eps.driver_torque,
+            r.eps.lateral_acceleration,
+            r.eps.road_wheel_angle.to_degrees(),
+        ];
+        let mut line = String::with_capacity(512);
+        for v in vals {
+            line.push_str(&format!("{v:?},"));
+        }
+        line.push_str(&c.faults.0.to_string());
+        writeln!(w, "{line}")?;
+    }
+    Ok(())
+}
