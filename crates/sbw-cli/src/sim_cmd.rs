@@ -82,7 +82,7 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
             .collect();
         let v: Vec<_> = verdicts
             .iter()
-            .map(|v| serde_json::json!({"expect": v.what, "ok": v.ok}))
+            .map(|v| serde_json::json!({"expect": v.what, "ok": v.ok, "differs": v.differs}))
             .collect();
         let doc = serde_json::json!({
             "scenario": a.scenario.display().to_string(),
@@ -112,7 +112,16 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         if !verdicts.is_empty() {
             let _ = writeln!(s, "\nexpectations:");
             for v in &verdicts {
-                let _ = writeln!(s, "  [{}] {}", if v.ok { " ok " } else { "FAIL" }, v.what);
+                let tag = match (v.ok, &v.differs) {
+                    (true, None) => " ok ",
+                    (false, None) => "FAIL",
+                    (false, Some(_)) => "DIFF",
+                    (true, Some(_)) => "HOLDS",
+                };
+                let _ = writeln!(s, "  [{tag}] {}", v.what);
+                if let Some(why) = &v.differs {
+                    let _ = writeln!(s, "         known difference: {why}");
+                }
             }
         }
         crate::emit(&s)?;

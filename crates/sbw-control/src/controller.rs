@@ -82,8 +82,10 @@ pub struct Outputs {
     pub steering_voltage: f64,
     /// Front-axle motor voltage, V.
     pub front_axle_voltage: f64,
-    /// Road-wheel angle target, rad.
+    /// Road-wheel angle target `steering angle / ratio`, rad.
     pub road_wheel_target: f64,
+    /// The target after wheel sync's reference filter, rad.
+    pub road_wheel_reference: f64,
     /// The terms of eq. (24).
     pub terms: Terms,
     /// What the envelope did.
@@ -324,6 +326,7 @@ impl Controller {
             &self.sync_design,
             &x,
             target,
+            v,
             self.params.front_axle.motor.voltage_limit,
             self.dt,
         );
@@ -333,6 +336,7 @@ impl Controller {
             steering_voltage: finite_or_zero(steering_voltage),
             front_axle_voltage: finite_or_zero(fa_v),
             road_wheel_target: target,
+            road_wheel_reference: self.sync.reference(),
             terms,
             envelope: env,
             faults: self.faults,

@@ -12,15 +12,22 @@
 //! part from yaw rate and sideslip is a disturbance), discretized exactly
 //! and augmented with the integral of the road-wheel angle error.
 //!
-//! Zero steady-state error comes from both: feed-forward of the design
-//! model's equilibrium for the target angle (`x_ref = N_x d*`,
-//! `V_ref = N_u d*`) and integral action, which removes what the model gets
-//! wrong (the vehicle's share of the aligning torque, friction, parameter
-//! error). The control is
+//! Zero steady-state error comes from both: feed-forward of the front
+//! axle's equilibrium for the target angle (`x_ref = N_x(V) d*`,
+//! `V_ref = N_u(V) d*`), computed with the aligning stiffness the car shows
+//! in steady cornering at the present speed (tabulated every 10 km/h,
+//! interpolated), and integral action, which removes what the feed-forward
+//! gets wrong (the vehicle's transient share of the aligning torque, a
+//! friction other than `mu_design`, parameter error). The control is
 //!
 //! ```text
-//! V = N_u d* - K_x (x - N_x d*) - K_z z,    z+ = z + dt (d_f - d*)
+//! V = N_u(V) d* - K_x (x - N_x(V) d*) - K_z z,   z+ = z + dt clamp(d_f - d*, band)
 //! ```
+//!
+//! where `d*` is the target after a first-order reference filter
+//! (`reference_time`, 10 ms): a two-degree-of-freedom design that keeps the
+//! feedback stiff against the road while a fast steer does not ring the
+//! lightly damped wheel-on-linkage mode.
 //!
 //! clamped to the supply; the integrator holds while the voltage saturates
 //! in the direction it would push (no wind-up).
@@ -48,6 +55,11 @@ pub struct WheelSyncTuning {
     pub max_integral_deg_s: f64,
     /// Largest acceptable motor rate deviation, rad/s.
     pub max_motor_rate: f64,
+    /// Time constant of the reference filter on the target, s (0: none).
+    pub reference_time: f64,
+    /// The integrator's input is the road-wheel error clamped to +/- this,
+    /// deg.
+    pub integral_band_deg: f64,
     /// Largest acceptable current, as a fraction of the stall current.
     pub max_current_fraction: f64,
     /// Road friction assumed in the design model.
@@ -60,6 +72,8 @@ impl Default for WheelSyncTuning {
             max_road_wheel_error_deg: 0.1,
             max_integral_deg_s: 0.005,
             max_motor_rate: 50.0,
+            reference_time: 0.0,
+            integral_band_deg: 0.1,
             max_current_fraction: 1.0,
             mu_design: 1.0,
         }
@@ -83,6 +97,13 @@ impl WheelSyncTuning {
             10.0,
         )?;
         E::range("wheel_sync.max_motor_rate", self.max_motor_rate, 1e-3, 1e4)?;
+        E::range("wheel_sync.reference_time", self.reference_time, 0.0, 1.0)?;
+        E::range(
+            "wheel_sync.integral_band_deg",
+            self.integral_band_deg,
+            1e-4,
+            90.0,
+        )?;
         E::range(
             "wheel_sync.max_current_fraction",
             self.max_current_fraction,
@@ -107,10 +128,15 @@ pub struct WheelSyncDesign {
     pub r: SMatrix<f64, 1, 1>,
     /// LQR gain `[K_x, K_z]`.
     pub k: SMatrix<f64, 1, NA>,
-    /// Equilibrium state per radian of road-wheel target.
-    pub n_x: SVector<f64, NX>,
-    /// Equilibrium voltage per radian of road-wheel target.
-    pub n_u: f64,
+    /// Equilibrium state per radian of road-wheel target, at speeds
+    /// `0, FF_STEP_KMH, 2 FF_STEP_KMH, ...`.
+    pub n_x: [SVector<f64, NX>; FF_SPEEDS],
+    /// Equilibrium voltage per radian of road-wheel target, same speeds.
+    pub n_u: [f64; FF_SPEEDS],
+    /// Reference filter coefficient `1 - exp(-dt / reference_time)`.
+    pub reference_alpha: f64,
+    /// The integrator's input is the error clamped to +/- this, rad.
+    pub integral_band: f64,
 }
 
 /// Why the wheel-sync design failed.
@@ -134,6 +160,66 @@ impl core::fmt::Display for WheelSyncError {
 }
 
 impl core::error::Error for WheelSyncError {}
+
+/// Number of speeds in the feed-forward table.
+pub const FF_SPEEDS: usize = 26;
+/// Spacing of the feed-forward table, km/h (0 to 250 km/h).
+pub const FF_STEP_KMH: f64 = 10.0;
+
+/// The aligning stiffness the road wheels feel in steady cornering at speed
+/// `v` (m/s): `C_f (t_p + t_m) mu (1 - beta/delta - l_f (r/delta) / V)`,
+/// from the single-track steady-state gains. Near zero at low speed (a car
+/// turning slowly steers kinematically, without slip), growing with speed.
+pub fn steady_aligning_stiffness(
+    vehicle: &VehicleParams,
+    tire: &TireParams,
+    mu: f64,
+    v: f64,
+) -> f64 {
+    let v = v.max(sbw_model::vehicle::MIN_SPEED);
+    let slip_per_delta =
+        vehicle.sideslip_gain(v) + vehicle.l_f * vehicle.yaw_rate_gain(v) / v - 1.0;
+    -vehicle.c_f * tire.total_trail() * mu * slip_per_delta
+}
+
+/// Equilibrium `[A B; C 0] [N_x; N_u] = [0; 1]` of the front axle with an
+/// aligning stiffness `c_per_inertia` (per wheel inertia) on the road
+/// wheels; `C` picks the road-wheel angle.
+fn equilibrium(
+    fa: &sbw_model::StateSpace<NX, 2>,
+    c_per_inertia: f64,
+) -> Result<(SVector<f64, NX>, f64), WheelSyncError> {
+    let mut e = SMatrix::<f64, NA, NA>::zeros();
+    e.fixed_view_mut::<NX, NX>(0, 0).copy_from(&fa.a);
+    e[(6, 5)] -= c_per_inertia;
+    e.fixed_view_mut::<NX, 1>(0, NX)
+        .copy_from(&fa.b.fixed_view::<NX, 1>(0, 0));
+    e[(NX, 5)] = 1.0;
+    let mut rhs = SVector::<f64, NA>::zeros();
+    rhs[NX] = 1.0;
+    let sol = e
+        .lu()
+        .solve(&rhs)
+        .ok_or(WheelSyncError::SingularEquilibrium)?;
+    if !sol.iter().all(|v| v.is_finite()) {
+        return Err(WheelSyncError::SingularEquilibrium);
+    }
+    Ok((sol.fixed_view::<NX, 1>(0, 0).into_owned(), sol[NX]))
+}
+
+impl WheelSyncDesign {
+    /// Interpolated feed-forward `(N_x, N_u)` at `v_kmh`.
+    #[inline]
+    pub fn feedforward(&self, v_kmh: f64) -> (SVector<f64, NX>, f64) {
+        let f = (v_kmh / FF_STEP_KMH).clamp(0.0, (FF_SPEEDS - 1) as f64);
+        let i = (f as usize).min(FF_SPEEDS - 2);
+        let w = f - i as f64;
+        (
+            self.n_x[i] + (self.n_x[i + 1] - self.n_x[i]) * w,
+            self.n_u[i] + w * (self.n_u[i + 1] - self.n_u[i]),
+        )
+    }
+}
 
 /// Designs the controller at period `dt`.
 pub fn design(
@@ -172,20 +258,18 @@ pub fn design(
     .map_err(WheelSyncError::Lqr)?;
     let r = bryson(&[m.voltage_limit]).map_err(WheelSyncError::Lqr)?;
     let lqr = dare(&ad, &bd, &q, &r).map_err(WheelSyncError::Lqr)?;
-    // Equilibrium: [A B; C 0] [N_x; N_u] = [0; 1], C picks the road-wheel angle.
-    let mut e = SMatrix::<f64, NA, NA>::zeros();
-    e.fixed_view_mut::<NX, NX>(0, 0).copy_from(&ss.a);
-    e.fixed_view_mut::<NX, 1>(0, NX)
-        .copy_from(&ss.b.fixed_view::<NX, 1>(0, 0));
-    e[(NX, 5)] = 1.0;
-    let mut rhs = SVector::<f64, NA>::zeros();
-    rhs[NX] = 1.0;
-    let sol = e
-        .lu()
-        .solve(&rhs)
-        .ok_or(WheelSyncError::SingularEquilibrium)?;
-    if !sol.iter().all(|v| v.is_finite()) {
-        return Err(WheelSyncError::SingularEquilibrium);
+    // Feed-forward table: the steady state for a held target at each
+    // tabulated speed, with the aligning stiffness the car really shows in
+    // steady cornering at that speed.
+    let fa = axle.state_space();
+    let mut n_x = [SVector::<f64, NX>::zeros(); FF_SPEEDS];
+    let mut n_u = [0.0; FF_SPEEDS];
+    for i in 0..FF_SPEEDS {
+        let v = sbw_model::kmh_to_ms(i as f64 * FF_STEP_KMH);
+        let c = steady_aligning_stiffness(vehicle, tire, tuning.mu_design, v);
+        let (x, u) = equilibrium(&fa, c / axle.wheel_inertia)?;
+        n_x[i] = x;
+        n_u[i] = u;
     }
     Ok(WheelSyncDesign {
         ad,
@@ -193,48 +277,79 @@ pub fn design(
         q,
         r,
         k: lqr.k,
-        n_x: sol.fixed_view::<NX, 1>(0, 0).into_owned(),
-        n_u: sol[NX],
+        n_x,
+        n_u,
+        integral_band: tuning.integral_band_deg.to_radians(),
+        reference_alpha: if tuning.reference_time > 0.0 {
+            1.0 - libm::exp(-dt / tuning.reference_time)
+        } else {
+            1.0
+        },
     })
 }
 
-/// Wheel-sync state (the integral).
+/// Wheel-sync state (the integral and the reference filter).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct WheelSync {
     z: f64,
+    reference: f64,
+    primed: bool,
 }
 
 impl WheelSync {
-    /// One tick: the front-axle voltage for road-wheel target `target`
-    /// (rad) given the measured front-axle state `x` and the supply limit.
-    /// Returns `(voltage, saturated)`.
+    /// One tick: the front-axle voltage for road-wheel target `raw_target`
+    /// (rad) at speed `v_kmh`, given the measured front-axle state `x` and
+    /// the supply limit.
+    /// The target first passes a first-order reference filter of time
+    /// constant `d.reference_time` (two-degree-of-freedom design: the
+    /// feedback stays stiff against the road, a fast steer does not excite
+    /// the wheel-on-linkage mode). Returns `(voltage, saturated)`.
     #[inline]
     pub fn step(
         &mut self,
         d: &WheelSyncDesign,
         x: &SVector<f64, NX>,
-        target: f64,
+        raw_target: f64,
+        v_kmh: f64,
         limit: f64,
         dt: f64,
     ) -> (f64, bool) {
-        let xt = x - d.n_x * target;
-        let mut u = d.n_u * target;
+        if !self.primed {
+            self.reference = raw_target;
+            self.primed = true;
+        }
+        self.reference += d.reference_alpha * (raw_target - self.reference);
+        let target = self.reference;
+        let (n_x, n_u) = d.feedforward(v_kmh);
+        let xt = x - n_x * target;
+        let mut u = n_u * target;
         for i in 0..NX {
             u -= d.k[(0, i)] * xt[i];
         }
         u -= d.k[(0, NX)] * self.z;
         let sat = u.abs() > limit;
-        let dz = dt * (x[5] - target);
-        // integrating dz changes u by -K_z dz; hold if that pushes further out
-        if !(sat && -d.k[(0, NX)] * dz * u > 0.0) {
+        let e = x[5] - target;
+        let dz = dt * e;
+        // Integrate only near the target (integral separation: during a fast
+        // steer the error is large for a moment and would wind the
+        // integrator up into an overshoot), and not while the voltage
+        // saturates in the direction integrating would push (integrating dz
+        // changes u by -K_z dz).
+        if libm::fabs(e) <= d.integral_band && !(sat && -d.k[(0, NX)] * dz * u > 0.0) {
             self.z += dz;
         }
         (u.clamp(-limit, limit), sat)
     }
 
-    /// Clears the integrator.
+    /// Clears the integrator and the reference filter.
     pub fn reset(&mut self) {
         self.z = 0.0;
+        self.primed = false;
+    }
+
+    /// The filtered road-wheel target, rad.
+    pub fn reference(&self) -> f64 {
+        self.reference
     }
 }
 

@@ -75,8 +75,80 @@ fn rms(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
+/// The on-centre and cross-plot metrics of one steering-torque signal,
+/// with the lateral acceleration (m/s^2) and steering angle (deg) it goes
+/// with; names get `prefix`.
+fn feel_metrics(
+    m: &mut Metrics,
+    prefix: &'static [&'static str; 9],
+    tq: &[f64],
+    ay: &[f64],
+    ang: &[f64],
+) {
+    let peak_t = tq.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let peak_ay = ay.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let peak_ang = ang.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    m.insert(prefix[0], peak_t);
+    m.insert(prefix[1], rms(tq.iter().copied()));
+    if let Some(s) = slope(ang, tq, |_| true) {
+        m.insert(prefix[2], s);
+    }
+    let ay_g: Vec<f64> = ay.iter().map(|a| a / G).collect();
+    if peak_ay / G >= 0.12 {
+        if let Some(s) = slope(&ay_g, tq, |i| ay_g[i].abs() <= 0.02) {
+            m.insert(prefix[3], s);
+        }
+        if let Some(s) = slope(&ay_g, tq, |i| (ay_g[i].abs() - 0.1).abs() <= 0.02) {
+            m.insert(prefix[4], s);
+        }
+        let shifted: Vec<f64> = ay_g.iter().map(|a| a.abs() - 0.1).collect();
+        let tq_abs: Vec<f64> = tq.iter().map(|t| t.abs()).collect();
+        if let Some(t) = mean_abs(&crossings(&shifted, &tq_abs, 0.005)) {
+            m.insert(prefix[5], t);
+        }
+    }
+    if peak_t > 0.0 {
+        let thr = 0.05 * peak_t;
+        if let Some(a) = mean_abs(&crossings(tq, &ay_g, thr)) {
+            m.insert(prefix[6], a);
+        }
+        if let Some(a) = mean_abs(&crossings(tq, ang, thr)) {
+            m.insert(prefix[7], 2.0 * a);
+        }
+    }
+    if peak_ang > 0.0 {
+        if let Some(t) = mean_abs(&crossings(ang, tq, 0.05 * peak_ang)) {
+            m.insert(prefix[8], t);
+        }
+    }
+}
+
+const SBW_NAMES: [&str; 9] = [
+    "peak_torque_nm",
+    "rms_torque_nm",
+    "steering_stiffness_nm_per_deg",
+    "torque_gradient_0g_nm_per_g",
+    "torque_gradient_0p1g_nm_per_g",
+    "torque_at_0p1g_nm",
+    "lateral_acc_at_zero_torque_g",
+    "angle_hysteresis_deg",
+    "torque_at_zero_angle_nm",
+];
+
+const EPS_NAMES: [&str; 9] = [
+    "eps_peak_torque_nm",
+    "eps_rms_torque_nm",
+    "eps_steering_stiffness_nm_per_deg",
+    "eps_torque_gradient_0g_nm_per_g",
+    "eps_torque_gradient_0p1g_nm_per_g",
+    "eps_torque_at_0p1g_nm",
+    "eps_lateral_acc_at_zero_torque_g",
+    "eps_angle_hysteresis_deg",
+    "eps_torque_at_zero_angle_nm",
+];
+
 /// Computes the metrics. `release` is the hands-off time of a release
-/// profile; `settle` skips the start-up of the first `settle` seconds.
+/// profile; `settle` skips the first `settle` seconds (start-up).
 pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metrics {
     let mut m = Metrics::new();
     let recs: Vec<&TickRecord> = recs.iter().filter(|r| r.t >= settle).collect();
@@ -86,70 +158,63 @@ pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metric
     let tq: Vec<f64> = recs.iter().map(|r| r.hand_torque).collect();
     let ay: Vec<f64> = recs.iter().map(|r| r.road.lateral_acceleration).collect();
     let ang: Vec<f64> = recs.iter().map(|r| r.steering_angle.to_degrees()).collect();
-    let peak_t = tq.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-    let peak_ay = ay.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-    let peak_ang = ang.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-    m.insert("peak_torque_nm", peak_t);
-    m.insert("rms_torque_nm", rms(tq.iter().copied()));
+    feel_metrics(&mut m, &SBW_NAMES, &tq, &ay, &ang);
     m.insert(
-        "rms_feedback_torque_nm",
-        rms(recs.iter().map(|r| r.control.terms.tau_total)),
+        "peak_lateral_acc_g",
+        ay.iter().fold(0.0f64, |a, b| a.max(b.abs())) / G,
     );
-    m.insert("peak_lateral_acc_g", peak_ay / G);
-    m.insert("peak_angle_deg", peak_ang);
+    m.insert(
+        "peak_angle_deg",
+        ang.iter().fold(0.0f64, |a, b| a.max(b.abs())),
+    );
+    let t = |f: fn(&TickRecord) -> f64| rms(recs.iter().map(|r| f(r)));
+    m.insert("rms_feedback_torque_nm", t(|r| r.control.terms.tau_total));
+    m.insert("rms_tau_map_nm", t(|r| r.control.terms.tau_map));
+    m.insert("rms_tau_fm_nm", t(|r| r.control.terms.tau_fm));
+    m.insert("rms_tau_sm_nm", t(|r| r.control.terms.tau_sm));
+    m.insert("rms_tau_damp_nm", t(|r| r.control.terms.tau_damp));
+    m.insert("rms_tau_inertia_nm", t(|r| r.control.terms.tau_inertia));
     m.insert(
         "rms_road_wheel_error_deg",
-        rms(recs
-            .iter()
-            .map(|r| (r.road.road_wheel_angle - r.control.road_wheel_target).to_degrees())),
+        t(|r| (r.road.road_wheel_angle - r.control.road_wheel_target).to_degrees()),
+    );
+    m.insert("rms_aligning_torque_nm", t(|r| r.road.aligning_torque));
+    m.insert(
+        "wheel_sync_saturated_fraction",
+        recs.iter()
+            .filter(|r| r.control.wheel_sync_saturated)
+            .count() as f64
+            / recs.len() as f64,
+    );
+    m.insert(
+        "fault_ticks",
+        recs.iter().filter(|r| !r.control.faults.is_empty()).count() as f64,
     );
     if recs.iter().any(|r| r.eps.driver_torque != 0.0) {
-        m.insert(
-            "rms_eps_torque_nm",
-            rms(recs.iter().map(|r| r.eps.driver_torque)),
-        );
+        let etq: Vec<f64> = recs.iter().map(|r| r.eps.driver_torque).collect();
+        let eay: Vec<f64> = recs.iter().map(|r| r.eps.lateral_acceleration).collect();
+        feel_metrics(&mut m, &EPS_NAMES, &etq, &eay, &ang);
         m.insert(
             "rms_error_vs_eps_nm",
             rms(recs.iter().map(|r| r.hand_torque - r.eps.driver_torque)),
         );
-    }
-    // Average steering stiffness: least-squares torque per angle, Nm/deg.
-    if let Some(s) = slope(&ang, &tq, |_| true) {
-        m.insert("steering_stiffness_nm_per_deg", s);
-    }
-    // On-centre metrics need a manoeuvre through the centre with enough
-    // lateral acceleration (a weave).
-    let ay_g: Vec<f64> = ay.iter().map(|a| a / G).collect();
-    if peak_ay / G >= 0.12 {
-        // torque gradient at 0 g and 0.1 g, Nm/g (both branches together)
-        if let Some(s) = slope(&ay_g, &tq, |i| ay_g[i].abs() <= 0.02) {
-            m.insert("torque_gradient_0g_nm_per_g", s);
-        }
-        if let Some(s) = slope(&ay_g, &tq, |i| (ay_g[i].abs() - 0.1).abs() <= 0.02) {
-            m.insert("torque_gradient_0p1g_nm_per_g", s);
-        }
-        // torque at 0.1 g: torque at the crossings of |a_y| = 0.1 g
-        let shifted: Vec<f64> = ay_g.iter().map(|a| a.abs() - 0.1).collect();
-        let tq_abs: Vec<f64> = tq.iter().map(|t| t.abs()).collect();
-        if let Some(t) = mean_abs(&crossings(&shifted, &tq_abs, 0.005)) {
-            m.insert("torque_at_0p1g_nm", t);
-        }
-    }
-    let thr_t = 0.05 * peak_t;
-    if peak_t > 0.0 {
-        // lateral acceleration at zero torque (hysteresis), g
-        if let Some(a) = mean_abs(&crossings(&tq, &ay_g, thr_t)) {
-            m.insert("lateral_acc_at_zero_torque_g", a);
-        }
-        // steering-angle hysteresis at zero torque: full width, deg
-        if let Some(a) = mean_abs(&crossings(&tq, &ang, thr_t)) {
-            m.insert("angle_hysteresis_deg", 2.0 * a);
-        }
-    }
-    if peak_ang > 0.0 {
-        // steering friction: torque at zero angle, Nm
-        if let Some(t) = mean_abs(&crossings(&ang, &tq, 0.05 * peak_ang)) {
-            m.insert("torque_at_zero_angle_nm", t);
+        let pairs: [(&str, &str, &str); 3] = [
+            ("sbw_over_eps_rms", "rms_torque_nm", "eps_rms_torque_nm"),
+            (
+                "gradient_sbw_minus_eps_nm_per_g",
+                "torque_gradient_0g_nm_per_g",
+                "eps_torque_gradient_0g_nm_per_g",
+            ),
+            (
+                "hysteresis_sbw_minus_eps_deg",
+                "angle_hysteresis_deg",
+                "eps_angle_hysteresis_deg",
+            ),
+        ];
+        for (i, (name, a, b)) in pairs.iter().enumerate() {
+            if let (Some(x), Some(y)) = (m.get(a).copied(), m.get(b).copied()) {
+                m.insert(name, if i == 0 { x / y } else { x - y });
+            }
         }
     }
     if let Some(tr) = release {
@@ -167,7 +232,6 @@ pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metric
             }
         }
     }
-    // step response of the road wheels (wheel synchronization)
     m
 }
 

@@ -79,7 +79,42 @@ pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError>
         };
         records.push(cl.step(input).map_err(sim_err)?);
     }
-    let metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
+    let mut metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
+    if let crate::scenario::Profile::Step { start_s, .. } = spec.input {
+        // wheel synchronization: road wheels against their final target
+        let t: Vec<f64> = records.iter().map(|r| r.t).collect();
+        let y: Vec<f64> = records.iter().map(|r| r.road.road_wheel_angle).collect();
+        if let Some(last) = records.last() {
+            let target = last.control.road_wheel_target;
+            if let Some((rise, os, _)) = metrics::step_response(&t, &y, target, start_s) {
+                metrics.insert("road_wheel_rise_time_s", rise);
+                metrics.insert("road_wheel_overshoot_pct", os);
+            }
+            if target != 0.0 {
+                metrics.insert(
+                    "road_wheel_steady_state_error_pct",
+                    (1.0 - last.road.road_wheel_angle / target) * 100.0,
+                );
+                // how far the road wheels ever run ahead of their own target
+                // (the steering wheel's own overshoot, the driver's, excluded)
+                let ahead = records
+                    .iter()
+                    .map(|r| (r.road.road_wheel_angle - r.control.road_wheel_target) / target)
+                    .fold(0.0f64, f64::max);
+                metrics.insert("road_wheel_tracking_overshoot_pct", ahead * 100.0);
+            }
+            if last.steering_angle != 0.0 {
+                metrics.insert(
+                    "motor_angle_per_steering_angle",
+                    last.road.motor_angle / last.steering_angle,
+                );
+                metrics.insert(
+                    "road_wheel_per_steering_angle",
+                    last.road.road_wheel_angle / last.steering_angle,
+                );
+            }
+        }
+    }
     Ok(RunOutput {
         spec: spec.clone(),
         records,
@@ -94,6 +129,17 @@ pub struct Verdict {
     pub what: String,
     /// Whether it held.
     pub ok: bool,
+    /// The documented reason it is known not to reproduce (then `ok` is
+    /// reported but not enforced).
+    pub differs: Option<String>,
+}
+
+impl Verdict {
+    /// Whether this verdict fails the study: it did not hold and is not a
+    /// documented difference.
+    pub fn fails(&self) -> bool {
+        !self.ok && self.differs.is_none()
+    }
 }
 
 fn metric(outs: &[RunOutput], run: &str, name: &str) -> Result<f64, String> {
@@ -118,17 +164,20 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     metric: mname,
                     min,
                     max,
+                    ..
                 } => {
                     let x = metric(outs, run, mname)?;
                     let ok = min.is_none_or(|m| x >= m) && max.is_none_or(|m| x <= m);
                     Verdict {
                         what: format!("{run}.{mname} = {x:.6} in [{min:?}, {max:?}]"),
                         ok,
+                        differs: None,
                     }
                 }
                 Expect::Increasing {
                     metric: mname,
                     runs,
+                    ..
                 } => {
                     let xs: Result<Vec<f64>, String> =
                         runs.iter().map(|r| metric(outs, r, mname)).collect();
@@ -137,6 +186,7 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     Verdict {
                         what: format!("{mname} increases along {runs:?}: {xs:.4?}"),
                         ok,
+                        differs: None,
                     }
                 }
                 Expect::Less {
@@ -144,6 +194,7 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     lower,
                     higher,
                     margin,
+                    ..
                 } => {
                     let a = metric(outs, lower, mname)?;
                     let b = metric(outs, higher, mname)?;
@@ -152,6 +203,7 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                             "{mname}: {lower} ({a:.4}) < {higher} ({b:.4}) by {margin} at least"
                         ),
                         ok: a + margin < b,
+                        differs: None,
                     }
                 }
                 Expect::Ratio {
@@ -160,6 +212,7 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     base,
                     min,
                     max,
+                    ..
                 } => {
                     let a = metric(outs, run, mname)?;
                     let b = metric(outs, base, mname)?;
@@ -167,14 +220,18 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     Verdict {
                         what: format!("{mname}: {run}/{base} = {q:.4} in [{min}, {max}]"),
                         ok: q >= *min && q <= *max,
+                        differs: None,
                     }
                 }
             })
         })();
-        v.push(r.unwrap_or_else(|msg| Verdict {
+        let mut verdict = r.unwrap_or_else(|msg| Verdict {
             what: msg,
             ok: false,
-        }));
+            differs: None,
+        });
+        verdict.differs = e.differs().map(str::to_string);
+        v.push(verdict);
     }
     v
 }

@@ -329,6 +329,10 @@ pub enum Expect {
         /// Upper bound.
         #[serde(default)]
         max: Option<f64>,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
     },
     /// `metric` strictly increases along `runs`.
     Increasing {
@@ -336,6 +340,10 @@ pub enum Expect {
         metric: String,
         /// Run names in order.
         runs: Vec<String>,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
     },
     /// `metric` of `lower` is below that of `higher` (by `margin` at least).
     Less {
@@ -348,6 +356,10 @@ pub enum Expect {
         /// Required margin (absolute), default 0.
         #[serde(default)]
         margin: f64,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
     },
     /// `metric` of `run` divided by that of `base` lies in `[min, max]`.
     Ratio {
@@ -361,6 +373,10 @@ pub enum Expect {
         min: f64,
         /// Upper bound.
         max: f64,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
     },
 }
 
@@ -603,6 +619,18 @@ fn merge(base: &toml::Table, over: &toml::Table) -> toml::Table {
         }
     }
     out
+}
+
+impl Expect {
+    /// The documented reason this claim does not reproduce, if any.
+    pub fn differs(&self) -> Option<&str> {
+        match self {
+            Expect::Bound { differs, .. }
+            | Expect::Increasing { differs, .. }
+            | Expect::Less { differs, .. }
+            | Expect::Ratio { differs, .. } => differs.as_deref(),
+        }
+    }
 }
 
 impl Study {
