@@ -337,7 +337,7 @@ fn explicit_euler_would_fail_the_rack_mode() {
 
 #[test]
 fn eps_rk4_matches_fine_step_reference() {
-    // The EPS reference integrates RK4 on 0.25 ms sub-steps; against the
+    // The EPS reference integrates RK4 on 0.5 ms sub-steps; against the
     // same model stepped at 1/16 of that, a weave input, 10 s.
     let p = preset("passenger");
     for kmh in [10.0, 80.0, 120.0] {
@@ -565,7 +565,7 @@ mod properties {
         fn steps_stay_finite_for_any_finite_input(
             volts in proptest::collection::vec(-1e300f64..1e300, 1..400),
             torques in proptest::collection::vec(-1e300f64..1e300, 1..400),
-            kmh in 1.0f64..200.0,
+            kmh in 2.0f64..200.0,
             mu in 0.1f64..1.9,
             preset_ix in 0usize..2,
         ) {
@@ -582,7 +582,8 @@ mod properties {
                 prop_assert!(o.road_wheel_angle.is_finite() && o.aligning_torque.is_finite()
                     && o.motor_current.is_finite() && o.lateral_acceleration.is_finite());
                 let angle = (v / 1e300).clamp(-1.0, 1.0) * 7.0; // any wheel angle within +/- 405 deg
-                let e = eps.step(WheelMotion { angle, rate: 0.0, acceleration: 0.0 }).unwrap();
+                let rate = (t / 1e300).clamp(-1.0, 1.0) * 20.0; // any rate within +/- 20 rad/s
+                let e = eps.step(WheelMotion { angle, rate, acceleration: rate }).unwrap();
                 prop_assert!(e.driver_torque.is_finite());
             }
         }

@@ -126,11 +126,9 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         }
         crate::emit(&s)?;
     }
-    if verdicts.iter().any(|v| !v.ok) {
-        bail!(
-            "{} expectation(s) failed",
-            verdicts.iter().filter(|v| !v.ok).count()
-        );
+    let failed = verdicts.iter().filter(|v| v.fails()).count();
+    if failed > 0 {
+        bail!("{failed} expectation(s) failed");
     }
     Ok(())
 }

@@ -41,7 +41,9 @@ pub enum Profile {
         #[serde(default = "default_rise")]
         rise_s: f64,
     },
-    /// A sine `A sin(2 pi f (t - start))` from `start_s` (0 before).
+    /// A sine `A sin(2 pi f (t - start))` from `start_s` (0 before), its
+    /// amplitude faded in over `fade_s` with a raised cosine so the wheel
+    /// does not start with a jump in rate.
     Sine {
         /// Amplitude.
         amplitude_deg: f64,
@@ -50,10 +52,15 @@ pub enum Profile {
         /// Start time.
         #[serde(default)]
         start_s: f64,
+        /// Fade-in time of the amplitude.
+        #[serde(default = "default_fade")]
+        fade_s: f64,
     },
-    /// A double lane change: one full sine period of `period_s` (out to
-    /// the next lane and straight), a dwell of `dwell_s`, then the mirror
-    /// period (back).
+    /// A double lane change: a lane change of `period_s` (out to the next
+    /// lane and straight), a dwell of `dwell_s`, then the mirror (back).
+    /// Each lane change is `A (sin x - sin(2x)/2) / (3 sqrt(3)/4)`,
+    /// `x = 2 pi t / period`: peak `A`, and angle, rate and acceleration
+    /// all zero at its ends, so it starts and stops without a jerk.
     DoubleLaneChange {
         /// Amplitude.
         amplitude_deg: f64,
@@ -101,6 +108,10 @@ pub enum Profile {
 
 fn default_rise() -> f64 {
     0.05
+}
+
+fn default_fade() -> f64 {
+    0.5
 }
 
 fn default_period_ms() -> f64 {
@@ -190,16 +201,20 @@ impl Profile {
                 amplitude_deg,
                 frequency_hz,
                 start_s,
+                fade_s,
             } => {
                 if t < *start_s {
                     return motion(0.0, 0.0, 0.0);
                 }
                 let w = 2.0 * core::f64::consts::PI * frequency_hz;
-                let x = w * (t - start_s);
+                let tau = t - start_s;
+                let x = w * tau;
+                let (e, de, dde) = smooth_step(tau, *fade_s);
+                let a = *amplitude_deg;
                 motion(
-                    amplitude_deg * x.sin(),
-                    amplitude_deg * w * x.cos(),
-                    -amplitude_deg * w * w * x.sin(),
+                    a * e * x.sin(),
+                    a * (de * x.sin() + e * w * x.cos()),
+                    a * (dde * x.sin() + 2.0 * de * w * x.cos() - e * w * w * x.sin()),
                 )
             }
             Profile::DoubleLaneChange {
@@ -221,11 +236,13 @@ impl Profile {
                 } else {
                     (0.0, 0.0)
                 };
-                let a = sign * amplitude_deg;
+                // sin x - sin(2x)/2, normalized to a peak of 1
+                let a = sign * amplitude_deg * 4.0 / (3.0 * 3f64.sqrt());
+                let y = w * x;
                 motion(
-                    a * (w * x).sin(),
-                    a * w * (w * x).cos(),
-                    -a * w * w * (w * x).sin(),
+                    a * (y.sin() - 0.5 * (2.0 * y).sin()),
+                    a * w * (y.cos() - (2.0 * y).cos()),
+                    a * w * w * (-y.sin() + 2.0 * (2.0 * y).sin()),
                 )
             }
             Profile::Ramp {
@@ -502,7 +519,9 @@ impl RunSpec {
                 amplitude_deg,
                 frequency_hz,
                 start_s,
+                fade_s,
             } => {
+                check_range(source, ki("fade_s"), *fade_s, 0.0, 3600.0)?;
                 angle("amplitude_deg", *amplitude_deg)?;
                 check_range(source, ki("frequency_hz"), *frequency_hz, 1e-3, 20.0)?;
                 time("start_s", *start_s)?;

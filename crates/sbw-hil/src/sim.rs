@@ -17,7 +17,10 @@ use sbw_model::{
 
 /// The virtual driver's hand: a PD "muscle" that tracks an angle profile,
 /// tuned by bandwidth and damping on the steering-wheel inertia, plus the
-/// inertial feed-forward of the profile's acceleration.
+/// inertial feed-forward of the profile's acceleration. The default 20 Hz
+/// is a stiff, test-rig-like driver: against 10 Nm of feedback the wheel
+/// lags its profile by under 1 deg, so the EPS reference (driven by the
+/// profile itself) and the SBW wheel see nearly the same angle.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriverParams {
@@ -30,7 +33,7 @@ pub struct DriverParams {
 impl Default for DriverParams {
     fn default() -> Self {
         DriverParams {
-            bandwidth_hz: 8.0,
+            bandwidth_hz: 20.0,
             zeta: 0.9,
         }
     }

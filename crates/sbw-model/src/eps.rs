@@ -11,13 +11,13 @@
 //!
 //! ```text
 //! tau_tb  = k_tb (th_sw - th_c) + c_tb (w_sw - w_c)
-//! T_a     = T_max tanh(K(V) (tau_tb - tau_0 tanh(tau_tb / tau_0)) / T_max),  K(V) = K_0 / (1 + V / V_ref)
+//! T_a     = T_max s(K(V) (tau_tb - tau_0 s(tau_tb / tau_0)) / T_max),  s(u) = u / sqrt(1 + u^2),  K(V) = K_0 / (1 + V / V_ref)
 //! J_c w_c' = tau_tb + T_a - B_c w_c + tau_a / G,   delta_f = th_c / G
 //! tau_driver = tau_tb + J_sw a_sw + B_sw w_sw
 //! ```
 //!
 //! The boost curve is nonlinear, so this model is integrated with
-//! fourth-order Runge-Kutta on sub-steps of at most 0.25 ms, with the
+//! fourth-order Runge-Kutta on sub-steps of at most 0.5 ms, with the
 //! driver's angle moving linearly inside a period (tested against a
 //! fine-step reference).
 
@@ -87,21 +87,25 @@ impl EpsParams {
     /// The boost curve: assist torque for a torsion-bar torque at speed `v`.
     ///
     /// A smooth (C-infinity) form of the classic dead band, linear gain and
-    /// limit: `T_max tanh(K(V) (tau - tau_0 tanh(tau / tau_0)) / T_max)`.
-    /// Near zero it grows as `tau^3`, well past the dead band it is
+    /// limit, with the algebraic sigmoid `s(u) = u / sqrt(1 + u^2)`:
+    /// `T_max s(K(V) (tau - tau_0 s(tau / tau_0)) / T_max)`. Near zero it
+    /// grows as `tau^3`, well past the dead band it is
     /// `K(V) (tau - tau_0 sgn tau)`, and it never exceeds `T_max`. Smooth,
     /// because RK4 loses its order at a kink (a piecewise-linear curve cost
-    /// two orders of magnitude of accuracy in the fine-step test).
+    /// two orders of magnitude of accuracy in the fine-step test); algebraic
+    /// rather than `tanh` because it is evaluated 8 times a tick and a square
+    /// root is one instruction.
     pub fn assist_torque(&self, torsion_bar_torque: f64, v: f64) -> f64 {
+        let s = |u: f64| u / libm::sqrt(1.0 + u * u);
         let tau = torsion_bar_torque;
         let excess = if self.assist_deadband > 0.0 {
-            tau - self.assist_deadband * libm::tanh(tau / self.assist_deadband)
+            tau - self.assist_deadband * s(tau / self.assist_deadband)
         } else {
             tau
         };
         let raw = self.assist_gain_at(v) * excess;
         if self.assist_limit > 0.0 {
-            self.assist_limit * libm::tanh(raw / self.assist_limit)
+            self.assist_limit * s(raw / self.assist_limit)
         } else {
             0.0
         }
@@ -140,7 +144,7 @@ pub struct EpsOutputs {
 }
 
 /// Sub-step length bound for the RK4 integration, s.
-pub const MAX_SUBSTEP: f64 = 0.25e-3;
+pub const MAX_SUBSTEP: f64 = 0.5e-3;
 
 /// The EPS reference stepper. State `[column angle, column rate, r, beta]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -152,6 +156,10 @@ pub struct EpsReference {
     mu: f64,
     dt: f64,
     substeps: u32,
+    /// The vehicle's continuous model at this speed (built once).
+    vm: crate::StateSpace<2, 1>,
+    /// Aligning stiffness `C_f (t_p + t_m) mu`, Nm/rad.
+    c_align: f64,
     x: Vector4<f64>,
     last: EpsOutputs,
 }
@@ -179,6 +187,8 @@ impl EpsReference {
             mu: op.mu,
             dt,
             substeps: substeps.max(1),
+            vm: vehicle.state_space(op.speed),
+            c_align: vehicle.c_f * tire.total_trail() * op.mu,
             x: Vector4::zeros(),
             last: EpsOutputs::default(),
         })
@@ -201,11 +211,16 @@ impl EpsReference {
         let ta = p.assist_torque(tb, self.speed);
         let delta = x[0] / p.steering_ratio;
         let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
-        let sat = tire::aligning_torque(self.vehicle.c_f, self.tire.total_trail(), self.mu, alpha);
+        let sat = self.c_align * alpha;
         let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio) / p.column_inertia;
-        let vm = self.vehicle.state_space(self.speed);
-        let rb = vm.a * nalgebra::Vector2::new(x[2], x[3]) + vm.b * delta;
-        Vector4::new(x[1], wdot, rb[0], rb[1])
+        let a = &self.vm.a;
+        let b = &self.vm.b;
+        Vector4::new(
+            x[1],
+            wdot,
+            a[(0, 0)] * x[2] + a[(0, 1)] * x[3] + b[0] * delta,
+            a[(1, 0)] * x[2] + a[(1, 1)] * x[3] + b[1] * delta,
+        )
     }
 
     fn outputs(&self, th_sw: f64, m: &WheelMotion) -> EpsOutputs {

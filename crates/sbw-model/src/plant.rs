@@ -217,7 +217,14 @@ impl RoadWheelPlant {
                 self.op.mu,
                 alpha,
             ),
-            lateral_acceleration: self.vehicle.lateral_acceleration(v, r, beta, d),
+            // a_y = V (beta' + r), beta' from the sideslip row of the plant
+            lateral_acceleration: {
+                let a = &self.ss.a;
+                let beta_dot = a[(idx::SIDESLIP, idx::YAW_RATE)] * r
+                    + a[(idx::SIDESLIP, idx::SIDESLIP)] * beta
+                    + a[(idx::SIDESLIP, idx::ROAD_WHEEL_ANGLE)] * d;
+                v * (beta_dot + r)
+            },
         }
     }
 

@@ -1,0 +1,208 @@
+//! Scenario fixtures are data: every `tests/scenarios/*.toml` goes through
+//! one helper, which runs it, checks the expectations written in the file,
+//! and compares the metrics with the golden file
+//! `tests/scenarios/expected/NAME.json` (`UPDATE_EXPECT=1` rewrites it).
+//! Plus determinism and the rejection of bad scenario files.
+
+use sbw_hil::{
+    runner,
+    scenario::{Study, V_MAX_KMH},
+};
+use std::path::{Path, PathBuf};
+
+fn fixtures() -> Vec<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    assert!(v.len() >= 8, "fixtures missing in {}", dir.display());
+    v
+}
+
+/// Relative tolerance for the golden metrics. The runs are bit-identical on
+/// one machine (tested below); this allows for a different compiler's
+/// floating-point code paths in libm-free places, nothing more.
+const GOLDEN_RTOL: f64 = 1e-9;
+
+fn check_fixture(path: &Path) {
+    let study = Study::load(path).unwrap_or_else(|e| panic!("{e}"));
+    let outs: Vec<_> = study
+        .runs
+        .iter()
+        .map(|r| runner::run(r, &study.dir).unwrap_or_else(|e| panic!("{e}")))
+        .collect();
+    for v in runner::check(&study, &outs) {
+        assert!(
+            !v.fails(),
+            "{}: expectation failed: {}",
+            path.display(),
+            v.what
+        );
+        if let Some(why) = &v.differs {
+            println!(
+                "{}: known difference ({}): {} -- {why}",
+                path.display(),
+                if v.ok { "now holds" } else { "differs" },
+                v.what
+            );
+        }
+    }
+    // golden metrics
+    let golden_path = path
+        .parent()
+        .unwrap()
+        .join("expected")
+        .join(path.file_stem().unwrap())
+        .with_extension("json");
+    let got: serde_json::Value = outs
+        .iter()
+        .map(|o| {
+            (
+                o.spec.name.clone(),
+                serde_json::to_value(&o.metrics).unwrap(),
+            )
+        })
+        .collect::<serde_json::Map<_, _>>()
+        .into();
+    if std::env::var_os("UPDATE_EXPECT").is_some() {
+        std::fs::create_dir_all(golden_path.parent().unwrap()).unwrap();
+        std::fs::write(
+            &golden_path,
+            serde_json::to_string_pretty(&got).unwrap() + "\n",
+        )
+        .unwrap();
+        return;
+    }
+    let text = std::fs::read_to_string(&golden_path).unwrap_or_else(|_| {
+        panic!(
+            "no golden file {}; run UPDATE_EXPECT=1 cargo test -p sbw-tests --test scenarios",
+            golden_path.display()
+        )
+    });
+    let want: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let (want, got) = (want.as_object().unwrap(), got.as_object().unwrap());
+    assert_eq!(
+        want.keys().collect::<Vec<_>>(),
+        got.keys().collect::<Vec<_>>(),
+        "{}: runs differ from golden",
+        path.display()
+    );
+    for (run, wm) in want {
+        let (wm, gm) = (wm.as_object().unwrap(), got[run].as_object().unwrap());
+        assert_eq!(
+            wm.keys().collect::<Vec<_>>(),
+            gm.keys().collect::<Vec<_>>(),
+            "{} {run}: metric names differ from golden",
+            path.display()
+        );
+        for (k, w) in wm {
+            let (w, g) = (w.as_f64().unwrap(), gm[k].as_f64().unwrap());
+            assert!(
+                (w - g).abs() <= GOLDEN_RTOL * w.abs().max(1e-12),
+                "{} {run}.{k}: golden {w}, now {g}",
+                path.display()
+            );
+        }
+    }
+}
+
+#[test]
+fn every_fixture_meets_its_expectations_and_its_golden_metrics() {
+    for f in fixtures() {
+        check_fixture(&f);
+    }
+}
+
+#[test]
+fn same_scenario_same_bits() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/paper_manoeuvres.toml");
+    let study = Study::load(&path).unwrap();
+    let csv = |spec| {
+        let out = runner::run(spec, &study.dir).unwrap();
+        let mut buf = Vec::new();
+        runner::write_csv(&mut buf, &out.records).unwrap();
+        buf
+    };
+    for spec in &study.runs {
+        let a = csv(spec);
+        let b = csv(spec);
+        assert!(a.len() > 1000);
+        assert!(a == b, "run {} differs between two runs", spec.name);
+    }
+}
+
+fn parse(text: &str) -> String {
+    match Study::parse(text, "bad.toml", Path::new(".")) {
+        Ok(_) => panic!("accepted:\n{text}"),
+        Err(e) => e.to_string(),
+    }
+}
+
+const GOOD: &str = r#"
+[[run]]
+name = "a"
+speed_kmh = 80.0
+duration_s = 2.0
+input = { kind = "sine", amplitude_deg = 10.0, frequency_hz = 0.5 }
+"#;
+
+#[test]
+fn bad_scenarios_are_rejected_with_file_key_and_range() {
+    Study::parse(GOOD, "good.toml", Path::new(".")).unwrap();
+    let cases: [(&str, &str, &[&str]); 9] = [
+        (
+            "speed_kmh = 80.0",
+            "speed_kmh = 130.0",
+            &["bad.toml", "run[0].speed_kmh", "130", "120"],
+        ),
+        (
+            "duration_s = 2.0",
+            "duration_s = -1.0",
+            &["run[0].duration_s", "-1"],
+        ),
+        (
+            "duration_s = 2.0",
+            "duration_s = 2.0005",
+            &["run[0].duration_s", "whole number of periods"],
+        ),
+        (
+            "speed_kmh = 80.0",
+            "speed_kmh = nan",
+            &["run[0].speed_kmh", "NaN"],
+        ),
+        ("speed_kmh = 80.0", "speed_kmh = 80.0\ngrip = 2", &["grip"]),
+        ("speed_kmh = 80.0\n", "", &["speed_kmh"]),
+        (
+            "frequency_hz = 0.5",
+            "frequency_hz = 0.5, phase = 1",
+            &["phase"],
+        ),
+        (
+            "amplitude_deg = 10.0",
+            "amplitude_deg = 900.0",
+            &["run[0].input.amplitude_deg", "900", "405"],
+        ),
+        ("kind = \"sine\"", "kind = \"zigzag\"", &["zigzag"]),
+    ];
+    for (from, to, needles) in cases {
+        let text = GOOD.replacen(from, to, 1);
+        assert_ne!(text, GOOD);
+        let e = parse(&text);
+        for n in needles {
+            assert!(e.contains(n), "`{n}` missing in: {e}");
+        }
+    }
+    // the speed limit is the paper's V_max
+    assert_eq!(V_MAX_KMH, 120.0);
+    // expectations must name existing runs
+    let e = parse(
+        &(GOOD.to_string() + "\n[[expect]]\nkind = \"bound\"\nrun = \"b\"\nmetric = \"x\"\n"),
+    );
+    assert!(
+        e.contains("expect[0]") && e.contains("unknown run `b`"),
+        "{e}"
+    );
+}
