@@ -247,6 +247,7 @@ fn inputs(angle: f64, kmh: f64, i1: f64, i2: f64) -> Inputs {
         front_axle: fa,
         speed_kmh: kmh,
         ramp_down: false,
+        torque_scale: 1.0,
     }
 }
 
@@ -382,7 +383,7 @@ proptest! {
         let mut prev = 0.0;
         for (angle, kmh, i1, i2, mut fa) in seq {
             fa[2] = i2;
-            let o = c.step(&Inputs { steering_angle: angle, steering_current: i1, front_axle: fa, speed_kmh: kmh, ramp_down: false });
+            let o = c.step(&Inputs { steering_angle: angle, steering_current: i1, front_axle: fa, speed_kmh: kmh, ramp_down: false, torque_scale: 1.0 });
             for v in [o.motor_torque, o.steering_voltage, o.front_axle_voltage, o.terms.tau_total] {
                 prop_assert!(v.is_finite());
             }

@@ -57,7 +57,7 @@ impl From<ParamError> for DesignError {
 pub const FRONT_AXLE_RANGE: [f64; NX] = [100.0, 1.0e3, 0.0, 0.5, 10.0, 1.0, 50.0];
 
 /// Measurements for one tick.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Inputs {
     /// Steering-wheel angle from the encoder, rad.
     pub steering_angle: f64,
@@ -70,6 +70,22 @@ pub struct Inputs {
     pub speed_kmh: f64,
     /// Ramp the feedback torque to zero (stop, or a fault upstream).
     pub ramp_down: bool,
+    /// Scale on the torque demand before the envelope, clamped to [0, 1]
+    /// (the daemon's fade-in at start; 1 otherwise).
+    pub torque_scale: f64,
+}
+
+impl Default for Inputs {
+    fn default() -> Self {
+        Inputs {
+            steering_angle: 0.0,
+            steering_current: 0.0,
+            front_axle: [0.0; NX],
+            speed_kmh: 0.0,
+            ramp_down: false,
+            torque_scale: 1.0,
+        }
+    }
 }
 
 /// Commands and diagnostics of one tick.
@@ -307,7 +323,12 @@ impl Controller {
             self.faults.insert(Faults::RAMP_REQUESTED);
         }
         let ramp = !self.faults.is_empty();
-        let (motor_torque, env) = self.envelope.step(-terms.tau_total, v, ramp);
+        let scale = if raw.torque_scale.is_finite() {
+            raw.torque_scale.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let (motor_torque, env) = self.envelope.step(-terms.tau_total * scale, v, ramp);
         let sw = &self.params.steering_wheel;
         let (steering_voltage, tl_sat) = match self.cfg.actuation {
             Actuation::Voltage => self.torque_loop.step(

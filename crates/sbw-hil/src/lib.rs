@@ -5,6 +5,10 @@
 //! (`sbw-model`) and the control law (`sbw-control`) stay no_std and know
 //! nothing of them.
 
+pub mod backend;
+pub mod clock;
+pub mod config;
+pub mod histogram;
 pub mod inspect;
 pub mod metrics;
 pub mod plot;

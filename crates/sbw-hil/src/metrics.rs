@@ -98,8 +98,13 @@ fn feel_metrics(
         if let Some(s) = slope(&ay_g, tq, |i| ay_g[i].abs() <= 0.02) {
             m.insert(prefix[3], s);
         }
-        if let Some(s) = slope(&ay_g, tq, |i| (ay_g[i].abs() - 0.1).abs() <= 0.02) {
-            m.insert(prefix[4], s);
+        // local slope at 0.1 g: fitted on each side (+0.1 g and -0.1 g)
+        // separately and averaged; one fit over both sides would be the
+        // secant between them, not the local gradient
+        let pos = slope(&ay_g, tq, |i| (ay_g[i] - 0.1).abs() <= 0.02);
+        let neg = slope(&ay_g, tq, |i| (ay_g[i] + 0.1).abs() <= 0.02);
+        if let (Some(a), Some(b)) = (pos, neg) {
+            m.insert(prefix[4], 0.5 * (a + b));
         }
         let shifted: Vec<f64> = ay_g.iter().map(|a| a.abs() - 0.1).collect();
         let tq_abs: Vec<f64> = tq.iter().map(|t| t.abs()).collect();
@@ -226,6 +231,13 @@ pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metric
         let end = recs.last().map(|r| r.steering_angle);
         if let (Some(a0), Some(a1)) = (at, end) {
             m.insert("angle_at_release_deg", a0.to_degrees());
+            // how far the wheel swings past the centre after release
+            let past = recs
+                .iter()
+                .filter(|r| r.t > tr)
+                .map(|r| -r.steering_angle * a0.signum())
+                .fold(0.0f64, f64::max);
+            m.insert("returnability_overshoot_deg", past.to_degrees());
             m.insert("returnability_residual_deg", a1.to_degrees());
             if a0 != 0.0 {
                 m.insert("returnability_fraction_left", a1 / a0);

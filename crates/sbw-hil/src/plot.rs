@@ -90,8 +90,20 @@ fn panel<DB: DrawingBackend>(
                 .draw_series(LineSeries::new(pts, color.stroke_width(2)))
                 .map_err(|e| e.to_string())?
         };
+        let dashed = s.dashed;
         anno.label(s.label.clone()).legend(move |(x, y)| {
-            PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            // a dashed series gets a broken swatch: two short dashes
+            let segs = if dashed {
+                vec![vec![(x, y), (x + 6, y)], vec![(x + 12, y), (x + 18, y)]]
+            } else {
+                vec![vec![(x, y), (x + 18, y)]]
+            };
+            EmptyElement::at((x, y))
+                + PathElement::new(segs[0].clone(), color.stroke_width(2))
+                + PathElement::new(
+                    segs.last().cloned().unwrap_or_default(),
+                    color.stroke_width(2),
+                )
         });
     }
     chart

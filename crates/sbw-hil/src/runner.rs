@@ -225,12 +225,19 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                 }
             })
         })();
-        let mut verdict = r.unwrap_or_else(|msg| Verdict {
-            what: msg,
-            ok: false,
-            differs: None,
-        });
-        verdict.differs = e.differs().map(str::to_string);
+        // a missing metric or run is a fixture error: it fails even where a
+        // known difference is documented
+        let verdict = match r {
+            Ok(mut v) => {
+                v.differs = e.differs().map(str::to_string);
+                v
+            }
+            Err(msg) => Verdict {
+                what: msg,
+                ok: false,
+                differs: None,
+            },
+        };
         v.push(verdict);
     }
     v

@@ -15,6 +15,9 @@ use std::path::Path;
 /// Highest scenario speed, km/h: the paper's V_max.
 pub const V_MAX_KMH: f64 = 120.0;
 
+/// Lowest scenario speed, km/h: the single-track model's 0.5 m/s, rounded up.
+pub const MIN_KMH: f64 = 2.0;
+
 /// Which controller variant runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -477,7 +480,7 @@ fn check_range(source: &str, key: String, v: f64, lo: f64, hi: f64) -> Result<()
 impl RunSpec {
     fn validate(&self, source: &str, ix: usize) -> Result<(), ScenarioError> {
         let k = |f: &str| format!("run[{ix}].{f}");
-        check_range(source, k("speed_kmh"), self.speed_kmh, 1.0, V_MAX_KMH)?;
+        check_range(source, k("speed_kmh"), self.speed_kmh, MIN_KMH, V_MAX_KMH)?;
         check_range(source, k("mu"), self.mu, 0.05, 2.0)?;
         check_range(source, k("duration_s"), self.duration_s, 1e-3, 3600.0)?;
         check_range(source, k("period_ms"), self.period_ms, 0.1, 20.0)?;
@@ -502,7 +505,12 @@ impl RunSpec {
             0.0,
             1e7,
         )?;
-        let ki = |f: &str| format!("run[{ix}].input.{f}");
+        self.validate_profile(source, &format!("run[{ix}].input"))
+    }
+
+    /// Checks the input profile; errors name keys under `prefix`.
+    pub fn validate_profile(&self, source: &str, prefix: &str) -> Result<(), ScenarioError> {
+        let ki = |f: &str| format!("{prefix}.{f}");
         let angle = |f: &str, v: f64| check_range(source, ki(f), v, -405.0, 405.0);
         let time = |f: &str, v: f64| check_range(source, ki(f), v, 0.0, 3600.0);
         match &self.input {
@@ -694,7 +702,16 @@ impl Study {
                 }
             };
             match e {
-                Expect::Bound { run, .. } => check(run)?,
+                Expect::Bound { run, min, max, .. } => {
+                    check(run)?;
+                    if min.is_none() && max.is_none() {
+                        return Err(err(
+                            source,
+                            format!("expect[{i}]"),
+                            "a bound needs `min`, `max` or both",
+                        ));
+                    }
+                }
                 Expect::Increasing { runs, .. } => {
                     for r in runs {
                         check(r)?;

@@ -217,6 +217,7 @@ impl ClosedLoop {
             front_axle: [fa[0], fa[1], fa[2], fa[3], fa[4], fa[5], fa[6]],
             speed_kmh: self.opts.speed_kmh,
             ramp_down: false,
+            torque_scale: 1.0,
         };
         let control = self.controller.step(&inputs);
         let (hand, angle_ref, motion) = match driver {

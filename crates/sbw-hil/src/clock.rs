@@ -1,0 +1,91 @@
+//! Time is an input: one [`Clock`] trait, a real implementation on
+//! `CLOCK_MONOTONIC` and a simulated one. This module is the only place that
+//! reads the system clock or sleeps.
+
+/// Nanoseconds on some monotonic timeline.
+pub type Nanos = u64;
+
+/// A monotonic clock that can sleep until an absolute deadline.
+///
+/// Contract: `now` never goes backwards; `sleep_until(t)` returns at or
+/// after `t` (at once if `t` has passed) and never allocates.
+pub trait Clock {
+    /// The present time.
+    fn now(&mut self) -> Nanos;
+    /// Sleeps until the absolute time `t`.
+    fn sleep_until(&mut self, t: Nanos);
+}
+
+/// `CLOCK_MONOTONIC` with absolute-deadline `clock_nanosleep`
+/// (`TIMER_ABSTIME`), as cyclictest does.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct RealClock;
+
+impl Clock for RealClock {
+    fn now(&mut self) -> Nanos {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: `ts` is a valid out-pointer; CLOCK_MONOTONIC always exists.
+        unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+        ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+    }
+
+    fn sleep_until(&mut self, t: Nanos) {
+        let ts = libc::timespec {
+            tv_sec: (t / 1_000_000_000) as libc::time_t,
+            tv_nsec: (t % 1_000_000_000) as libc::c_long,
+        };
+        loop {
+            // SAFETY: valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+            let rc = unsafe {
+                libc::clock_nanosleep(
+                    libc::CLOCK_MONOTONIC,
+                    libc::TIMER_ABSTIME,
+                    &ts,
+                    core::ptr::null_mut(),
+                )
+            };
+            // EINTR (a signal): sleep again to the same absolute deadline.
+            if rc != libc::EINTR {
+                break;
+            }
+        }
+    }
+}
+
+/// A simulated clock: sleeping jumps time to the deadline; `compute` adds a
+/// fixed cost to every `now` call after a wake-up, to model tick compute
+/// time (0 by default). Runs as fast as the machine can.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct SimClock {
+    t: Nanos,
+    /// Extra nanoseconds added at each `now` (simulated work), normally 0.
+    pub step_cost: Nanos,
+    /// Extra nanoseconds added at the next wake-up only (a simulated stall
+    /// of the machine), then reset.
+    pub stall_once: Nanos,
+}
+
+impl SimClock {
+    /// A simulated clock at time 0.
+    pub fn new() -> Self {
+        SimClock::default()
+    }
+}
+
+impl Clock for SimClock {
+    fn now(&mut self) -> Nanos {
+        self.t += self.step_cost;
+        self.t
+    }
+
+    fn sleep_until(&mut self, t: Nanos) {
+        if t > self.t {
+            self.t = t;
+        }
+        self.t += self.stall_once;
+        self.stall_once = 0;
+    }
+}

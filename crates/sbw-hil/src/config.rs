@@ -1,0 +1,286 @@
+//! The daemon configuration: one TOML schema (serde, unknown keys
+//! rejected), every value range-checked before the loop starts. An error
+//! names the file, the key, the value and the allowed range. The schema is
+//! documented in `docs/daemon.md`; `configs/default.toml` is the built-in
+//! default (`sbw config default` prints it).
+
+use crate::scenario::Profile;
+use crate::sim::DriverParams;
+use sbw_control::ControlConfig;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The built-in default configuration (both sides simulated, a virtual
+/// driver weaving the wheel).
+pub const DEFAULT_CONFIG: &str = include_str!("../../../configs/default.toml");
+
+/// Which implementation drives an actuator side.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackendKind {
+    /// The plant model of `sbw-model`.
+    Sim,
+    /// A motor drive on SocketCAN (ODrive CANSimple), with the CAN issue.
+    Can,
+}
+
+/// Real-time settings of the loop thread.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RtConfig {
+    /// SCHED_FIFO priority, 1-99.
+    pub priority: i32,
+    /// CPU to pin the loop thread to (`-1`: no pinning).
+    pub cpu: i32,
+    /// Lock all memory (`mlockall`) and prefault the stack.
+    pub lock_memory: bool,
+    /// Hold `/dev/cpu_dma_latency` at 0 while running.
+    pub dma_latency: bool,
+    /// Refuse to run without real-time scheduling.
+    pub require_rt: bool,
+}
+
+/// Overrun detection and escalation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OverrunConfig {
+    /// A tick whose wake-up latency plus compute exceeds this is an overrun, us.
+    pub budget_us: f64,
+    /// This many consecutive overruns are a fault.
+    pub consecutive: u32,
+    /// Window length for the rate criterion, ticks.
+    pub window_ticks: u32,
+    /// More overruns than this within one window are a fault.
+    pub max_in_window: u32,
+}
+
+/// One actuator side.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SideConfig {
+    /// Implementation.
+    pub backend: BackendKind,
+}
+
+/// The virtual driver (with a simulated steering wheel).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DriverConfig {
+    /// The driver's arm.
+    #[serde(flatten)]
+    pub arm: DriverParams,
+    /// Encoder counts per turn of the simulated wheel (0: ideal).
+    pub encoder_counts: u32,
+    /// What the driver does.
+    pub input: Profile,
+}
+
+/// Sensor plausibility limits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FaultConfig {
+    /// Fastest the steering wheel can physically turn, deg/s; a larger
+    /// angle change in one tick is a fault.
+    pub max_wheel_rate_deg_s: f64,
+}
+
+/// The daemon configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// Plant preset (built-in name or TOML path, relative to this file).
+    pub preset: String,
+    /// Vehicle speed, km/h.
+    pub speed_kmh: f64,
+    /// Road friction.
+    pub mu: f64,
+    /// Loop period, ms.
+    pub period_ms: f64,
+    /// Torque fade-in on entering Active, s.
+    pub fade_in_s: f64,
+    /// Real-time settings.
+    pub rt: RtConfig,
+    /// Overrun policy.
+    pub overrun: OverrunConfig,
+    /// Plausibility limits.
+    pub faults: FaultConfig,
+    /// Steering-wheel side.
+    pub steering_wheel: SideConfig,
+    /// Front-axle side.
+    pub front_axle: SideConfig,
+    /// Virtual driver (used when the steering wheel is simulated).
+    pub driver: DriverConfig,
+    /// Control law settings; every section optional (defaults: docs/control.md).
+    #[serde(default)]
+    pub control: ControlConfig,
+}
+
+/// A configuration error: file, key, and what is wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("{source_name}: {key}: {message}")]
+pub struct ConfigError {
+    /// File or `builtin:default`.
+    pub source_name: String,
+    /// Dotted key.
+    pub key: String,
+    /// The value and the allowed range, or the parser's message.
+    pub message: String,
+}
+
+fn range(src: &str, key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError {
+            source_name: src.to_string(),
+            key: key.to_string(),
+            message: format!("value {v} is out of range: expected a finite value in [{lo}, {hi}]"),
+        })
+    }
+}
+
+impl DaemonConfig {
+    /// Parses and validates; `source` names the file in errors, `dir`
+    /// resolves a relative preset path.
+    pub fn parse(text: &str, source: &str, dir: &Path) -> Result<DaemonConfig, ConfigError> {
+        let mut cfg: DaemonConfig = toml::from_str(text).map_err(|e| ConfigError {
+            source_name: source.to_string(),
+            key: "(file)".to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        if !crate::preset::BUILTIN_PRESETS
+            .iter()
+            .any(|(n, _)| *n == cfg.preset)
+        {
+            cfg.preset = dir.join(&cfg.preset).display().to_string();
+        }
+        cfg.validate(source)?;
+        Ok(cfg)
+    }
+
+    /// Loads a file.
+    pub fn load(path: &Path) -> Result<DaemonConfig, ConfigError> {
+        let source = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            source_name: source.clone(),
+            key: "(file)".to_string(),
+            message: format!("cannot read: {e}"),
+        })?;
+        DaemonConfig::parse(&text, &source, path.parent().unwrap_or(Path::new(".")))
+    }
+
+    /// The built-in default.
+    pub fn builtin_default() -> DaemonConfig {
+        // The default is a shipped file validated by a test; failing here is
+        // a build defect, caught before release.
+        DaemonConfig::parse(DEFAULT_CONFIG, "builtin:default", Path::new("."))
+            .unwrap_or_else(|e| panic!("built-in default config is invalid: {e}"))
+    }
+
+    fn validate(&self, src: &str) -> Result<(), ConfigError> {
+        range(
+            src,
+            "speed_kmh",
+            self.speed_kmh,
+            crate::scenario::MIN_KMH,
+            crate::scenario::V_MAX_KMH,
+        )?;
+        range(src, "mu", self.mu, 0.05, 2.0)?;
+        range(src, "period_ms", self.period_ms, 0.1, 20.0)?;
+        range(src, "fade_in_s", self.fade_in_s, 0.0, 10.0)?;
+        range(src, "rt.priority", self.rt.priority as f64, 1.0, 99.0)?;
+        range(src, "rt.cpu", self.rt.cpu as f64, -1.0, 1023.0)?;
+        range(src, "overrun.budget_us", self.overrun.budget_us, 1.0, 1e6)?;
+        range(
+            src,
+            "overrun.consecutive",
+            self.overrun.consecutive as f64,
+            1.0,
+            1e6,
+        )?;
+        range(
+            src,
+            "overrun.window_ticks",
+            self.overrun.window_ticks as f64,
+            1.0,
+            1e7,
+        )?;
+        range(
+            src,
+            "overrun.max_in_window",
+            self.overrun.max_in_window as f64,
+            0.0,
+            self.overrun.window_ticks as f64,
+        )?;
+        range(
+            src,
+            "faults.max_wheel_rate_deg_s",
+            self.faults.max_wheel_rate_deg_s,
+            10.0,
+            1e5,
+        )?;
+        range(
+            src,
+            "driver.bandwidth_hz",
+            self.driver.arm.bandwidth_hz,
+            0.1,
+            50.0,
+        )?;
+        range(src, "driver.zeta", self.driver.arm.zeta, 0.1, 5.0)?;
+        for (key, side) in [
+            ("steering_wheel.backend", &self.steering_wheel),
+            ("front_axle.backend", &self.front_axle),
+        ] {
+            if side.backend == BackendKind::Can {
+                return Err(ConfigError {
+                    source_name: src.to_string(),
+                    key: key.to_string(),
+                    message: "value \"can\" is not available in this build yet (the SocketCAN \
+                              backend arrives with the CAN issue); allowed: \"sim\""
+                        .to_string(),
+                });
+            }
+        }
+        // the driver profile through the scenario validator (same ranges)
+        let run = crate::scenario::RunSpec {
+            name: "daemon".into(),
+            preset: self.preset.clone(),
+            speed_kmh: self.speed_kmh,
+            mu: self.mu,
+            duration_s: 3600.0,
+            period_ms: self.period_ms,
+            controller: crate::scenario::Variant::LqrGs,
+            compensation: true,
+            k_feel: None,
+            encoder_counts: self.driver.encoder_counts,
+            eps: false,
+            input: self.driver.input.clone(),
+        };
+        run.validate_profile(src, "driver.input")?;
+        self.control.validate().map_err(|e| ConfigError {
+            source_name: src.to_string(),
+            key: format!("control.{}", e.field),
+            message: format!(
+                "value {} is out of range: expected {}",
+                e.value, e.requirement
+            ),
+        })?;
+        // the preset must load
+        crate::load_preset(&self.preset).map_err(|e| ConfigError {
+            source_name: src.to_string(),
+            key: "preset".to_string(),
+            message: e.to_string(),
+        })?;
+        Ok(())
+    }
+}
+
+impl From<crate::scenario::ScenarioError> for ConfigError {
+    fn from(e: crate::scenario::ScenarioError) -> Self {
+        ConfigError {
+            source_name: e.source_name,
+            key: e.key,
+            message: e.message,
+        }
+    }
+}
