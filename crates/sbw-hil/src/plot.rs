@@ -92,18 +92,12 @@ fn panel<DB: DrawingBackend>(
         };
         let dashed = s.dashed;
         anno.label(s.label.clone()).legend(move |(x, y)| {
-            // a dashed series gets a broken swatch: two short dashes
-            let segs = if dashed {
-                vec![vec![(x, y), (x + 6, y)], vec![(x + 12, y), (x + 18, y)]]
-            } else {
-                vec![vec![(x, y), (x + 18, y)]]
-            };
-            EmptyElement::at((x, y))
-                + PathElement::new(segs[0].clone(), color.stroke_width(2))
-                + PathElement::new(
-                    segs.last().cloned().unwrap_or_default(),
-                    color.stroke_width(2),
-                )
+            // a dashed series gets a short swatch, a solid one a long one
+            let end = if dashed { x + 7 } else { x + 18 };
+            PathElement::new(
+                vec![(x, y), (end, y)],
+                color.stroke_width(if dashed { 3 } else { 2 }),
+            )
         });
     }
     chart
