@@ -40,9 +40,9 @@ pub(crate) fn run(a: &BenchArgs) -> Result<()> {
             for spec in &study.runs {
                 let mut times = Vec::new();
                 for _ in 0..(*repeat).max(1) {
-                    let t0 = std::time::Instant::now();
+                    let t0 = sbw_hil::clock::Stopwatch::start();
                     let out = runner::run(spec, &study.dir)?;
-                    let dt = t0.elapsed().as_secs_f64();
+                    let dt = t0.elapsed_s();
                     core::hint::black_box(&out.records);
                     times.push(dt);
                 }

@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 mod bench_cmd;
+mod daemon_cmd;
 mod gains_cmd;
 mod model_cmd;
 mod sim_cmd;
@@ -31,6 +32,10 @@ enum Command {
     Sim(sim_cmd::SimArgs),
     /// Benchmarks that print figures.
     Bench(bench_cmd::BenchArgs),
+    /// Run the 1 ms real-time loop (simulated plant by default).
+    Daemon(daemon_cmd::DaemonArgs),
+    /// Check a daemon configuration or print the default one.
+    Config(daemon_cmd::ConfigArgs),
 }
 
 /// Writes text to stdout; a closed pipe (`sbw model | head`) is not an error.
@@ -45,7 +50,22 @@ pub(crate) fn emit(text: &str) -> Result<()> {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    let coded = match &cli.command {
+        Command::Daemon(a) => Some(daemon_cmd::daemon(a).context("sbw daemon")),
+        Command::Config(a) => Some(daemon_cmd::config(a).context("sbw config")),
+        _ => None,
+    };
+    if let Some(r) = coded {
+        return match r {
+            Ok(code) => code,
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                std::process::ExitCode::from(daemon_cmd::exit::RUNTIME)
+            }
+        };
+    }
     let result: Result<()> = match cli.command {
+        Command::Daemon(_) | Command::Config(_) => Ok(()),
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
         Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),

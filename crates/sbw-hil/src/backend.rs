@@ -7,8 +7,9 @@
 //!   per-tick data path (`read`, `write`);
 //! - `read` returns the latest measurement without blocking; `write` sends
 //!   a command without blocking; neither allocates;
-//! - after `disable` the actuator produces no torque, and `write` is
-//!   ignored until `enable`;
+//! - after `disable` the actuator produces no torque (the bridge is open:
+//!   no current, whatever the rotor does), and `write` is ignored until
+//!   `enable`;
 //! - a lost device is an `Err(BackendError::Lost)` from `read` or `write`,
 //!   never a panic or a stale value passed off as fresh.
 
@@ -75,6 +76,21 @@ pub trait FrontAxleBackend: Send {
     fn write(&mut self, voltage: f64) -> Result<(), BackendError>;
 }
 
+/// The voltage that brings a winding's current to zero by the end of the
+/// period (deadbeat on the exact electrical model, back-EMF at the present
+/// rate): how the simulation models an open bridge (a disabled drive: no
+/// current, no torque, whatever the rotor does).
+fn zero_current_voltage(
+    m: &sbw_model::motor::DcMotorParams,
+    current: f64,
+    rate: f64,
+    dt: f64,
+) -> f64 {
+    let a = (-m.resistance * dt / m.inductance).exp();
+    let b = (1.0 - a) / m.resistance;
+    -a * current / b + m.motor_constant * rate
+}
+
 /// Simulated steering wheel: the DC-motor model with the wheel rigidly on
 /// it, turned by a virtual driver following a profile. Each `write`
 /// advances it by one period.
@@ -119,6 +135,11 @@ impl SimWheel {
             enabled: false,
             lose_after: None,
         })
+    }
+
+    /// Whether the motor stage is enabled.
+    pub fn is_enabled(&self) -> bool {
+        self.enabled
     }
 
     /// The true (unquantized) state of the simulated wheel.
@@ -173,8 +194,12 @@ impl SteeringWheelBackend for SimWheel {
             }
             DriverCommand::Torque(h) => h,
         };
-        // disabled: the bridge is open, no voltage reaches the winding
-        let v = if self.enabled { cmd.voltage } else { 0.0 };
+        // disabled: the bridge is open, no current flows
+        let v = if self.enabled {
+            cmd.voltage
+        } else {
+            zero_current_voltage(self.model.params(), s.current, s.rate, self.dt)
+        };
         self.tick += 1;
         // a refused step (non-finite command) leaves the wheel as it was; the
         // engine never sends one, and a plant error is not a device loss
@@ -186,6 +211,7 @@ impl SteeringWheelBackend for SimWheel {
 /// Simulated front axle: the coupled road-wheel plant.
 pub struct SimAxle {
     plant: RoadWheelPlant,
+    dt: f64,
     enabled: bool,
 }
 
@@ -203,8 +229,14 @@ impl SimAxle {
                 },
                 dt,
             )?,
+            dt,
             enabled: false,
         })
+    }
+
+    /// Whether the motor stage is enabled.
+    pub fn is_enabled(&self) -> bool {
+        self.enabled
     }
 
     /// Plant outputs (yaw rate, lateral acceleration, aligning torque).
@@ -230,7 +262,12 @@ impl FrontAxleBackend for SimAxle {
     }
 
     fn write(&mut self, voltage: f64) -> Result<(), BackendError> {
-        let v = if self.enabled { voltage } else { 0.0 };
+        let v = if self.enabled {
+            voltage
+        } else {
+            let x = self.plant.state();
+            zero_current_voltage(&self.plant.axle().motor, x[2], x[1], self.dt)
+        };
         let _ = self.plant.step(v, 0.0);
         Ok(())
     }

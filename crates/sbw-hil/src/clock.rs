@@ -89,3 +89,24 @@ impl Clock for SimClock {
         self.stall_once = 0;
     }
 }
+
+/// Sleeps a non-real-time thread (consumers, tools) for `ms` milliseconds.
+pub fn idle_ms(ms: u64) {
+    std::thread::sleep(core::time::Duration::from_millis(ms));
+}
+
+/// Wall-clock stopwatch for benchmarks and reports (never on the tick path).
+#[derive(Debug, Clone, Copy)]
+pub struct Stopwatch(std::time::Instant);
+
+impl Stopwatch {
+    /// Starts now.
+    pub fn start() -> Self {
+        Stopwatch(std::time::Instant::now())
+    }
+
+    /// Seconds since start.
+    pub fn elapsed_s(&self) -> f64 {
+        self.0.elapsed().as_secs_f64()
+    }
+}

@@ -8,11 +8,14 @@
 pub mod backend;
 pub mod clock;
 pub mod config;
+pub mod daemon;
+pub mod engine;
 pub mod histogram;
 pub mod inspect;
 pub mod metrics;
 pub mod plot;
 pub mod preset;
+pub mod rt;
 pub mod runner;
 pub mod scenario;
 pub mod sim;

@@ -1,0 +1,191 @@
+//! `sbw daemon` and `sbw config`.
+
+use anyhow::Result;
+use sbw_hil::config::{DaemonConfig, DEFAULT_CONFIG};
+use sbw_hil::daemon::{self, DaemonError};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Exit codes of `sbw daemon` (docs/daemon.md).
+pub(crate) mod exit {
+    /// Clean stop (signal or `--for` elapsed).
+    pub(crate) const CLEAN: u8 = 0;
+    /// Configuration error (file, key, value, range on stderr).
+    pub(crate) const CONFIG: u8 = 2;
+    /// Stopped on a fault (torque ramped to zero, motors disabled).
+    pub(crate) const FAULT: u8 = 3;
+    /// Real-time scheduling required but not available.
+    pub(crate) const NO_RT: u8 = 4;
+    /// Any other runtime error.
+    pub(crate) const RUNTIME: u8 = 1;
+}
+
+/// Arguments of `sbw daemon`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct DaemonArgs {
+    /// Daemon configuration (TOML). Without it, the built-in default: both
+    /// sides simulated, a virtual driver weaving the wheel.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Stop cleanly after this many seconds.
+    #[arg(long = "for")]
+    run_for: Option<f64>,
+    /// Refuse to run without real-time scheduling.
+    #[arg(long)]
+    require_rt: bool,
+    /// Print the exit report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `sbw config`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct ConfigArgs {
+    #[command(subcommand)]
+    what: ConfigWhat,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum ConfigWhat {
+    /// Validate a configuration file without running it.
+    Check {
+        /// The file.
+        file: PathBuf,
+    },
+    /// Print the built-in default configuration.
+    Default,
+}
+
+pub(crate) fn config(a: &ConfigArgs) -> Result<ExitCode> {
+    match &a.what {
+        ConfigWhat::Default => {
+            crate::emit(DEFAULT_CONFIG)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        ConfigWhat::Check { file } => match DaemonConfig::load(file) {
+            Ok(_) => {
+                crate::emit(&format!("{}: ok\n", file.display()))?;
+                Ok(ExitCode::SUCCESS)
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                Ok(ExitCode::from(exit::CONFIG))
+            }
+        },
+    }
+}
+
+pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
+    let mut cfg = match &a.config {
+        Some(p) => match DaemonConfig::load(p) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return Ok(ExitCode::from(exit::CONFIG));
+            }
+        },
+        None => DaemonConfig::builtin_default(),
+    };
+    if let Some(s) = a.run_for {
+        if !(s.is_finite() && s > 0.0) {
+            eprintln!("error: --for: value {s} is out of range: expected a finite value > 0");
+            return Ok(ExitCode::from(exit::CONFIG));
+        }
+    }
+    if a.require_rt {
+        cfg.rt.require_rt = true;
+    }
+    let require = cfg.rt.require_rt;
+    daemon::install_signal_handlers();
+    eprintln!(
+        "sbw daemon: preset {}, {} km/h, period {} ms, steering wheel {:?}, front axle {:?}{}",
+        cfg.preset,
+        cfg.speed_kmh,
+        cfg.period_ms,
+        cfg.steering_wheel.backend,
+        cfg.front_axle.backend,
+        a.run_for
+            .map(|s| format!(", for {s} s"))
+            .unwrap_or_default()
+    );
+    let result = daemon::run(
+        &cfg,
+        a.run_for,
+        |e| {
+            eprintln!(
+                "sbw daemon: tick {}: {:?} -> {:?} ({:?})",
+                e.tick, e.from, e.to, e.reason
+            )
+        },
+        move |st| {
+            if st.is_rt() {
+                eprintln!(
+                    "sbw daemon: real-time: SCHED_FIFO on, memory locked {}, pinned {}, dma latency held {}",
+                    st.locked,
+                    st.pinned,
+                    st.dma_latency.is_some()
+                );
+                for p in &st.problems {
+                    eprintln!("sbw daemon: warning: {p}");
+                }
+                Ok(())
+            } else if require {
+                Err(st.problems.join("; "))
+            } else {
+                eprintln!(
+                    "sbw daemon: WARNING: no real-time privileges, running at normal priority:"
+                );
+                for p in &st.problems {
+                    eprintln!("sbw daemon:   {p}");
+                }
+                Ok(())
+            }
+        },
+    );
+    let report = match result {
+        Ok(r) => r,
+        Err(e @ DaemonError::NoRealTime(_)) => {
+            eprintln!("error: {e}");
+            return Ok(ExitCode::from(exit::NO_RT));
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(ExitCode::from(exit::RUNTIME));
+        }
+    };
+    let s = &report.stats;
+    eprintln!(
+        "sbw daemon: stopped ({:?}), {} ticks, {} skipped, {} overruns; wake-up latency p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.0} us; compute p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.1} us",
+        report.reason,
+        report.counters.ticks,
+        report.counters.skipped,
+        report.counters.overruns,
+        s.wake_latency.p50_us,
+        s.wake_latency.p99_us,
+        s.wake_latency.p999_us,
+        s.wake_latency.max_us,
+        s.compute.p50_us,
+        s.compute.p99_us,
+        s.compute.p999_us,
+        s.compute.max_us,
+    );
+    if a.json {
+        let doc = serde_json::json!({
+            "state": report.state,
+            "faulted": report.faulted,
+            "reason": report.reason,
+            "counters": report.counters,
+            "stats": report.stats,
+            "realtime": report.realtime,
+            "rt_problems": report.rt_problems,
+            "events": report.events,
+            "telemetry_received": report.telemetry_received,
+        });
+        crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"))?;
+    }
+    Ok(ExitCode::from(if report.faulted {
+        exit::FAULT
+    } else {
+        exit::CLEAN
+    }))
+}

@@ -1,0 +1,293 @@
+//! The daemon: the deterministic periodic loop around [`Engine`], the
+//! real-time thread, signal handling, and the non-real-time consumers of
+//! telemetry and events.
+//!
+//! Deadlines are absolute: tick `k` is due at `start + k * period`, computed
+//! from the tick count, never from "now + period". A late wake-up (a stall
+//! of the machine) is counted and the missed ticks are *skipped*: the loop
+//! resumes at the next deadline still ahead, never with a burst of
+//! catch-up ticks.
+
+use crate::backend::{SimAxle, SimWheel};
+use crate::clock::{Clock, Nanos};
+use crate::config::DaemonConfig;
+use crate::engine::{Consumers, Engine, EngineError, Event, Flow, Reason, State, Timing};
+use crate::histogram::{Histogram, Summary};
+use core::sync::atomic::{AtomicU32, Ordering};
+
+/// Signals received (SIGINT/SIGTERM): 1 asks for a clean stop, 2 or more
+/// for an immediate stop. Written by the signal handler, read by the loop.
+pub static SIGNALS: AtomicU32 = AtomicU32::new(0);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    // async-signal-safe: one atomic add
+    SIGNALS.fetch_add(1, Ordering::SeqCst);
+}
+
+/// Installs the SIGINT/SIGTERM handler.
+pub fn install_signal_handlers() {
+    // SAFETY: a zeroed sigaction with a valid handler; the handler only
+    // touches an atomic.
+    unsafe {
+        let mut sa: libc::sigaction = core::mem::zeroed();
+        sa.sa_sigaction = on_signal as *const () as usize;
+        libc::sigemptyset(&mut sa.sa_mask);
+        sa.sa_flags = 0;
+        libc::sigaction(libc::SIGINT, &sa, core::ptr::null_mut());
+        libc::sigaction(libc::SIGTERM, &sa, core::ptr::null_mut());
+    }
+}
+
+/// Loop statistics, reported at exit and exposed for telemetry.
+#[derive(Debug, Default, Clone)]
+pub struct LoopStats {
+    /// Wake-up latency past each deadline.
+    pub latency: Histogram,
+    /// Compute time of each tick.
+    pub compute: Histogram,
+}
+
+/// Summaries of [`LoopStats`].
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct StatsSummary {
+    /// Wake-up latency, us.
+    pub wake_latency: Summary,
+    /// Tick compute time, us.
+    pub compute: Summary,
+}
+
+impl LoopStats {
+    /// The summaries.
+    pub fn summary(&self) -> StatsSummary {
+        StatsSummary {
+            wake_latency: self.latency.summary(),
+            compute: self.compute.summary(),
+        }
+    }
+}
+
+/// Where stop requests come from.
+pub trait StopSource {
+    /// 0: keep running, 1: clean stop, 2+: stop now.
+    fn level(&self) -> u32;
+}
+
+/// The process's signal counter.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Signals;
+
+impl StopSource for Signals {
+    fn level(&self) -> u32 {
+        SIGNALS.load(Ordering::SeqCst)
+    }
+}
+
+/// Never asks to stop.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct NoStop;
+
+impl StopSource for NoStop {
+    fn level(&self) -> u32 {
+        0
+    }
+}
+
+/// Runs the periodic loop until the engine stops. The loop body is
+/// allocation-free; `stats` must be allocated by the caller.
+pub fn run_loop<C: Clock, S: StopSource>(
+    engine: &mut Engine,
+    clock: &mut C,
+    stop: &S,
+    stats: &mut LoopStats,
+) {
+    let period: Nanos = (engine.dt() * 1e9).round() as Nanos;
+    let start = clock.now() + period;
+    let mut k: u64 = 0;
+    let mut last_compute: Nanos = 0;
+    loop {
+        let deadline = start + k * period;
+        clock.sleep_until(deadline);
+        let wake = clock.now();
+        let latency = wake.saturating_sub(deadline);
+        stats.latency.record(latency);
+        // Deadlines that passed while we slept late are skipped, not made
+        // up: this tick takes the latest one due.
+        let due = (wake - start) / period;
+        let skipped = due.saturating_sub(k);
+        k = k.max(due);
+        match stop.level() {
+            0 => {}
+            1 => engine.request_stop(Reason::StopRequested),
+            _ => {
+                engine.stop_now();
+                break;
+            }
+        }
+        let timing = Timing {
+            latency_ns: latency,
+            compute_ns: last_compute,
+            skipped,
+        };
+        engine.account(&timing);
+        let flow = engine.tick(timing);
+        let end = clock.now();
+        last_compute = end.saturating_sub(wake);
+        stats.compute.record(last_compute);
+        if flow == Flow::Done {
+            break;
+        }
+        k += 1;
+    }
+}
+
+/// Builds the engine with the configured backends.
+pub fn build_engine(
+    cfg: &DaemonConfig,
+    run_for: Option<f64>,
+) -> Result<(Engine, Consumers), DaemonError> {
+    let params = crate::load_preset(&cfg.preset)?;
+    let dt = cfg.period_ms * 1e-3;
+    let wheel = SimWheel::new(
+        &params,
+        cfg.driver.input.clone(),
+        cfg.driver.arm,
+        cfg.driver.encoder_counts,
+        dt,
+    )?;
+    let axle = SimAxle::new(&params, cfg.speed_kmh, cfg.mu, dt)?;
+    Ok(Engine::new(
+        cfg,
+        &params,
+        Box::new(wheel),
+        Box::new(axle),
+        run_for,
+    )?)
+}
+
+/// Why the daemon could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// The preset did not load.
+    #[error("{0}")]
+    Preset(#[from] crate::preset::PresetError),
+    /// A parameter is out of range.
+    #[error("{0}")]
+    Param(#[from] sbw_model::ParamError),
+    /// The engine could not be built or started.
+    #[error("{0}")]
+    Engine(#[from] EngineError),
+    /// Real-time scheduling was required and is not available.
+    #[error("real-time scheduling required (--require-rt) but not available: {0}")]
+    NoRealTime(String),
+    /// A thread could not be spawned.
+    #[error("spawning a thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// How a daemon run ended.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// The last state.
+    pub state: State,
+    /// Whether it ended on a fault.
+    pub faulted: bool,
+    /// Why it stopped.
+    pub reason: Option<Reason>,
+    /// Engine counters.
+    pub counters: crate::engine::Counters,
+    /// Timing.
+    pub stats: StatsSummary,
+    /// Whether SCHED_FIFO was in force.
+    pub realtime: bool,
+    /// What the real-time set-up could not do.
+    pub rt_problems: Vec<String>,
+    /// Every state transition, in order.
+    pub events: Vec<Event>,
+    /// Telemetry records received by the consumer.
+    pub telemetry_received: u64,
+}
+
+/// Runs the daemon on the real clock: a named real-time loop thread
+/// (`sbw-rt`) and a named consumer thread (`sbw-log`). `on_event` is called
+/// from the consumer thread for every transition (it may print).
+pub fn run(
+    cfg: &DaemonConfig,
+    run_for: Option<f64>,
+    on_event: impl Fn(&Event) + Send + 'static,
+    on_rt_status: impl FnOnce(&crate::rt::RtStatus) -> Result<(), String> + Send + 'static,
+) -> Result<RunReport, DaemonError> {
+    let (mut engine, consumers) = build_engine(cfg, run_for)?;
+    let rt_cfg = cfg.rt.clone();
+    let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
+    let done_rt = done.clone();
+    let Consumers {
+        mut telemetry,
+        mut events,
+    } = consumers;
+    let logger = std::thread::Builder::new()
+        .name("sbw-log".into())
+        .spawn(move || {
+            let mut got = 0u64;
+            let mut evs = Vec::new();
+            loop {
+                let finished = done.load(Ordering::SeqCst);
+                while let Ok(e) = events.pop() {
+                    on_event(&e);
+                    evs.push(e);
+                }
+                while telemetry.pop().is_ok() {
+                    got += 1;
+                }
+                if finished {
+                    break;
+                }
+                crate::clock::idle_ms(20);
+            }
+            (got, evs)
+        })
+        .map_err(DaemonError::Thread)?;
+    let rt = std::thread::Builder::new()
+        .name("sbw-rt".into())
+        .stack_size(1024 * 1024)
+        .spawn(move || -> Result<_, DaemonError> {
+            let status = crate::rt::setup_current_thread(&rt_cfg);
+            if let Err(msg) = on_rt_status(&status) {
+                done_rt.store(true, Ordering::SeqCst);
+                return Err(DaemonError::NoRealTime(msg));
+            }
+            let realtime = status.is_rt();
+            let problems = status.problems.clone();
+            let mut stats = Box::new(LoopStats::default());
+            if let Err(e) = engine.start() {
+                done_rt.store(true, Ordering::SeqCst);
+                return Err(e.into());
+            }
+            let mut clock = crate::clock::RealClock;
+            run_loop(&mut engine, &mut clock, &Signals, &mut stats);
+            drop(status); // releases /dev/cpu_dma_latency
+            done_rt.store(true, Ordering::SeqCst);
+            Ok((engine, stats, realtime, problems))
+        })
+        .map_err(DaemonError::Thread)?;
+    let joined = rt.join();
+    let (received, events) = logger.join().unwrap_or_default();
+    let (engine, stats, realtime, rt_problems) = match joined {
+        Ok(r) => r?,
+        Err(_) => {
+            return Err(DaemonError::Thread(std::io::Error::other(
+                "the real-time thread panicked",
+            )))
+        }
+    };
+    Ok(RunReport {
+        state: engine.state(),
+        faulted: engine.faulted(),
+        reason: engine.exit_reason(),
+        counters: engine.counters(),
+        stats: stats.summary(),
+        realtime,
+        rt_problems,
+        events,
+        telemetry_received: received,
+    })
+}
