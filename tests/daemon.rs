@@ -363,6 +363,9 @@ fn every_backend_meets_the_contract() {
     let cfg = cfg();
     let params = sbw_hil::load_preset(&cfg.preset).unwrap();
     wheel_contract(&mut sim_wheel(&cfg));
+    let mut torque_drive = sim_wheel(&cfg);
+    torque_drive.torque_mode = true;
+    wheel_contract(&mut torque_drive);
     let mut lost = sim_wheel(&cfg);
     lost.lose_after = Some(0.0);
     assert_eq!(lost.read(), Err(BackendError::Lost));
@@ -409,4 +412,35 @@ fn shipped_configs_check() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("backend") && e.contains("CAN issue"), "{e}");
+}
+
+#[test]
+fn torque_actuation_runs_through_the_daemon() {
+    // An ODrive-style drive (torque commands): the same law, the torque is
+    // delivered (k i follows the command) and the run ends cleanly.
+    let mut cfg = cfg();
+    cfg.control.actuation = sbw_control::config::Actuation::Torque;
+    let (e, c) = sbw_hil::daemon::build_engine(&cfg, Some(3.0)).unwrap();
+    let mut e = e;
+    e.start().unwrap();
+    let (e, recs, _) = run(e, c, &mut SimClock::new(), &NoStop);
+    assert!(!e.faulted(), "{:?}", e.exit_reason());
+    let k = sbw_hil::load_preset(&cfg.preset)
+        .unwrap()
+        .steering_wheel
+        .motor_constant;
+    // the current measured at tick n + 1 carries the torque commanded at n
+    let mut worst = 0.0f64;
+    let mut peak = 0.0f64;
+    for w in recs.windows(2).skip(1000).take(1500) {
+        let cmd = w[0].control.motor_torque;
+        peak = peak.max(cmd.abs());
+        worst = worst.max((w[1].steering_current * k - cmd).abs());
+    }
+    assert!(peak > 0.5, "torque was commanded");
+    assert!(
+        worst < 1e-6 * peak.max(1.0),
+        "delivered torque off by {worst} Nm"
+    );
+    assert!(recs.iter().all(|r| r.control.steering_voltage == 0.0));
 }

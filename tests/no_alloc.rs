@@ -5,6 +5,9 @@
 //! fault, a backend loss, a clean stop with its ramp, and a NaN from a
 //! sensor. Everything is built before counting starts.
 
+use core::alloc::{GlobalAlloc, Layout};
+use core::cell::Cell;
+use core::sync::atomic::{AtomicU64, Ordering};
 use sbw_hil::{
     backend::{BackendError, SimAxle, SimWheel, SteeringWheelBackend, WheelCommand, WheelSample},
     clock::SimClock,
@@ -12,9 +15,6 @@ use sbw_hil::{
     daemon::{run_loop, LoopStats, NoStop},
     engine::{Engine, State},
 };
-use core::alloc::{GlobalAlloc, Layout};
-use core::cell::Cell;
-use core::sync::atomic::{AtomicU64, Ordering};
 use std::alloc::System;
 
 struct Counting;

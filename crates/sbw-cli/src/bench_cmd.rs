@@ -13,6 +13,21 @@ pub(crate) struct BenchArgs {
 
 #[derive(Debug, clap::Subcommand)]
 enum BenchWhat {
+    /// The real-time loop: run the daemon (default configuration, overrun
+    /// escalation off) for `--seconds`, report wake-up latency and compute
+    /// time, then run cyclictest at the same priority and period for the
+    /// same number of cycles and report the ratio of the p99 wake-ups.
+    Loop {
+        /// Seconds to run each.
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        /// SCHED_FIFO priority for both.
+        #[arg(long, default_value_t = 80)]
+        priority: i32,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Simulation speed: run each scenario of a file `--repeat` times on one
     /// thread and report simulated seconds per wall-clock second.
     Sim {
@@ -28,8 +43,120 @@ enum BenchWhat {
     },
 }
 
+/// Percentiles from cyclictest's `-h` histogram (`NNNNNN CCCCCC` lines,
+/// 1 us buckets) plus its reported overflows and maximum.
+fn cyclictest_summary(text: &str) -> Option<serde_json::Value> {
+    let mut counts: Vec<u64> = Vec::new();
+    let mut overflows = 0u64;
+    let mut max = 0.0f64;
+    for line in text.lines() {
+        if let Some(v) = line.strip_prefix("# Histogram Overflows: ") {
+            overflows = v.trim().parse().unwrap_or(0);
+        } else if let Some(v) = line.strip_prefix("# Max Latencies: ") {
+            max = v.trim().parse().unwrap_or(0.0);
+        } else {
+            let mut it = line.split_whitespace();
+            if let (Some(b), Some(c), None) = (it.next(), it.next(), it.next()) {
+                if let (Ok(b), Ok(c)) = (b.parse::<usize>(), c.parse::<u64>()) {
+                    if counts.len() <= b {
+                        counts.resize(b + 1, 0);
+                    }
+                    counts[b] += c;
+                }
+            }
+        }
+    }
+    let total: u64 = counts.iter().sum::<u64>() + overflows;
+    if total == 0 {
+        return None;
+    }
+    let pct = |q: f64| {
+        let rank = ((q * total as f64).ceil() as u64).max(1);
+        let mut seen = 0;
+        for (i, c) in counts.iter().enumerate() {
+            seen += c;
+            if seen >= rank {
+                return i as f64 + 1.0;
+            }
+        }
+        max
+    };
+    Some(serde_json::json!({
+        "count": total, "p50_us": pct(0.5), "p99_us": pct(0.99), "p999_us": pct(0.999),
+        "max_us": max, "overflows_over_400us": overflows,
+    }))
+}
+
+fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
+    use sbw_hil::config::DaemonConfig;
+    let mut cfg = DaemonConfig::builtin_default();
+    cfg.rt.priority = priority;
+    // measure, do not stop: the benchmark reports overruns instead
+    cfg.overrun.consecutive = u32::MAX;
+    cfg.overrun.max_in_window = cfg.overrun.window_ticks;
+    let report = sbw_hil::daemon::run(&cfg, Some(seconds), |_| {}, |_| Ok(()))?;
+    let cycles = (seconds * 1000.0 / cfg.period_ms).round() as u64;
+    let interval_us = (cfg.period_ms * 1000.0).round() as u64;
+    let ct = std::process::Command::new("cyclictest")
+        .args([
+            "-m",
+            "-p",
+            &priority.to_string(),
+            "-i",
+            &interval_us.to_string(),
+            "-l",
+            &cycles.to_string(),
+            "-h",
+            "400",
+            "-q",
+        ])
+        .output();
+    let ct_summary = match &ct {
+        Ok(o) => cyclictest_summary(&String::from_utf8_lossy(&o.stdout)),
+        Err(_) => None,
+    };
+    let ours = report.stats;
+    let ratio = ct_summary
+        .as_ref()
+        .and_then(|c| c["p99_us"].as_f64())
+        .map(|p| ours.wake_latency.p99_us / p);
+    let doc = serde_json::json!({
+        "seconds": seconds,
+        "priority": priority,
+        "realtime": report.realtime,
+        "sbw": { "wake_latency": ours.wake_latency, "compute": ours.compute,
+                 "overruns": report.counters.overruns, "skipped": report.counters.skipped,
+                 "ticks": report.counters.ticks },
+        "cyclictest": ct_summary,
+        "p99_wake_ratio_sbw_over_cyclictest": ratio,
+    });
+    if json {
+        return crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"));
+    }
+    let mut s = format!(
+        "sbw loop ({} s, SCHED_FIFO {}: {}): wake-up p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.0} us; compute p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.1} us; {} overruns, {} skipped ticks of {}\n",
+        seconds, priority, report.realtime,
+        ours.wake_latency.p50_us, ours.wake_latency.p99_us, ours.wake_latency.p999_us, ours.wake_latency.max_us,
+        ours.compute.p50_us, ours.compute.p99_us, ours.compute.p999_us, ours.compute.max_us,
+        report.counters.overruns, report.counters.skipped, report.counters.ticks,
+    );
+    match (&ct_summary, ratio) {
+        (Some(c), Some(r)) => s.push_str(&format!(
+            "cyclictest -m -p {priority} -i {interval_us} -l {cycles} -h 400 -q: p50/p99/p99.9/max {}/{}/{}/{} us, {} over 400 us\np99 wake-up ratio sbw/cyclictest: {r:.2}\n",
+            c["p50_us"], c["p99_us"], c["p999_us"], c["max_us"], c["overflows_over_400us"]
+        )),
+        _ => s.push_str("cyclictest: NOT RUN (install Debian's rt-tests) -- no ratio\n"),
+    }
+    crate::emit(&s)
+}
+
 pub(crate) fn run(a: &BenchArgs) -> Result<()> {
     match &a.what {
+        BenchWhat::Loop {
+            seconds,
+            priority,
+            json,
+        } => bench_loop(*seconds, *priority, *json),
         BenchWhat::Sim {
             scenario,
             repeat,

@@ -30,6 +30,15 @@ pub(crate) struct DaemonArgs {
     /// Stop cleanly after this many seconds.
     #[arg(long = "for")]
     run_for: Option<f64>,
+    /// Drive the simulated wheel with a scenario file's run (its preset,
+    /// speed, friction, period, encoder and input; it stops after the run's
+    /// duration unless `--for` says otherwise). The first run unless
+    /// `--run` names one.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// The run of `--scenario` to use.
+    #[arg(long)]
+    run: Option<String>,
     /// Refuse to run without real-time scheduling.
     #[arg(long)]
     require_rt: bool,
@@ -86,7 +95,41 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         },
         None => DaemonConfig::builtin_default(),
     };
-    if let Some(s) = a.run_for {
+    let mut run_for = a.run_for;
+    if let Some(path) = &a.scenario {
+        let study = match sbw_hil::scenario::Study::load(path) {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return Ok(ExitCode::from(exit::CONFIG));
+            }
+        };
+        let spec = match &a.run {
+            Some(n) => study.runs.iter().find(|r| &r.name == n),
+            None => study.runs.first(),
+        };
+        let Some(spec) = spec else {
+            eprintln!("error: {}: no run named {:?}", path.display(), a.run);
+            return Ok(ExitCode::from(exit::CONFIG));
+        };
+        cfg.preset = if sbw_hil::BUILTIN_PRESETS
+            .iter()
+            .any(|(n, _)| *n == spec.preset)
+        {
+            spec.preset.clone()
+        } else {
+            study.dir.join(&spec.preset).display().to_string()
+        };
+        cfg.speed_kmh = spec.speed_kmh;
+        cfg.mu = spec.mu;
+        cfg.period_ms = spec.period_ms;
+        cfg.driver.encoder_counts = spec.encoder_counts;
+        cfg.driver.input = spec.input.clone();
+        cfg.control = spec.control_config();
+        run_for = run_for.or(Some(spec.duration_s));
+        eprintln!("sbw daemon: scenario {} run {}", path.display(), spec.name);
+    }
+    if let Some(s) = run_for {
         if !(s.is_finite() && s > 0.0) {
             eprintln!("error: --for: value {s} is out of range: expected a finite value > 0");
             return Ok(ExitCode::from(exit::CONFIG));
@@ -104,13 +147,11 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         cfg.period_ms,
         cfg.steering_wheel.backend,
         cfg.front_axle.backend,
-        a.run_for
-            .map(|s| format!(", for {s} s"))
-            .unwrap_or_default()
+        run_for.map(|s| format!(", for {s} s")).unwrap_or_default()
     );
     let result = daemon::run(
         &cfg,
-        a.run_for,
+        run_for,
         |e| {
             eprintln!(
                 "sbw daemon: tick {}: {:?} -> {:?} ({:?})",

@@ -76,19 +76,22 @@ pub trait FrontAxleBackend: Send {
     fn write(&mut self, voltage: f64) -> Result<(), BackendError>;
 }
 
-/// The voltage that brings a winding's current to zero by the end of the
-/// period (deadbeat on the exact electrical model, back-EMF at the present
-/// rate): how the simulation models an open bridge (a disabled drive: no
-/// current, no torque, whatever the rotor does).
-fn zero_current_voltage(
+/// The voltage that brings a winding's current to `target` by the end of
+/// the period (deadbeat on the exact electrical model, back-EMF at the
+/// present rate), within the supply. With `target = 0` it models an open
+/// bridge (a disabled drive: no current, whatever the rotor does); with
+/// `target = torque / k` a drive closing its own current loop (an ODrive in
+/// torque mode), emulated as ideal.
+fn voltage_for_current(
     m: &sbw_model::motor::DcMotorParams,
+    target: f64,
     current: f64,
     rate: f64,
     dt: f64,
 ) -> f64 {
     let a = (-m.resistance * dt / m.inductance).exp();
     let b = (1.0 - a) / m.resistance;
-    -a * current / b + m.motor_constant * rate
+    ((target - a * current) / b + m.motor_constant * rate).clamp(-m.voltage_limit, m.voltage_limit)
 }
 
 /// Simulated steering wheel: the DC-motor model with the wheel rigidly on
@@ -104,6 +107,9 @@ pub struct SimWheel {
     dt: f64,
     tick: u64,
     enabled: bool,
+    /// Emulate a drive that closes its own current loop and takes the
+    /// torque command (otherwise the voltage command drives the winding).
+    pub torque_mode: bool,
     /// Seconds after which the device stops answering (fault injection).
     pub lose_after: Option<f64>,
 }
@@ -133,6 +139,7 @@ impl SimWheel {
             dt,
             tick: 0,
             enabled: false,
+            torque_mode: false,
             lose_after: None,
         })
     }
@@ -194,11 +201,15 @@ impl SteeringWheelBackend for SimWheel {
             }
             DriverCommand::Torque(h) => h,
         };
-        // disabled: the bridge is open, no current flows
-        let v = if self.enabled {
-            cmd.voltage
+        // disabled: the bridge is open, no current flows; torque mode: the
+        // drive's own current loop delivers the torque
+        let m = self.model.params();
+        let v = if !self.enabled {
+            voltage_for_current(m, 0.0, s.current, s.rate, self.dt)
+        } else if self.torque_mode {
+            voltage_for_current(m, cmd.torque / m.motor_constant, s.current, s.rate, self.dt)
         } else {
-            zero_current_voltage(self.model.params(), s.current, s.rate, self.dt)
+            cmd.voltage
         };
         self.tick += 1;
         // a refused step (non-finite command) leaves the wheel as it was; the
@@ -266,7 +277,7 @@ impl FrontAxleBackend for SimAxle {
             voltage
         } else {
             let x = self.plant.state();
-            zero_current_voltage(&self.plant.axle().motor, x[2], x[1], self.dt)
+            voltage_for_current(&self.plant.axle().motor, 0.0, x[2], x[1], self.dt)
         };
         let _ = self.plant.step(v, 0.0);
         Ok(())

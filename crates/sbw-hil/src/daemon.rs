@@ -147,13 +147,14 @@ pub fn build_engine(
 ) -> Result<(Engine, Consumers), DaemonError> {
     let params = crate::load_preset(&cfg.preset)?;
     let dt = cfg.period_ms * 1e-3;
-    let wheel = SimWheel::new(
+    let mut wheel = SimWheel::new(
         &params,
         cfg.driver.input.clone(),
         cfg.driver.arm,
         cfg.driver.encoder_counts,
         dt,
     )?;
+    wheel.torque_mode = cfg.control.actuation == sbw_control::config::Actuation::Torque;
     let axle = SimAxle::new(&params, cfg.speed_kmh, cfg.mu, dt)?;
     Ok(Engine::new(
         cfg,
