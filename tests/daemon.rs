@@ -42,7 +42,9 @@ fn sim_wheel(cfg: &DaemonConfig) -> SimWheel {
     .unwrap()
 }
 
-/// Runs to the end, draining the queues as a consumer thread would.
+/// Runs to the end, then drains the queues. The telemetry queue holds 4096
+/// records: every run here is shorter, which the helper asserts (nothing
+/// dropped), so `recs.last()` is the last tick.
 fn run(
     mut e: Engine,
     mut c: Consumers,
@@ -55,7 +57,6 @@ fn run(
             self.0.level()
         }
     }
-    // Run in slices so the (bounded) telemetry queue is drained.
     let mut recs = Vec::new();
     let mut evs = Vec::new();
     let mut stats = LoopStats::default();
@@ -66,6 +67,11 @@ fn run(
     while let Ok(ev) = c.events.pop() {
         evs.push(ev);
     }
+    assert_eq!(
+        e.counters().telemetry_dropped,
+        0,
+        "run too long for the queue"
+    );
     (e, recs, evs)
 }
 
@@ -140,8 +146,12 @@ fn a_stall_is_counted_and_skipped_never_made_up() {
         recs.push(r);
     }
     assert_eq!(e.counters().skipped, 9);
-    assert_eq!(e.counters().overruns, 1, "one late wake-up, one overrun");
-    assert!(!e.faulted(), "one stall is not a fault");
+    assert_eq!(
+        e.counters().overruns,
+        10,
+        "the late tick plus the 9 deadlines it swallowed"
+    );
+    assert!(!e.faulted(), "one 9.5 ms stall is not a fault");
     // one record carries the skip; every tick is one period of loop time
     // after the previous, so 9 fewer ticks ran than the wall time allows
     assert_eq!(recs.iter().filter(|r| r.timing.skipped == 9).count(), 1);
@@ -234,15 +244,21 @@ fn sensor_faults_ramp_the_torque_to_zero_and_stop() {
 }
 
 #[test]
-fn a_lost_backend_is_a_fault_with_zero_torque() {
+fn a_lost_steering_wheel_is_a_fault_and_stops_at_once() {
+    // without a wheel there is no torque to ramp: the engine stops at once
+    // (zero command, disable), the fault recorded
     let cfg = cfg();
     let mut w = sim_wheel(&cfg);
     w.lose_after = Some(1.0);
     let (e, c) = build(&cfg, Box::new(w), Some(5.0));
-    let (e, _, evs) = run(e, c, &mut SimClock::new(), &NoStop);
+    let (e, recs, evs) = run(e, c, &mut SimClock::new(), &NoStop);
     assert!(e.faulted());
     assert_eq!(e.exit_reason(), Some(Reason::SteeringWheelLost));
     assert_eq!(evs.last().unwrap().to, State::Stopped);
+    assert!(
+        recs.last().unwrap().t < 1.0 + 1e-9,
+        "no tick after the loss"
+    );
 }
 
 #[test]
@@ -274,16 +290,21 @@ fn signals_clean_stop_and_immediate_stop() {
     assert_eq!(evs[2].reason, Reason::StopRequested);
     assert_eq!(evs.last().unwrap().reason, Reason::RampComplete);
     assert_eq!(recs.last().unwrap().control.motor_torque, 0.0);
-    // a second signal two ticks later: stop at once
-    let (e, _, evs) = run(
-        build(&cfg, Box::new(sim_wheel(&cfg)), None).0,
-        build(&cfg, Box::new(sim_wheel(&cfg)), None).1,
+    // a second signal two ticks later: stop at once, mid-ramp
+    let (e, c) = build(&cfg, Box::new(sim_wheel(&cfg)), None);
+    let (e, recs, evs) = run(
+        e,
+        c,
         &mut SimClock::new(),
         &After(Default::default(), 2000, 2002),
     );
-    let _ = evs;
     assert_eq!(e.state(), State::Stopped);
     assert_eq!(e.exit_reason(), Some(Reason::StopRequested));
+    assert_eq!(evs.last().unwrap().reason, Reason::ImmediateStop);
+    assert!(
+        recs.last().unwrap().control.motor_torque != 0.0,
+        "the immediate stop came before the ramp ended"
+    );
 }
 
 #[test]
@@ -446,4 +467,121 @@ fn torque_actuation_runs_through_the_daemon() {
         "delivered torque off by {worst} Nm of {peak}"
     );
     assert!(recs.iter().all(|r| r.control.steering_voltage == 0.0));
+}
+
+/// Shares a backend's enabled state with the test.
+struct Watched<B> {
+    inner: B,
+    enabled: std::sync::Arc<core::sync::atomic::AtomicBool>,
+}
+
+impl<B: SteeringWheelBackend> SteeringWheelBackend for Watched<B> {
+    fn enable(&mut self) -> Result<(), BackendError> {
+        self.enabled
+            .store(true, core::sync::atomic::Ordering::SeqCst);
+        self.inner.enable()
+    }
+    fn disable(&mut self) -> Result<(), BackendError> {
+        self.enabled
+            .store(false, core::sync::atomic::Ordering::SeqCst);
+        self.inner.disable()
+    }
+    fn read(&mut self) -> Result<WheelSample, BackendError> {
+        self.inner.read()
+    }
+    fn write(&mut self, c: WheelCommand) -> Result<(), BackendError> {
+        self.inner.write(c)
+    }
+}
+
+#[test]
+fn the_motor_is_disabled_after_every_kind_of_stop() {
+    let cfg = cfg();
+    for case in 0..3 {
+        let flag = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
+        let mut inner = sim_wheel(&cfg);
+        if case == 2 {
+            inner.lose_after = Some(1.0);
+        }
+        let w = Watched {
+            inner,
+            enabled: flag.clone(),
+        };
+        let (e, c) = build(&cfg, Box::new(w), Some(2.0));
+        assert!(
+            flag.load(core::sync::atomic::Ordering::SeqCst),
+            "enabled at start"
+        );
+        let mut clock = SimClock::new();
+        if case == 1 {
+            clock.step_cost = 500_000; // overrun escalation
+        }
+        let (e, _, _) = run(e, c, &mut clock, &NoStop);
+        assert_eq!(e.state(), State::Stopped);
+        assert!(
+            !flag.load(core::sync::atomic::Ordering::SeqCst),
+            "case {case}: motor still enabled after {:?}",
+            e.exit_reason()
+        );
+    }
+}
+
+#[test]
+fn a_lost_front_axle_is_a_fault_and_the_torque_ramps_to_zero() {
+    let cfg = cfg();
+    let params = sbw_hil::load_preset(&cfg.preset).unwrap();
+    let mut axle = SimAxle::new(&params, cfg.speed_kmh, cfg.mu, 1e-3).unwrap();
+    axle.lose_after = Some(1.5);
+    let (mut e, c) = Engine::new(
+        &cfg,
+        &params,
+        Box::new(sim_wheel(&cfg)),
+        Box::new(axle),
+        Some(4.0),
+    )
+    .unwrap();
+    e.start().unwrap();
+    let (e, recs, _) = run(e, c, &mut SimClock::new(), &NoStop);
+    assert!(e.faulted());
+    assert_eq!(e.exit_reason(), Some(Reason::FrontAxleLost));
+    assert_eq!(recs.last().unwrap().control.motor_torque, 0.0);
+}
+
+#[test]
+fn overruns_spread_over_a_window_escalate_too() {
+    // every other tick over budget: never `consecutive` in a row, but more
+    // than `max_in_window` per window
+    struct EveryOther {
+        inner: SimClock,
+        n: u64,
+    }
+    impl sbw_hil::clock::Clock for EveryOther {
+        fn now(&mut self) -> u64 {
+            self.n += 1;
+            // the wake-up read of every second tick comes 0.95 ms late
+            if self.n % 4 == 1 {
+                self.inner.stall_once = 0;
+                return self.inner.now() + 950_000;
+            }
+            self.inner.now()
+        }
+        fn sleep_until(&mut self, t: u64) {
+            self.inner.sleep_until(t)
+        }
+    }
+    let mut cfg = cfg();
+    cfg.overrun.consecutive = 1_000_000;
+    cfg.overrun.window_ticks = 1000;
+    cfg.overrun.max_in_window = 100;
+    let (mut e, mut c) = build(&cfg, Box::new(sim_wheel(&cfg)), Some(3.0));
+    let mut clock = EveryOther {
+        inner: SimClock::new(),
+        n: 0,
+    };
+    let mut stats = LoopStats::default();
+    run_loop(&mut e, &mut clock, &NoStop, &mut stats);
+    while c.telemetry.pop().is_ok() {}
+    assert!(e.faulted(), "{:?}", e.exit_reason());
+    assert_eq!(e.exit_reason(), Some(Reason::OverrunEscalation));
+    assert!(e.counters().overruns > 100 && e.counters().overruns < 400);
 }

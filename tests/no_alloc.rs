@@ -94,11 +94,34 @@ fn engine(
     e
 }
 
-fn counted(mut e: Engine, mut clock: SimClock) -> (u64, Engine) {
+/// Level 1 from the 3000th check, level 2 from the 3003rd.
+struct Signals2(Cell<u32>);
+
+impl sbw_hil::daemon::StopSource for Signals2 {
+    fn level(&self) -> u32 {
+        let n = self.0.get() + 1;
+        self.0.set(n);
+        match n {
+            0..3000 => 0,
+            3000..3003 => 1,
+            _ => 2,
+        }
+    }
+}
+
+fn counted(e: Engine, clock: SimClock) -> (u64, Engine) {
+    counted_with(e, clock, &NoStop)
+}
+
+fn counted_with(
+    mut e: Engine,
+    mut clock: SimClock,
+    stop: &impl sbw_hil::daemon::StopSource,
+) -> (u64, Engine) {
     let mut stats = Box::new(LoopStats::default());
     ALLOCS.store(0, Ordering::SeqCst);
     WATCH.with(|w| w.set(true));
-    run_loop(&mut e, &mut clock, &NoStop, &mut stats);
+    run_loop(&mut e, &mut clock, stop, &mut stats);
     WATCH.with(|w| w.set(false));
     (ALLOCS.load(Ordering::SeqCst), e)
 }
@@ -163,4 +186,17 @@ fn the_loop_allocates_nothing_on_any_path() {
     let (n, e) = counted(engine(Box::new(nan), &cfg, Some(6.0)), SimClock::new());
     assert_eq!(n, 0, "allocations on a controller fault");
     assert!(e.faulted());
+
+    // 5. one signal (clean stop with ramp), then a second (immediate stop)
+    let (n, e) = counted_with(
+        engine(Box::new(wheel(None)), &cfg, None),
+        SimClock::new(),
+        &Signals2(Cell::new(0)),
+    );
+    assert_eq!(n, 0, "allocations on the signal paths");
+    assert_eq!(e.state(), State::Stopped);
+    assert_eq!(
+        e.exit_reason(),
+        Some(sbw_hil::engine::Reason::StopRequested)
+    );
 }

@@ -88,6 +88,11 @@ fn cyclictest_summary(text: &str) -> Option<serde_json::Value> {
 }
 
 fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
+    if !(1.0..=86_400.0).contains(&seconds) {
+        anyhow::bail!(
+            "--seconds: value {seconds} is out of range: expected a finite value in [1, 86400]"
+        );
+    }
     use sbw_hil::config::DaemonConfig;
     let mut cfg = DaemonConfig::builtin_default();
     cfg.rt.priority = priority;
@@ -145,7 +150,13 @@ fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
             "cyclictest -m -p {priority} -i {interval_us} -l {cycles} -h 400 -q: p50/p99/p99.9/max {}/{}/{}/{} us, {} over 400 us\np99 wake-up ratio sbw/cyclictest: {r:.2}\n",
             c["p50_us"], c["p99_us"], c["p999_us"], c["max_us"], c["overflows_over_400us"]
         )),
-        _ => s.push_str("cyclictest: NOT RUN (install Debian's rt-tests) -- no ratio\n"),
+        _ => s.push_str(&format!(
+            "cyclictest: NOT RUN or no output ({}) -- no ratio\n",
+            match &ct {
+                Err(e) => format!("{e}; install Debian's rt-tests"),
+                Ok(o) => format!("exit {:?}: {}", o.status.code(), String::from_utf8_lossy(&o.stderr).trim()),
+            }
+        )),
     }
     crate::emit(&s)
 }

@@ -45,6 +45,10 @@ pub(crate) struct DaemonArgs {
     /// Print the exit report as JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// Run the same loop on the simulated clock, as fast as possible, on
+    /// this thread (needs `--for` or `--scenario`).
+    #[arg(long)]
+    sim_clock: bool,
 }
 
 /// Arguments of `sbw config`.
@@ -139,6 +143,19 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         cfg.rt.require_rt = true;
     }
     let require = cfg.rt.require_rt;
+    if a.sim_clock {
+        let Some(secs) = run_for else {
+            eprintln!("error: --sim-clock needs --for SECONDS or --scenario");
+            return Ok(ExitCode::from(exit::CONFIG));
+        };
+        return match daemon::run_simulated(&cfg, secs) {
+            Ok(r) => finish(a, r),
+            Err(e) => {
+                eprintln!("error: {e}");
+                Ok(ExitCode::from(exit::RUNTIME))
+            }
+        };
+    }
     daemon::install_signal_handlers();
     eprintln!(
         "sbw daemon: preset {}, {} km/h, period {} ms, steering wheel {:?}, front axle {:?}{}",
@@ -194,6 +211,18 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             return Ok(ExitCode::from(exit::RUNTIME));
         }
     };
+    finish(a, report)
+}
+
+fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
+    if a.sim_clock {
+        for e in &report.events {
+            eprintln!(
+                "sbw daemon: tick {}: {:?} -> {:?} ({:?})",
+                e.tick, e.from, e.to, e.reason
+            );
+        }
+    }
     let s = &report.stats;
     eprintln!(
         "sbw daemon: stopped ({:?}), {} ticks, {} skipped, {} overruns; wake-up latency p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.0} us; compute p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.1} us",

@@ -86,7 +86,9 @@ fn sigint_ramps_to_zero_and_exits_0_a_second_stops_at_once() {
     // A slow (2 s) stop ramp, and signals sent once the weave has built up
     // torque, so the second signal surely lands inside the ramp.
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let cfg = lenient_config("sig", 2.0);
+    // ramp_time is the time from full torque: 10 s (the largest allowed)
+    // makes the ramp from the weave's few Nm last about 2 s
+    let cfg = lenient_config("sig", 10.0);
     for (sigs, want) in [(1, "RampComplete"), (2, "ImmediateStop")] {
         let mut child = sbw()
             .args(["daemon", "--config", cfg.to_str().unwrap()])
@@ -95,7 +97,7 @@ fn sigint_ramps_to_zero_and_exits_0_a_second_stops_at_once() {
             .spawn()
             .unwrap();
         let mut r = wait_for_active(&mut child);
-        sbw_hil::clock::idle_ms(1500);
+        sbw_hil::clock::idle_ms(2500);
         for _ in 0..sigs {
             signal(child.id(), "-INT");
             sbw_hil::clock::idle_ms(50);
@@ -250,4 +252,38 @@ fn model_and_gains_json_have_the_documented_keys() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn a_fault_stop_exits_3() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // an impossible overrun budget (1 us) escalating on the first overrun
+    let dir = std::env::temp_dir().join(format!("sbw-cli-{}-fault", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = sbw_hil::config::DEFAULT_CONFIG
+        .replace("budget_us = 900.0", "budget_us = 1.0")
+        .replace("consecutive = 20", "consecutive = 1");
+    let p = dir.join("fault.toml");
+    std::fs::write(&p, text).unwrap();
+    let out = sbw()
+        .args(["daemon", "--config", p.to_str().unwrap(), "--for", "2"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(
+        err.contains("OverrunEscalation") && err.contains("RampComplete"),
+        "{err}"
+    );
+    // and the same loop on the simulated clock: deterministic, clean
+    let a = sbw()
+        .args(["daemon", "--sim-clock", "--for", "3", "--json"])
+        .output()
+        .unwrap();
+    let b = sbw()
+        .args(["daemon", "--sim-clock", "--for", "3", "--json"])
+        .output()
+        .unwrap();
+    assert_eq!(a.status.code(), Some(0));
+    assert_eq!(a.stdout, b.stdout);
 }

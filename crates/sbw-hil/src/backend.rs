@@ -223,7 +223,10 @@ impl SteeringWheelBackend for SimWheel {
 pub struct SimAxle {
     plant: RoadWheelPlant,
     dt: f64,
+    tick: u64,
     enabled: bool,
+    /// Seconds after which the device stops answering (fault injection).
+    pub lose_after: Option<f64>,
 }
 
 impl SimAxle {
@@ -241,7 +244,9 @@ impl SimAxle {
                 dt,
             )?,
             dt,
+            tick: 0,
             enabled: false,
+            lose_after: None,
         })
     }
 
@@ -268,6 +273,12 @@ impl FrontAxleBackend for SimAxle {
     }
 
     fn read(&mut self) -> Result<[f64; 7], BackendError> {
+        if self
+            .lose_after
+            .is_some_and(|t| self.tick as f64 * self.dt >= t)
+        {
+            return Err(BackendError::Lost);
+        }
         let x = self.plant.state();
         Ok([x[0], x[1], x[2], x[3], x[4], x[5], x[6]])
     }
@@ -279,6 +290,7 @@ impl FrontAxleBackend for SimAxle {
             let x = self.plant.state();
             voltage_for_current(&self.plant.axle().motor, 0.0, x[2], x[1], self.dt)
         };
+        self.tick += 1;
         let _ = self.plant.step(v, 0.0);
         Ok(())
     }

@@ -216,7 +216,7 @@ impl DaemonConfig {
             src,
             "faults.max_wheel_rate_deg_s",
             self.faults.max_wheel_rate_deg_s,
-            10.0,
+            500.0,
             1e5,
         )?;
         range(

@@ -112,12 +112,13 @@ pub fn run_loop<C: Clock, S: StopSource>(
         stats.latency.record(latency);
         // Deadlines that passed while we slept late are skipped, not made
         // up: this tick takes the latest one due.
-        let due = (wake - start) / period;
+        let due = wake.saturating_sub(start) / period;
         let skipped = due.saturating_sub(k);
         k = k.max(due);
         match stop.level() {
             0 => {}
             1 => engine.request_stop(Reason::StopRequested),
+            PAUSE => break,
             _ => {
                 engine.stop_now();
                 break;
@@ -207,6 +208,68 @@ pub struct RunReport {
     /// Telemetry records received by the consumer.
     pub telemetry_received: u64,
 }
+
+/// Runs the same loop on the simulated clock on the calling thread, as fast
+/// as the machine can (no real-time set-up, no signals). Deterministic: the
+/// same configuration gives the same run, bit for bit.
+pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, DaemonError> {
+    let (mut engine, mut consumers) = build_engine(cfg, Some(run_for))?;
+    engine.start()?;
+    let mut stats = Box::new(LoopStats::default());
+    let mut clock = crate::clock::SimClock::new();
+    let mut events = Vec::new();
+    let mut received = 0u64;
+    // the loop in slices of one second of loop time, draining the queues
+    // in between as the consumer thread would
+    let slice = (1.0 / engine.dt()).round() as u64;
+    loop {
+        run_loop(
+            &mut engine,
+            &mut clock,
+            &UntilTick(core::cell::Cell::new(0), slice),
+            &mut stats,
+        );
+        while let Ok(e) = consumers.events.pop() {
+            events.push(e);
+        }
+        while consumers.telemetry.pop().is_ok() {
+            received += 1;
+        }
+        if engine.state() == State::Stopped {
+            break;
+        }
+    }
+    Ok(RunReport {
+        state: engine.state(),
+        faulted: engine.faulted(),
+        reason: engine.exit_reason(),
+        counters: engine.counters(),
+        stats: stats.summary(),
+        realtime: false,
+        rt_problems: vec!["simulated clock: no real-time set-up".to_string()],
+        events,
+        telemetry_received: received,
+    })
+}
+
+/// Pauses `run_loop` after a number of its ticks ([`PAUSE`]: the loop
+/// returns without touching the engine, and `run_simulated` resumes it).
+struct UntilTick(core::cell::Cell<u64>, u64);
+
+impl StopSource for UntilTick {
+    fn level(&self) -> u32 {
+        let n = self.0.get() + 1;
+        self.0.set(n);
+        if n > self.1 {
+            PAUSE
+        } else {
+            0
+        }
+    }
+}
+
+/// A stop level that makes `run_loop` return without stopping the engine.
+const PAUSE: u32 = u32::MAX;
 
 /// Runs the daemon on the real clock: a named real-time loop thread
 /// (`sbw-rt`) and a named consumer thread (`sbw-log`). `on_event` is called

@@ -339,9 +339,13 @@ impl Engine {
             self.window_overruns = 0;
         }
         if over {
-            self.counters.overruns += 1;
-            self.consecutive_overruns += 1;
-            self.window_overruns += 1;
+            // a stall counts once for the late tick and once for every
+            // deadline it swallowed: a long stall (the drive holding its
+            // last command all the while) escalates like that many overruns
+            let n = 1 + timing.skipped.min(u32::MAX as u64) as u32;
+            self.counters.overruns += n as u64;
+            self.consecutive_overruns = self.consecutive_overruns.saturating_add(n);
+            self.window_overruns = self.window_overruns.saturating_add(n);
             if self.consecutive_overruns >= self.overrun.consecutive
                 || self.window_overruns > self.overrun.max_in_window
             {

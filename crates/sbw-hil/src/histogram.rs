@@ -84,7 +84,8 @@ impl Histogram {
         for (i, c) in self.counts.iter().enumerate() {
             seen += c;
             if seen >= rank {
-                return (i + 1) as f64;
+                // bucket upper edge, never above the exact maximum
+                return ((i + 1) as f64).min(self.max_ns as f64 / 1000.0);
             }
         }
         self.max_ns as f64 / 1000.0

@@ -13,6 +13,19 @@ use sbw_model::{
 use serde::Serialize;
 use std::collections::BTreeMap;
 
+/// State names of the road-wheel plant (the front axle is the first 7).
+const PLANT_STATES: [&str; 9] = [
+    "motor_angle_rad",
+    "motor_rate_rad_s",
+    "motor_current_a",
+    "rack_position_m",
+    "rack_velocity_m_s",
+    "road_wheel_angle_rad",
+    "road_wheel_rate_rad_s",
+    "yaw_rate_rad_s",
+    "sideslip_rad",
+];
+
 /// A matrix as an array of rows.
 pub type Rows = Vec<Vec<f64>>;
 
@@ -167,15 +180,7 @@ pub fn model_report(
         "front_axle",
         subsystem(
             to_value(&p.front_axle),
-            &[
-                "motor_angle_rad",
-                "motor_rate_rad_s",
-                "motor_current_a",
-                "rack_position_m",
-                "rack_velocity_m_s",
-                "road_wheel_angle_rad",
-                "road_wheel_rate_rad_s",
-            ],
+            &PLANT_STATES[..7],
             &["voltage_v", "road_wheel_torque_nm"],
             &fa,
             &fad,
@@ -249,17 +254,7 @@ pub fn model_report(
         "road_wheel_plant",
         subsystem(
             to_value(&p.tire),
-            &[
-                "motor_angle_rad",
-                "motor_rate_rad_s",
-                "motor_current_a",
-                "rack_position_m",
-                "rack_velocity_m_s",
-                "road_wheel_angle_rad",
-                "road_wheel_rate_rad_s",
-                "yaw_rate_rad_s",
-                "sideslip_rad",
-            ],
+            &PLANT_STATES,
             &["voltage_v", "road_wheel_torque_nm"],
             plant.state_space(),
             plant.discrete(),
@@ -470,13 +465,13 @@ pub fn gains_report(
         fixed: torque_loop_report(c.fixed_torque_loop_design())?,
         wheel_sync: lqr_report(
             &[
-                "motor_angle_rad",
-                "motor_rate_rad_s",
-                "motor_current_a",
-                "rack_position_m",
-                "rack_velocity_m_s",
-                "road_wheel_angle_rad",
-                "road_wheel_rate_rad_s",
+                PLANT_STATES[0],
+                PLANT_STATES[1],
+                PLANT_STATES[2],
+                PLANT_STATES[3],
+                PLANT_STATES[4],
+                PLANT_STATES[5],
+                PLANT_STATES[6],
                 "road_wheel_error_integral_rad_s",
             ],
             &ws.ad,
