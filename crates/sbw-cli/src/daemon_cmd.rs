@@ -143,6 +143,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         cfg.rt.require_rt = true;
     }
     let require = cfg.rt.require_rt;
+    let lock_memory = cfg.rt.lock_memory;
     if a.sim_clock {
         let Some(secs) = run_for else {
             eprintln!("error: --sim-clock needs --for SECONDS or --scenario");
@@ -176,6 +177,9 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             )
         },
         move |st| {
+            if require && st.is_rt() && !st.locked && lock_memory {
+                return Err(format!("memory not locked: {}", st.problems.join("; ")));
+            }
             if st.is_rt() {
                 eprintln!(
                     "sbw daemon: real-time: SCHED_FIFO on, memory locked {}, pinned {}, dma latency held {}",
