@@ -176,33 +176,7 @@ fn persistent_overruns_escalate_to_a_fault_and_ramp() {
     assert_eq!(recs.last().unwrap().control.motor_torque, 0.0);
 }
 
-/// Wraps a wheel to corrupt its reading at one tick.
-struct Glitch {
-    inner: SimWheel,
-    at: u64,
-    n: u64,
-    f: fn(&mut WheelSample),
-}
-
-impl SteeringWheelBackend for Glitch {
-    fn enable(&mut self) -> Result<(), BackendError> {
-        self.inner.enable()
-    }
-    fn disable(&mut self) -> Result<(), BackendError> {
-        self.inner.disable()
-    }
-    fn read(&mut self) -> Result<WheelSample, BackendError> {
-        let mut s = self.inner.read()?;
-        if self.n == self.at {
-            (self.f)(&mut s);
-        }
-        self.n += 1;
-        Ok(s)
-    }
-    fn write(&mut self, c: WheelCommand) -> Result<(), BackendError> {
-        self.inner.write(c)
-    }
-}
+use sbw_tests::GlitchWheel as Glitch;
 
 #[test]
 fn sensor_faults_ramp_the_torque_to_zero_and_stop() {

@@ -9,7 +9,7 @@ use core::alloc::{GlobalAlloc, Layout};
 use core::cell::Cell;
 use core::sync::atomic::{AtomicU64, Ordering};
 use sbw_hil::{
-    backend::{BackendError, SimAxle, SimWheel, SteeringWheelBackend, WheelCommand, WheelSample},
+    backend::{SimAxle, SimWheel, SteeringWheelBackend},
     clock::SimClock,
     config::DaemonConfig,
     daemon::{run_loop, LoopStats, NoStop},
@@ -51,33 +51,6 @@ unsafe impl GlobalAlloc for Counting {
 
 #[global_allocator]
 static A: Counting = Counting;
-
-/// A wheel that answers NaN for its current at one tick.
-struct NanAt {
-    inner: SimWheel,
-    at: u64,
-    n: u64,
-}
-
-impl SteeringWheelBackend for NanAt {
-    fn enable(&mut self) -> Result<(), BackendError> {
-        self.inner.enable()
-    }
-    fn disable(&mut self) -> Result<(), BackendError> {
-        self.inner.disable()
-    }
-    fn read(&mut self) -> Result<WheelSample, BackendError> {
-        let mut s = self.inner.read()?;
-        if self.n == self.at {
-            s.current = f64::NAN;
-        }
-        self.n += 1;
-        Ok(s)
-    }
-    fn write(&mut self, c: WheelCommand) -> Result<(), BackendError> {
-        self.inner.write(c)
-    }
-}
 
 fn engine(
     wheel: Box<dyn SteeringWheelBackend>,
@@ -178,10 +151,11 @@ fn the_loop_allocates_nothing_on_any_path() {
     assert!(e.faulted());
 
     // 4. a NaN current at tick 3000: controller fault, ramp, stop
-    let nan = NanAt {
+    let nan = sbw_tests::GlitchWheel {
         inner: wheel(None),
         at: 3000,
         n: 0,
+        f: |s| s.current = f64::NAN,
     };
     let (n, e) = counted(engine(Box::new(nan), &cfg, Some(6.0)), SimClock::new());
     assert_eq!(n, 0, "allocations on a controller fault");

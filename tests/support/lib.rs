@@ -36,3 +36,41 @@ pub fn rk4_reference<const N: usize, const M: usize>(
 pub fn max_abs<const N: usize>(x: &SVector<f64, N>) -> f64 {
     x.iter().fold(0.0f64, |m, v| m.max(v.abs()))
 }
+
+/// A steering-wheel backend that corrupts its reading once, at read number
+/// `at` (fault injection for the daemon tests).
+pub struct GlitchWheel<B> {
+    /// The wrapped backend.
+    pub inner: B,
+    /// Which read to corrupt (0-based).
+    pub at: u64,
+    /// Reads so far.
+    pub n: u64,
+    /// The corruption.
+    pub f: fn(&mut sbw_hil::backend::WheelSample),
+}
+
+impl<B: sbw_hil::backend::SteeringWheelBackend> sbw_hil::backend::SteeringWheelBackend
+    for GlitchWheel<B>
+{
+    fn enable(&mut self) -> Result<(), sbw_hil::backend::BackendError> {
+        self.inner.enable()
+    }
+    fn disable(&mut self) -> Result<(), sbw_hil::backend::BackendError> {
+        self.inner.disable()
+    }
+    fn read(&mut self) -> Result<sbw_hil::backend::WheelSample, sbw_hil::backend::BackendError> {
+        let mut s = self.inner.read()?;
+        if self.n == self.at {
+            (self.f)(&mut s);
+        }
+        self.n += 1;
+        Ok(s)
+    }
+    fn write(
+        &mut self,
+        c: sbw_hil::backend::WheelCommand,
+    ) -> Result<(), sbw_hil::backend::BackendError> {
+        self.inner.write(c)
+    }
+}

@@ -209,6 +209,29 @@ pub struct RunReport {
     pub telemetry_received: u64,
 }
 
+impl RunReport {
+    fn of(
+        engine: &Engine,
+        stats: &LoopStats,
+        realtime: bool,
+        rt_problems: Vec<String>,
+        events: Vec<Event>,
+        telemetry_received: u64,
+    ) -> RunReport {
+        RunReport {
+            state: engine.state(),
+            faulted: engine.faulted(),
+            reason: engine.exit_reason(),
+            counters: engine.counters(),
+            stats: stats.summary(),
+            realtime,
+            rt_problems,
+            events,
+            telemetry_received,
+        }
+    }
+}
+
 /// Runs the same loop on the simulated clock on the calling thread, as fast
 /// as the machine can (no real-time set-up, no signals). Deterministic: the
 /// same configuration gives the same run, bit for bit.
@@ -239,17 +262,14 @@ pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, Daem
             break;
         }
     }
-    Ok(RunReport {
-        state: engine.state(),
-        faulted: engine.faulted(),
-        reason: engine.exit_reason(),
-        counters: engine.counters(),
-        stats: stats.summary(),
-        realtime: false,
-        rt_problems: vec!["simulated clock: no real-time set-up".to_string()],
+    Ok(RunReport::of(
+        &engine,
+        &stats,
+        false,
+        vec!["simulated clock: no real-time set-up".to_string()],
         events,
-        telemetry_received: received,
-    })
+        received,
+    ))
 }
 
 /// Pauses `run_loop` after a number of its ticks ([`PAUSE`]: the loop
@@ -343,15 +363,12 @@ pub fn run(
             )))
         }
     };
-    Ok(RunReport {
-        state: engine.state(),
-        faulted: engine.faulted(),
-        reason: engine.exit_reason(),
-        counters: engine.counters(),
-        stats: stats.summary(),
+    Ok(RunReport::of(
+        &engine,
+        &stats,
         realtime,
         rt_problems,
         events,
-        telemetry_received: received,
-    })
+        received,
+    ))
 }
