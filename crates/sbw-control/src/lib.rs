@@ -11,7 +11,7 @@
 //! envelope ([`envelope`]); and the per-tick [`Controller`] that runs them in
 //! order.
 //!
-//! What it must never do: allocate (no `extern crate alloc`), perform I/O,
+//! What it must never do: allocate (it never links the `alloc` crate), perform I/O,
 //! read a clock, or panic in a step. Time arrives as the period `dt`, fixed
 //! at construction; design (Riccati solves, discretization) happens at
 //! construction or on a parameter change, never inside

@@ -10,7 +10,7 @@
 //! ([`eps`]). Parameters live in [`params`]; exact zero-order-hold
 //! discretization in [`linear`].
 //!
-//! What it must never do: allocate (there is no `extern crate alloc`, so code
+//! What it must never do: allocate (the crate never links the `alloc` crate, so code
 //! that allocates does not compile), perform I/O, or read a clock. Time
 //! arrives as a period `dt` in seconds, fixed when a stepper is built. Step
 //! functions never panic: bad input and numerical divergence are values
