@@ -334,6 +334,15 @@ pub fn run(
         .name("sbw-rt".into())
         .stack_size(1024 * 1024)
         .spawn(move || -> Result<_, DaemonError> {
+            // releases the consumer thread however this thread ends (an
+            // unwinding panic included)
+            struct DoneOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
+            impl Drop for DoneOnDrop {
+                fn drop(&mut self) {
+                    self.0.store(true, Ordering::SeqCst);
+                }
+            }
+            let _done = DoneOnDrop(done_rt.clone());
             let status = crate::rt::setup_current_thread(&rt_cfg);
             if let Err(msg) = on_rt_status(&status) {
                 done_rt.store(true, Ordering::SeqCst);
