@@ -59,8 +59,8 @@ fn run(
     }
     let mut recs = Vec::new();
     let mut evs = Vec::new();
-    let mut stats = LoopStats::default();
-    run_loop(&mut e, clock, &Dyn(stop), &mut stats);
+    let stats = LoopStats::default();
+    run_loop(&mut e, clock, &Dyn(stop), &stats);
     while let Ok(r) = c.telemetry.pop() {
         recs.push(r);
     }
@@ -139,8 +139,8 @@ fn a_stall_is_counted_and_skipped_never_made_up() {
         stall: 9_500_000,
         done: false,
     };
-    let mut stats = LoopStats::default();
-    run_loop(&mut e, &mut clock, &NoStop, &mut stats);
+    let stats = LoopStats::default();
+    run_loop(&mut e, &mut clock, &NoStop, &stats);
     let mut recs = Vec::new();
     while let Ok(r) = c.telemetry.pop() {
         recs.push(r);
@@ -552,8 +552,8 @@ fn overruns_spread_over_a_window_escalate_too() {
         inner: SimClock::new(),
         n: 0,
     };
-    let mut stats = LoopStats::default();
-    run_loop(&mut e, &mut clock, &NoStop, &mut stats);
+    let stats = LoopStats::default();
+    run_loop(&mut e, &mut clock, &NoStop, &stats);
     while c.telemetry.pop().is_ok() {}
     assert!(e.faulted(), "{:?}", e.exit_reason());
     assert_eq!(e.exit_reason(), Some(Reason::OverrunEscalation));

@@ -91,10 +91,10 @@ fn counted_with(
     mut clock: SimClock,
     stop: &impl sbw_hil::daemon::StopSource,
 ) -> (u64, Engine) {
-    let mut stats = Box::new(LoopStats::default());
+    let stats = Box::new(LoopStats::default());
     ALLOCS.store(0, Ordering::SeqCst);
     WATCH.with(|w| w.set(true));
-    run_loop(&mut e, &mut clock, stop, &mut stats);
+    run_loop(&mut e, &mut clock, stop, &stats);
     WATCH.with(|w| w.set(false));
     (ALLOCS.load(Ordering::SeqCst), e)
 }

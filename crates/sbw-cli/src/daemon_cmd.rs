@@ -45,6 +45,9 @@ pub(crate) struct DaemonArgs {
     /// Print the exit report as JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// Print the loop's timing figures every this many seconds while running.
+    #[arg(long)]
+    report_every: Option<f64>,
     /// Run the same loop on the simulated clock, as fast as possible, on
     /// this thread (needs `--for` or `--scenario`).
     #[arg(long)]
@@ -167,6 +170,28 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         cfg.front_axle.backend,
         run_for.map(|s| format!(", for {s} s")).unwrap_or_default()
     );
+    if let Some(s) = a.report_every {
+        if !(s.is_finite() && s >= 0.1) {
+            eprintln!(
+                "error: --report-every: value {s} is out of range: expected a finite value >= 0.1"
+            );
+            return Ok(ExitCode::from(exit::CONFIG));
+        }
+    }
+    let on_stats: Option<(f64, daemon::StatsCallback)> =
+        a.report_every.map(|every| {
+            let f: daemon::StatsCallback = Box::new(|s| {
+                eprintln!(
+                    "sbw daemon: {} ticks; wake-up p50/p99/max {:.0}/{:.0}/{:.0} us; compute p99 {:.0} us",
+                    s.wake_latency.count,
+                    s.wake_latency.p50_us,
+                    s.wake_latency.p99_us,
+                    s.wake_latency.max_us,
+                    s.compute.p99_us
+                )
+            });
+            (every, f)
+        });
     let result = daemon::run(
         &cfg,
         run_for,
@@ -176,6 +201,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
                 e.tick, e.from, e.to, e.reason
             )
         },
+        on_stats,
         move |st| {
             if require && st.is_rt() && !st.locked && lock_memory {
                 return Err(format!("memory not locked: {}", st.problems.join("; ")));

@@ -38,8 +38,10 @@ pub fn install_signal_handlers() {
     }
 }
 
-/// Loop statistics, reported at exit and exposed for telemetry.
-#[derive(Debug, Default, Clone)]
+/// Loop statistics: written by the loop, readable at any time from another
+/// thread without a lock (atomic buckets), reported at exit and exposed to
+/// the consumer thread for telemetry.
+#[derive(Debug, Default)]
 pub struct LoopStats {
     /// Wake-up latency past each deadline.
     pub latency: Histogram,
@@ -98,7 +100,7 @@ pub fn run_loop<C: Clock, S: StopSource>(
     engine: &mut Engine,
     clock: &mut C,
     stop: &S,
-    stats: &mut LoopStats,
+    stats: &LoopStats,
 ) {
     let period: Nanos = (engine.dt() * 1e9).round() as Nanos;
     let start = clock.now() + period;
@@ -238,7 +240,7 @@ impl RunReport {
 pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, DaemonError> {
     let (mut engine, mut consumers) = build_engine(cfg, Some(run_for))?;
     engine.start()?;
-    let mut stats = Box::new(LoopStats::default());
+    let stats = Box::new(LoopStats::default());
     let mut clock = crate::clock::SimClock::new();
     let mut events = Vec::new();
     let mut received = 0u64;
@@ -250,7 +252,7 @@ pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, Daem
             &mut engine,
             &mut clock,
             &UntilTick(core::cell::Cell::new(0), slice),
-            &mut stats,
+            &stats,
         );
         while let Ok(e) = consumers.events.pop() {
             events.push(e);
@@ -291,13 +293,19 @@ impl StopSource for UntilTick {
 /// A stop level that makes `run_loop` return without stopping the engine.
 const PAUSE: u32 = u32::MAX;
 
+/// Called from the consumer thread with the loop's live timing figures.
+pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
+
 /// Runs the daemon on the real clock: a named real-time loop thread
 /// (`sbw-rt`) and a named consumer thread (`sbw-log`). `on_event` is called
-/// from the consumer thread for every transition (it may print).
+/// from the consumer thread for every transition (it may print);
+/// `on_stats = Some((every_s, f))` calls `f` with the live timing figures
+/// every `every_s` seconds, read lock-free from the loop's histograms.
 pub fn run(
     cfg: &DaemonConfig,
     run_for: Option<f64>,
     on_event: impl Fn(&Event) + Send + 'static,
+    on_stats: Option<(f64, StatsCallback)>,
     on_rt_status: impl FnOnce(&crate::rt::RtStatus) -> Result<(), String> + Send + 'static,
 ) -> Result<RunReport, DaemonError> {
     let (mut engine, consumers) = build_engine(cfg, run_for)?;
@@ -308,13 +316,23 @@ pub fn run(
         mut telemetry,
         mut events,
     } = consumers;
+    let stats = std::sync::Arc::new(LoopStats::default());
+    let stats_rt = stats.clone();
     let logger = std::thread::Builder::new()
         .name("sbw-log".into())
         .spawn(move || {
             let mut got = 0u64;
             let mut evs = Vec::new();
+            let watch = crate::clock::Stopwatch::start();
+            let mut next_report = on_stats.as_ref().map(|(every, _)| *every);
             loop {
                 let finished = done.load(Ordering::SeqCst);
+                if let (Some(t), Some((every, f))) = (next_report, &on_stats) {
+                    if watch.elapsed_s() >= t {
+                        f(&stats.summary());
+                        next_report = Some(t + every);
+                    }
+                }
                 while let Ok(e) = events.pop() {
                     on_event(&e);
                     evs.push(e);
@@ -350,13 +368,13 @@ pub fn run(
             }
             let realtime = status.is_rt();
             let problems = status.problems.clone();
-            let mut stats = Box::new(LoopStats::default());
+            let stats = stats_rt;
             if let Err(e) = engine.start() {
                 done_rt.store(true, Ordering::SeqCst);
                 return Err(e.into());
             }
             let mut clock = crate::clock::RealClock;
-            run_loop(&mut engine, &mut clock, &Signals, &mut stats);
+            run_loop(&mut engine, &mut clock, &Signals, &stats);
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);
             Ok((engine, stats, realtime, problems))

@@ -1,25 +1,28 @@
 //! Fixed-size latency histogram: 1 us buckets up to 10 ms, one overflow
-//! bucket, exact max. Recording is O(1) and never allocates (the buckets are
-//! an inline array, allocated once with the owner).
+//! bucket, exact max. Recording is O(1), wait-free and never allocates (the
+//! buckets are allocated once with the histogram); the buckets are atomics,
+//! so a non-real-time thread can read a summary while the loop records
+//! (telemetry), without a lock.
+
+use core::sync::atomic::{AtomicU64, Ordering::Relaxed};
 
 /// Number of 1 us buckets.
 pub const BUCKETS: usize = 10_000;
 
 /// A histogram of durations in nanoseconds.
-#[derive(Clone)]
 pub struct Histogram {
-    counts: [u64; BUCKETS],
-    overflow: u64,
-    total: u64,
-    max_ns: u64,
-    sum_ns: u128,
+    counts: Box<[AtomicU64]>,
+    overflow: AtomicU64,
+    total: AtomicU64,
+    max_ns: AtomicU64,
+    sum_ns: AtomicU64,
 }
 
 impl core::fmt::Debug for Histogram {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.debug_struct("Histogram")
-            .field("total", &self.total)
-            .field("max_ns", &self.max_ns)
+            .field("total", &self.total.load(Relaxed))
+            .field("max_ns", &self.max_ns.load(Relaxed))
             .finish()
     }
 }
@@ -27,11 +30,11 @@ impl core::fmt::Debug for Histogram {
 impl Default for Histogram {
     fn default() -> Self {
         Histogram {
-            counts: [0; BUCKETS],
-            overflow: 0,
-            total: 0,
-            max_ns: 0,
-            sum_ns: 0,
+            counts: (0..BUCKETS).map(|_| AtomicU64::new(0)).collect(),
+            overflow: AtomicU64::new(0),
+            total: AtomicU64::new(0),
+            max_ns: AtomicU64::new(0),
+            sum_ns: AtomicU64::new(0),
         }
     }
 }
@@ -41,7 +44,7 @@ impl Default for Histogram {
 pub struct Summary {
     /// Samples.
     pub count: u64,
-    /// Median, us (bucket upper edge).
+    /// Median, us (bucket upper edge, capped at the max).
     pub p50_us: f64,
     /// 99th percentile, us.
     pub p99_us: f64,
@@ -54,53 +57,52 @@ pub struct Summary {
 }
 
 impl Histogram {
-    /// Records one duration.
+    /// Records one duration (wait-free).
     #[inline]
-    pub fn record(&mut self, ns: u64) {
+    pub fn record(&self, ns: u64) {
         let b = (ns / 1000) as usize;
-        if b < BUCKETS {
-            self.counts[b] += 1;
-        } else {
-            self.overflow += 1;
-        }
-        self.total += 1;
-        self.sum_ns += ns as u128;
-        if ns > self.max_ns {
-            self.max_ns = ns;
-        }
+        match self.counts.get(b) {
+            Some(c) => c.fetch_add(1, Relaxed),
+            None => self.overflow.fetch_add(1, Relaxed),
+        };
+        self.total.fetch_add(1, Relaxed);
+        self.sum_ns.fetch_add(ns, Relaxed);
+        self.max_ns.fetch_max(ns, Relaxed);
     }
 
     /// Number of samples.
     pub fn count(&self) -> u64 {
-        self.total
+        self.total.load(Relaxed)
     }
 
-    fn percentile(&self, q: f64) -> f64 {
-        if self.total == 0 {
+    fn percentile(&self, q: f64, total: u64, max_us: f64) -> f64 {
+        if total == 0 {
             return 0.0;
         }
-        let rank = ((q * self.total as f64).ceil() as u64).max(1);
+        let rank = ((q * total as f64).ceil() as u64).max(1);
         let mut seen = 0;
         for (i, c) in self.counts.iter().enumerate() {
-            seen += c;
+            seen += c.load(Relaxed);
             if seen >= rank {
-                // bucket upper edge, never above the exact maximum
-                return ((i + 1) as f64).min(self.max_ns as f64 / 1000.0);
+                return ((i + 1) as f64).min(max_us);
             }
         }
-        self.max_ns as f64 / 1000.0
+        max_us
     }
 
-    /// The summary.
+    /// The summary (consistent enough while recording continues: each
+    /// figure is read once).
     pub fn summary(&self) -> Summary {
+        let total = self.total.load(Relaxed);
+        let max_us = self.max_ns.load(Relaxed) as f64 / 1000.0;
         Summary {
-            count: self.total,
-            p50_us: self.percentile(0.5),
-            p99_us: self.percentile(0.99),
-            p999_us: self.percentile(0.999),
-            max_us: self.max_ns as f64 / 1000.0,
-            mean_us: if self.total > 0 {
-                (self.sum_ns as f64 / self.total as f64) / 1000.0
+            count: total,
+            p50_us: self.percentile(0.5, total, max_us),
+            p99_us: self.percentile(0.99, total, max_us),
+            p999_us: self.percentile(0.999, total, max_us),
+            max_us,
+            mean_us: if total > 0 {
+                (self.sum_ns.load(Relaxed) as f64 / total as f64) / 1000.0
             } else {
                 0.0
             },
@@ -114,7 +116,7 @@ mod tests {
 
     #[test]
     fn percentiles_of_a_known_distribution() {
-        let mut h = Histogram::default();
+        let h = Histogram::default();
         for us in 1..=1000u64 {
             h.record(us * 1000 - 500); // 0.5, 1.5, ... us: one per bucket
         }
@@ -126,5 +128,9 @@ mod tests {
         assert!((s.max_us - 999.5).abs() < 1e-9);
         h.record(50_000_000);
         assert_eq!(h.summary().max_us, 50_000.0);
+        // a percentile never exceeds the exact maximum
+        let h = Histogram::default();
+        h.record(7_600);
+        assert_eq!(h.summary().p999_us, 7.6);
     }
 }
