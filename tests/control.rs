@@ -10,11 +10,11 @@ use sbw_control::{
     lqr::spectral_radius,
     wheel_sync, ControlConfig, Controller, Inputs,
 };
-use sbw_hil::sim::{ClosedLoop, DriverInput, DriverParams, SimOptions};
 use sbw_model::{
     eps::WheelMotion,
     plant::{Operating, RoadWheelPlant},
 };
+use sbw_study::sim::{ClosedLoop, DriverInput, DriverParams, SimOptions};
 use sbw_tests::preset;
 
 const DT: f64 = 1e-3;

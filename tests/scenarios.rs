@@ -4,7 +4,7 @@
 //! `tests/scenarios/expected/NAME.json` (`UPDATE_EXPECT=1` rewrites it).
 //! Plus determinism and the rejection of bad scenario files.
 
-use sbw_hil::{
+use sbw_study::{
     runner,
     scenario::{Study, V_MAX_KMH},
 };

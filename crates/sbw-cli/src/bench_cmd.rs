@@ -1,7 +1,7 @@
 //! `sbw bench`: benchmarks that print figures (never asserted in tests).
 
 use anyhow::Result;
-use sbw_hil::{runner, scenario::Study};
+use sbw_study::{runner, scenario::Study};
 use std::path::PathBuf;
 
 /// Arguments of `sbw bench`.

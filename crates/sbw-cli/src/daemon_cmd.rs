@@ -104,7 +104,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     };
     let mut run_for = a.run_for;
     if let Some(path) = &a.scenario {
-        let study = match sbw_hil::scenario::Study::load(path) {
+        let study = match sbw_study::scenario::Study::load(path) {
             Ok(s) => s,
             Err(e) => {
                 eprintln!("error: {e}");

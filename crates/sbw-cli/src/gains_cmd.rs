@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use core::fmt::Write as _;
-use sbw_hil::inspect::{gains_report, LqrReport, Rows};
+use sbw_study::inspect::{gains_report, LqrReport, Rows};
 
 /// Arguments of `sbw gains`.
 #[derive(Debug, clap::Args)]

@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use core::fmt::Write as _;
-use sbw_hil::inspect::{model_report, Rows};
+use sbw_study::inspect::{model_report, Rows};
 
 /// Arguments of `sbw model`.
 #[derive(Debug, clap::Args)]

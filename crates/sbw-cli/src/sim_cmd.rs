@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use core::fmt::Write as _;
-use sbw_hil::{runner, scenario::Study};
+use sbw_study::{runner, scenario::Study};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `sbw sim`.
@@ -62,7 +62,7 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         } else {
             study.description.clone()
         };
-        sbw_hil::plot::plot(p, &title, study.figure, &outs)?;
+        sbw_study::plot::plot(p, &title, study.figure, &outs)?;
     }
     let verdicts = runner::check(&study, &outs);
     if a.json {

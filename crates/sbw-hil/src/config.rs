@@ -4,11 +4,16 @@
 //! documented in `docs/daemon.md`; `configs/default.toml` is the built-in
 //! default (`sbw config default` prints it).
 
-use crate::scenario::Profile;
-use crate::sim::DriverParams;
+use crate::backend::sim::driver::{DriverParams, Profile};
 use sbw_control::ControlConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// Highest vehicle speed, km/h: the paper's V_max.
+pub const V_MAX_KMH: f64 = 120.0;
+
+/// Lowest vehicle speed, km/h: the single-track model's 0.5 m/s, rounded up.
+pub const MIN_KMH: f64 = 2.0;
 
 /// The built-in default configuration (both sides simulated, a virtual
 /// driver weaving the wheel).
@@ -178,13 +183,7 @@ impl DaemonConfig {
     }
 
     fn validate(&self, src: &str) -> Result<(), ConfigError> {
-        range(
-            src,
-            "speed_kmh",
-            self.speed_kmh,
-            crate::scenario::MIN_KMH,
-            crate::scenario::V_MAX_KMH,
-        )?;
+        range(src, "speed_kmh", self.speed_kmh, MIN_KMH, V_MAX_KMH)?;
         range(src, "mu", self.mu, 0.05, 2.0)?;
         range(src, "period_ms", self.period_ms, 0.1, 20.0)?;
         range(src, "fade_in_s", self.fade_in_s, 0.0, 10.0)?;
@@ -241,22 +240,8 @@ impl DaemonConfig {
                 });
             }
         }
-        // the driver profile through the scenario validator (same ranges)
-        let run = crate::scenario::RunSpec {
-            name: "daemon".into(),
-            preset: self.preset.clone(),
-            speed_kmh: self.speed_kmh,
-            mu: self.mu,
-            duration_s: 3600.0,
-            period_ms: self.period_ms,
-            controller: crate::scenario::Variant::LqrGs,
-            compensation: true,
-            k_feel: None,
-            encoder_counts: self.driver.encoder_counts,
-            eps: false,
-            input: self.driver.input.clone(),
-        };
-        run.validate_profile(src, "driver.input")?;
+        // the daemon runs until stopped: profiles may span the longest run
+        self.driver.input.validate(src, "driver.input", 3600.0)?;
         self.control.validate().map_err(|e| ConfigError {
             source_name: src.to_string(),
             key: format!("control.{}", e.field),
@@ -272,15 +257,5 @@ impl DaemonConfig {
             message: e.to_string(),
         })?;
         Ok(())
-    }
-}
-
-impl From<crate::scenario::ScenarioError> for ConfigError {
-    fn from(e: crate::scenario::ScenarioError) -> Self {
-        ConfigError {
-            source_name: e.source_name,
-            key: e.key,
-            message: e.message,
-        }
     }
 }

@@ -11,13 +11,7 @@ pub mod config;
 pub mod daemon;
 pub mod engine;
 pub mod histogram;
-pub mod inspect;
-pub mod metrics;
-pub mod plot;
 pub mod preset;
 pub mod rt;
-pub mod runner;
-pub mod scenario;
-pub mod sim;
 
 pub use preset::{load_preset, PresetError, BUILTIN_PRESETS};

@@ -13,13 +13,14 @@
 //! - a lost device is an `Err(BackendError::Lost)` from `read` or `write`,
 //!   never a panic or a stale value passed off as fresh.
 
-use crate::scenario::{DriverCommand, Profile};
-use crate::sim::DriverParams;
+pub mod sim;
+
 use sbw_model::{
     motor::SteeringWheel,
     plant::{Operating, RoadWheelPlant},
     ParamError, Params,
 };
+use sim::driver::{DriverCommand, DriverParams, Profile};
 
 /// Why a backend call failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]

@@ -29,7 +29,7 @@ pub enum RunError {
         /// Run name.
         run: String,
         /// Error.
-        error: crate::preset::PresetError,
+        error: sbw_hil::preset::PresetError,
     },
     /// The closed loop could not be built or stepped.
     #[error("run `{run}`: {error}")]
@@ -44,7 +44,7 @@ pub enum RunError {
 /// Runs one scenario. Presets named by a relative path are looked up next
 /// to the study file.
 pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError> {
-    let preset = if crate::preset::BUILTIN_PRESETS
+    let preset = if sbw_hil::preset::BUILTIN_PRESETS
         .iter()
         .any(|(n, _)| *n == spec.preset)
     {
@@ -52,7 +52,7 @@ pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError>
     } else {
         dir.join(&spec.preset).display().to_string()
     };
-    let params = crate::load_preset(&preset).map_err(|error| RunError::Preset {
+    let params = sbw_hil::load_preset(&preset).map_err(|error| RunError::Preset {
         run: spec.name.clone(),
         error,
     })?;

@@ -1,0 +1,15 @@
+//! Offline studies of the steer-by-wire loop: scenario files
+//! ([`scenario`]), the runner that steps the daemon's own engine on the
+//! simulated clock ([`runner`]), steering-feel metrics ([`metrics`]),
+//! figures ([`plot`]) and model and gain inspection ([`inspect`]).
+//!
+//! This crate depends on the runtime (`sbw-hil`), never the other way: the
+//! runtime (engine, loop, clock, backends) compiles without any study code,
+//! and CI checks that `sbw-hil` does not depend on this crate.
+
+pub mod inspect;
+pub mod metrics;
+pub mod plot;
+pub mod runner;
+pub mod scenario;
+pub mod sim;

@@ -1,0 +1,381 @@
+//! Scenario files: scripted manoeuvres for the simulated closed loop.
+//!
+//! A file is a *study*: shared `[defaults]`, one or more `[[run]]` tables
+//! (each a complete scenario once merged with the defaults), and optional
+//! `[[expect]]` tables that state what the runs must show. Everything is
+//! validated before anything runs; an error names the file, the key (as a
+//! dotted path such as `run[1].speed_kmh`), the value and the allowed range.
+//! The schema is documented in `docs/scenarios.md`.
+
+use sbw_control::ControlConfig;
+use sbw_hil::backend::sim::driver::check_range;
+pub use sbw_hil::backend::sim::driver::{DriverCommand, DriverParams, Profile};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+pub use sbw_hil::config::{MIN_KMH, V_MAX_KMH};
+
+/// Which controller variant runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// Fixed LQR gains (no scheduling), the paper's "LQR".
+    Lqr,
+    /// LQR with Table 4 gain scheduling, the paper's "LQR + GS".
+    #[default]
+    LqrGs,
+}
+
+fn default_period_ms() -> f64 {
+    1.0
+}
+
+fn default_mu() -> f64 {
+    1.0
+}
+
+fn default_true() -> bool {
+    true
+}
+
+fn default_encoder() -> u32 {
+    2000
+}
+
+fn default_preset() -> String {
+    sbw_hil::preset::DEFAULT_PRESET.to_string()
+}
+
+/// One fully specified run (defaults merged in).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    /// Run name, unique in the file.
+    pub name: String,
+    /// Parameter preset: built-in name or TOML path (relative to the file).
+    #[serde(default = "default_preset")]
+    pub preset: String,
+    /// Vehicle speed, km/h.
+    pub speed_kmh: f64,
+    /// Road friction.
+    #[serde(default = "default_mu")]
+    pub mu: f64,
+    /// Duration, s.
+    pub duration_s: f64,
+    /// Period, ms.
+    #[serde(default = "default_period_ms")]
+    pub period_ms: f64,
+    /// Controller variant.
+    #[serde(default)]
+    pub controller: Variant,
+    /// Whether the compensation torques are on.
+    #[serde(default = "default_true")]
+    pub compensation: bool,
+    /// Override of k_feel for every band and the fixed gains (a
+    /// steering-feel gain sweep), within the paper's range 0.1-1.
+    #[serde(default)]
+    pub k_feel: Option<f64>,
+    /// Encoder counts per turn (0: ideal).
+    #[serde(default = "default_encoder")]
+    pub encoder_counts: u32,
+    /// Run the EPS reference alongside.
+    #[serde(default = "default_true")]
+    pub eps: bool,
+    /// The driver input.
+    pub input: Profile,
+}
+
+/// A trend or bound a study must show.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Expect {
+    /// `metric` of `run` lies in `[min, max]` (either optional).
+    Bound {
+        /// Run name.
+        run: String,
+        /// Metric name.
+        metric: String,
+        /// Lower bound.
+        #[serde(default)]
+        min: Option<f64>,
+        /// Upper bound.
+        #[serde(default)]
+        max: Option<f64>,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
+    },
+    /// `metric` strictly increases along `runs`.
+    Increasing {
+        /// Metric name.
+        metric: String,
+        /// Run names in order.
+        runs: Vec<String>,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
+    },
+    /// `metric` of `lower` is below that of `higher` (by `margin` at least).
+    Less {
+        /// Metric name.
+        metric: String,
+        /// The run that must be lower.
+        lower: String,
+        /// The run that must be higher.
+        higher: String,
+        /// Required margin (absolute), default 0.
+        #[serde(default)]
+        margin: f64,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
+    },
+    /// `metric` of `run` divided by that of `base` lies in `[min, max]`.
+    Ratio {
+        /// Metric name.
+        metric: String,
+        /// Numerator run.
+        run: String,
+        /// Denominator run.
+        base: String,
+        /// Lower bound.
+        min: f64,
+        /// Upper bound.
+        max: f64,
+        /// Set when our model is known not to reproduce this claim: the
+        /// reason. The verdict is reported, not enforced.
+        #[serde(default)]
+        differs: Option<String>,
+    },
+}
+
+/// A parsed and validated study.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Study {
+    /// Where it came from (for messages).
+    pub source: String,
+    /// Directory for relative preset paths.
+    pub dir: std::path::PathBuf,
+    /// Description.
+    pub description: String,
+    /// Figure layout for `--plot`.
+    pub figure: Figure,
+    /// The runs.
+    pub runs: Vec<RunSpec>,
+    /// Expectations.
+    pub expect: Vec<Expect>,
+}
+
+/// Which figure `--plot` draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Figure {
+    /// Steering torque and angle against time, and torque against angle.
+    #[default]
+    TorqueAngle,
+    /// Wheel synchronization: steering, front-axle motor and road-wheel
+    /// angles against time.
+    WheelSync,
+    /// Feedback-torque terms against time.
+    Terms,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawStudy {
+    #[serde(default)]
+    description: String,
+    #[serde(default)]
+    figure: Figure,
+    #[serde(default)]
+    defaults: Option<toml::Table>,
+    run: Vec<toml::Table>,
+    #[serde(default)]
+    expect: Vec<Expect>,
+}
+
+/// A scenario error: file, key, and what is wrong (the runtime's field
+/// error, so profile validation is shared with the daemon config).
+pub type ScenarioError = sbw_hil::config::ConfigError;
+
+fn err(source: &str, key: impl Into<String>, message: impl Into<String>) -> ScenarioError {
+    ScenarioError {
+        source_name: source.to_string(),
+        key: key.into(),
+        message: message.into(),
+    }
+}
+
+impl RunSpec {
+    fn validate(&self, source: &str, ix: usize) -> Result<(), ScenarioError> {
+        let k = |f: &str| format!("run[{ix}].{f}");
+        check_range(source, k("speed_kmh"), self.speed_kmh, MIN_KMH, V_MAX_KMH)?;
+        check_range(source, k("mu"), self.mu, 0.05, 2.0)?;
+        check_range(source, k("duration_s"), self.duration_s, 1e-3, 3600.0)?;
+        check_range(source, k("period_ms"), self.period_ms, 0.1, 20.0)?;
+        let ticks = self.duration_s / (self.period_ms * 1e-3);
+        if (ticks - ticks.round()).abs() > 1e-6 * ticks.max(1.0) {
+            return Err(err(
+                source,
+                k("duration_s"),
+                format!(
+                    "value {} is not a whole number of periods of {} ms",
+                    self.duration_s, self.period_ms
+                ),
+            ));
+        }
+        if let Some(kf) = self.k_feel {
+            check_range(source, k("k_feel"), kf, 0.1, 1.0)?;
+        }
+        check_range(
+            source,
+            k("encoder_counts"),
+            self.encoder_counts as f64,
+            0.0,
+            1e7,
+        )?;
+        self.input
+            .validate(source, &format!("run[{ix}].input"), self.duration_s)
+    }
+
+    /// The controller configuration for this run.
+    pub fn control_config(&self) -> ControlConfig {
+        let mut cfg = ControlConfig {
+            scheduling: match self.controller {
+                Variant::Lqr => sbw_control::config::Scheduling::Fixed,
+                Variant::LqrGs => sbw_control::config::Scheduling::Table4,
+            },
+            ..Default::default()
+        };
+        cfg.compensation.enabled = self.compensation;
+        if let Some(kf) = self.k_feel {
+            for c in &mut cfg.schedule.cells {
+                c.k_feel = kf;
+            }
+            cfg.fixed.k_feel = kf;
+        }
+        cfg
+    }
+
+    /// Number of ticks.
+    pub fn ticks(&self) -> u64 {
+        (self.duration_s / (self.period_ms * 1e-3)).round() as u64
+    }
+}
+
+fn merge(base: &toml::Table, over: &toml::Table) -> toml::Table {
+    let mut out = base.clone();
+    for (k, v) in over {
+        match (out.get_mut(k), v) {
+            // `input` is replaced whole, never merged key by key
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) if k != "input" => {
+                *b = merge(b, o);
+            }
+            _ => {
+                out.insert(k.clone(), v.clone());
+            }
+        }
+    }
+    out
+}
+
+impl Expect {
+    /// The documented reason this claim does not reproduce, if any.
+    pub fn differs(&self) -> Option<&str> {
+        match self {
+            Expect::Bound { differs, .. }
+            | Expect::Increasing { differs, .. }
+            | Expect::Less { differs, .. }
+            | Expect::Ratio { differs, .. } => differs.as_deref(),
+        }
+    }
+}
+
+impl Study {
+    /// Parses and validates study text.
+    pub fn parse(text: &str, source: &str, dir: &Path) -> Result<Study, ScenarioError> {
+        let raw: RawStudy =
+            toml::from_str(text).map_err(|e| err(source, "(file)", e.to_string().trim_end()))?;
+        if raw.run.is_empty() {
+            return Err(err(source, "run", "at least one [[run]] is required"));
+        }
+        let defaults = raw.defaults.unwrap_or_default();
+        let mut runs: Vec<RunSpec> = Vec::new();
+        for (i, r) in raw.run.iter().enumerate() {
+            let merged = merge(&defaults, r);
+            let spec: RunSpec =
+                toml::Value::Table(merged)
+                    .try_into()
+                    .map_err(|e: toml::de::Error| {
+                        err(source, format!("run[{i}]"), e.to_string().trim_end())
+                    })?;
+            spec.validate(source, i)?;
+            if runs.iter().any(|o| o.name == spec.name) {
+                return Err(err(
+                    source,
+                    format!("run[{i}].name"),
+                    format!("duplicate run name `{}`", spec.name),
+                ));
+            }
+            runs.push(spec);
+        }
+        let names: Vec<&str> = runs.iter().map(|r| r.name.as_str()).collect();
+        for (i, e) in raw.expect.iter().enumerate() {
+            let check = |n: &String| {
+                if names.contains(&n.as_str()) {
+                    Ok(())
+                } else {
+                    Err(err(
+                        source,
+                        format!("expect[{i}]"),
+                        format!("unknown run `{n}` (runs: {})", names.join(", ")),
+                    ))
+                }
+            };
+            match e {
+                Expect::Bound { run, min, max, .. } => {
+                    check(run)?;
+                    if min.is_none() && max.is_none() {
+                        return Err(err(
+                            source,
+                            format!("expect[{i}]"),
+                            "a bound needs `min`, `max` or both",
+                        ));
+                    }
+                }
+                Expect::Increasing { runs, .. } => {
+                    for r in runs {
+                        check(r)?;
+                    }
+                }
+                Expect::Less { lower, higher, .. } => {
+                    check(lower)?;
+                    check(higher)?;
+                }
+                Expect::Ratio { run, base, .. } => {
+                    check(run)?;
+                    check(base)?;
+                }
+            }
+        }
+        Ok(Study {
+            source: source.to_string(),
+            dir: dir.to_path_buf(),
+            description: raw.description,
+            figure: raw.figure,
+            runs,
+            expect: raw.expect,
+        })
+    }
+
+    /// Loads and validates a study file.
+    pub fn load(path: &Path) -> Result<Study, ScenarioError> {
+        let source = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| err(&source, "(file)", format!("cannot read: {e}")))?;
+        Study::parse(&text, &source, path.parent().unwrap_or(Path::new(".")))
+    }
+}
