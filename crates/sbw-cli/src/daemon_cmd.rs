@@ -18,6 +18,8 @@ pub(crate) mod exit {
     pub(crate) const NO_RT: u8 = 4;
     /// Any other runtime error.
     pub(crate) const RUNTIME: u8 = 1;
+    /// Usage error: arguments that do not go together.
+    pub(crate) const USAGE: u8 = 64;
 }
 
 /// Arguments of `sbw daemon`.
@@ -103,6 +105,10 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         None => DaemonConfig::builtin_default(),
     };
     let mut run_for = a.run_for;
+    if a.run.is_some() && a.scenario.is_none() {
+        eprintln!("error: --run names a run of a scenario file: it needs --scenario FILE");
+        return Ok(ExitCode::from(exit::USAGE));
+    }
     if let Some(path) = &a.scenario {
         let study = match sbw_study::scenario::Study::load(path) {
             Ok(s) => s,
@@ -130,11 +136,21 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         cfg.speed_kmh = spec.speed_kmh;
         cfg.mu = spec.mu;
         cfg.period_ms = spec.period_ms;
-        cfg.driver.encoder_counts = spec.encoder_counts;
+        cfg.sim.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
         cfg.driver.input = spec.input.clone();
         cfg.control = spec.control_config();
         run_for = run_for.or(Some(spec.duration_s));
-        eprintln!("sbw daemon: scenario {} run {}", path.display(), spec.name);
+        eprintln!(
+            "sbw daemon: scenario {} run {}: overrides {}preset, speed_kmh, mu, period_ms, \
+             sim.steering_wheel.encoder_counts, driver.input and the whole [control] section",
+            path.display(),
+            spec.name,
+            if a.config.is_some() {
+                "the config's "
+            } else {
+                ""
+            }
+        );
     }
     if let Some(s) = run_for {
         if !(s.is_finite() && s > 0.0) {

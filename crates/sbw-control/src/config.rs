@@ -3,8 +3,8 @@
 //! the field.
 
 use crate::{
-    envelope::EnvelopeParams, feedback::CompensationParams, schedule::Schedule,
-    torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
+    envelope::EnvelopeParams, feedback::CompensationParams, observer::ObserverTuning,
+    schedule::Schedule, torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
 };
 use sbw_model::ParamError;
 
@@ -110,6 +110,12 @@ pub struct ControlConfig {
     pub torque_loop: TorqueLoopTuning,
     /// Front-axle wheel synchronization.
     pub wheel_sync: WheelSyncTuning,
+    /// How the front-axle motor is commanded: voltage (our own loop, the
+    /// wheel-sync command is volts) or torque (the drive closes its current
+    /// loop, the wheel-sync command is Nm).
+    pub front_axle_actuation: Actuation,
+    /// Front-axle observer (sensors and noise model).
+    pub observer: ObserverTuning,
     /// Output safety envelope.
     pub envelope: EnvelopeParams,
     /// Largest physically possible steering-wheel angle, deg (the paper's
@@ -132,6 +138,8 @@ impl Default for ControlConfig {
             compensation: CompensationParams::default(),
             torque_loop: TorqueLoopTuning::default(),
             wheel_sync: WheelSyncTuning::default(),
+            front_axle_actuation: Actuation::Voltage,
+            observer: ObserverTuning::default(),
             envelope: EnvelopeParams::default(),
             max_wheel_angle_deg: 450.0,
             max_current: 500.0,
@@ -161,6 +169,7 @@ impl ControlConfig {
             10.0,
         )?;
         self.wheel_sync.validate()?;
+        self.observer.validate()?;
         self.envelope.validate()?;
         ParamError::range("max_wheel_angle_deg", self.max_wheel_angle_deg, 1.0, 3600.0)?;
         ParamError::range("max_current", self.max_current, 1e-3, 1e4)?;

@@ -1,12 +1,33 @@
-//! The per-tick controller: sanitizes inputs, runs the feedback-torque law,
-//! the schedule, the envelope, the torque loop and wheel synchronization,
-//! in that order, in O(1), without allocation or panics.
+//! The per-tick controller: sanitizes the measured inputs, runs the
+//! feedback-torque law, the schedule, the envelope, the torque loop, the
+//! front-axle observer and wheel synchronization, in that order, in O(1),
+//! without allocation or panics.
+//!
+//! It is split in two, so that a retuned design can replace the running one
+//! at a tick boundary without losing what the filters and integrators have
+//! learnt:
+//! - [`Design`]: everything computed from the parameters and the
+//!   configuration (gains, tables, filter coefficients, the observer's
+//!   steady-state Kalman gain). Built off the real-time thread by
+//!   [`Design::new`]; never changes while it runs.
+//! - [`ControllerState`]: filter delays, integrators, the observer's
+//!   estimate, the envelope's output, latched faults, the last good inputs.
+//!   `Copy`, so a tick record can hold the state a step started from.
+//!
+//! The step reads only measured signals ([`Inputs`]): the steering-wheel
+//! encoder and current, the front-axle motor encoder and current, and the
+//! vehicle speed. Everything else the front axle needs (rack, road wheels,
+//! road torque) comes from the observer.
+//!
+//! Replay: [`Controller::from_parts`] with a recorded design and state,
+//! stepped with the recorded inputs, gives the recorded outputs to the bit.
 
 use crate::{
     config::{Actuation, ControlConfig, Scheduling},
     envelope::{Envelope, EnvelopeReport, Faults},
     feedback::{FeedbackLaw, Terms},
     lqr::LqrError,
+    observer::{self, Estimate, Observer, ObserverDesign, ObserverError},
     schedule::CELLS,
     torque_loop::{self, TorqueLoop, TorqueLoopGains},
     wheel_sync::{self, WheelSync, WheelSyncDesign, WheelSyncError, NX},
@@ -15,7 +36,7 @@ use core::fmt;
 use nalgebra::SVector;
 use sbw_model::{ParamError, Params};
 
-/// Why the controller could not be designed.
+/// Why the controller could not be designed, or a design not swapped in.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum DesignError {
     /// A parameter or configuration value is out of range.
@@ -29,6 +50,12 @@ pub enum DesignError {
     },
     /// The wheel-sync equilibrium is singular.
     SingularEquilibrium,
+    /// The front-axle observer could not be designed.
+    Observer(ObserverError),
+    /// A new design differs from the running one in something that cannot
+    /// change while running (named: `period`, `actuation`,
+    /// `front_axle_actuation`).
+    Incompatible(&'static str),
 }
 
 impl fmt::Display for DesignError {
@@ -39,6 +66,11 @@ impl fmt::Display for DesignError {
             DesignError::SingularEquilibrium => {
                 f.write_str("wheel-sync design model has a singular equilibrium")
             }
+            DesignError::Observer(e) => write!(f, "front-axle observer design failed: {e}"),
+            DesignError::Incompatible(what) => write!(
+                f,
+                "the new design changes `{what}`, which cannot change while running"
+            ),
         }
     }
 }
@@ -51,23 +83,55 @@ impl From<ParamError> for DesignError {
     }
 }
 
-/// Physical range of each front-axle state (magnitude): motor angle rad,
-/// rate rad/s, current (replaced by `max_current`), rack m, m/s, road-wheel
-/// angle rad (about 57 deg), rate rad/s.
-pub const FRONT_AXLE_RANGE: [f64; NX] = [100.0, 1.0e3, 0.0, 0.5, 10.0, 1.0, 50.0];
+/// Physical range (magnitude) of the front-axle motor angle, rad: about 16
+/// turns of the pinion, beyond any rack travel.
+pub const MAX_AXLE_MOTOR_ANGLE: f64 = 100.0;
 
-/// Measurements for one tick.
+/// Longest gap between two steps, in periods, that the controller bridges
+/// by sub-stepping its filters and predicting with its observer. A longer
+/// gap (a stall, a long-stale sample) restarts the filters and the
+/// observer from the new measurement instead: after that long their state
+/// says nothing about the present.
+pub const MAX_GAP_TICKS: u32 = 20;
+
+/// What the engine knows of this tick's front-axle sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AxleStatus {
+    /// A new measurement.
+    #[default]
+    Fresh,
+    /// No new measurement this tick (a late frame): the values are the last
+    /// ones and are not used; the observer predicts.
+    Stale,
+    /// The front axle is lost or faulted: no estimate update, no command.
+    Lost,
+}
+
+/// Front-axle measurements: what the road-wheel drive reports.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct AxleInputs {
+    /// Motor encoder angle at the pinion, rad.
+    pub motor_angle: f64,
+    /// Measured motor current (Iq), A.
+    pub motor_current: f64,
+    /// Whether the values are new.
+    pub status: AxleStatus,
+}
+
+/// Measurements for one tick: only what sensors measure.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Inputs {
     /// Steering-wheel angle from the encoder, rad.
     pub steering_angle: f64,
     /// Steering-wheel motor current i_a1, A.
     pub steering_current: f64,
-    /// Front-axle state `[motor angle, rate, current, rack position,
-    /// velocity, road-wheel angle, rate]`; index 2 is i_a2.
-    pub front_axle: [f64; NX],
+    /// The front-axle drive's measurements.
+    pub front_axle: AxleInputs,
     /// Vehicle speed, km/h.
     pub speed_kmh: f64,
+    /// Periods since the previous step (1 normally; more after skipped
+    /// deadlines or ticks without a fresh steering-wheel sample).
+    pub elapsed_ticks: u32,
     /// Ramp the feedback torque to zero (stop, or a fault upstream).
     pub ramp_down: bool,
     /// Scale on the torque demand before the envelope, clamped to [0, 1]
@@ -80,8 +144,9 @@ impl Default for Inputs {
         Inputs {
             steering_angle: 0.0,
             steering_current: 0.0,
-            front_axle: [0.0; NX],
+            front_axle: AxleInputs::default(),
             speed_kmh: 0.0,
+            elapsed_ticks: 1,
             ramp_down: false,
             torque_scale: 1.0,
         }
@@ -96,12 +161,16 @@ pub struct Outputs {
     pub motor_torque: f64,
     /// Steering-wheel motor voltage (voltage mode; zero in torque mode), V.
     pub steering_voltage: f64,
-    /// Front-axle motor voltage, V.
-    pub front_axle_voltage: f64,
+    /// Front-axle motor command: volts with `front_axle_actuation =
+    /// voltage`, Nm at the pinion with `torque`; zero when the front axle
+    /// is lost.
+    pub front_axle_command: f64,
     /// Road-wheel angle target `steering angle / ratio`, rad.
     pub road_wheel_target: f64,
     /// The target after wheel sync's reference filter, rad.
     pub road_wheel_reference: f64,
+    /// The observer's front-axle estimate after this tick's measurement.
+    pub estimate: Estimate,
     /// The terms of eq. (24).
     pub terms: Terms,
     /// What the envelope did.
@@ -110,34 +179,34 @@ pub struct Outputs {
     pub faults: Faults,
     /// The torque loop's voltage saturated.
     pub torque_loop_saturated: bool,
-    /// The wheel-sync voltage saturated.
+    /// The wheel-sync command saturated.
     pub wheel_sync_saturated: bool,
+    /// The gap was longer than [`MAX_GAP_TICKS`]: filters and observer
+    /// restarted from this tick's measurement.
+    pub restarted: bool,
 }
 
-/// The controller: designed once, stepped every period.
-#[derive(Debug, Clone)]
-pub struct Controller {
+/// Everything designed from the parameters and the configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Design {
     cfg: ControlConfig,
     params: Params,
     dt: f64,
     law: FeedbackLaw,
     loops: [TorqueLoopGains; CELLS],
     fixed_loop: TorqueLoopGains,
-    torque_loop: TorqueLoop,
-    sync_design: WheelSyncDesign,
-    sync: WheelSync,
+    sync: WheelSyncDesign,
+    observer: ObserverDesign,
     envelope: Envelope,
-    faults: Faults,
-    last_good: Inputs,
-    last: Outputs,
 }
 
 fn lqr_err(stage: &'static str) -> impl Fn(LqrError) -> DesignError {
     move |error| DesignError::Lqr { stage, error }
 }
 
-impl Controller {
+impl Design {
     /// Validates and designs everything for plant `params` at period `dt`.
+    /// All design work (Riccati solves, discretization) happens here.
     pub fn new(params: &Params, cfg: &ControlConfig, dt: f64) -> Result<Self, DesignError> {
         params.validate()?;
         cfg.validate()?;
@@ -162,11 +231,12 @@ impl Controller {
             cfg.torque_loop.integral_time,
         )
         .map_err(lqr_err("torque_loop.fixed"))?;
-        let sync_design = wheel_sync::design(
+        let sync = wheel_sync::design(
             &params.front_axle,
             &params.vehicle,
             &params.tire,
             &cfg.wheel_sync,
+            cfg.front_axle_actuation,
             dt,
         )
         .map_err(|e| match e {
@@ -176,6 +246,8 @@ impl Controller {
             },
             WheelSyncError::SingularEquilibrium => DesignError::SingularEquilibrium,
         })?;
+        let observer = observer::design(&params.front_axle, &cfg.observer, dt)
+            .map_err(DesignError::Observer)?;
         let law = FeedbackLaw::new(
             cfg.torque_map,
             cfg.compensation,
@@ -185,26 +257,27 @@ impl Controller {
             cfg.signed_rms_time,
             dt,
         )?;
-        Ok(Controller {
+        Ok(Design {
             cfg: *cfg,
             params: *params,
             dt,
             law,
             loops,
             fixed_loop,
-            torque_loop: TorqueLoop::default(),
-            sync_design,
-            sync: WheelSync::default(),
+            sync,
+            observer,
             envelope: Envelope::new(cfg.envelope, dt)?,
-            faults: Faults::NONE,
-            last_good: Inputs::default(),
-            last: Outputs::default(),
         })
     }
 
-    /// The configuration in use.
+    /// The configuration.
     pub fn config(&self) -> &ControlConfig {
         &self.cfg
+    }
+
+    /// The plant parameters designed for.
+    pub fn params(&self) -> &Params {
+        &self.params
     }
 
     /// The period, s.
@@ -224,12 +297,168 @@ impl Controller {
 
     /// The wheel-sync design.
     pub fn wheel_sync_design(&self) -> &WheelSyncDesign {
-        &self.sync_design
+        &self.sync
     }
 
-    /// The envelope.
+    /// The observer design.
+    pub fn observer_design(&self) -> &ObserverDesign {
+        &self.observer
+    }
+
+    /// The envelope (parameters and limits).
     pub fn envelope(&self) -> &Envelope {
         &self.envelope
+    }
+
+    /// The front-axle command limit: the supply voltage in voltage mode,
+    /// the torque limit in torque mode.
+    pub fn front_axle_limit(&self) -> f64 {
+        match self.cfg.front_axle_actuation {
+            Actuation::Voltage => self.params.front_axle.motor.voltage_limit,
+            Actuation::Torque => self.sync.command_limit(),
+        }
+    }
+}
+
+/// The controller's state: what a step reads and writes besides its inputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerState {
+    law: FeedbackLaw,
+    torque_loop: TorqueLoop,
+    sync: WheelSync,
+    observer: Observer,
+    envelope: Envelope,
+    faults: Faults,
+    last_good: Inputs,
+    stepped: bool,
+}
+
+impl ControllerState {
+    /// The state at rest for `design`: filters unprimed, integrators zero,
+    /// no torque, no fault.
+    pub fn new(design: &Design) -> Self {
+        ControllerState {
+            law: design.law,
+            torque_loop: TorqueLoop::default(),
+            sync: WheelSync::default(),
+            observer: Observer::default(),
+            envelope: design.envelope,
+            faults: Faults::NONE,
+            last_good: Inputs::default(),
+            stepped: false,
+        }
+    }
+
+    /// Latched faults.
+    pub fn faults(&self) -> Faults {
+        self.faults
+    }
+
+    /// The observer's present estimate.
+    pub fn estimate(&self) -> Estimate {
+        self.observer.estimate()
+    }
+
+    /// The envelope's present output, Nm.
+    pub fn torque(&self) -> f64 {
+        self.envelope.output()
+    }
+}
+
+/// The controller: a design and the state it runs.
+#[derive(Debug, Clone, Copy)]
+pub struct Controller {
+    design: Design,
+    state: ControllerState,
+    last: Outputs,
+}
+
+impl Controller {
+    /// Validates and designs everything for plant `params` at period `dt`;
+    /// the state starts at rest.
+    pub fn new(params: &Params, cfg: &ControlConfig, dt: f64) -> Result<Self, DesignError> {
+        Ok(Controller::from_design(Design::new(params, cfg, dt)?))
+    }
+
+    /// A controller at rest running `design`.
+    pub fn from_design(design: Design) -> Self {
+        let state = ControllerState::new(&design);
+        Controller::from_parts(design, state)
+    }
+
+    /// A controller running `design` from `state` (replay: a recorded
+    /// state and the recorded inputs reproduce the recorded outputs).
+    pub fn from_parts(design: Design, state: ControllerState) -> Self {
+        Controller {
+            design,
+            state,
+            last: Outputs::default(),
+        }
+    }
+
+    /// The design in use.
+    pub fn design(&self) -> &Design {
+        &self.design
+    }
+
+    /// The state (before the next step).
+    pub fn state(&self) -> &ControllerState {
+        &self.state
+    }
+
+    /// Replaces the design at a tick boundary, keeping the state: filters,
+    /// integrators, the observer's estimate and the envelope's output carry
+    /// over, so the torque continues from where it was (the envelope still
+    /// slews any change). Refused when the new design changes the period or
+    /// an actuation mode. Returns the old design.
+    pub fn swap_design(&mut self, new: Design) -> Result<Design, DesignError> {
+        let old = &self.design;
+        if new.dt != old.dt {
+            return Err(DesignError::Incompatible("period"));
+        }
+        if new.cfg.actuation != old.cfg.actuation {
+            return Err(DesignError::Incompatible("actuation"));
+        }
+        if new.cfg.front_axle_actuation != old.cfg.front_axle_actuation {
+            return Err(DesignError::Incompatible("front_axle_actuation"));
+        }
+        let mut law = new.law;
+        law.carry_state_from(&self.state.law);
+        let mut envelope = new.envelope;
+        envelope.carry_state_from(&self.state.envelope);
+        self.state.law = law;
+        self.state.envelope = envelope;
+        Ok(core::mem::replace(&mut self.design, new))
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &ControlConfig {
+        &self.design.cfg
+    }
+
+    /// The period, s.
+    pub fn dt(&self) -> f64 {
+        self.design.dt
+    }
+
+    /// The torque-loop designs, one per Table 4 cell.
+    pub fn torque_loop_designs(&self) -> &[TorqueLoopGains; CELLS] {
+        &self.design.loops
+    }
+
+    /// The torque-loop design used with fixed gains.
+    pub fn fixed_torque_loop_design(&self) -> &TorqueLoopGains {
+        &self.design.fixed_loop
+    }
+
+    /// The wheel-sync design.
+    pub fn wheel_sync_design(&self) -> &WheelSyncDesign {
+        &self.design.sync
+    }
+
+    /// The envelope (parameters, limits and present output).
+    pub fn envelope(&self) -> &Envelope {
+        &self.state.envelope
     }
 
     /// Last outputs.
@@ -239,131 +468,216 @@ impl Controller {
 
     /// Latched faults.
     pub fn faults(&self) -> Faults {
-        self.faults
+        self.state.faults
     }
 
     /// Clears latched faults (an operator action, never automatic) and
-    /// restarts every filter and integrator from rest, so nothing of the
-    /// faulty period survives. The torque restarts from zero.
+    /// restarts every filter, integrator and the observer from rest, so
+    /// nothing of the faulty period survives. The torque restarts from zero.
     pub fn clear_faults(&mut self) {
-        self.faults = Faults::NONE;
-        self.law.reset();
-        self.torque_loop.reset();
-        self.sync.reset();
-        self.envelope.reset();
+        let s = &mut self.state;
+        s.faults = Faults::NONE;
+        s.law.reset();
+        s.torque_loop.reset();
+        s.sync.reset();
+        s.observer.reset();
+        s.envelope.reset();
     }
 
-    /// Checks and sanitizes inputs: a non-finite value is replaced by the
-    /// last good one and raises [`Faults::NON_FINITE`]; a finite value
-    /// outside its physical range is clamped to it and raises
-    /// [`Faults::OUT_OF_RANGE`]. Only sanitized values reach the filters and
-    /// integrators, so one wild sample cannot poison their state.
-    fn sanitize(&mut self, i: &Inputs) -> Inputs {
-        let mut s = *i;
-        let mut fault = Faults::NONE;
-        let mut fix = |v: &mut f64, good: f64, lo: f64, hi: f64| {
-            if !v.is_finite() {
-                *v = good;
-                fault.insert(Faults::NON_FINITE);
-            } else if *v < lo || *v > hi {
-                *v = v.clamp(lo, hi);
-                fault.insert(Faults::OUT_OF_RANGE);
-            }
-        };
-        let g = self.last_good;
-        let max_angle = self.cfg.max_wheel_angle_deg.to_radians();
-        let max_i = self.cfg.max_current;
-        fix(
-            &mut s.steering_angle,
-            g.steering_angle,
-            -max_angle,
-            max_angle,
-        );
-        fix(&mut s.steering_current, g.steering_current, -max_i, max_i);
-        fix(&mut s.speed_kmh, g.speed_kmh, 0.0, 300.0);
-        for (k, (v, range)) in s.front_axle.iter_mut().zip(FRONT_AXLE_RANGE).enumerate() {
-            let m = if k == 2 { max_i } else { range };
-            fix(v, g.front_axle[k], -m, m);
-        }
-        self.faults.insert(fault);
-        self.last_good = s;
-        s
-    }
-
-    /// One period. O(1), allocation-free, panic-free; every output finite.
+    /// One period. O(1) (at most [`MAX_GAP_TICKS`] filter sub-steps),
+    /// allocation-free, panic-free; every output finite.
     pub fn step(&mut self, raw: &Inputs) -> Outputs {
-        let inp = self.sanitize(raw);
+        let d = &self.design;
+        let s = &mut self.state;
+        let prev = s.last_good;
+        let inp = sanitize(d, s, raw);
+        let n = raw.elapsed_ticks.max(1);
+        let restarted = s.stepped && n > MAX_GAP_TICKS;
+        if restarted {
+            s.law.reset();
+            s.observer.reset();
+        }
+        // sub-steps that bridge a gap (none on a first step or a restart)
+        let sub = if !s.stepped || restarted { 1 } else { n };
+        let elapsed = d.dt * sub as f64;
+        s.stepped = true;
         let v = inp.speed_kmh.clamp(0.0, 300.0);
-        let sched = self.cfg.schedule.at(v, inp.steering_angle.to_degrees());
-        let (k_feel, gains) = match self.cfg.scheduling {
+        let sched = d.cfg.schedule.at(v, inp.steering_angle.to_degrees());
+        let (k_feel, gains) = match d.cfg.scheduling {
             Scheduling::Table4 => {
-                let a = &self.loops[sched.lower];
-                let b = &self.loops[sched.lower + 1];
+                let a = &d.loops[sched.lower];
+                let b = &d.loops[sched.lower + 1];
                 let mut g = *a;
                 g.k_i = a.k_i + sched.w * (b.k_i - a.k_i);
                 g.k_z = a.k_z + sched.w * (b.k_z - a.k_z);
                 (sched.k_feel, g)
             }
-            Scheduling::Fixed => (self.cfg.fixed.k_feel, self.fixed_loop),
+            Scheduling::Fixed => (d.cfg.fixed.k_feel, d.fixed_loop),
         };
-        let d = self.law.derivatives(inp.steering_angle);
-        let mut terms = self.law.step(
-            &d,
+        // the law's filters see the measurements between the two samples
+        // linearly interpolated (a gap of n periods is not one period of
+        // motion); the last sub-step is this tick's sample
+        let axle_fresh = inp.front_axle.status == AxleStatus::Fresh;
+        for k in 1..sub {
+            let w = k as f64 / sub as f64;
+            let lerp = |a: f64, b: f64| a + w * (b - a);
+            let angle = lerp(prev.steering_angle, inp.steering_angle);
+            let dk = s.law.derivatives(angle);
+            s.law.step(
+                &dk,
+                angle,
+                v,
+                lerp(prev.steering_current, inp.steering_current),
+                if axle_fresh {
+                    lerp(prev.front_axle.motor_current, inp.front_axle.motor_current)
+                } else {
+                    inp.front_axle.motor_current
+                },
+                k_feel,
+            );
+        }
+        let dr = s.law.derivatives(inp.steering_angle);
+        let mut terms = s.law.step(
+            &dr,
             inp.steering_angle,
             v,
             inp.steering_current,
-            inp.front_axle[2],
+            inp.front_axle.motor_current,
             k_feel,
         );
         if !terms.tau_total.is_finite() {
-            self.faults.insert(Faults::NON_FINITE);
+            s.faults.insert(Faults::NON_FINITE);
             terms.tau_total = 0.0;
         }
         if inp.ramp_down {
-            self.faults.insert(Faults::RAMP_REQUESTED);
+            s.faults.insert(Faults::RAMP_REQUESTED);
         }
-        let ramp = !self.faults.is_empty();
+        let ramp = !s.faults.is_empty();
         let scale = if raw.torque_scale.is_finite() {
             raw.torque_scale.clamp(0.0, 1.0)
         } else {
             0.0
         };
-        let (motor_torque, env) = self.envelope.step(-terms.tau_total * scale, v, ramp);
-        let sw = &self.params.steering_wheel;
-        let (steering_voltage, tl_sat) = match self.cfg.actuation {
-            Actuation::Voltage => self.torque_loop.step(
+        let (motor_torque, env) = s.envelope.step(-terms.tau_total * scale, v, ramp);
+        let sw = &d.params.steering_wheel;
+        let (steering_voltage, tl_sat) = match d.cfg.actuation {
+            Actuation::Voltage => s.torque_loop.step(
                 &gains,
                 sw,
-                self.dt,
+                elapsed,
                 motor_torque,
                 inp.steering_current,
-                d.rate,
+                dr.rate,
             ),
             Actuation::Torque => (0.0, false),
         };
-        let target = inp.steering_angle / self.params.steering_ratio;
-        let x = SVector::<f64, NX>::from_column_slice(&inp.front_axle);
-        let (fa_v, ws_sat) = self.sync.step(
-            &self.sync_design,
-            &x,
-            target,
-            v,
-            self.params.front_axle.motor.voltage_limit,
-            self.dt,
-        );
+        // front axle: the observer turns the motor encoder and current into
+        // the full mechanical state and the road torque
+        let k2 = d.params.front_axle.motor.motor_constant;
+        let torque_now = k2 * inp.front_axle.motor_current;
+        let torque_prev = k2 * prev.front_axle.motor_current;
+        let (estimate, usable) = match inp.front_axle.status {
+            AxleStatus::Fresh => {
+                for _ in 1..sub {
+                    s.observer.predict(&d.observer, torque_prev);
+                }
+                let e = s
+                    .observer
+                    .step(&d.observer, torque_now, inp.front_axle.motor_angle);
+                (e, true)
+            }
+            AxleStatus::Stale if s.observer.is_primed() => {
+                let mut e = s.observer.estimate();
+                for _ in 0..sub {
+                    e = s.observer.predict(&d.observer, torque_prev);
+                }
+                (e, true)
+            }
+            _ => (s.observer.estimate(), false),
+        };
+        let target = inp.steering_angle / d.params.steering_ratio;
+        let (fa_cmd, ws_sat) = if usable {
+            let x = SVector::<f64, NX>::from([
+                estimate.motor_angle,
+                estimate.motor_rate,
+                inp.front_axle.motor_current,
+                estimate.rack_position,
+                estimate.rack_velocity,
+                estimate.road_wheel_angle,
+                estimate.road_wheel_rate,
+            ]);
+            s.sync
+                .step(&d.sync, &x, target, v, d.front_axle_limit(), elapsed)
+        } else {
+            (0.0, false)
+        };
         let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
         self.last = Outputs {
             motor_torque,
             steering_voltage: finite_or_zero(steering_voltage),
-            front_axle_voltage: finite_or_zero(fa_v),
+            front_axle_command: finite_or_zero(fa_cmd),
             road_wheel_target: target,
-            road_wheel_reference: self.sync.reference(),
+            road_wheel_reference: s.sync.reference(),
+            estimate,
             terms,
             envelope: env,
-            faults: self.faults,
+            faults: s.faults,
             torque_loop_saturated: tl_sat,
             wheel_sync_saturated: ws_sat,
+            restarted,
         };
         self.last
     }
+}
+
+/// Checks and sanitizes inputs: a non-finite value is replaced by the last
+/// good one and raises [`Faults::NON_FINITE`]; a finite value outside its
+/// physical range is clamped to it and raises [`Faults::OUT_OF_RANGE`]. A
+/// front-axle sample that is not fresh is replaced by the last good one
+/// without a fault (its status says so). Only sanitized values reach the
+/// filters, the observer and the integrators, so one wild sample cannot
+/// poison their state.
+fn sanitize(d: &Design, s: &mut ControllerState, i: &Inputs) -> Inputs {
+    let mut out = *i;
+    let mut fault = Faults::NONE;
+    let mut fix = |v: &mut f64, good: f64, lo: f64, hi: f64| {
+        if !v.is_finite() {
+            *v = good;
+            fault.insert(Faults::NON_FINITE);
+        } else if *v < lo || *v > hi {
+            *v = v.clamp(lo, hi);
+            fault.insert(Faults::OUT_OF_RANGE);
+        }
+    };
+    let g = s.last_good;
+    let max_angle = d.cfg.max_wheel_angle_deg.to_radians();
+    let max_i = d.cfg.max_current;
+    fix(
+        &mut out.steering_angle,
+        g.steering_angle,
+        -max_angle,
+        max_angle,
+    );
+    fix(&mut out.steering_current, g.steering_current, -max_i, max_i);
+    fix(&mut out.speed_kmh, g.speed_kmh, 0.0, 300.0);
+    if out.front_axle.status == AxleStatus::Fresh {
+        fix(
+            &mut out.front_axle.motor_angle,
+            g.front_axle.motor_angle,
+            -MAX_AXLE_MOTOR_ANGLE,
+            MAX_AXLE_MOTOR_ANGLE,
+        );
+        fix(
+            &mut out.front_axle.motor_current,
+            g.front_axle.motor_current,
+            -max_i,
+            max_i,
+        );
+    } else {
+        out.front_axle.motor_angle = g.front_axle.motor_angle;
+        out.front_axle.motor_current = g.front_axle.motor_current;
+    }
+    s.faults.insert(fault);
+    s.last_good = out;
+    out
 }

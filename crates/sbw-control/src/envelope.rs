@@ -217,6 +217,14 @@ impl Envelope {
         (self.out, rep)
     }
 
+    /// Takes over the output and the limit in force from `old`, keeping
+    /// this envelope's parameters (a retune never makes the output jump:
+    /// the next step slews from where the old envelope left it).
+    pub fn carry_state_from(&mut self, old: &Envelope) {
+        self.out = old.out;
+        self.limit = old.limit;
+    }
+
     /// Resets the output to zero.
     pub fn reset(&mut self) {
         self.out = 0.0;

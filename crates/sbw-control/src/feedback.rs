@@ -156,6 +156,15 @@ impl FeedbackLaw {
         self.mean = 0.0;
     }
 
+    /// Takes over the filter states and the mean of `old`, keeping this
+    /// law's parameters (a retune at a tick boundary).
+    pub fn carry_state_from(&mut self, old: &FeedbackLaw) {
+        self.lp1.carry_state_from(&old.lp1);
+        self.lp2.carry_state_from(&old.lp2);
+        self.diff.carry_state_from(&old.diff);
+        self.mean = old.mean;
+    }
+
     /// Filtered derivatives of the last step (for the back-EMF feed-forward).
     pub fn derivatives(&mut self, angle: f64) -> Derivatives {
         self.diff.step(angle)

@@ -62,6 +62,15 @@ impl LowPass2 {
         self.primed = false;
     }
 
+    /// Takes over the dynamic state (delays, priming) of `old`, keeping
+    /// this filter's coefficients: a retuned filter continues where the old
+    /// one was instead of restarting.
+    pub fn carry_state_from(&mut self, old: &LowPass2) {
+        self.z1 = old.z1;
+        self.z2 = old.z2;
+        self.primed = old.primed;
+    }
+
     /// Filters one sample. The first sample primes the filter at its steady
     /// state, so it starts without a transient.
     #[inline]
@@ -144,6 +153,12 @@ impl Differentiator {
     /// Forgets the state; the next sample primes it again.
     pub fn unprime(&mut self) {
         self.primed = false;
+    }
+
+    /// Takes over the filter state of `old`, keeping this one's design.
+    pub fn carry_state_from(&mut self, old: &Differentiator) {
+        self.x = old.x;
+        self.primed = old.primed;
     }
 
     /// Resets to rest at angle `theta`.

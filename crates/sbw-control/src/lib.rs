@@ -28,11 +28,15 @@ pub mod envelope;
 pub mod feedback;
 pub mod filter;
 pub mod lqr;
+pub mod observer;
 pub mod schedule;
 pub mod torque_loop;
 pub mod torque_map;
 pub mod wheel_sync;
 
 pub use config::ControlConfig;
-pub use controller::{Controller, DesignError, Inputs, Outputs};
+pub use controller::{
+    AxleInputs, AxleStatus, Controller, ControllerState, Design, DesignError, Inputs, Outputs,
+};
 pub use envelope::Faults;
+pub use observer::{Estimate, Observer, ObserverDesign, ObserverError, ObserverTuning};

@@ -4,13 +4,24 @@
 //!
 //! It feeds back the full 7-state front axle. In the paper's HIL set-up the
 //! front axle is simulated, so every state is available; a real road-wheel
-//! actuator would need an observer, which this crate does not provide.
+//! actuator measures only the motor angle and current, and
+//! [`crate::observer`] estimates the rest.
 //!
-//! Design model: the 7-state front axle of `sbw_model::front_axle` with the
-//! aligning stiffness `C_f (t_p + t_m) mu_design` on the road wheels (the
-//! part of the aligning torque that depends on the road-wheel angle; the
-//! part from yaw rate and sideslip is a disturbance), discretized exactly
-//! and augmented with the integral of the road-wheel angle error.
+//! Two actuation modes ([`Actuation`]), one design type and one step:
+//!
+//! - Voltage: we command the motor voltage. Design model: the 7-state front
+//!   axle of `sbw_model::front_axle`.
+//! - Torque: the drive closes its own current loop and takes a motor torque
+//!   (Nm). Design model: the mechanical part (6 states, the torque an
+//!   input), kept in the 7-state layout with the current as a dummy state
+//!   (row and column zero, no weight), so its gain on the current is zero
+//!   and the step is the same code.
+//!
+//! Design model in both: the aligning stiffness `C_f (t_p + t_m) mu_design`
+//! on the road wheels (the part of the aligning torque that depends on the
+//! road-wheel angle; the part from yaw rate and sideslip is a disturbance),
+//! discretized exactly and augmented with the integral of the road-wheel
+//! angle error.
 //!
 //! Zero steady-state error comes from both: feed-forward of the front
 //! axle's equilibrium for the target angle (`x_ref = N_x(V) d*`,
@@ -21,20 +32,33 @@
 //! friction other than `mu_design`, parameter error). The control is
 //!
 //! ```text
-//! V = N_u(V) d* - K_x (x - N_x(V) d*) - K_z z,   z+ = z + dt clamp(d_f - d*, band)
+//! u = N_u(V) d* - K_x (x - N_x(V) d*) - K_z z,   z+ = z + dt clamp(d_f - d*, band)
 //! ```
+//!
+//! with `u` the voltage or the torque, `dt` the time since the previous
+//! step (a multiple of the period after skipped deadlines),
 //!
 //! where `d*` is the target after a first-order reference filter
 //! (`reference_time`, 10 ms): a two-degree-of-freedom design that keeps the
 //! feedback stiff against the road while a fast steer does not ring the
 //! lightly damped wheel-on-linkage mode.
 //!
-//! clamped to the supply; the integrator holds while the voltage saturates
-//! in the direction it would push (no wind-up).
+//! `u` is clamped to the command limit (the supply voltage, or the torque
+//! limit [`WheelSyncDesign::command_limit`]); the integrator holds while the
+//! command saturates in the direction it would push (no wind-up).
+//!
+//! Torque limit: the stall torque `k V_lim / R` times
+//! `max_current_fraction`, the most torque the supply can produce at rest
+//! (the voltage design already treats `max_current_fraction` of the stall
+//! current as the largest acceptable current); a drive's own current limit,
+//! when lower, belongs in that fraction.
 
+use crate::config::Actuation;
 use crate::lqr::{bryson, dare, LqrError};
 use nalgebra::{SMatrix, SVector};
-use sbw_model::{front_axle::FrontAxleParams, tire::TireParams, vehicle::VehicleParams};
+use sbw_model::{
+    front_axle::FrontAxleParams, tire::TireParams, vehicle::VehicleParams, StateSpace,
+};
 
 /// Front-axle state size.
 pub const NX: usize = 7;
@@ -118,25 +142,39 @@ impl WheelSyncTuning {
 /// The designed wheel-synchronization controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WheelSyncDesign {
-    /// Discrete augmented design model `Ad`.
+    /// What the command is: volts or Nm.
+    pub mode: Actuation,
+    /// Discrete augmented design model `Ad` (torque mode: the current,
+    /// index 2, is a dummy state with row and column zero).
     pub ad: SMatrix<f64, NA, NA>,
-    /// Discrete augmented design model `Bd`.
+    /// Discrete augmented design model `Bd` (per V, or per Nm).
     pub bd: SMatrix<f64, NA, 1>,
     /// Bryson `Q`.
     pub q: SMatrix<f64, NA, NA>,
     /// Bryson `R`.
     pub r: SMatrix<f64, 1, 1>,
-    /// LQR gain `[K_x, K_z]`.
+    /// LQR gain `[K_x, K_z]` (torque mode: zero on the current).
     pub k: SMatrix<f64, 1, NA>,
     /// Equilibrium state per radian of road-wheel target, at speeds
-    /// `0, FF_STEP_KMH, 2 FF_STEP_KMH, ...`.
+    /// `0, FF_STEP_KMH, 2 FF_STEP_KMH, ...` (index 2: the equilibrium
+    /// current, in both modes).
     pub n_x: [SVector<f64, NX>; FF_SPEEDS],
-    /// Equilibrium voltage per radian of road-wheel target, same speeds.
+    /// Equilibrium command (voltage, or motor torque) per radian of
+    /// road-wheel target, same speeds.
     pub n_u: [f64; FF_SPEEDS],
-    /// Reference filter coefficient `1 - exp(-dt / reference_time)`.
+    /// Reference filter coefficient `1 - exp(-dt / reference_time)` for one
+    /// period.
     pub reference_alpha: f64,
+    /// Reference filter time constant, s (0: none).
+    pub reference_time: f64,
     /// The integrator's input is the error clamped to +/- this, rad.
     pub integral_band: f64,
+    /// Command limit: the supply voltage (V) or the torque limit (Nm).
+    pub limit: f64,
+    /// Motor constant `k`, Nm/A.
+    pub motor_constant: f64,
+    /// The period designed for, s.
+    pub dt: f64,
 }
 
 /// Why the wheel-sync design failed.
@@ -208,6 +246,14 @@ fn equilibrium(
 }
 
 impl WheelSyncDesign {
+    /// The command limit to pass to [`WheelSync::step`]: the supply voltage
+    /// in voltage mode, `k V_lim / R * max_current_fraction` (Nm) in torque
+    /// mode.
+    #[inline]
+    pub fn command_limit(&self) -> f64 {
+        self.limit
+    }
+
     /// Interpolated feed-forward `(N_x, N_u)` at `v_kmh`.
     #[inline]
     pub fn feedforward(&self, v_kmh: f64) -> (SVector<f64, NX>, f64) {
@@ -221,34 +267,46 @@ impl WheelSyncDesign {
     }
 }
 
-/// Designs the controller at period `dt`.
+/// Designs the controller at period `dt` for actuation `mode`.
 pub fn design(
     axle: &FrontAxleParams,
     vehicle: &VehicleParams,
     tire: &TireParams,
     tuning: &WheelSyncTuning,
+    mode: Actuation,
     dt: f64,
 ) -> Result<WheelSyncDesign, WheelSyncError> {
-    let mut ss = axle.state_space();
+    let fa = axle.state_space();
+    let m = &axle.motor;
+    let k_m = m.motor_constant;
     let c = vehicle.c_f * tire.total_trail() * tuning.mu_design;
-    ss.a[(6, 5)] -= c / axle.wheel_inertia;
-    let d = ss
-        .discretize(dt)
-        .map_err(|_| WheelSyncError::Lqr(LqrError::NonFinite))?;
+    let mut a = fa.a;
+    a[(6, 5)] -= c / axle.wheel_inertia;
+    let stall_current = m.voltage_limit / m.resistance * tuning.max_current_fraction;
+    let inf = f64::INFINITY;
+    let bad = |_| WheelSyncError::Lqr(LqrError::NonFinite);
+    let (d_ad, d_bd, max_current, limit) = match mode {
+        Actuation::Voltage => {
+            let d = StateSpace { a, b: fa.b }.discretize(dt).map_err(bad)?;
+            let bd = d.bd.fixed_view::<NX, 1>(0, 0).into_owned();
+            (d.ad, bd, stall_current, m.voltage_limit)
+        }
+        Actuation::Torque => {
+            let mut d = torque_model(&a, k_m).discretize(dt).map_err(bad)?;
+            drop_current(&mut d.ad, &mut d.bd);
+            (d.ad, d.bd, inf, k_m * stall_current)
+        }
+    };
     let mut ad = SMatrix::<f64, NA, NA>::zeros();
-    ad.fixed_view_mut::<NX, NX>(0, 0).copy_from(&d.ad);
+    ad.fixed_view_mut::<NX, NX>(0, 0).copy_from(&d_ad);
     ad[(NX, 5)] = dt;
     ad[(NX, NX)] = 1.0;
     let mut bd = SMatrix::<f64, NA, 1>::zeros();
-    bd.fixed_view_mut::<NX, 1>(0, 0)
-        .copy_from(&d.bd.fixed_view::<NX, 1>(0, 0));
-    let m = &axle.motor;
-    let inf = f64::INFINITY;
-    let stall = m.voltage_limit / m.resistance * tuning.max_current_fraction;
+    bd.fixed_view_mut::<NX, 1>(0, 0).copy_from(&d_bd);
     let q = bryson(&[
         inf,
         tuning.max_motor_rate,
-        stall,
+        max_current,
         inf,
         inf,
         tuning.max_road_wheel_error_deg.to_radians(),
@@ -256,12 +314,17 @@ pub fn design(
         tuning.max_integral_deg_s.to_radians(),
     ])
     .map_err(WheelSyncError::Lqr)?;
-    let r = bryson(&[m.voltage_limit]).map_err(WheelSyncError::Lqr)?;
+    let r = bryson(&[limit]).map_err(WheelSyncError::Lqr)?;
     let lqr = dare(&ad, &bd, &q, &r).map_err(WheelSyncError::Lqr)?;
+    let mut k = lqr.k;
+    if mode == Actuation::Torque {
+        // exactly zero already (the dummy column of Ad is zero); say so
+        k[(0, 2)] = 0.0;
+    }
     // Feed-forward table: the steady state for a held target at each
     // tabulated speed, with the aligning stiffness the car really shows in
-    // steady cornering at that speed.
-    let fa = axle.state_space();
+    // steady cornering at that speed. The mechanical equilibrium is the same
+    // in both modes; at rest the voltage is `R i` and the torque `k i`.
     let mut n_x = [SVector::<f64, NX>::zeros(); FF_SPEEDS];
     let mut n_u = [0.0; FF_SPEEDS];
     for i in 0..FF_SPEEDS {
@@ -269,23 +332,55 @@ pub fn design(
         let c = steady_aligning_stiffness(vehicle, tire, tuning.mu_design, v);
         let (x, u) = equilibrium(&fa, c / axle.wheel_inertia)?;
         n_x[i] = x;
-        n_u[i] = u;
+        n_u[i] = match mode {
+            Actuation::Voltage => u,
+            Actuation::Torque => k_m * x[2],
+        };
     }
     Ok(WheelSyncDesign {
+        mode,
         ad,
         bd,
         q,
         r,
-        k: lqr.k,
+        k,
         n_x,
         n_u,
         integral_band: tuning.integral_band_deg.to_radians(),
-        reference_alpha: if tuning.reference_time > 0.0 {
-            1.0 - libm::exp(-dt / tuning.reference_time)
-        } else {
-            1.0
-        },
+        reference_alpha: reference_alpha(tuning.reference_time, dt),
+        reference_time: tuning.reference_time,
+        limit,
+        motor_constant: k_m,
+        dt,
     })
+}
+
+/// `1 - exp(-dt / time)`, 1 without a filter.
+fn reference_alpha(time: f64, dt: f64) -> f64 {
+    if time > 0.0 {
+        1.0 - libm::exp(-dt / time)
+    } else {
+        1.0
+    }
+}
+
+/// The model `a` (N states, current at index 2) with an ideal current
+/// drive: the motor torque `tau = k i` is the input, the current a dummy
+/// state (row and column zero).
+fn torque_model<const N: usize>(a: &SMatrix<f64, N, N>, k: f64) -> StateSpace<N, 1> {
+    let b = a.fixed_view::<N, 1>(0, 2) / k;
+    let mut a = *a;
+    a.row_mut(2).fill(0.0);
+    a.column_mut(2).fill(0.0);
+    StateSpace { a, b }
+}
+
+/// Zeros the dummy current's row and column of a discretized torque model
+/// (its `exp(0) = 1` on the diagonal becomes 0: no dynamics at all).
+fn drop_current<const N: usize>(ad: &mut SMatrix<f64, N, N>, bd: &mut SMatrix<f64, N, 1>) {
+    ad.row_mut(2).fill(0.0);
+    ad.column_mut(2).fill(0.0);
+    bd[2] = 0.0;
 }
 
 /// Wheel-sync state (the integral and the reference filter).
@@ -297,13 +392,19 @@ pub struct WheelSync {
 }
 
 impl WheelSync {
-    /// One tick: the front-axle voltage for road-wheel target `raw_target`
-    /// (rad) at speed `v_kmh`, given the measured front-axle state `x` and
-    /// the supply limit.
+    /// One tick: the front-axle command for road-wheel target `raw_target`
+    /// (rad) at speed `v_kmh`, given the front-axle state `x` (measured or
+    /// estimated; index 2, the current, is unused in torque mode) and the
+    /// command limit `limit` ([`WheelSyncDesign::command_limit`], or a lower
+    /// one). `dt` is the time since the previous step, s: a multiple of the
+    /// period after skipped deadlines; the integrator and the reference
+    /// filter advance by it (a non-finite or negative `dt` advances them by
+    /// nothing).
     /// The target first passes a first-order reference filter of time
     /// constant `d.reference_time` (two-degree-of-freedom design: the
     /// feedback stays stiff against the road, a fast steer does not excite
-    /// the wheel-on-linkage mode). Returns `(voltage, saturated)`.
+    /// the wheel-on-linkage mode). Returns `(command, saturated)`, the
+    /// command in volts (voltage mode) or Nm (torque mode).
     #[inline]
     pub fn step(
         &mut self,
@@ -314,11 +415,17 @@ impl WheelSync {
         limit: f64,
         dt: f64,
     ) -> (f64, bool) {
+        let dt = if dt.is_finite() && dt > 0.0 { dt } else { 0.0 };
         if !self.primed {
             self.reference = raw_target;
             self.primed = true;
         }
-        self.reference += d.reference_alpha * (raw_target - self.reference);
+        let alpha = if dt == d.dt {
+            d.reference_alpha
+        } else {
+            reference_alpha(d.reference_time, dt)
+        };
+        self.reference += alpha * (raw_target - self.reference);
         let target = self.reference;
         let (n_x, n_u) = d.feedforward(v_kmh);
         let xt = x - n_x * target;
@@ -335,7 +442,10 @@ impl WheelSync {
         // integrator up into an overshoot), and not while the voltage
         // saturates in the direction integrating would push (integrating dz
         // changes u by -K_z dz).
-        if libm::fabs(e) <= d.integral_band && !(sat && -d.k[(0, NX)] * dz * u > 0.0) {
+        if libm::fabs(e) <= d.integral_band
+            && dz.is_finite()
+            && !(sat && -d.k[(0, NX)] * dz * u > 0.0)
+        {
             self.z += dz;
         }
         (u.clamp(-limit, limit), sat)
@@ -351,12 +461,19 @@ impl WheelSync {
     pub fn reference(&self) -> f64 {
         self.reference
     }
+
+    /// The integral of the road-wheel error `z`, rad s.
+    pub fn integral(&self) -> f64 {
+        self.z
+    }
 }
 
-/// Closed loop of this controller around the full 9-state road-wheel plant
-/// (`sbw_model::plant`) at the plant's operating point, regulating to zero:
-/// state `[plant x (9), z]`. Its spectral radius below 1 proves the design
-/// stabilizes the real coupled plant, not just its design model.
+/// Closed loop of a voltage-mode design around the full 9-state road-wheel
+/// plant (`sbw_model::plant`) at the plant's operating point, regulating to
+/// zero: state `[plant x (9), z]`. Its spectral radius below 1 proves the
+/// design stabilizes the real coupled plant, not just its design model.
+/// The plant's first input is the voltage, so a torque-mode design needs
+/// [`closed_loop_with_plant_torque`] (or [`closed_loop`], which picks).
 pub fn closed_loop_with_plant(
     d: &WheelSyncDesign,
     plant: &sbw_model::Discrete<{ sbw_model::plant::N }, 2>,
@@ -374,4 +491,165 @@ pub fn closed_loop_with_plant(
     cl[(P, 5)] = dt;
     cl[(P, P)] = 1.0;
     cl
+}
+
+/// Closed loop of a torque-mode design around the full 9-state road-wheel
+/// plant `plant` (continuous, `sbw_model::plant::coupled_state_space`)
+/// driven by an ideal current-controlled drive: the command `tau` held over
+/// a period is the current `tau / k`, so the current is replaced by the
+/// torque input (it becomes a dummy state, row and column zero). State
+/// `[plant x (9), z]`, regulating to zero.
+pub fn closed_loop_with_plant_torque(
+    d: &WheelSyncDesign,
+    plant: &StateSpace<{ sbw_model::plant::N }, 2>,
+    dt: f64,
+) -> Result<SMatrix<f64, 10, 10>, WheelSyncError> {
+    const P: usize = sbw_model::plant::N;
+    let mut disc = torque_model(&plant.a, d.motor_constant)
+        .discretize(dt)
+        .map_err(|_| WheelSyncError::Lqr(LqrError::NonFinite))?;
+    drop_current(&mut disc.ad, &mut disc.bd);
+    let mut cl = SMatrix::<f64, 10, 10>::zeros();
+    cl.fixed_view_mut::<P, P>(0, 0).copy_from(&disc.ad);
+    for i in 0..P {
+        for j in 0..NX {
+            cl[(i, j)] -= disc.bd[i] * d.k[(0, j)];
+        }
+        cl[(i, P)] = -disc.bd[i] * d.k[(0, NX)];
+    }
+    cl[(P, 5)] = dt;
+    cl[(P, P)] = 1.0;
+    Ok(cl)
+}
+
+/// Closed loop of `d` around the continuous 9-state road-wheel plant, in
+/// the design's own mode ([`closed_loop_with_plant`] after an exact
+/// discretization, or [`closed_loop_with_plant_torque`]).
+pub fn closed_loop(
+    d: &WheelSyncDesign,
+    plant: &StateSpace<{ sbw_model::plant::N }, 2>,
+    dt: f64,
+) -> Result<SMatrix<f64, 10, 10>, WheelSyncError> {
+    match d.mode {
+        Actuation::Voltage => {
+            let disc = plant
+                .discretize(dt)
+                .map_err(|_| WheelSyncError::Lqr(LqrError::NonFinite))?;
+            Ok(closed_loop_with_plant(d, &disc, dt))
+        }
+        Actuation::Torque => closed_loop_with_plant_torque(d, plant, dt),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lqr::spectral_radius;
+    use sbw_model::{
+        plant::{coupled_state_space, Operating},
+        Params,
+    };
+
+    fn preset(name: &str) -> Params {
+        let path = std::format!(
+            "{}/../../configs/presets/{name}.toml",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let text = std::fs::read_to_string(path).expect("preset file");
+        toml::from_str(&text).expect("preset parses")
+    }
+
+    #[test]
+    fn both_modes_stabilize_the_full_coupled_plant() {
+        let dt = 1e-3;
+        for name in ["passenger", "paper"] {
+            let p = preset(name);
+            for mode in [Actuation::Voltage, Actuation::Torque] {
+                let d = design(
+                    &p.front_axle,
+                    &p.vehicle,
+                    &p.tire,
+                    &WheelSyncTuning::default(),
+                    mode,
+                    dt,
+                )
+                .expect("design");
+                assert_eq!(d.mode, mode);
+                if mode == Actuation::Torque {
+                    assert_eq!(d.k[(0, 2)], 0.0, "no gain on the current");
+                    let m = &p.front_axle.motor;
+                    let stall = m.motor_constant * m.voltage_limit / m.resistance;
+                    assert!((d.command_limit() - stall).abs() <= 1e-12 * stall);
+                } else {
+                    assert_eq!(d.command_limit(), p.front_axle.motor.voltage_limit);
+                }
+                for kmh in [10.0, 80.0, 120.0] {
+                    let op = Operating {
+                        speed: sbw_model::kmh_to_ms(kmh),
+                        mu: 1.0,
+                    };
+                    let plant = coupled_state_space(&p.front_axle, &p.vehicle, &p.tire, op);
+                    let cl = closed_loop(&d, &plant, dt).expect("closed loop");
+                    let rho = spectral_radius(&cl).expect("eigenvalues");
+                    assert!(rho < 1.0, "{name} {mode:?} {kmh} km/h: rho {rho}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn torque_feed_forward_is_the_static_torque_balance() {
+        // At rest with the target held, the motor torque carries the aligning
+        // torque through the linkage: k_s2 (th - y/r_p) = tau_m and the
+        // wheel balances 2 k_lf (y/r_L - d) = c d, so tau_m = c d r_p / r_L
+        // per radian of target, c the steady aligning stiffness.
+        let p = preset("passenger");
+        let d = design(
+            &p.front_axle,
+            &p.vehicle,
+            &p.tire,
+            &WheelSyncTuning::default(),
+            Actuation::Torque,
+            1e-3,
+        )
+        .expect("design");
+        let fa = &p.front_axle;
+        for (i, &n_u) in d.n_u.iter().enumerate() {
+            let v = sbw_model::kmh_to_ms(i as f64 * FF_STEP_KMH);
+            let c = steady_aligning_stiffness(&p.vehicle, &p.tire, 1.0, v);
+            let want = c * fa.pinion_radius / fa.steering_arm;
+            assert!(
+                (n_u - want).abs() <= 1e-9 * want.abs().max(1.0),
+                "{i}: {n_u} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn integrator_advances_by_the_elapsed_time_and_ignores_a_bad_dt() {
+        let p = preset("passenger");
+        let d = design(
+            &p.front_axle,
+            &p.vehicle,
+            &p.tire,
+            &WheelSyncTuning::default(),
+            Actuation::Torque,
+            1e-3,
+        )
+        .expect("design");
+        let mut x = SVector::<f64, NX>::zeros();
+        x[5] = 1e-4; // inside the band
+        let mut a = WheelSync::default();
+        let mut b = WheelSync::default();
+        let lim = d.command_limit();
+        a.step(&d, &x, 0.0, 0.0, lim, 3e-3);
+        for _ in 0..3 {
+            b.step(&d, &x, 0.0, 0.0, lim, 1e-3);
+        }
+        assert!((a.integral() - 3e-7).abs() < 1e-20);
+        assert!((a.integral() - b.integral()).abs() < 1e-20);
+        a.step(&d, &x, 0.0, 0.0, lim, f64::NAN);
+        a.step(&d, &x, 0.0, 0.0, lim, -1.0);
+        assert!((a.integral() - 3e-7).abs() < 1e-20);
+    }
 }

@@ -4,7 +4,11 @@
 //! documented in `docs/daemon.md`; `configs/default.toml` is the built-in
 //! default (`sbw config default` prints it).
 
-use crate::backend::sim::driver::{DriverParams, Profile};
+use crate::backend::sim::{
+    driver::{DriverParams, Profile},
+    sensors::SensorConfig,
+    SimDriveConfig,
+};
 use sbw_control::ControlConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -74,10 +78,100 @@ pub struct DriverConfig {
     /// The driver's arm.
     #[serde(flatten)]
     pub arm: DriverParams,
-    /// Encoder counts per turn of the simulated wheel (0: ideal).
-    pub encoder_counts: u32,
     /// What the driver does.
     pub input: Profile,
+}
+
+/// How the engine judges the drives' samples and handshakes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HealthConfig {
+    /// A sample older than this many periods (or none new) is stale: held,
+    /// not used as a new measurement.
+    pub stale_after_ticks: u32,
+    /// No new sample for more than this many periods: the drive is lost.
+    pub lost_after_ticks: u32,
+    /// Longest the drives may take to report closed loop after the enable
+    /// request, s.
+    pub enable_timeout_s: f64,
+}
+
+impl Default for HealthConfig {
+    fn default() -> Self {
+        HealthConfig {
+            stale_after_ticks: 2,
+            lost_after_ticks: 20,
+            enable_timeout_s: 1.0,
+        }
+    }
+}
+
+/// The simulated drives' sensors and handshake (used by `backend = "sim"`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimSideConfig {
+    /// Sensors.
+    #[serde(flatten)]
+    pub sensors: SensorConfig,
+    /// Writes between the enable request and closed loop.
+    pub enable_ticks: u32,
+}
+
+impl SimSideConfig {
+    /// The backend's form.
+    pub fn drive(&self) -> SimDriveConfig {
+        SimDriveConfig {
+            sensors: self.sensors,
+            enable_ticks: self.enable_ticks,
+        }
+    }
+}
+
+/// The simulated plant's sensors, per side.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Steering-wheel drive.
+    pub steering_wheel: SimSideConfig,
+    /// Front-axle drive.
+    pub front_axle: SimSideConfig,
+}
+
+impl Default for SimConfig {
+    /// Realistic sensors: the paper's 500-line encoder on the steering
+    /// wheel (2000 counts with quadrature), a 14-bit encoder referred to
+    /// the pinion through the 18:1 gear of the passenger preset's
+    /// road-wheel actuator (16384 x 18 = 294912 counts per pinion turn),
+    /// 0.1 A rms current noise on both (a drive's Iq measurement at 1 kHz),
+    /// a one-period measurement delay on the front axle (a CAN round
+    /// trip), and a two-tick enable handshake.
+    fn default() -> Self {
+        SimConfig {
+            steering_wheel: SimSideConfig {
+                sensors: SensorConfig {
+                    encoder_counts: 2000,
+                    current_noise_a: 0.1,
+                    ..SensorConfig::default()
+                },
+                enable_ticks: 2,
+            },
+            front_axle: SimSideConfig {
+                sensors: SensorConfig {
+                    encoder_counts: 294_912,
+                    current_noise_a: 0.1,
+                    delay_ticks: 1,
+                    ..SensorConfig::default()
+                },
+                enable_ticks: 2,
+            },
+        }
+    }
+}
+
+impl Default for SimSideConfig {
+    fn default() -> Self {
+        SimConfig::default().steering_wheel
+    }
 }
 
 /// Sensor plausibility limits.
@@ -115,6 +209,12 @@ pub struct DaemonConfig {
     pub front_axle: SideConfig,
     /// Virtual driver (used when the steering wheel is simulated).
     pub driver: DriverConfig,
+    /// Sample health thresholds and the enable timeout.
+    #[serde(default)]
+    pub health: HealthConfig,
+    /// Sensors of the simulated drives.
+    #[serde(default)]
+    pub sim: SimConfig,
     /// Control law settings; every section optional (defaults: docs/control.md).
     #[serde(default)]
     pub control: ControlConfig,
@@ -226,6 +326,69 @@ impl DaemonConfig {
             50.0,
         )?;
         range(src, "driver.zeta", self.driver.arm.zeta, 0.1, 5.0)?;
+        let h = &self.health;
+        range(
+            src,
+            "health.stale_after_ticks",
+            h.stale_after_ticks as f64,
+            1.0,
+            1000.0,
+        )?;
+        range(
+            src,
+            "health.lost_after_ticks",
+            h.lost_after_ticks as f64,
+            h.stale_after_ticks as f64,
+            10000.0,
+        )?;
+        range(
+            src,
+            "health.enable_timeout_s",
+            h.enable_timeout_s,
+            0.001,
+            60.0,
+        )?;
+        for (side, c) in [
+            ("sim.steering_wheel", &self.sim.steering_wheel),
+            ("sim.front_axle", &self.sim.front_axle),
+        ] {
+            let key = |f: &str| format!("{side}.{f}");
+            range(
+                src,
+                &key("encoder_counts"),
+                c.sensors.encoder_counts as f64,
+                0.0,
+                1e8,
+            )?;
+            range(
+                src,
+                &key("current_noise_a"),
+                c.sensors.current_noise_a,
+                0.0,
+                100.0,
+            )?;
+            range(
+                src,
+                &key("velocity_bandwidth_hz"),
+                c.sensors.velocity_bandwidth_hz,
+                0.1,
+                0.45e3 / self.period_ms,
+            )?;
+            range(
+                src,
+                &key("delay_ticks"),
+                c.sensors.delay_ticks as f64,
+                0.0,
+                1.0,
+            )?;
+            range(
+                src,
+                &key("enable_ticks"),
+                c.enable_ticks as f64,
+                0.0,
+                1000.0,
+            )?;
+        }
         for (key, side) in [
             ("steering_wheel.backend", &self.steering_wheel),
             ("front_axle.backend", &self.front_axle),

@@ -8,10 +8,13 @@
 //! resumes at the next deadline still ahead, never with a burst of
 //! catch-up ticks.
 
-use crate::backend::{SimAxle, SimWheel};
+use crate::backend::sim::{SimAxle, SimWheel};
+use crate::backend::Drive;
 use crate::clock::{Clock, Nanos};
 use crate::config::DaemonConfig;
-use crate::engine::{Consumers, Engine, EngineError, Event, Flow, Reason, State, Timing};
+use crate::engine::{
+    Consumers, Engine, EngineError, EngineSettings, Event, Flow, Reason, State, Timing,
+};
 use crate::histogram::{Histogram, Summary};
 use core::sync::atomic::{AtomicU32, Ordering};
 
@@ -95,12 +98,15 @@ impl StopSource for NoStop {
 }
 
 /// Runs the periodic loop until the engine stops. The loop body is
-/// allocation-free; `stats` must be allocated by the caller.
-pub fn run_loop<C: Clock, S: StopSource>(
-    engine: &mut Engine,
+/// allocation-free; `stats` must be allocated by the caller. `after_tick`
+/// runs after every tick (the daemon passes a no-op; `sbw sim` collects
+/// its study records there).
+pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
+    engine: &mut Engine<W, A>,
     clock: &mut C,
     stop: &S,
     stats: &LoopStats,
+    after_tick: &mut impl FnMut(&Engine<W, A>),
 ) {
     let period: Nanos = (engine.dt() * 1e9).round() as Nanos;
     let start = clock.now() + period;
@@ -132,7 +138,8 @@ pub fn run_loop<C: Clock, S: StopSource>(
             skipped,
         };
         engine.account(&timing);
-        let flow = engine.tick(timing);
+        let flow = engine.tick(wake, timing);
+        after_tick(engine);
         let end = clock.now();
         last_compute = end.saturating_sub(wake);
         stats.compute.record(last_compute);
@@ -143,28 +150,47 @@ pub fn run_loop<C: Clock, S: StopSource>(
     }
 }
 
-/// Builds the engine with the configured backends.
+/// The daemon's engine over the simulated drives.
+pub type SimEngine = Engine<SimWheel, SimAxle>;
+
+/// Builds the simulated drives of a configuration (virtual driver, sensors).
+pub fn sim_drives(
+    cfg: &DaemonConfig,
+    params: &sbw_model::Params,
+) -> Result<(SimWheel, SimAxle), DaemonError> {
+    let dt = cfg.period_ms * 1e-3;
+    let wheel = SimWheel::new(
+        params,
+        cfg.driver.input.clone(),
+        cfg.driver.arm,
+        cfg.sim.steering_wheel.drive(),
+        dt,
+    )?;
+    let axle = SimAxle::new(
+        params,
+        cfg.speed_kmh,
+        cfg.mu,
+        cfg.sim.front_axle.drive(),
+        dt,
+    )?;
+    Ok((wheel, axle))
+}
+
+/// Builds the engine with the configured backends (today: simulated; the
+/// CAN backend arrives with its issue).
 pub fn build_engine(
     cfg: &DaemonConfig,
     run_for: Option<f64>,
-) -> Result<(Engine, Consumers), DaemonError> {
+) -> Result<(SimEngine, Consumers), DaemonError> {
     let params = crate::load_preset(&cfg.preset)?;
-    let dt = cfg.period_ms * 1e-3;
-    let mut wheel = SimWheel::new(
-        &params,
-        cfg.driver.input.clone(),
-        cfg.driver.arm,
-        cfg.driver.encoder_counts,
-        dt,
-    )?;
-    wheel.torque_mode = cfg.control.actuation == sbw_control::config::Actuation::Torque;
-    let axle = SimAxle::new(&params, cfg.speed_kmh, cfg.mu, dt)?;
+    let design = sbw_control::Design::new(&params, &cfg.control, cfg.period_ms * 1e-3)
+        .map_err(EngineError::from)?;
+    let (wheel, axle) = sim_drives(cfg, &params)?;
     Ok(Engine::new(
-        cfg,
-        &params,
-        Box::new(wheel),
-        Box::new(axle),
-        run_for,
+        design,
+        EngineSettings::of(cfg, run_for),
+        wheel,
+        axle,
     )?)
 }
 
@@ -212,8 +238,9 @@ pub struct RunReport {
 }
 
 impl RunReport {
-    fn of(
-        engine: &Engine,
+    /// The report of an engine after its run.
+    pub fn of<W: Drive, A: Drive>(
+        engine: &Engine<W, A>,
         stats: &LoopStats,
         realtime: bool,
         rt_problems: Vec<String>,
@@ -253,6 +280,7 @@ pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, Daem
             &mut clock,
             &UntilTick(core::cell::Cell::new(0), slice),
             &stats,
+            &mut |_| {},
         );
         while let Ok(e) = consumers.events.pop() {
             events.push(e);
@@ -275,8 +303,8 @@ pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, Daem
 }
 
 /// Pauses `run_loop` after a number of its ticks ([`PAUSE`]: the loop
-/// returns without touching the engine, and `run_simulated` resumes it).
-struct UntilTick(core::cell::Cell<u64>, u64);
+/// returns without touching the engine, and the caller resumes it).
+pub struct UntilTick(pub core::cell::Cell<u64>, pub u64);
 
 impl StopSource for UntilTick {
     fn level(&self) -> u32 {
@@ -291,7 +319,7 @@ impl StopSource for UntilTick {
 }
 
 /// A stop level that makes `run_loop` return without stopping the engine.
-const PAUSE: u32 = u32::MAX;
+pub const PAUSE: u32 = u32::MAX;
 
 /// Called from the consumer thread with the loop's live timing figures.
 pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
@@ -374,7 +402,7 @@ pub fn run(
                 return Err(e.into());
             }
             let mut clock = crate::clock::RealClock;
-            run_loop(&mut engine, &mut clock, &Signals, &stats);
+            run_loop(&mut engine, &mut clock, &Signals, &stats, &mut |_| {});
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);
             Ok((engine, stats, realtime, problems))

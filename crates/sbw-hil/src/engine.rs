@@ -1,47 +1,83 @@
-//! The daemon's per-tick engine: the state machine, fault detection, and
-//! the hand-off of telemetry and events to non-real-time consumers.
+//! The daemon's per-tick engine: the state machine, health and fault
+//! detection, and the hand-off of records and events to non-real-time
+//! consumers. `sbw daemon` and `sbw sim` both run it.
 //!
-//! States: `Init -> Ready -> Active -> (Fault | Stopping) -> Stopped`.
-//! `Active` starts with a torque fade-in. `Fault` (latched) and `Stopping`
-//! ramp the torque to zero within the envelope's ramp time, then disable
-//! the motors and go to `Stopped`. Every transition carries a [`Reason`]
-//! and is queued as an [`Event`].
+//! States: `Init -> Enabling -> Active -> (Fault | Stopping) -> Stopped`.
+//! `Enabling` is the drives' handshake: both are asked for closed loop and
+//! the engine waits, tick by tick, until both samples report it (or
+//! `health.enable_timeout_s` passes: a fault). `Active` starts with a
+//! torque fade-in. `Fault` (latched) and `Stopping` ramp the torque to zero
+//! within the envelope's ramp time, then disable the drives and go to
+//! `Stopped`. Every transition carries a [`Reason`] and is queued as an
+//! [`Event`].
+//!
+//! Health, per side and per tick ([`crate::backend::health`]): a new
+//! sample within `stale_after_ticks` periods is fresh; no new sample, or
+//! one older than that, is stale (a late frame; held, not used as new); no
+//! new sample for more than `lost_after_ticks` periods, or a device gone,
+//! is lost; a drive reporting its own error is a drive fault. Each side
+//! has its own safe state:
+//! - steering wheel stale: the controller does not step; the last command
+//!   is repeated (as the drive would hold it) until the sample is fresh or
+//!   lost. Lost or faulted: torque cannot be ramped through it, so the
+//!   engine disables both drives at once and stops.
+//! - front axle stale: the controller steps, its observer predicts, the
+//!   command is sent. Lost or faulted: a fault; the axle is disabled once
+//!   and never written again; the controller gets no front-axle values
+//!   (not zeros), wheel sync stops, and the steering-wheel torque ramps to
+//!   zero.
 //!
 //! A tick ([`Engine::tick`]) never allocates, blocks, locks, formats text
-//! or panics: backends are boxed once at construction, the queues are
-//! `rtrb` wait-free ring buffers allocated at construction, and a full
-//! queue drops the record and counts it.
+//! or panics: the queues are `rtrb` wait-free ring buffers allocated at
+//! construction, and a full queue drops the record and counts it.
 
-use crate::backend::{BackendError, FrontAxleBackend, SteeringWheelBackend, WheelCommand};
+use crate::backend::{self, Command, CommandKind, Drive, DriveSample, DriveState, Health};
+use crate::clock::Nanos;
 use crate::config::DaemonConfig;
-use sbw_control::{config::Actuation, envelope::Faults, Controller, Inputs, Outputs};
+pub use crate::telemetry::{Event, TickRecord, Timing};
+use sbw_control::{
+    config::Actuation, envelope::Faults, AxleInputs, AxleStatus, Controller, Design, Inputs,
+    Outputs,
+};
 
 /// Loop states.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum State {
-    /// Built, backends not enabled.
+    /// Built, drives not asked to enable.
     Init,
-    /// Backends enabled, no torque yet.
-    Ready,
+    /// Drives asked for closed loop; waiting for both to report it.
+    Enabling,
     /// Running, fading the torque in and then at full authority.
     Active,
     /// A fault was latched: ramping to zero, then disabling.
     Fault,
     /// A clean stop was requested: ramping to zero, then disabling.
     Stopping,
-    /// Motors disabled; the loop ends.
+    /// Drives disabled; the loop ends.
     Stopped,
+}
+
+/// Which actuator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Side {
+    /// The steering-wheel (force-feedback) drive.
+    SteeringWheel,
+    /// The front-axle (road-wheel) drive.
+    FrontAxle,
 }
 
 /// Why a transition happened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case", tag = "reason", content = "detail")]
 pub enum Reason {
-    /// The backends were enabled.
-    BackendsEnabled,
-    /// The first tick ran: torque fades in.
+    /// The drives were asked to enable.
+    EnableRequested,
+    /// Both drives reported closed loop: torque fades in.
     Started,
+    /// The drives did not report closed loop within the timeout.
+    EnableTimeout,
     /// A signal (SIGINT/SIGTERM) or the operator asked for a stop.
     StopRequested,
     /// The configured run time elapsed.
@@ -51,63 +87,39 @@ pub enum Reason {
     /// Too many overruns.
     OverrunEscalation,
     /// The steering-wheel angle jumped further than the wheel can turn in
-    /// one tick.
+    /// the time since the last sample.
     AngleJump,
-    /// The steering-wheel backend was lost.
+    /// The steering-wheel drive was lost.
     SteeringWheelLost,
-    /// The front-axle backend was lost.
+    /// The front-axle drive was lost.
     FrontAxleLost,
+    /// A drive reported an error of its own.
+    DriveFault {
+        /// Which drive.
+        side: Side,
+        /// Its error code.
+        code: u32,
+    },
     /// The torque reached zero after a ramp.
     RampComplete,
     /// A second signal: stop now, zero torque.
     ImmediateStop,
 }
 
-/// A state transition, for the log.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct Event {
-    /// Tick at which it happened.
-    pub tick: u64,
-    /// Old state.
-    pub from: State,
-    /// New state.
-    pub to: State,
-    /// Why.
-    pub reason: Reason,
-}
-
-/// Timing of one tick, measured by the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
-pub struct Timing {
-    /// Wake-up latency past the deadline, ns.
-    pub latency_ns: u64,
-    /// Compute time of the previous tick, ns.
-    pub compute_ns: u64,
-    /// Deadlines skipped before this tick (a late wake-up is never made up).
-    pub skipped: u64,
-}
-
-/// One tick's telemetry record (plain data, `Copy`).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TelemetryRecord {
-    /// Tick number.
-    pub tick: u64,
-    /// Simulated (loop) time, s: tick x period.
-    pub t: f64,
-    /// State code (`State as u8`).
-    pub state: u8,
-    /// Measured steering-wheel angle, rad.
-    pub steering_angle: f64,
-    /// Measured steering-wheel current, A.
-    pub steering_current: f64,
-    /// Front-axle state as read.
-    pub front_axle: [f64; 7],
-    /// Fade-in scale applied.
-    pub torque_scale: f64,
-    /// Controller outputs.
-    pub control: Outputs,
-    /// Timing of this tick.
-    pub timing: Timing,
+impl Reason {
+    /// Whether this reason is a fault (as opposed to a requested stop).
+    pub fn is_fault(self) -> bool {
+        matches!(
+            self,
+            Reason::ControllerFault(_)
+                | Reason::OverrunEscalation
+                | Reason::AngleJump
+                | Reason::SteeringWheelLost
+                | Reason::FrontAxleLost
+                | Reason::DriveFault { .. }
+                | Reason::EnableTimeout
+        )
+    }
 }
 
 /// Counters kept by the engine.
@@ -119,7 +131,13 @@ pub struct Counters {
     pub skipped: u64,
     /// Overruns (late wake-up or compute over budget).
     pub overruns: u64,
-    /// Telemetry records dropped because the queue was full.
+    /// Controller steps.
+    pub steps: u64,
+    /// Ticks with a stale steering-wheel sample.
+    pub wheel_stale: u64,
+    /// Ticks with a stale front-axle sample.
+    pub axle_stale: u64,
+    /// Records dropped because the queue was full.
     pub telemetry_dropped: u64,
     /// Events dropped because the queue was full.
     pub events_dropped: u64,
@@ -136,38 +154,13 @@ pub enum Flow {
 
 /// The consumer ends of the engine's queues, for non-real-time threads.
 pub struct Consumers {
-    /// Per-tick telemetry.
-    pub telemetry: rtrb::Consumer<TelemetryRecord>,
+    /// Per-tick records.
+    pub telemetry: rtrb::Consumer<TickRecord>,
     /// State transitions.
     pub events: rtrb::Consumer<Event>,
 }
 
-/// The engine.
-pub struct Engine {
-    controller: Controller,
-    wheel: Box<dyn SteeringWheelBackend>,
-    axle: Box<dyn FrontAxleBackend>,
-    actuation: Actuation,
-    speed_kmh: f64,
-    dt: f64,
-    fade_ticks: f64,
-    max_step: f64,
-    state: State,
-    tick: u64,
-    active_since: u64,
-    last_angle: Option<f64>,
-    consecutive_overruns: u32,
-    window_overruns: u32,
-    window_start: u64,
-    overrun: crate::config::OverrunConfig,
-    stop_at_tick: Option<u64>,
-    telemetry: rtrb::Producer<TelemetryRecord>,
-    events: rtrb::Producer<Event>,
-    counters: Counters,
-    exit_reason: Option<Reason>,
-}
-
-/// Telemetry queue length: 4 s at 1 kHz.
+/// Record queue length: 4 s at 1 kHz.
 pub const TELEMETRY_CAPACITY: usize = 4096;
 /// Event queue length.
 pub const EVENT_CAPACITY: usize = 256;
@@ -178,49 +171,167 @@ pub enum EngineError {
     /// Controller design failed.
     #[error("controller: {0}")]
     Design(#[from] sbw_control::DesignError),
-    /// A backend refused to enable.
-    #[error("enabling the {side} backend: {error}")]
+    /// A drive does not accept the configured command kind.
+    #[error("{key} = \"{kind}\": the {drive} backend accepts {accepted}")]
+    Unsupported {
+        /// The configuration key.
+        key: &'static str,
+        /// The configured kind.
+        kind: &'static str,
+        /// The backend.
+        drive: &'static str,
+        /// What it accepts.
+        accepted: String,
+    },
+    /// A drive refused to enable.
+    #[error("enabling the {side:?} drive: {error}")]
     Enable {
         /// Which side.
-        side: &'static str,
+        side: Side,
         /// The error.
-        error: BackendError,
+        error: backend::BackendError,
     },
 }
 
-impl Engine {
-    /// Designs the controller and takes the backends. `run_for` (s) stops
-    /// the run cleanly after that long.
+/// The engine's settings, resolved from the daemon configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EngineSettings {
+    /// Period, s.
+    pub dt: f64,
+    /// Vehicle speed, km/h.
+    pub speed_kmh: f64,
+    /// Torque fade-in, s.
+    pub fade_in_s: f64,
+    /// Fastest plausible steering-wheel rate, rad/s.
+    pub max_wheel_rate: f64,
+    /// Overrun policy.
+    pub overrun: crate::config::OverrunConfig,
+    /// Health thresholds.
+    pub health: crate::config::HealthConfig,
+    /// Stop after this long, s.
+    pub run_for: Option<f64>,
+}
+
+impl EngineSettings {
+    /// The settings of a daemon configuration.
+    pub fn of(cfg: &DaemonConfig, run_for: Option<f64>) -> EngineSettings {
+        EngineSettings {
+            dt: cfg.period_ms * 1e-3,
+            speed_kmh: cfg.speed_kmh,
+            fade_in_s: cfg.fade_in_s,
+            max_wheel_rate: cfg.faults.max_wheel_rate_deg_s.to_radians(),
+            overrun: cfg.overrun.clone(),
+            health: cfg.health.clone(),
+            run_for,
+        }
+    }
+}
+
+fn kind_of(a: Actuation) -> CommandKind {
+    match a {
+        Actuation::Voltage => CommandKind::Voltage,
+        Actuation::Torque => CommandKind::Torque,
+    }
+}
+
+/// The engine over a steering-wheel drive `W` and a front-axle drive `A`.
+pub struct Engine<W: Drive, A: Drive> {
+    controller: Controller,
+    wheel: W,
+    axle: A,
+    wheel_kind: CommandKind,
+    axle_kind: CommandKind,
+    s: EngineSettings,
+    period: Nanos,
+    fade_ticks: f64,
+    enable_timeout_ticks: u64,
+    state: State,
+    tick: u64,
+    enabling_since: u64,
+    active_since: u64,
+    pending_ticks: u32,
+    last_angle: Option<f64>,
+    wheel_seen: Option<Nanos>,
+    axle_seen: Option<Nanos>,
+    wheel_sample: DriveSample,
+    axle_sample: DriveSample,
+    wheel_command: Command,
+    axle_dead: bool,
+    consecutive_overruns: u32,
+    window_overruns: u32,
+    window_start: u64,
+    stop_at_tick: Option<u64>,
+    telemetry: rtrb::Producer<TickRecord>,
+    events: rtrb::Producer<Event>,
+    counters: Counters,
+    exit_reason: Option<Reason>,
+}
+
+impl<W: Drive, A: Drive> Engine<W, A> {
+    /// Takes a designed controller and the drives; checks that each drive
+    /// accepts the command kind the controller's configuration asks for.
     pub fn new(
-        cfg: &DaemonConfig,
-        params: &sbw_model::Params,
-        wheel: Box<dyn SteeringWheelBackend>,
-        axle: Box<dyn FrontAxleBackend>,
-        run_for: Option<f64>,
-    ) -> Result<(Engine, Consumers), EngineError> {
-        let dt = cfg.period_ms * 1e-3;
-        let controller = Controller::new(params, &cfg.control, dt)?;
+        design: Design,
+        settings: EngineSettings,
+        wheel: W,
+        axle: A,
+    ) -> Result<(Engine<W, A>, Consumers), EngineError> {
+        let cfg = design.config();
+        let wheel_kind = kind_of(cfg.actuation);
+        let axle_kind = kind_of(cfg.front_axle_actuation);
+        for (key, kind, caps, drive) in [
+            (
+                "control.actuation",
+                wheel_kind,
+                wheel.capabilities(),
+                wheel.name(),
+            ),
+            (
+                "control.front_axle_actuation",
+                axle_kind,
+                axle.capabilities(),
+                axle.name(),
+            ),
+        ] {
+            if !caps.supports(kind) {
+                return Err(EngineError::Unsupported {
+                    key,
+                    kind: kind.name(),
+                    drive,
+                    accepted: caps.describe(),
+                });
+            }
+        }
+        let dt = settings.dt;
         let (tp, tc) = rtrb::RingBuffer::new(TELEMETRY_CAPACITY);
         let (ep, ec) = rtrb::RingBuffer::new(EVENT_CAPACITY);
         Ok((
             Engine {
-                actuation: cfg.control.actuation,
-                controller,
+                controller: Controller::from_design(design),
                 wheel,
                 axle,
-                speed_kmh: cfg.speed_kmh,
-                dt,
-                fade_ticks: (cfg.fade_in_s / dt).max(1.0),
-                max_step: cfg.faults.max_wheel_rate_deg_s.to_radians() * dt,
+                wheel_kind,
+                axle_kind,
+                period: (dt * 1e9).round() as Nanos,
+                fade_ticks: (settings.fade_in_s / dt).max(1.0),
+                enable_timeout_ticks: (settings.health.enable_timeout_s / dt).ceil() as u64,
+                stop_at_tick: settings.run_for.map(|s| (s / dt).round() as u64),
+                s: settings,
                 state: State::Init,
                 tick: 0,
+                enabling_since: 0,
                 active_since: 0,
+                pending_ticks: 0,
                 last_angle: None,
+                wheel_seen: None,
+                axle_seen: None,
+                wheel_sample: DriveSample::default(),
+                axle_sample: DriveSample::default(),
+                wheel_command: Command::Idle,
+                axle_dead: false,
                 consecutive_overruns: 0,
                 window_overruns: 0,
                 window_start: 0,
-                overrun: cfg.overrun.clone(),
-                stop_at_tick: run_for.map(|s| (s / dt).round() as u64),
                 telemetry: tp,
                 events: ep,
                 counters: Counters::default(),
@@ -243,6 +354,31 @@ impl Engine {
         self.counters
     }
 
+    /// The controller (design and state).
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    /// The steering-wheel drive.
+    pub fn wheel(&self) -> &W {
+        &self.wheel
+    }
+
+    /// The front-axle drive.
+    pub fn axle(&self) -> &A {
+        &self.axle
+    }
+
+    /// The steering-wheel drive, mutable (fault injection in tests).
+    pub fn wheel_mut(&mut self) -> &mut W {
+        &mut self.wheel
+    }
+
+    /// The front-axle drive, mutable (fault injection in tests).
+    pub fn axle_mut(&mut self) -> &mut A {
+        &mut self.axle
+    }
+
     /// The reason of the last transition into `Fault`/`Stopping`/`Stopped`.
     pub fn exit_reason(&self) -> Option<Reason> {
         self.exit_reason
@@ -250,21 +386,17 @@ impl Engine {
 
     /// Whether the run ended on a fault.
     pub fn faulted(&self) -> bool {
-        matches!(
-            self.exit_reason,
-            Some(
-                Reason::ControllerFault(_)
-                    | Reason::OverrunEscalation
-                    | Reason::AngleJump
-                    | Reason::SteeringWheelLost
-                    | Reason::FrontAxleLost
-            )
-        )
+        self.exit_reason.is_some_and(Reason::is_fault)
     }
 
     /// The period, s.
     pub fn dt(&self) -> f64 {
-        self.dt
+        self.s.dt
+    }
+
+    /// Ticks run so far.
+    pub fn tick_count(&self) -> u64 {
+        self.tick
     }
 
     fn transition(&mut self, to: State, reason: Reason) {
@@ -296,58 +428,63 @@ impl Engine {
 
     /// Asks for a clean stop (ramp to zero, disable).
     pub fn request_stop(&mut self, reason: Reason) {
-        if matches!(self.state, State::Init | State::Ready | State::Active) {
+        if matches!(self.state, State::Init | State::Enabling | State::Active) {
             self.transition(State::Stopping, reason);
         }
     }
 
-    /// Stops now: zero torque, motors disabled.
+    /// Stops now: zero torque, both drives disabled.
     pub fn stop_now(&mut self) {
-        let _ = self.wheel.write(WheelCommand::default());
         let _ = self.wheel.disable();
-        let _ = self.axle.write(0.0);
-        let _ = self.axle.disable();
+        if !self.axle_dead {
+            let _ = self.axle.disable();
+        }
         if self.exit_reason.is_none() {
             self.exit_reason = Some(Reason::ImmediateStop);
         }
         self.transition(State::Stopped, Reason::ImmediateStop);
     }
 
-    /// Enables the backends: `Init -> Ready`.
+    /// Asks both drives for closed loop: `Init -> Enabling`. Returns at
+    /// once; the handshake completes over the following ticks.
     pub fn start(&mut self) -> Result<(), EngineError> {
-        self.axle.enable().map_err(|error| EngineError::Enable {
-            side: "front_axle",
-            error,
-        })?;
-        self.wheel.enable().map_err(|error| EngineError::Enable {
-            side: "steering_wheel",
-            error,
-        })?;
-        self.transition(State::Ready, Reason::BackendsEnabled);
+        self.axle
+            .request_enable(self.axle_kind)
+            .map_err(|error| EngineError::Enable {
+                side: Side::FrontAxle,
+                error,
+            })?;
+        self.wheel
+            .request_enable(self.wheel_kind)
+            .map_err(|error| EngineError::Enable {
+                side: Side::SteeringWheel,
+                error,
+            })?;
+        self.enabling_since = self.tick;
+        self.transition(State::Enabling, Reason::EnableRequested);
         Ok(())
     }
 
     /// Records a tick's timing against the overrun policy.
     pub fn account(&mut self, timing: &Timing) {
-        let budget = (self.overrun.budget_us * 1e3) as u64;
+        let o = &self.s.overrun;
+        let budget = (o.budget_us * 1e3) as u64;
         self.counters.skipped += timing.skipped;
         // late wake-up (with or without skipped deadlines), or the previous
         // tick's compute plus this wake-up's latency over budget
         let over = timing.skipped > 0 || timing.latency_ns + timing.compute_ns > budget;
-        if self.tick >= self.window_start + self.overrun.window_ticks as u64 {
+        if self.tick >= self.window_start + o.window_ticks as u64 {
             self.window_start = self.tick;
             self.window_overruns = 0;
         }
         if over {
             // a stall counts once for the late tick and once for every
-            // deadline it swallowed: a long stall (the drive holding its
-            // last command all the while) escalates like that many overruns
+            // deadline it swallowed
             let n = 1 + timing.skipped.min(u32::MAX as u64) as u32;
             self.counters.overruns += n as u64;
             self.consecutive_overruns = self.consecutive_overruns.saturating_add(n);
             self.window_overruns = self.window_overruns.saturating_add(n);
-            if self.consecutive_overruns >= self.overrun.consecutive
-                || self.window_overruns > self.overrun.max_in_window
+            if self.consecutive_overruns >= o.consecutive || self.window_overruns > o.max_in_window
             {
                 self.fault(Reason::OverrunEscalation);
             }
@@ -356,8 +493,48 @@ impl Engine {
         }
     }
 
-    /// One period. Never allocates, blocks, locks, formats or panics.
-    pub fn tick(&mut self, timing: Timing) -> Flow {
+    fn judge(
+        &self,
+        read: &Result<DriveSample, backend::BackendError>,
+        seen: Option<Nanos>,
+        now: Nanos,
+    ) -> Health {
+        let h = &self.s.health;
+        match backend::health(
+            read,
+            now,
+            self.period,
+            h.stale_after_ticks,
+            h.lost_after_ticks,
+        ) {
+            // an old sample read again is a late frame, not a new one
+            Health::Fresh if read.as_ref().is_ok_and(|s| Some(s.measured_at) == seen) => {
+                let age = read
+                    .as_ref()
+                    .map(|s| now.saturating_sub(s.measured_at) / self.period.max(1))
+                    .unwrap_or(0);
+                Health::Stale(age.min(u32::MAX as u64) as u32)
+            }
+            other => other,
+        }
+    }
+
+    fn disable_axle(&mut self) {
+        if !self.axle_dead {
+            self.axle_dead = true;
+            let _ = self.axle.disable();
+        }
+    }
+
+    fn push(&mut self, rec: TickRecord) {
+        if self.telemetry.push(rec).is_err() {
+            self.counters.telemetry_dropped += 1;
+        }
+    }
+
+    /// One period, woken at `now` (loop clock, ns). Never allocates,
+    /// blocks, locks, formats or panics.
+    pub fn tick(&mut self, now: Nanos, timing: Timing) -> Flow {
         if self.state == State::Stopped {
             return Flow::Done;
         }
@@ -365,96 +542,213 @@ impl Engine {
             // not started: nothing may move
             return Flow::Continue;
         }
+        let state_before = self.state;
+        self.pending_ticks = self
+            .pending_ticks
+            .saturating_add(1 + timing.skipped.min(u32::MAX as u64) as u32);
         if self.stop_at_tick.is_some_and(|n| self.tick >= n) {
             self.request_stop(Reason::DurationElapsed);
         }
         // sense
-        let wheel = match self.wheel.read() {
-            Ok(s) => s,
-            Err(_) => {
-                self.fault(Reason::SteeringWheelLost);
+        let wr = self.wheel.read(now);
+        let wheel_health = self.judge(&wr, self.wheel_seen, now);
+        if let Ok(s) = wr {
+            self.wheel_sample = s;
+        }
+        let (axle_health, ar) = if self.axle_dead {
+            (Health::Lost, None)
+        } else {
+            let ar = self.axle.read(now);
+            (self.judge(&ar, self.axle_seen, now), Some(ar))
+        };
+        if let Some(Ok(s)) = ar {
+            self.axle_sample = s;
+        }
+        let mut rec = TickRecord {
+            tick: self.tick,
+            wake_ns: now,
+            timing,
+            state: state_before as u8,
+            state_after: state_before as u8,
+            wheel: self.wheel_sample,
+            axle: self.axle_sample,
+            wheel_health,
+            axle_health,
+            stepped: false,
+            inputs: Inputs::default(),
+            before: *self.controller.state(),
+            outputs: Outputs::default(),
+            wheel_command: Command::Idle,
+            axle_command: None,
+        };
+        match wheel_health {
+            Health::Lost | Health::DriveFault(_) => {
+                self.fault(match wheel_health {
+                    Health::DriveFault(code) => Reason::DriveFault {
+                        side: Side::SteeringWheel,
+                        code,
+                    },
+                    _ => Reason::SteeringWheelLost,
+                });
                 self.stop_now();
+                rec.state_after = self.state as u8;
+                self.push(rec);
+                self.tick += 1;
+                self.counters.ticks += 1;
                 return Flow::Done;
             }
-        };
-        let fa = match self.axle.read() {
-            Ok(x) => x,
-            Err(_) => {
+            Health::Stale(_) => self.counters.wheel_stale += 1,
+            Health::Fresh => self.wheel_seen = Some(self.wheel_sample.measured_at),
+        }
+        match axle_health {
+            Health::Lost if !self.axle_dead => {
                 self.fault(Reason::FrontAxleLost);
-                [0.0; 7]
+                self.disable_axle();
             }
-        };
-        if let Some(prev) = self.last_angle {
-            if wheel.angle.is_finite() && (wheel.angle - prev).abs() > self.max_step {
-                self.fault(Reason::AngleJump);
+            Health::DriveFault(code) => {
+                self.fault(Reason::DriveFault {
+                    side: Side::FrontAxle,
+                    code,
+                });
+                self.disable_axle();
+            }
+            Health::Stale(_) => self.counters.axle_stale += 1,
+            Health::Fresh => self.axle_seen = Some(self.axle_sample.measured_at),
+            Health::Lost => {}
+        }
+        // the handshake: wait for both drives to report closed loop
+        if self.state == State::Enabling
+            || (state_before == State::Enabling && self.state == State::Stopping)
+        {
+            let wheel_ok = self.wheel_sample.state == DriveState::ClosedLoop;
+            let axle_ok = self.axle_sample.state == DriveState::ClosedLoop;
+            if self.state == State::Enabling && wheel_ok && axle_ok {
+                self.active_since = self.tick;
+                self.pending_ticks = 1;
+                self.transition(State::Active, Reason::Started);
+            } else {
+                if self.state == State::Enabling
+                    && self.tick - self.enabling_since >= self.enable_timeout_ticks
+                {
+                    self.fault(Reason::EnableTimeout);
+                }
+                let _ = self.wheel.write(now, Command::Idle);
+                if !self.axle_dead {
+                    let _ = self.axle.write(now, Command::Idle);
+                    rec.axle_command = Some(Command::Idle);
+                }
+                self.tick += 1;
+                self.counters.ticks += 1;
+                if matches!(self.state, State::Fault | State::Stopping) {
+                    // no torque was ever produced: nothing to ramp
+                    let _ = self.wheel.disable();
+                    self.disable_axle();
+                    self.transition(State::Stopped, Reason::RampComplete);
+                }
+                rec.state_after = self.state as u8;
+                self.push(rec);
+                return if self.state == State::Stopped {
+                    Flow::Done
+                } else {
+                    Flow::Continue
+                };
             }
         }
-        if wheel.angle.is_finite() {
-            self.last_angle = Some(wheel.angle);
-        }
-        if self.state == State::Ready {
-            self.active_since = self.tick;
-            self.transition(State::Active, Reason::Started);
-        }
-        let scale = if self.state == State::Active {
-            (((self.tick - self.active_since) as f64 + 1.0) / self.fade_ticks).min(1.0)
-        } else {
-            1.0
-        };
         let ramp = matches!(self.state, State::Fault | State::Stopping);
-        let out = self.controller.step(&Inputs {
-            steering_angle: wheel.angle,
-            steering_current: wheel.current,
-            front_axle: fa,
-            speed_kmh: self.speed_kmh,
-            ramp_down: ramp,
-            torque_scale: scale,
-        });
-        let f = out.faults.0 & !Faults::RAMP_REQUESTED.0;
-        if f != 0 {
-            self.fault(Reason::ControllerFault(f));
+        let wheel_fresh = wheel_health == Health::Fresh;
+        let mut torque_now = self.controller.last().motor_torque;
+        if wheel_fresh {
+            let angle = self.wheel_sample.position;
+            if let Some(prev) = self.last_angle {
+                let span = self.s.max_wheel_rate * self.s.dt * self.pending_ticks as f64;
+                if angle.is_finite() && (angle - prev).abs() > span {
+                    self.fault(Reason::AngleJump);
+                }
+            }
+            if angle.is_finite() {
+                self.last_angle = Some(angle);
+            }
+            let scale = if self.state == State::Active {
+                (((self.tick - self.active_since) as f64 + 1.0) / self.fade_ticks).min(1.0)
+            } else {
+                1.0
+            };
+            let inputs = Inputs {
+                steering_angle: angle,
+                steering_current: self.wheel_sample.current,
+                front_axle: AxleInputs {
+                    motor_angle: self.axle_sample.position,
+                    motor_current: self.axle_sample.current,
+                    status: match axle_health {
+                        _ if self.axle_dead => AxleStatus::Lost,
+                        Health::Fresh => AxleStatus::Fresh,
+                        Health::Stale(_) => AxleStatus::Stale,
+                        Health::Lost | Health::DriveFault(_) => AxleStatus::Lost,
+                    },
+                },
+                speed_kmh: self.s.speed_kmh,
+                elapsed_ticks: self.pending_ticks.max(1),
+                ramp_down: matches!(self.state, State::Fault | State::Stopping),
+                torque_scale: scale,
+            };
+            rec.before = *self.controller.state();
+            let out = self.controller.step(&inputs);
+            self.pending_ticks = 0;
+            self.counters.steps += 1;
+            rec.stepped = true;
+            rec.inputs = inputs;
+            rec.outputs = out;
+            let f = out.faults.0 & !Faults::RAMP_REQUESTED.0;
+            if f != 0 {
+                self.fault(Reason::ControllerFault(f));
+            }
+            torque_now = out.motor_torque;
+            self.wheel_command = match self.wheel_kind {
+                CommandKind::Voltage => Command::Voltage(out.steering_voltage),
+                _ => Command::Torque(out.motor_torque),
+            };
+            if !self.axle_dead {
+                rec.axle_command = Some(match self.axle_kind {
+                    CommandKind::Voltage => Command::Voltage(out.front_axle_command),
+                    _ => Command::Torque(out.front_axle_command),
+                });
+            }
+        } else if !self.axle_dead {
+            // a late steering-wheel frame: both drives hold their commands
+            rec.axle_command = Some(match self.axle_kind {
+                CommandKind::Voltage => Command::Voltage(self.controller.last().front_axle_command),
+                _ => Command::Torque(self.controller.last().front_axle_command),
+            });
         }
         // actuate
-        let cmd = WheelCommand {
-            torque: out.motor_torque,
-            voltage: match self.actuation {
-                Actuation::Voltage => out.steering_voltage,
-                Actuation::Torque => 0.0,
-            },
-        };
-        if self.wheel.write(cmd).is_err() {
+        rec.wheel_command = self.wheel_command;
+        if self.wheel.write(now, self.wheel_command).is_err() {
             self.fault(Reason::SteeringWheelLost);
             self.stop_now();
+            rec.state_after = self.state as u8;
+            self.push(rec);
+            self.tick += 1;
+            self.counters.ticks += 1;
             return Flow::Done;
         }
-        if self.axle.write(out.front_axle_voltage).is_err() {
-            self.fault(Reason::FrontAxleLost);
-        }
-        // telemetry
-        let rec = TelemetryRecord {
-            tick: self.tick,
-            t: self.tick as f64 * self.dt,
-            state: self.state as u8,
-            steering_angle: wheel.angle,
-            steering_current: wheel.current,
-            front_axle: fa,
-            torque_scale: scale,
-            control: out,
-            timing,
-        };
-        if self.telemetry.push(rec).is_err() {
-            self.counters.telemetry_dropped += 1;
+        if let Some(cmd) = rec.axle_command {
+            if self.axle.write(now, cmd).is_err() {
+                self.fault(Reason::FrontAxleLost);
+                self.disable_axle();
+            }
         }
         self.tick += 1;
         self.counters.ticks += 1;
         // ramp complete: disable and stop
-        if ramp && out.motor_torque == 0.0 {
+        let mut flow = Flow::Continue;
+        if ramp && wheel_fresh && torque_now == 0.0 {
             let _ = self.wheel.disable();
-            let _ = self.axle.write(0.0);
-            let _ = self.axle.disable();
+            self.disable_axle();
             self.transition(State::Stopped, Reason::RampComplete);
-            return Flow::Done;
+            flow = Flow::Done;
         }
-        Flow::Continue
+        rec.state_after = self.state as u8;
+        self.push(rec);
+        flow
     }
 }

@@ -11,7 +11,9 @@ pub mod config;
 pub mod daemon;
 pub mod engine;
 pub mod histogram;
+pub mod notify;
 pub mod preset;
 pub mod rt;
+pub mod telemetry;
 
 pub use preset::{load_preset, PresetError, BUILTIN_PRESETS};

@@ -1,11 +1,12 @@
-//! The scenario runner: steps [`crate::sim::ClosedLoop`] (the code the
-//! daemon steps) on the simulated clock, as fast as it can, and collects
-//! records, metrics and the verdicts of a study's expectations.
+//! The scenario runner: runs each scenario through the daemon's own engine
+//! and loop on the simulated clock ([`crate::sim::Simulation`]), as fast as
+//! it can, and collects records, metrics and the verdicts of a study's
+//! expectations.
 
 use crate::{
     metrics::{self, Metrics},
-    scenario::{DriverCommand, Expect, RunSpec, Study},
-    sim::{ClosedLoop, DriverInput, DriverParams, SimError, SimOptions, TickRecord},
+    scenario::{Expect, RunSpec, Study},
+    sim::{SimError, SimOptions, Simulation, TickRecord},
 };
 use std::io::Write;
 
@@ -56,31 +57,18 @@ pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError>
         run: spec.name.clone(),
         error,
     })?;
-    let opts = SimOptions {
-        speed_kmh: spec.speed_kmh,
-        mu: spec.mu,
-        dt: spec.period_ms * 1e-3,
-        encoder_counts: spec.encoder_counts,
-        driver: DriverParams::default(),
-        eps: spec.eps,
-    };
+    let mut opts = SimOptions::new(spec.speed_kmh, spec.mu, spec.period_ms * 1e-3);
+    opts.eps = spec.eps;
+    opts.sensors.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
     let sim_err = |error| RunError::Sim {
         run: spec.name.clone(),
         error,
     };
-    let mut cl = ClosedLoop::new(&params, &spec.control_config(), opts).map_err(sim_err)?;
-    let n = spec.ticks();
-    let mut records = Vec::with_capacity(n as usize);
-    for k in 0..n {
-        let t = k as f64 * opts.dt;
-        let input = match spec.input.at(t) {
-            DriverCommand::Angle(m) => DriverInput::Angle(m),
-            DriverCommand::Torque(h) => DriverInput::HandTorque(h),
-        };
-        records.push(cl.step(input).map_err(sim_err)?);
-    }
+    let mut sim = Simulation::new(&params, &spec.control_config(), spec.input.clone(), opts)
+        .map_err(sim_err)?;
+    let records = sim.run(spec.ticks()).map_err(sim_err)?;
     let mut metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
-    if let crate::scenario::Profile::Step { start_s, .. } = spec.input {
+    if let sbw_hil::backend::sim::driver::Profile::Step { start_s, .. } = spec.input {
         // wheel synchronization: road wheels against their final target
         let t: Vec<f64> = records.iter().map(|r| r.t).collect();
         let y: Vec<f64> = records.iter().map(|r| r.road.road_wheel_angle).collect();
@@ -244,11 +232,13 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
 }
 
 /// The CSV header (units in the names).
-pub const CSV_HEADER: &str = "t_s,angle_ref_deg,steering_angle_deg,steering_rate_rad_s,hand_torque_nm,\
+pub const CSV_HEADER: &str =
+    "t_s,angle_ref_deg,steering_angle_deg,steering_rate_rad_s,hand_torque_nm,\
 motor_torque_nm,tau_total_nm,tau_map_nm,tau_sm_nm,tau_fm_nm,tau_rms_nm,tau_damp_nm,tau_inertia_nm,\
-k_feel,steering_current_a,steering_voltage_v,front_axle_voltage_v,front_axle_motor_angle_deg,\
+k_feel,steering_current_a,steering_voltage_v,front_axle_command,front_axle_motor_angle_deg,\
 front_axle_current_a,road_wheel_angle_deg,road_wheel_target_deg,yaw_rate_rad_s,sideslip_rad,\
-lateral_acc_m_s2,aligning_torque_nm,eps_driver_torque_nm,eps_lateral_acc_m_s2,eps_road_wheel_deg,faults";
+lateral_acc_m_s2,aligning_torque_nm,eps_driver_torque_nm,eps_lateral_acc_m_s2,eps_road_wheel_deg,\
+road_wheel_estimate_deg,road_torque_estimate_nm,faults";
 
 /// Writes the records as CSV (one row per tick; `{:e}`-free plain decimal
 /// with enough digits to round-trip).
@@ -274,7 +264,7 @@ pub fn write_csv(w: &mut impl Write, recs: &[TickRecord]) -> std::io::Result<()>
             t.k_feel,
             r.steering_current,
             c.steering_voltage,
-            c.front_axle_voltage,
+            c.front_axle_command,
             r.road.motor_angle.to_degrees(),
             r.road.motor_current,
             r.road.road_wheel_angle.to_degrees(),
@@ -286,6 +276,8 @@ pub fn write_csv(w: &mut impl Write, recs: &[TickRecord]) -> std::io::Result<()>
             r.eps.driver_torque,
             r.eps.lateral_acceleration,
             r.eps.road_wheel_angle.to_degrees(),
+            c.estimate.road_wheel_angle.to_degrees(),
+            c.estimate.road_torque,
         ];
         let mut line = String::with_capacity(512);
         for v in vals {

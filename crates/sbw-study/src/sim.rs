@@ -1,53 +1,34 @@
-//! The simulated closed loop: the steering-wheel motor and the road-wheel
-//! plant of `sbw-model`, the controller of `sbw-control`, a virtual driver,
-//! and the EPS reference driven by the same steering-wheel angle. One call
-//! to [`ClosedLoop::step`] is one period on the simulated clock; the
-//! scenario runner and the daemon's sim backend step exactly this.
+//! A simulated run for studies: the daemon's own [`Engine`] and periodic
+//! loop ([`sbw_hil::daemon::run_loop`]) on the simulated clock, over the
+//! simulated drives (plant models, realistic sensors, the virtual driver),
+//! with the EPS reference driven by the same driver motion alongside. There
+//! is no second closed loop: what a scenario shows is what the daemon does,
+//! state machine, handshake and fade-in included.
 //!
-//! Deterministic: the same parameters and input sequence give bit-identical
-//! records (plain `f64` arithmetic in a fixed order, no clock, no threads).
+//! Each tick gives a [`TickRecord`]: the engine's own record (measured
+//! samples, controller inputs and outputs) joined with what the simulated
+//! plant really did (the truth no sensor measures, for metrics and plots).
+//!
+//! Deterministic: the same parameters and profile give bit-identical
+//! records (plain `f64` arithmetic in a fixed order, `libm`, seeded noise,
+//! no clock, no threads).
 
-use sbw_control::{config::Actuation, ControlConfig, Controller, DesignError, Inputs, Outputs};
+use sbw_control::{ControlConfig, Design, DesignError, Outputs};
+use sbw_hil::{
+    backend::sim::{
+        driver::{DriverParams, Profile},
+        SimAxle, SimWheel,
+    },
+    clock::SimClock,
+    config::{HealthConfig, OverrunConfig, SimConfig},
+    daemon::{run_loop, LoopStats, UntilTick},
+    engine::{Consumers, Engine, EngineError, EngineSettings, Event, Reason, State},
+};
 use sbw_model::{
-    eps::{EpsOutputs, EpsReference, WheelMotion},
-    motor::SteeringWheel,
-    plant::{Operating, RoadWheelOutputs, RoadWheelPlant},
+    eps::{EpsOutputs, EpsReference},
+    plant::{Operating, RoadWheelOutputs},
     ParamError, Params, StepError,
 };
-
-/// The virtual driver's hand: a PD "muscle" that tracks an angle profile,
-/// tuned by bandwidth and damping on the steering-wheel inertia, plus the
-/// inertial feed-forward of the profile's acceleration. The default 20 Hz
-/// is a stiff, test-rig-like driver: against 10 Nm of feedback the wheel
-/// lags its profile by under 1 deg, so the EPS reference (driven by the
-/// profile itself) and the SBW wheel see nearly the same angle.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DriverParams {
-    /// Closed-loop bandwidth of the driver's arm on the wheel, Hz.
-    pub bandwidth_hz: f64,
-    /// Damping ratio.
-    pub zeta: f64,
-}
-
-impl Default for DriverParams {
-    fn default() -> Self {
-        DriverParams {
-            bandwidth_hz: 20.0,
-            zeta: 0.9,
-        }
-    }
-}
-
-/// What the driver does this period.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum DriverInput {
-    /// Track this steering-wheel angle (rad), rate (rad/s), acceleration
-    /// (rad/s^2).
-    Angle(WheelMotion),
-    /// Apply this hand torque, Nm (0 for hands off).
-    HandTorque(f64),
-}
 
 /// Simulation options.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,13 +39,40 @@ pub struct SimOptions {
     pub mu: f64,
     /// Period, s.
     pub dt: f64,
-    /// Encoder counts per steering-wheel turn (0: ideal angle). The paper's
-    /// 500-line encoder gives 2000 with quadrature.
-    pub encoder_counts: u32,
+    /// The simulated drives' sensors.
+    pub sensors: SimConfig,
     /// The virtual driver.
     pub driver: DriverParams,
     /// Whether to run the EPS reference alongside.
     pub eps: bool,
+}
+
+impl SimOptions {
+    /// Options with the daemon's default (realistic) sensors.
+    pub fn new(speed_kmh: f64, mu: f64, dt: f64) -> SimOptions {
+        SimOptions {
+            speed_kmh,
+            mu,
+            dt,
+            sensors: SimConfig::default(),
+            driver: DriverParams::default(),
+            eps: false,
+        }
+    }
+
+    /// Ideal sensors: exact angles and currents, no delay (for closed-form
+    /// checks).
+    pub fn ideal_sensors(mut self) -> SimOptions {
+        for s in [
+            &mut self.sensors.steering_wheel,
+            &mut self.sensors.front_axle,
+        ] {
+            s.sensors.encoder_counts = 0;
+            s.sensors.current_noise_a = 0.0;
+            s.sensors.delay_ticks = 0;
+        }
+        self
+    }
 }
 
 /// One period's record.
@@ -72,25 +80,29 @@ pub struct SimOptions {
 pub struct TickRecord {
     /// Simulated time at the end of the period, s.
     pub t: f64,
-    /// Driver's angle reference, rad (NaN-free: 0 in hand-torque mode).
+    /// Driver's angle reference, rad (0 in hand-torque mode).
     pub angle_ref: f64,
     /// True steering-wheel angle, rad.
     pub steering_angle: f64,
-    /// Steering-wheel rate, rad/s.
+    /// True steering-wheel rate, rad/s.
     pub steering_rate: f64,
-    /// Steering-wheel motor current, A.
+    /// True steering-wheel motor current, A.
     pub steering_current: f64,
     /// Driver's hand torque, Nm.
     pub hand_torque: f64,
-    /// Controller outputs.
+    /// Controller outputs (default while the drives enable).
     pub control: Outputs,
-    /// Road-wheel plant outputs.
+    /// Road-wheel plant outputs (the truth).
     pub road: RoadWheelOutputs,
+    /// True road-wheel rate, rad/s.
+    pub road_wheel_rate: f64,
     /// EPS reference outputs (zero when disabled).
     pub eps: EpsOutputs,
+    /// Engine state (`State as u8`).
+    pub state: u8,
 }
 
-/// Why a simulation could not be built or stepped.
+/// Why a simulation could not be built or run.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// A parameter is out of range.
@@ -99,44 +111,94 @@ pub enum SimError {
     /// The controller design failed.
     #[error("controller design: {0}")]
     Design(#[from] DesignError),
-    /// A plant refused a step.
-    #[error("plant step at t = {t} s: {error}")]
+    /// The engine could not be built or started.
+    #[error("{0}")]
+    Engine(#[from] EngineError),
+    /// The EPS reference refused a step.
+    #[error("EPS reference step at t = {t} s: {error}")]
     Step {
         /// When.
         t: f64,
         /// What.
         error: StepError,
     },
+    /// The engine stopped on a fault before the run's end.
+    #[error("the engine stopped on a fault at t = {t} s: {reason:?}")]
+    Fault {
+        /// When.
+        t: f64,
+        /// Why.
+        reason: Reason,
+    },
 }
 
-/// The closed loop.
-#[derive(Debug, Clone)]
-pub struct ClosedLoop {
-    params: Params,
-    opts: SimOptions,
-    controller: Controller,
-    wheel: SteeringWheel,
-    plant: RoadWheelPlant,
+/// A simulation in progress.
+pub struct Simulation {
+    engine: Engine<SimWheel, SimAxle>,
+    consumers: Consumers,
+    clock: SimClock,
+    stats: Box<LoopStats>,
     eps: Option<EpsReference>,
-    kp: f64,
-    kd: f64,
-    tick: u64,
-    last: TickRecord,
+    dt: f64,
+    events: Vec<Event>,
 }
 
-impl ClosedLoop {
-    /// Builds and designs everything.
-    pub fn new(params: &Params, cfg: &ControlConfig, opts: SimOptions) -> Result<Self, SimError> {
-        ParamError::range("driver.bandwidth_hz", opts.driver.bandwidth_hz, 0.1, 50.0)?;
-        ParamError::range("driver.zeta", opts.driver.zeta, 0.1, 5.0)?;
+impl Simulation {
+    /// Builds the drives and the engine, and asks the drives to enable.
+    pub fn new(
+        params: &Params,
+        cfg: &ControlConfig,
+        profile: Profile,
+        opts: SimOptions,
+    ) -> Result<Simulation, SimError> {
+        let design = Design::new(params, cfg, opts.dt)?;
+        Simulation::with_design(design, profile, opts)
+    }
+
+    /// As [`Simulation::new`] with a ready design.
+    pub fn with_design(
+        design: Design,
+        profile: Profile,
+        opts: SimOptions,
+    ) -> Result<Simulation, SimError> {
+        let params = *design.params();
+        let wheel = SimWheel::new(
+            &params,
+            profile,
+            opts.driver,
+            opts.sensors.steering_wheel.drive(),
+            opts.dt,
+        )?;
+        let axle = SimAxle::new(
+            &params,
+            opts.speed_kmh,
+            opts.mu,
+            opts.sensors.front_axle.drive(),
+            opts.dt,
+        )?;
+        let settings = EngineSettings {
+            dt: opts.dt,
+            speed_kmh: opts.speed_kmh,
+            // studies measure the law, not the start-up: full authority
+            // from the first active tick
+            fade_in_s: 0.0,
+            max_wheel_rate: 2000f64.to_radians(),
+            // the simulated clock is never late
+            overrun: OverrunConfig {
+                budget_us: 1e6,
+                consecutive: 1_000_000,
+                window_ticks: 1,
+                max_in_window: 1,
+            },
+            health: HealthConfig::default(),
+            run_for: None,
+        };
+        let (mut engine, consumers) = Engine::new(design, settings, wheel, axle)?;
+        engine.start()?;
         let op = Operating {
             speed: sbw_model::kmh_to_ms(opts.speed_kmh),
             mu: opts.mu,
         };
-        let controller = Controller::new(params, cfg, opts.dt)?;
-        let wheel = SteeringWheel::new(params.steering_wheel, opts.dt)?;
-        let plant =
-            RoadWheelPlant::new(params.front_axle, params.vehicle, params.tire, op, opts.dt)?;
         let eps = if opts.eps {
             Some(EpsReference::new(
                 params.eps,
@@ -148,122 +210,134 @@ impl ClosedLoop {
         } else {
             None
         };
-        let w = 2.0 * core::f64::consts::PI * opts.driver.bandwidth_hz;
-        let j = params.steering_wheel.inertia;
-        Ok(ClosedLoop {
-            params: *params,
-            opts,
-            controller,
-            wheel,
-            plant,
+        Ok(Simulation {
+            engine,
+            consumers,
+            clock: SimClock::new(),
+            stats: Box::default(),
             eps,
-            kp: j * w * w,
-            kd: 2.0 * opts.driver.zeta * j * w,
-            tick: 0,
-            last: TickRecord::default(),
+            dt: opts.dt,
+            events: Vec::new(),
         })
     }
 
-    /// The controller (designs, faults).
-    pub fn controller(&self) -> &Controller {
-        &self.controller
+    /// The engine (controller, drives, counters).
+    pub fn engine(&self) -> &Engine<SimWheel, SimAxle> {
+        &self.engine
     }
 
-    /// The parameters.
-    pub fn params(&self) -> &Params {
-        &self.params
+    /// The engine, mutable (fault injection).
+    pub fn engine_mut(&mut self) -> &mut Engine<SimWheel, SimAxle> {
+        &mut self.engine
     }
 
-    /// The options.
-    pub fn options(&self) -> &SimOptions {
-        &self.opts
+    /// Every state transition so far.
+    pub fn events(&self) -> &[Event] {
+        &self.events
     }
 
-    /// Last record.
-    pub fn last(&self) -> &TickRecord {
-        &self.last
-    }
-
-    /// A current-controlled drive (an ODrive in torque mode) emulated as
-    /// ideal: the voltage that brings the current to `torque / k` by the end
-    /// of the period (deadbeat on the exact electrical model, back-EMF at
-    /// the present rate), within the supply.
-    fn ideal_drive(&self, torque: f64, current: f64, rate: f64) -> f64 {
-        let m = &self.params.steering_wheel;
-        let a = (-m.resistance * self.opts.dt / m.inductance).exp();
-        let b = (1.0 - a) / m.resistance;
-        let i_ref = torque / m.motor_constant;
-        ((i_ref - a * current) / b + m.motor_constant * rate)
-            .clamp(-m.voltage_limit, m.voltage_limit)
-    }
-
-    fn encoder(&self, angle: f64) -> f64 {
-        if self.opts.encoder_counts == 0 {
-            angle
-        } else {
-            let q = 2.0 * core::f64::consts::PI / self.opts.encoder_counts as f64;
-            (angle / q).round() * q
+    /// Runs `ticks` ticks of the daemon's loop, calling `f` with each
+    /// tick's record and the engine's own record. Fails if the engine
+    /// stops on a fault.
+    pub fn run_with(
+        &mut self,
+        ticks: u64,
+        mut f: impl FnMut(&TickRecord, &sbw_hil::telemetry::TickRecord),
+    ) -> Result<(), SimError> {
+        let dt = self.dt;
+        let mut eps_err = None;
+        let consumers = &mut self.consumers;
+        let eps = &mut self.eps;
+        run_loop(
+            &mut self.engine,
+            &mut self.clock,
+            &UntilTick(core::cell::Cell::new(0), ticks),
+            &self.stats,
+            &mut |e: &Engine<SimWheel, SimAxle>| {
+                let Ok(rec) = consumers.telemetry.pop() else {
+                    return;
+                };
+                let w = e.wheel().truth();
+                let a = e.axle().truth();
+                let t = (rec.tick + 1) as f64 * dt;
+                let eps_out = match eps.as_mut() {
+                    Some(r) => match r.step(w.motion) {
+                        Ok(o) => o,
+                        Err(error) => {
+                            eps_err.get_or_insert(SimError::Step { t, error });
+                            EpsOutputs::default()
+                        }
+                    },
+                    None => EpsOutputs::default(),
+                };
+                let out = TickRecord {
+                    t,
+                    angle_ref: w.angle_ref,
+                    steering_angle: w.angle,
+                    steering_rate: w.rate,
+                    steering_current: w.current,
+                    hand_torque: w.hand_torque,
+                    control: rec.outputs,
+                    road: a.road,
+                    road_wheel_rate: a.road_wheel_rate,
+                    eps: eps_out,
+                    state: rec.state_after,
+                };
+                f(&out, &rec);
+            },
+        );
+        while let Ok(e) = self.consumers.events.pop() {
+            self.events.push(e);
         }
+        if let Some(e) = eps_err {
+            return Err(e);
+        }
+        if self.engine.faulted() || self.engine.state() == State::Stopped {
+            let reason = self.engine.exit_reason().unwrap_or(Reason::ImmediateStop);
+            return Err(SimError::Fault {
+                t: self.engine.tick_count() as f64 * dt,
+                reason,
+            });
+        }
+        Ok(())
     }
 
-    /// One period: sense, control, drive, advance the plants.
-    pub fn step(&mut self, driver: DriverInput) -> Result<TickRecord, SimError> {
-        let t = (self.tick + 1) as f64 * self.opts.dt;
-        let sw = self.wheel.state();
-        let fa = *self.plant.state();
-        let inputs = Inputs {
-            steering_angle: self.encoder(sw.angle),
-            steering_current: sw.current,
-            front_axle: [fa[0], fa[1], fa[2], fa[3], fa[4], fa[5], fa[6]],
-            speed_kmh: self.opts.speed_kmh,
-            ramp_down: false,
-            torque_scale: 1.0,
-        };
-        let control = self.controller.step(&inputs);
-        let (hand, angle_ref, motion) = match driver {
-            DriverInput::Angle(m) => (
-                self.kp * (m.angle - sw.angle)
-                    + self.kd * (m.rate - sw.rate)
-                    + self.params.steering_wheel.inertia * m.acceleration,
-                m.angle,
-                m,
-            ),
-            DriverInput::HandTorque(h) => (
-                h,
-                0.0,
-                WheelMotion {
-                    angle: sw.angle,
-                    rate: sw.rate,
-                    acceleration: 0.0,
-                },
-            ),
-        };
-        let err = |error| SimError::Step { t, error };
-        let volts = match self.controller.config().actuation {
-            Actuation::Voltage => control.steering_voltage,
-            Actuation::Torque => self.ideal_drive(control.motor_torque, sw.current, sw.rate),
-        };
-        let s = self.wheel.step(volts, hand).map_err(err)?;
-        let road = self
-            .plant
-            .step(control.front_axle_voltage, 0.0)
-            .map_err(err)?;
-        let eps = match &mut self.eps {
-            Some(e) => e.step(motion).map_err(err)?,
-            None => EpsOutputs::default(),
-        };
-        self.tick += 1;
-        self.last = TickRecord {
-            t,
-            angle_ref,
-            steering_angle: s.angle,
-            steering_rate: s.rate,
-            steering_current: s.current,
-            hand_torque: hand,
-            control,
-            road,
-            eps,
-        };
-        Ok(self.last)
+    /// Runs `ticks` ticks and returns their records.
+    pub fn run(&mut self, ticks: u64) -> Result<Vec<TickRecord>, SimError> {
+        let mut v = Vec::with_capacity(ticks as usize);
+        self.run_with(ticks, |r, _| v.push(*r))?;
+        Ok(v)
+    }
+
+    /// Runs `ticks` ticks and returns the last record.
+    pub fn run_last(&mut self, ticks: u64) -> Result<TickRecord, SimError> {
+        let mut last = TickRecord::default();
+        self.run_with(ticks, |r, _| last = *r)?;
+        Ok(last)
+    }
+
+    /// Asks for a clean stop and runs until the engine has ramped the
+    /// torque to zero and disabled the drives; returns the ticks it took.
+    pub fn stop(&mut self) -> Result<u64, SimError> {
+        self.engine.request_stop(Reason::StopRequested);
+        let from = self.engine.tick_count();
+        let consumers = &mut self.consumers;
+        run_loop(
+            &mut self.engine,
+            &mut self.clock,
+            &UntilTick(core::cell::Cell::new(0), 1_000_000),
+            &self.stats,
+            &mut |_| while consumers.telemetry.pop().is_ok() {},
+        );
+        while let Ok(e) = self.consumers.events.pop() {
+            self.events.push(e);
+        }
+        if self.engine.faulted() {
+            return Err(SimError::Fault {
+                t: self.engine.tick_count() as f64 * self.dt,
+                reason: self.engine.exit_reason().unwrap_or(Reason::ImmediateStop),
+            });
+        }
+        Ok(self.engine.tick_count() - from)
     }
 }

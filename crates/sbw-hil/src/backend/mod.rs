@@ -1,26 +1,29 @@
-//! Hardware traits for the two actuator sides, and their simulated
-//! implementations.
+//! The hardware boundary: one small trait, [`Drive`], for a motor drive as
+//! a real one (an ODrive over CAN) measures and accepts, and its
+//! implementations: [`sim`] (the plant models), and with the CAN issue a
+//! SocketCAN backend.
 //!
-//! Contract shared by every implementation (tested once for all, see
-//! `tests/daemon.rs`):
-//! - control operations (`enable`, `disable`) are separate from the
-//!   per-tick data path (`read`, `write`);
-//! - `read` returns the latest measurement without blocking; `write` sends
-//!   a command without blocking; neither allocates;
-//! - after `disable` the actuator produces no torque (the bridge is open:
-//!   no current, whatever the rotor does), and `write` is ignored until
-//!   `enable`;
-//! - a lost device is an `Err(BackendError::Lost)` from `read` or `write`,
-//!   never a panic or a stale value passed off as fresh.
+//! Contract of every implementation (checked by the public suite in
+//! [`contract`], which each backend's tests call):
+//! - control operations ([`Drive::request_enable`], [`Drive::disable`])
+//!   are separate from the per-tick data path ([`Drive::read`],
+//!   [`Drive::write`]); none of them blocks or allocates;
+//! - enabling is a handshake over ticks: `request_enable` asks, and the
+//!   samples' [`DriveState`] says when the drive is in closed loop;
+//! - a sample carries measured quantities only, each with the time it was
+//!   measured ([`DriveSample::measured_at`]); the engine judges its age;
+//! - a drive accepts only the [`Command`]s it lists in
+//!   [`Drive::capabilities`]; any other is refused with
+//!   [`BackendError::Unsupported`] and produces no torque;
+//! - after `disable`, or before the drive reports closed loop, it produces
+//!   no torque whatever it is sent;
+//! - a lost device is `Err(BackendError::Lost)`, never a panic and never a
+//!   stale value passed off as fresh.
 
+pub mod contract;
 pub mod sim;
 
-use sbw_model::{
-    motor::SteeringWheel,
-    plant::{Operating, RoadWheelPlant},
-    ParamError, Params,
-};
-use sim::driver::{DriverCommand, DriverParams, Profile};
+use crate::clock::Nanos;
 
 /// Why a backend call failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -31,268 +34,224 @@ pub enum BackendError {
     /// The device refused a control operation.
     #[error("device refused the request")]
     Refused,
+    /// The command kind is not one this drive accepts.
+    #[error("command not supported by this drive")]
+    Unsupported,
 }
 
-/// One steering-wheel measurement.
+/// What a drive says about itself (ODrive's axis state, reduced).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriveState {
+    /// Bridge open, no torque.
+    #[default]
+    Idle,
+    /// Enable requested, not yet in closed loop.
+    Starting,
+    /// Closed loop: commands are executed.
+    ClosedLoop,
+    /// The drive stopped on an error of its own (see the sample's `error`).
+    Fault,
+}
+
+/// One measurement of a motor drive: what its encoder and current sensor
+/// report, and when.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct WheelSample {
-    /// Encoder angle, rad.
-    pub angle: f64,
-    /// Motor current, A.
+pub struct DriveSample {
+    /// When it was measured, on the loop's clock, ns.
+    pub measured_at: Nanos,
+    /// Encoder position at the drive's output, rad (steering-wheel shaft
+    /// for the wheel, pinion for the front axle).
+    pub position: f64,
+    /// The drive's velocity estimate, rad/s.
+    pub velocity: f64,
+    /// Measured motor current (Iq), A.
     pub current: f64,
+    /// Torque the drive reports, Nm, where it reports one (ODrive 0.6
+    /// `Get_Torques`).
+    pub torque: Option<f64>,
+    /// DC bus voltage, V.
+    pub bus_voltage: f64,
+    /// The drive's state.
+    pub state: DriveState,
+    /// The drive's error code (0: none).
+    pub error: u32,
+    /// An optional road-wheel angle sensor, rad.
+    pub road_wheel_angle: Option<f64>,
+    /// An optional rack position sensor, m.
+    pub rack_position: Option<f64>,
 }
 
-/// One steering-wheel command. A voltage-driven backend uses `voltage`; a
-/// drive with its own current loop uses `torque`.
+/// A command a drive may accept.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct WheelCommand {
-    /// Motor torque on the wheel, Nm.
-    pub torque: f64,
-    /// Motor voltage, V.
-    pub voltage: f64,
+pub enum Command {
+    /// No torque (bridge open or torque zero, as the drive does it).
+    #[default]
+    Idle,
+    /// Motor torque, Nm at the drive's output; the drive closes the current
+    /// loop.
+    Torque(f64),
+    /// Motor voltage, V; we close the current loop (the simulator, the
+    /// paper's HIL).
+    Voltage(f64),
+    /// The drive's own cascaded position loop with feed-forward.
+    Position {
+        /// Position setpoint, rad.
+        position: f64,
+        /// Velocity feed-forward, rad/s.
+        velocity_ff: f64,
+        /// Torque feed-forward, Nm.
+        torque_ff: f64,
+    },
 }
 
-/// The steering-wheel actuator (the driver's side).
-pub trait SteeringWheelBackend: Send {
-    /// Powers the motor stage; torque may follow.
-    fn enable(&mut self) -> Result<(), BackendError>;
-    /// Removes motor torque (and power) at once.
-    fn disable(&mut self) -> Result<(), BackendError>;
-    /// Latest measurement.
-    fn read(&mut self) -> Result<WheelSample, BackendError>;
-    /// Sends this period's command.
-    fn write(&mut self, cmd: WheelCommand) -> Result<(), BackendError>;
+/// The command kinds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CommandKind {
+    /// [`Command::Torque`].
+    Torque,
+    /// [`Command::Voltage`].
+    Voltage,
+    /// [`Command::Position`].
+    Position,
 }
 
-/// The front-axle (road-wheel) actuator.
-pub trait FrontAxleBackend: Send {
-    /// Powers the motor stage.
-    fn enable(&mut self) -> Result<(), BackendError>;
-    /// Removes motor power.
-    fn disable(&mut self) -> Result<(), BackendError>;
-    /// Latest front-axle state `[motor angle, rate, current, rack position,
-    /// rack velocity, road-wheel angle, road-wheel rate]`.
-    fn read(&mut self) -> Result<[f64; 7], BackendError>;
-    /// Sends this period's motor voltage.
-    fn write(&mut self, voltage: f64) -> Result<(), BackendError>;
-}
-
-/// The voltage that brings a winding's current to `target` by the end of
-/// the period (deadbeat on the exact electrical model, back-EMF at the
-/// present rate), within the supply. With `target = 0` it models an open
-/// bridge (a disabled drive: no current, whatever the rotor does); with
-/// `target = torque / k` a drive closing its own current loop (an ODrive in
-/// torque mode), emulated as ideal.
-fn voltage_for_current(
-    m: &sbw_model::motor::DcMotorParams,
-    target: f64,
-    current: f64,
-    rate: f64,
-    dt: f64,
-) -> f64 {
-    let a = (-m.resistance * dt / m.inductance).exp();
-    let b = (1.0 - a) / m.resistance;
-    ((target - a * current) / b + m.motor_constant * rate).clamp(-m.voltage_limit, m.voltage_limit)
-}
-
-/// Simulated steering wheel: the DC-motor model with the wheel rigidly on
-/// it, turned by a virtual driver following a profile. Each `write`
-/// advances it by one period.
-pub struct SimWheel {
-    model: SteeringWheel,
-    profile: Profile,
-    kp: f64,
-    kd: f64,
-    inertia: f64,
-    encoder_q: f64,
-    dt: f64,
-    tick: u64,
-    enabled: bool,
-    /// Emulate a drive that closes its own current loop and takes the
-    /// torque command (otherwise the voltage command drives the winding).
-    pub torque_mode: bool,
-    /// Seconds after which the device stops answering (fault injection).
-    pub lose_after: Option<f64>,
-}
-
-impl SimWheel {
-    /// Builds the simulated wheel.
-    pub fn new(
-        params: &Params,
-        profile: Profile,
-        driver: DriverParams,
-        encoder_counts: u32,
-        dt: f64,
-    ) -> Result<Self, ParamError> {
-        let w = 2.0 * core::f64::consts::PI * driver.bandwidth_hz;
-        let j = params.steering_wheel.inertia;
-        Ok(SimWheel {
-            model: SteeringWheel::new(params.steering_wheel, dt)?,
-            profile,
-            kp: j * w * w,
-            kd: 2.0 * driver.zeta * j * w,
-            inertia: j,
-            encoder_q: if encoder_counts == 0 {
-                0.0
-            } else {
-                2.0 * core::f64::consts::PI / encoder_counts as f64
-            },
-            dt,
-            tick: 0,
-            enabled: false,
-            torque_mode: false,
-            lose_after: None,
-        })
-    }
-
-    /// Whether the motor stage is enabled.
-    pub fn is_enabled(&self) -> bool {
-        self.enabled
-    }
-
-    /// The true (unquantized) state of the simulated wheel.
-    pub fn true_state(&self) -> sbw_model::motor::MotorState {
-        self.model.state()
-    }
-
-    fn lost(&self) -> bool {
-        self.lose_after
-            .is_some_and(|t| self.tick as f64 * self.dt >= t)
-    }
-}
-
-impl SteeringWheelBackend for SimWheel {
-    fn enable(&mut self) -> Result<(), BackendError> {
-        self.enabled = true;
-        Ok(())
-    }
-
-    fn disable(&mut self) -> Result<(), BackendError> {
-        self.enabled = false;
-        Ok(())
-    }
-
-    fn read(&mut self) -> Result<WheelSample, BackendError> {
-        if self.lost() {
-            return Err(BackendError::Lost);
+impl CommandKind {
+    /// The configuration spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            CommandKind::Torque => "torque",
+            CommandKind::Voltage => "voltage",
+            CommandKind::Position => "position",
         }
-        let s = self.model.state();
-        let angle = if self.encoder_q > 0.0 {
-            (s.angle / self.encoder_q).round() * self.encoder_q
-        } else {
-            s.angle
-        };
-        Ok(WheelSample {
-            angle,
-            current: s.current,
-        })
+    }
+}
+
+/// Which command kinds a drive accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Capabilities {
+    /// Torque commands.
+    pub torque: bool,
+    /// Voltage commands.
+    pub voltage: bool,
+    /// Position commands with feed-forward.
+    pub position: bool,
+}
+
+impl Capabilities {
+    /// Whether `kind` is accepted.
+    pub fn supports(self, kind: CommandKind) -> bool {
+        match kind {
+            CommandKind::Torque => self.torque,
+            CommandKind::Voltage => self.voltage,
+            CommandKind::Position => self.position,
+        }
     }
 
-    fn write(&mut self, cmd: WheelCommand) -> Result<(), BackendError> {
-        if self.lost() {
-            return Err(BackendError::Lost);
+    /// Whether `cmd` is accepted (`Idle` always is).
+    pub fn accepts(self, cmd: &Command) -> bool {
+        match cmd {
+            Command::Idle => true,
+            Command::Torque(_) => self.torque,
+            Command::Voltage(_) => self.voltage,
+            Command::Position { .. } => self.position,
         }
-        let t = self.tick as f64 * self.dt;
-        let s = self.model.state();
-        let hand = match self.profile.at(t) {
-            DriverCommand::Angle(m) => {
-                self.kp * (m.angle - s.angle)
-                    + self.kd * (m.rate - s.rate)
-                    + self.inertia * m.acceleration
+    }
+
+    /// The accepted kinds, for messages (`"torque, voltage"`).
+    pub fn describe(self) -> String {
+        let mut v = Vec::new();
+        for k in [
+            CommandKind::Torque,
+            CommandKind::Voltage,
+            CommandKind::Position,
+        ] {
+            if self.supports(k) {
+                v.push(k.name());
             }
-            DriverCommand::Torque(h) => h,
-        };
-        // disabled: the bridge is open, no current flows; torque mode: the
-        // drive's own current loop delivers the torque
-        let m = self.model.params();
-        let v = if !self.enabled {
-            voltage_for_current(m, 0.0, s.current, s.rate, self.dt)
-        } else if self.torque_mode {
-            voltage_for_current(m, cmd.torque / m.motor_constant, s.current, s.rate, self.dt)
-        } else {
-            cmd.voltage
-        };
-        self.tick += 1;
-        // a refused step (non-finite command) leaves the wheel as it was; the
-        // engine never sends one, and a plant error is not a device loss
-        let _ = self.model.step(v, hand);
-        Ok(())
-    }
-}
-
-/// Simulated front axle: the coupled road-wheel plant.
-pub struct SimAxle {
-    plant: RoadWheelPlant,
-    dt: f64,
-    tick: u64,
-    enabled: bool,
-    /// Seconds after which the device stops answering (fault injection).
-    pub lose_after: Option<f64>,
-}
-
-impl SimAxle {
-    /// Builds the simulated axle at a speed (km/h) and friction.
-    pub fn new(params: &Params, speed_kmh: f64, mu: f64, dt: f64) -> Result<Self, ParamError> {
-        Ok(SimAxle {
-            plant: RoadWheelPlant::new(
-                params.front_axle,
-                params.vehicle,
-                params.tire,
-                Operating {
-                    speed: sbw_model::kmh_to_ms(speed_kmh),
-                    mu,
-                },
-                dt,
-            )?,
-            dt,
-            tick: 0,
-            enabled: false,
-            lose_after: None,
-        })
-    }
-
-    /// Whether the motor stage is enabled.
-    pub fn is_enabled(&self) -> bool {
-        self.enabled
-    }
-
-    /// Plant outputs (yaw rate, lateral acceleration, aligning torque).
-    pub fn outputs(&self) -> sbw_model::plant::RoadWheelOutputs {
-        self.plant.outputs()
-    }
-}
-
-impl FrontAxleBackend for SimAxle {
-    fn enable(&mut self) -> Result<(), BackendError> {
-        self.enabled = true;
-        Ok(())
-    }
-
-    fn disable(&mut self) -> Result<(), BackendError> {
-        self.enabled = false;
-        Ok(())
-    }
-
-    fn read(&mut self) -> Result<[f64; 7], BackendError> {
-        if self
-            .lose_after
-            .is_some_and(|t| self.tick as f64 * self.dt >= t)
-        {
-            return Err(BackendError::Lost);
         }
-        let x = self.plant.state();
-        Ok([x[0], x[1], x[2], x[3], x[4], x[5], x[6]])
+        v.join(", ")
     }
+}
 
-    fn write(&mut self, voltage: f64) -> Result<(), BackendError> {
-        let v = if self.enabled {
-            voltage
-        } else {
-            let x = self.plant.state();
-            voltage_for_current(&self.plant.axle().motor, 0.0, x[2], x[1], self.dt)
-        };
-        self.tick += 1;
-        let _ = self.plant.step(v, 0.0);
-        Ok(())
+/// A motor drive: the steering-wheel (force-feedback) actuator or the
+/// front-axle (road-wheel) actuator. See the module doc for the contract.
+pub trait Drive: Send {
+    /// A short name for messages (`"sim wheel"`, `"can node 3"`).
+    fn name(&self) -> &'static str;
+    /// The command kinds accepted.
+    fn capabilities(&self) -> Capabilities;
+    /// Asks the drive to enter closed loop for commands of `kind`;
+    /// returns at once. The samples' state reports progress.
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError>;
+    /// Removes torque at once (idle, bridge open); returns at once.
+    fn disable(&mut self) -> Result<(), BackendError>;
+    /// The latest measurement; `now` is the loop's time.
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError>;
+    /// Sends this tick's command; `now` is the loop's time.
+    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError>;
+}
+
+impl<D: Drive + ?Sized> Drive for Box<D> {
+    fn name(&self) -> &'static str {
+        (**self).name()
+    }
+    fn capabilities(&self) -> Capabilities {
+        (**self).capabilities()
+    }
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
+        (**self).request_enable(kind)
+    }
+    fn disable(&mut self) -> Result<(), BackendError> {
+        (**self).disable()
+    }
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        (**self).read(now)
+    }
+    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
+        (**self).write(now, cmd)
+    }
+}
+
+/// How fresh a side's measurement is, judged by the engine each tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "snake_case", tag = "health", content = "detail")]
+pub enum Health {
+    /// Measured within the last `stale_after_ticks` periods.
+    #[default]
+    Fresh,
+    /// Older than that: the value is held, not used as new (age in
+    /// periods).
+    Stale(u32),
+    /// Older than `lost_after_ticks`, or the device is gone.
+    Lost,
+    /// The drive reports an error of its own (its code).
+    DriveFault(u32),
+}
+
+/// Judges a sample's health from its age: `stale_after` and `lost_after`
+/// in periods of `period` ns.
+pub fn health(
+    read: &Result<DriveSample, BackendError>,
+    now: Nanos,
+    period: Nanos,
+    stale_after: u32,
+    lost_after: u32,
+) -> Health {
+    match read {
+        Err(_) => Health::Lost,
+        Ok(s) if s.state == DriveState::Fault || s.error != 0 => Health::DriveFault(s.error),
+        Ok(s) => {
+            let age = now.saturating_sub(s.measured_at) / period.max(1);
+            let age = age.min(u32::MAX as u64) as u32;
+            if age > lost_after {
+                Health::Lost
+            } else if age > stale_after {
+                Health::Stale(age)
+            } else {
+                Health::Fresh
+            }
+        }
     }
 }

@@ -1,4 +1,591 @@
 //! The simulated backends: the plant models of `sbw-model` behind the
-//! hardware traits, with a virtual driver on the steering wheel.
+//! [`Drive`] trait, measured by realistic sensors ([`sensors`]), with a
+//! virtual driver on the steering wheel ([`driver`]).
+//!
+//! Each drive emulates what a real one does with a command: a torque
+//! command is executed by an ideal current loop (the voltage that brings
+//! the winding's current to `torque / k` by the end of the period), a
+//! voltage command drives the winding directly, `Idle` (or any command
+//! before the drive reports closed loop) opens the bridge (no current,
+//! whatever the rotor does). Position commands are not emulated: both
+//! report `position: false`.
+//!
+//! Time: a drive's model advances on `write`, to the period after the
+//! write's `now` (the command holds until then). On the simulated clock
+//! that is one period per tick; after a stall on the real clock the plant
+//! moves through every period the stall swallowed with the last command
+//! held, as a real plant would.
+//!
+//! A plant step that fails (a diverged or non-finite state) is a drive
+//! fault ([`DriveState::Fault`], code [`SIM_ERROR_PLANT`]), never ignored.
+//!
+//! Deterministic: sensor noise comes from a seeded generator, and the same
+//! configuration and commands give the same samples on every machine.
 
 pub mod driver;
+pub mod sensors;
+
+use super::{BackendError, Capabilities, Command, CommandKind, Drive, DriveSample, DriveState};
+use crate::clock::Nanos;
+use driver::{DriverCommand, DriverParams, Profile};
+use sbw_model::{
+    eps::WheelMotion,
+    motor::{DcMotorParams, SteeringWheel},
+    plant::{Operating, RoadWheelOutputs, RoadWheelPlant},
+    ParamError, Params,
+};
+use sensors::{Sensor, SensorConfig};
+
+/// Error code of a simulated drive whose plant model failed a step.
+pub const SIM_ERROR_PLANT: u32 = 0x1;
+/// Error code of an injected drive fault.
+pub const SIM_ERROR_INJECTED: u32 = 0x2;
+
+/// Most model periods one `write` advances (a stall longer than this is
+/// cut short; at 1 ms, one second).
+pub const MAX_CATCH_UP_PERIODS: u64 = 1000;
+
+/// Fault injection for a simulated drive (tests, `sbw daemon` studies).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SimFaults {
+    /// From this loop time on (s after the first write), `read` and
+    /// `write` return `Err(Lost)`.
+    pub lose_after_s: Option<f64>,
+    /// From this loop time on, the drive reports a fault of its own.
+    pub drive_fault_after_s: Option<f64>,
+    /// Reads `[from, from + count)` (0-based) return the previous sample
+    /// again: late frames.
+    pub stale_reads: Option<(u64, u64)>,
+}
+
+/// The voltage that brings a winding's current to `target` by the end of
+/// the period (deadbeat on the exact electrical model, back-EMF at the
+/// present rate), within the supply. With `target = 0` it models an open
+/// bridge; with `target = torque / k` a drive closing its own current
+/// loop, emulated as ideal.
+pub fn voltage_for_current(
+    m: &DcMotorParams,
+    target: f64,
+    current: f64,
+    rate: f64,
+    dt: f64,
+) -> f64 {
+    let a = libm::exp(-m.resistance * dt / m.inductance);
+    let b = (1.0 - a) / m.resistance;
+    ((target - a * current) / b + m.motor_constant * rate).clamp(-m.voltage_limit, m.voltage_limit)
+}
+
+/// The enable handshake and command handling shared by both drives.
+#[derive(Debug, Clone, Copy)]
+struct DriveCore {
+    dt: f64,
+    period: Nanos,
+    enable_ticks: u32,
+    state: DriveState,
+    waited: u32,
+    kind: Option<CommandKind>,
+    t0: Option<Nanos>,
+    steps: u64,
+    reads: u64,
+    error: u32,
+    faults: SimFaults,
+    last_sample: Option<DriveSample>,
+}
+
+impl DriveCore {
+    fn new(dt: f64, enable_ticks: u32) -> DriveCore {
+        DriveCore {
+            dt,
+            period: (dt * 1e9).round() as Nanos,
+            enable_ticks,
+            state: DriveState::Idle,
+            waited: 0,
+            kind: None,
+            t0: None,
+            steps: 0,
+            reads: 0,
+            error: 0,
+            faults: SimFaults::default(),
+            last_sample: None,
+        }
+    }
+
+    fn time_s(&self, now: Nanos) -> f64 {
+        match self.t0 {
+            Some(t0) => now.saturating_sub(t0) as f64 * 1e-9,
+            None => 0.0,
+        }
+    }
+
+    fn lost(&self, now: Nanos) -> bool {
+        self.faults
+            .lose_after_s
+            .is_some_and(|t| self.t0.is_some() && self.time_s(now) >= t)
+    }
+
+    fn request_enable(
+        &mut self,
+        caps: Capabilities,
+        kind: CommandKind,
+    ) -> Result<(), BackendError> {
+        if !caps.supports(kind) {
+            return Err(BackendError::Unsupported);
+        }
+        if self.state == DriveState::Fault {
+            return Err(BackendError::Refused);
+        }
+        self.kind = Some(kind);
+        self.state = DriveState::Starting;
+        self.waited = 0;
+        Ok(())
+    }
+
+    fn disable(&mut self) {
+        if self.state != DriveState::Fault {
+            self.state = DriveState::Idle;
+        }
+        self.kind = None;
+    }
+
+    /// Periods the model must advance for a write at `now`.
+    fn periods_due(&mut self, now: Nanos) -> u64 {
+        let t0 = *self.t0.get_or_insert(now);
+        let target = now.saturating_sub(t0) / self.period.max(1) + 1;
+        target.saturating_sub(self.steps).min(MAX_CATCH_UP_PERIODS)
+    }
+
+    /// Advances the handshake and the injected faults after a write; the
+    /// command the drive executes (anything but a closed-loop command of
+    /// the enabled kind is `Idle`).
+    fn executed(
+        &mut self,
+        now: Nanos,
+        caps: Capabilities,
+        cmd: Command,
+    ) -> Result<Command, BackendError> {
+        if self
+            .faults
+            .drive_fault_after_s
+            .is_some_and(|t| self.time_s(now) >= t)
+        {
+            self.fault(SIM_ERROR_INJECTED);
+        }
+        if self.state == DriveState::Starting {
+            self.waited += 1;
+            if self.waited >= self.enable_ticks {
+                self.state = DriveState::ClosedLoop;
+            }
+        }
+        if !caps.accepts(&cmd) {
+            return Err(BackendError::Unsupported);
+        }
+        let kind_ok = match cmd {
+            Command::Idle => true,
+            Command::Torque(_) => self.kind == Some(CommandKind::Torque),
+            Command::Voltage(_) => self.kind == Some(CommandKind::Voltage),
+            Command::Position { .. } => self.kind == Some(CommandKind::Position),
+        };
+        let finite = match cmd {
+            Command::Idle => true,
+            Command::Torque(v) | Command::Voltage(v) => v.is_finite(),
+            Command::Position {
+                position,
+                velocity_ff,
+                torque_ff,
+            } => position.is_finite() && velocity_ff.is_finite() && torque_ff.is_finite(),
+        };
+        if self.state == DriveState::ClosedLoop && kind_ok && finite {
+            Ok(cmd)
+        } else {
+            Ok(Command::Idle)
+        }
+    }
+
+    fn fault(&mut self, code: u32) {
+        self.state = DriveState::Fault;
+        self.error |= code;
+        self.kind = None;
+    }
+
+    /// Wraps a fresh sample, or repeats the last one for an injected late
+    /// frame.
+    fn sample(&mut self, fresh: DriveSample) -> DriveSample {
+        let n = self.reads;
+        self.reads += 1;
+        let late = self
+            .faults
+            .stale_reads
+            .is_some_and(|(from, count)| n >= from && n < from + count);
+        match (late, self.last_sample) {
+            (true, Some(s)) => s,
+            _ => {
+                self.last_sample = Some(fresh);
+                fresh
+            }
+        }
+    }
+}
+
+/// Configuration of a simulated drive's sensors and handshake.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimDriveConfig {
+    /// Encoder, current sensor and delay.
+    pub sensors: SensorConfig,
+    /// Writes between `request_enable` and the drive reporting closed loop.
+    pub enable_ticks: u32,
+}
+
+/// What the simulated wheel really does (for studies and tests; a real
+/// drive has no such thing).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct WheelTruth {
+    /// Angle, rad.
+    pub angle: f64,
+    /// Rate, rad/s.
+    pub rate: f64,
+    /// Current, A.
+    pub current: f64,
+    /// The driver's hand torque over the last period, Nm.
+    pub hand_torque: f64,
+    /// The driver's angle reference (0 in hand-torque mode), rad.
+    pub angle_ref: f64,
+    /// The motion the driver's profile asked for (the EPS reference's
+    /// input): the profile's, or the wheel's own in hand-torque mode.
+    pub motion: WheelMotion,
+}
+
+/// Simulated steering wheel: the DC-motor model with the wheel rigidly on
+/// it, turned by a virtual driver following a profile.
+pub struct SimWheel {
+    model: SteeringWheel,
+    profile: Profile,
+    kp: f64,
+    kd: f64,
+    inertia: f64,
+    sensor: Sensor,
+    core: DriveCore,
+    supply: f64,
+    /// Accept torque commands.
+    pub torque_capable: bool,
+    /// Accept voltage commands.
+    pub voltage_capable: bool,
+    truth: WheelTruth,
+}
+
+impl SimWheel {
+    /// Builds the simulated wheel.
+    pub fn new(
+        params: &Params,
+        profile: Profile,
+        driver: DriverParams,
+        cfg: SimDriveConfig,
+        dt: f64,
+    ) -> Result<Self, ParamError> {
+        ParamError::range("driver.bandwidth_hz", driver.bandwidth_hz, 0.1, 50.0)?;
+        ParamError::range("driver.zeta", driver.zeta, 0.1, 5.0)?;
+        let w = 2.0 * core::f64::consts::PI * driver.bandwidth_hz;
+        let j = params.steering_wheel.inertia;
+        Ok(SimWheel {
+            model: SteeringWheel::new(params.steering_wheel, dt)?,
+            profile,
+            kp: j * w * w,
+            kd: 2.0 * driver.zeta * j * w,
+            inertia: j,
+            sensor: Sensor::new(cfg.sensors, dt, 0x5eed_0001),
+            core: DriveCore::new(dt, cfg.enable_ticks),
+            supply: params.steering_wheel.voltage_limit,
+            torque_capable: true,
+            voltage_capable: true,
+            truth: WheelTruth::default(),
+        })
+    }
+
+    /// Fault injection.
+    pub fn faults_mut(&mut self) -> &mut SimFaults {
+        &mut self.core.faults
+    }
+
+    /// Whether the drive is in closed loop.
+    pub fn is_enabled(&self) -> bool {
+        self.core.state == DriveState::ClosedLoop
+    }
+
+    /// The drive's state.
+    pub fn drive_state(&self) -> DriveState {
+        self.core.state
+    }
+
+    /// What the simulated wheel really did in the last period.
+    pub fn truth(&self) -> WheelTruth {
+        self.truth
+    }
+}
+
+impl Drive for SimWheel {
+    fn name(&self) -> &'static str {
+        "sim wheel"
+    }
+
+    fn capabilities(&self) -> Capabilities {
+        Capabilities {
+            torque: self.torque_capable,
+            voltage: self.voltage_capable,
+            position: false,
+        }
+    }
+
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
+        let caps = self.capabilities();
+        self.core.request_enable(caps, kind)
+    }
+
+    fn disable(&mut self) -> Result<(), BackendError> {
+        self.core.disable();
+        Ok(())
+    }
+
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        if self.core.lost(now) {
+            return Err(BackendError::Lost);
+        }
+        let m = self.sensor.measured();
+        let s = DriveSample {
+            measured_at: m.at.unwrap_or(now),
+            position: m.position,
+            velocity: m.velocity,
+            current: m.current,
+            torque: None,
+            bus_voltage: self.supply,
+            state: self.core.state,
+            error: self.core.error,
+            road_wheel_angle: None,
+            rack_position: None,
+        };
+        Ok(self.core.sample(s))
+    }
+
+    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
+        if self.core.lost(now) {
+            return Err(BackendError::Lost);
+        }
+        let caps = self.capabilities();
+        let n = self.core.periods_due(now);
+        let exec = self.core.executed(now, caps, cmd);
+        let run = *exec.as_ref().unwrap_or(&Command::Idle);
+        let p = *self.model.params();
+        let dt = self.core.dt;
+        for _ in 0..n {
+            let t = self.core.steps as f64 * dt;
+            let s = self.model.state();
+            let (hand, angle_ref, motion) = match self.profile.at(t) {
+                DriverCommand::Angle(m) => (
+                    self.kp * (m.angle - s.angle)
+                        + self.kd * (m.rate - s.rate)
+                        + self.inertia * m.acceleration,
+                    m.angle,
+                    m,
+                ),
+                DriverCommand::Torque(h) => (
+                    h,
+                    0.0,
+                    WheelMotion {
+                        angle: s.angle,
+                        rate: s.rate,
+                        acceleration: 0.0,
+                    },
+                ),
+            };
+            let v = match run {
+                Command::Torque(tau) => {
+                    voltage_for_current(&p, tau / p.motor_constant, s.current, s.rate, dt)
+                }
+                Command::Voltage(v) => v,
+                _ => voltage_for_current(&p, 0.0, s.current, s.rate, dt),
+            };
+            match self.model.step(v, hand) {
+                Ok(next) => {
+                    self.core.steps += 1;
+                    let at = self.core.t0.unwrap_or(0) + self.core.steps * self.core.period;
+                    self.sensor.sample(at, next.angle, next.current);
+                    self.truth = WheelTruth {
+                        angle: next.angle,
+                        rate: next.rate,
+                        current: next.current,
+                        hand_torque: hand,
+                        angle_ref,
+                        motion,
+                    };
+                }
+                Err(_) => {
+                    self.core.fault(SIM_ERROR_PLANT);
+                    self.core.steps += 1;
+                }
+            }
+        }
+        exec.map(|_| ())
+    }
+}
+
+/// What the simulated front axle and vehicle really do.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct AxleTruth {
+    /// Plant outputs after the last period.
+    pub road: RoadWheelOutputs,
+    /// Road-wheel rate, rad/s.
+    pub road_wheel_rate: f64,
+    /// Rack velocity, m/s.
+    pub rack_velocity: f64,
+}
+
+/// Simulated front axle: the coupled road-wheel plant (front axle, vehicle,
+/// tyre) at a fixed speed and friction.
+pub struct SimAxle {
+    plant: RoadWheelPlant,
+    sensor: Sensor,
+    core: DriveCore,
+    /// Accept torque commands.
+    pub torque_capable: bool,
+    /// Accept voltage commands.
+    pub voltage_capable: bool,
+    /// Report the road-wheel angle from a sensor (an optional sensor; off
+    /// by default, and the controller does not use it).
+    pub road_wheel_sensor: bool,
+}
+
+impl SimAxle {
+    /// Builds the simulated axle at a speed (km/h) and friction.
+    pub fn new(
+        params: &Params,
+        speed_kmh: f64,
+        mu: f64,
+        cfg: SimDriveConfig,
+        dt: f64,
+    ) -> Result<Self, ParamError> {
+        Ok(SimAxle {
+            plant: RoadWheelPlant::new(
+                params.front_axle,
+                params.vehicle,
+                params.tire,
+                Operating {
+                    speed: sbw_model::kmh_to_ms(speed_kmh),
+                    mu,
+                },
+                dt,
+            )?,
+            sensor: Sensor::new(cfg.sensors, dt, 0x5eed_0002),
+            core: DriveCore::new(dt, cfg.enable_ticks),
+            torque_capable: true,
+            voltage_capable: true,
+            road_wheel_sensor: false,
+        })
+    }
+
+    /// Fault injection.
+    pub fn faults_mut(&mut self) -> &mut SimFaults {
+        &mut self.core.faults
+    }
+
+    /// Whether the drive is in closed loop.
+    pub fn is_enabled(&self) -> bool {
+        self.core.state == DriveState::ClosedLoop
+    }
+
+    /// The drive's state.
+    pub fn drive_state(&self) -> DriveState {
+        self.core.state
+    }
+
+    /// What the plant really does.
+    pub fn truth(&self) -> AxleTruth {
+        let x = self.plant.state();
+        AxleTruth {
+            road: self.plant.outputs(),
+            road_wheel_rate: x[sbw_model::plant::idx::ROAD_WHEEL_RATE],
+            rack_velocity: x[sbw_model::plant::idx::RACK_VELOCITY],
+        }
+    }
+}
+
+impl Drive for SimAxle {
+    fn name(&self) -> &'static str {
+        "sim axle"
+    }
+
+    fn capabilities(&self) -> Capabilities {
+        Capabilities {
+            torque: self.torque_capable,
+            voltage: self.voltage_capable,
+            position: false,
+        }
+    }
+
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
+        let caps = self.capabilities();
+        self.core.request_enable(caps, kind)
+    }
+
+    fn disable(&mut self) -> Result<(), BackendError> {
+        self.core.disable();
+        Ok(())
+    }
+
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        if self.core.lost(now) {
+            return Err(BackendError::Lost);
+        }
+        let m = self.sensor.measured();
+        let s = DriveSample {
+            measured_at: m.at.unwrap_or(now),
+            position: m.position,
+            velocity: m.velocity,
+            current: m.current,
+            torque: None,
+            bus_voltage: self.plant.axle().motor.voltage_limit,
+            state: self.core.state,
+            error: self.core.error,
+            road_wheel_angle: self.road_wheel_sensor.then_some(m.aux),
+            rack_position: None,
+        };
+        Ok(self.core.sample(s))
+    }
+
+    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
+        if self.core.lost(now) {
+            return Err(BackendError::Lost);
+        }
+        let caps = self.capabilities();
+        let n = self.core.periods_due(now);
+        let exec = self.core.executed(now, caps, cmd);
+        let run = *exec.as_ref().unwrap_or(&Command::Idle);
+        let m = self.plant.axle().motor;
+        let dt = self.core.dt;
+        use sbw_model::plant::idx::{MOTOR_ANGLE, MOTOR_CURRENT, MOTOR_RATE, ROAD_WHEEL_ANGLE};
+        for _ in 0..n {
+            let x = *self.plant.state();
+            let (i, w) = (x[MOTOR_CURRENT], x[MOTOR_RATE]);
+            let v = match run {
+                Command::Torque(tau) => voltage_for_current(&m, tau / m.motor_constant, i, w, dt),
+                Command::Voltage(v) => v,
+                _ => voltage_for_current(&m, 0.0, i, w, dt),
+            };
+            match self.plant.step(v, 0.0) {
+                Ok(_) => {
+                    self.core.steps += 1;
+                    let at = self.core.t0.unwrap_or(0) + self.core.steps * self.core.period;
+                    let x = self.plant.state();
+                    self.sensor.sample_with(
+                        at,
+                        x[MOTOR_ANGLE],
+                        x[MOTOR_CURRENT],
+                        x[ROAD_WHEEL_ANGLE],
+                    );
+                }
+                Err(_) => {
+                    self.core.fault(SIM_ERROR_PLANT);
+                    self.core.steps += 1;
+                }
+            }
+        }
+        exec.map(|_| ())
+    }
+}

@@ -1,0 +1,744 @@
+//! Front-axle observer: a steady-state Kalman filter that estimates the
+//! mechanical states of the front axle and the torque the road puts on the
+//! road wheels, from the sensors a real drive has (an ODrive over CAN): the
+//! motor encoder angle and the motor current.
+//!
+//! It owns the observer model, its design (once, at construction: exact
+//! discretization and a Riccati solve) and the per-tick estimator. It never
+//! allocates, never panics in a step, does no I/O and never reads a clock.
+//!
+//! # Model
+//!
+//! The mechanical part of `sbw_model::front_axle` (the current is not a
+//! state: the motor torque `k i_measured` is a known input, so the same
+//! observer serves a drive that closes its own current loop and our own
+//! voltage loop), augmented with the road torque `tau_d` (the torque on the
+//! road wheels about the kingpins: the self-aligning torque and anything
+//! else) as a random walk, and with one delayed copy of the motor angle so
+//! that a measurement one tick old can be modelled. State ([`NO`] = 8,
+//! indices in [`idx`]):
+//!
+//! ```text
+//! [motor angle, motor rate, rack position, rack velocity,
+//!  road-wheel angle, road-wheel rate, tau_d, motor angle one tick ago]
+//! ```
+//!
+//! The first seven are discretized exactly (zero-order hold over the
+//! period) from the continuous model; the eighth is `x7+ = x0`. With
+//! `delay_ticks = 0` the filter measures `x0`, with `delay_ticks = 1` it
+//! measures `x7`; the state size is the same either way.
+//!
+//! # Input over a period
+//!
+//! The exact discretization assumes the motor torque constant over a period.
+//! The torque held over the period that ends at a tick is taken from the
+//! torque samples at its two ends, `u = w tau_k + (1 - w) tau_{k-1}`, with
+//! `w` set by [`TorqueSample`]: `Mean` (`w = 1/2`, the default) is the
+//! trapezoid rule, exact for a current that moves linearly across the period,
+//! which is what our own voltage loop produces (the current is continuous,
+//! `L/R` about one period); `End` (`w = 1`) is exact for a drive whose
+//! current loop settles well within a period and reports the current it held
+//! over the period just ended.
+//!
+//! # Noise
+//!
+//! Process noise: the motor-torque input error `k n_i` (the current noise,
+//! `current_noise_a` rms per sample, with variance `k^2 sigma_i^2 (w^2 +
+//! (1-w)^2)` after the two-sample weighting) enters through the input column
+//! `Bd`; the road torque walks with `Var(tau_d(t+h) - tau_d(t)) =
+//! disturbance_rate^2 h`, which over one period adds `disturbance_rate^2 dt`
+//! to the variance of `tau_d` (the first-order form: the part of the walk
+//! within the period that reaches the wheel rate before the period ends is
+//! O(dt^2) and neglected). Measurement noise: the encoder's uniform
+//! quantization step `q = 2 pi / (counts * gear)` has variance `q^2 / 12`,
+//! plus `angle_noise_rad^2`.
+//!
+//! # Gain
+//!
+//! The steady-state a-priori covariance `P` solves the dual DARE on
+//! `(Ad^T, C^T, Q, R)` ([`crate::lqr::dare`]). The filter runs in the
+//! *current-estimator* (filtered) form with `M = P C^T (C P C^T + R)^-1`:
+//!
+//! ```text
+//! x- = Ad x + Bd u,    x = x- + M (y - C x-)
+//! ```
+//!
+//! so the estimate a tick returns already uses that tick's sample: the
+//! predictor form (`L = Ad M`, estimate one tick behind) would add a full
+//! period of lag inside the wheel-sync loop. Error dynamics: `(I - M C) Ad`,
+//! which has the eigenvalues of the predictor's `Ad - L C`.
+//!
+//! # Priming
+//!
+//! The first sample initializes the estimate to the model's static
+//! solution for the measured angle and the measured motor torque, all rates
+//! zero, with `tau_d` the road torque that holds that torque in balance
+//! (zero when the motor torque is zero: the unloaded static equilibrium).
+
+use crate::lqr::{dare, LqrError};
+use nalgebra::{SMatrix, SVector};
+use sbw_model::{front_axle::FrontAxleParams, ParamError, StateSpace};
+
+/// Observer state size.
+pub const NO: usize = 8;
+
+/// Size of the continuous part (mechanics and road torque).
+const NC: usize = 7;
+
+/// Front-axle (`sbw_model::front_axle`) state index of each mechanical
+/// observer state.
+const AXLE_INDEX: [usize; 6] = [0, 1, 3, 4, 5, 6];
+
+/// Indices into the observer state.
+pub mod idx {
+    /// Motor angle, rad.
+    pub const MOTOR_ANGLE: usize = 0;
+    /// Motor rate, rad/s.
+    pub const MOTOR_RATE: usize = 1;
+    /// Rack position, m.
+    pub const RACK_POSITION: usize = 2;
+    /// Rack velocity, m/s.
+    pub const RACK_VELOCITY: usize = 3;
+    /// Road-wheel angle, rad.
+    pub const ROAD_WHEEL_ANGLE: usize = 4;
+    /// Road-wheel rate, rad/s.
+    pub const ROAD_WHEEL_RATE: usize = 5;
+    /// Road torque `tau_d` on the road wheels about the kingpins, Nm.
+    pub const ROAD_TORQUE: usize = 6;
+    /// Motor angle one tick ago, rad.
+    pub const DELAYED_MOTOR_ANGLE: usize = 7;
+}
+
+/// Which torque samples make the torque held over a period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(rename_all = "snake_case")
+)]
+pub enum TorqueSample {
+    /// The mean of the samples at the period's two ends (trapezoid rule):
+    /// right for a current that moves continuously, as under our own
+    /// voltage loop.
+    #[default]
+    Mean,
+    /// The sample at the period's end: right for a drive whose current loop
+    /// settles within a period and reports the current it held.
+    End,
+}
+
+/// Observer noise model and sensor description.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields)
+)]
+pub struct ObserverTuning {
+    /// Encoder counts per motor turn (quadrature edges; an ODrive with a
+    /// 2048-line encoder reads 8192).
+    pub encoder_counts: u32,
+    /// Motor turns per turn of the model's motor angle: 1 when the model's
+    /// motor is the encoder's rotor; the gear ratio when a preset refers a
+    /// geared motor to the pinion (the `passenger` preset's 18:1).
+    pub encoder_gear_ratio: f64,
+    /// Angle noise beyond quantization (rms, on the model's motor angle),
+    /// rad.
+    pub angle_noise_rad: f64,
+    /// Current measurement noise, A rms per sample.
+    pub current_noise_a: f64,
+    /// Random-walk rate of the road torque, Nm/sqrt(s): its change over a
+    /// time `h` has an rms of this times `sqrt(h)`.
+    pub disturbance_rate_nm_sqrt_s: f64,
+    /// Age of the angle sample when it reaches the observer, ticks (0 or 1).
+    pub delay_ticks: u8,
+    /// Which torque samples make the torque held over a period.
+    pub torque_sample: TorqueSample,
+}
+
+impl Default for ObserverTuning {
+    /// Defaults for a real drive on a mid-size car:
+    ///
+    /// - `encoder_counts` 8192: an ODrive with the usual 2048-line encoder.
+    /// - `encoder_gear_ratio` 1: the model's motor angle is the encoder's.
+    /// - `angle_noise_rad` 0: quantization is the encoder's only error.
+    /// - `current_noise_a` 0.1 A: the rms Iq noise of an ODrive-class drive
+    ///   at a 1 kHz sample rate.
+    /// - `disturbance_rate_nm_sqrt_s` 100: the aligning torque of a mid-size
+    ///   car at the kingpins (`C_f (t_p + t_m)` about 4400 Nm/rad, so 100 Nm
+    ///   at 1.3 deg of front slip) sweeps about 100 Nm within a second in
+    ///   brisk steering; a walk of 100 Nm/sqrt(s) changes by 100 Nm rms in
+    ///   1 s and by 10 Nm rms in 10 ms, i.e. it also covers a 1000 Nm/s
+    ///   ramp (a 1 Hz lane change of +/-150 Nm) on the filter's time scale.
+    /// - `delay_ticks` 0: the sample is taken in the tick it is used.
+    /// - `torque_sample` `Mean`: our own voltage loop.
+    fn default() -> Self {
+        ObserverTuning {
+            encoder_counts: 8192,
+            encoder_gear_ratio: 1.0,
+            angle_noise_rad: 0.0,
+            current_noise_a: 0.1,
+            disturbance_rate_nm_sqrt_s: 100.0,
+            delay_ticks: 0,
+            torque_sample: TorqueSample::Mean,
+        }
+    }
+}
+
+impl ObserverTuning {
+    /// Checks every field, naming it as `observer.<field>`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        use sbw_model::ParamError as E;
+        E::range(
+            "observer.encoder_counts",
+            f64::from(self.encoder_counts),
+            16.0,
+            16_777_216.0,
+        )?;
+        E::range(
+            "observer.encoder_gear_ratio",
+            self.encoder_gear_ratio,
+            1e-3,
+            1e3,
+        )?;
+        E::range("observer.angle_noise_rad", self.angle_noise_rad, 0.0, 0.1)?;
+        E::range(
+            "observer.current_noise_a",
+            self.current_noise_a,
+            1e-6,
+            100.0,
+        )?;
+        E::range(
+            "observer.disturbance_rate_nm_sqrt_s",
+            self.disturbance_rate_nm_sqrt_s,
+            1e-6,
+            1e6,
+        )?;
+        E::range(
+            "observer.delay_ticks",
+            f64::from(self.delay_ticks),
+            0.0,
+            1.0,
+        )?;
+        Ok(())
+    }
+
+    /// The encoder's quantization step on the model's motor angle, rad.
+    pub fn quantization_step(&self) -> f64 {
+        core::f64::consts::TAU / (f64::from(self.encoder_counts) * self.encoder_gear_ratio)
+    }
+}
+
+/// Why the observer design failed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ObserverError {
+    /// A parameter, the tuning or the period is out of range.
+    Param(ParamError),
+    /// The exact discretization failed (non-finite model).
+    Discretize,
+    /// The Riccati solve failed (not converged, singular, non-finite, or the
+    /// error dynamics are not stable: the road torque is not detectable).
+    Lqr(LqrError),
+    /// The model's static solution is singular.
+    SingularStatics,
+}
+
+impl core::fmt::Display for ObserverError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            ObserverError::Param(e) => write!(f, "{e}"),
+            ObserverError::Discretize => {
+                f.write_str("observer model could not be discretized (non-finite)")
+            }
+            ObserverError::Lqr(e) => write!(f, "observer Riccati design failed: {e}"),
+            ObserverError::SingularStatics => {
+                f.write_str("observer model has a singular static solution")
+            }
+        }
+    }
+}
+
+impl core::error::Error for ObserverError {}
+
+impl From<ParamError> for ObserverError {
+    fn from(e: ParamError) -> Self {
+        ObserverError::Param(e)
+    }
+}
+
+/// A designed observer: model, gain and noise, plain data. Swap designs at
+/// a tick boundary; the [`Observer`] state carries over.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObserverDesign {
+    /// Discrete model `Ad`.
+    pub ad: SMatrix<f64, NO, NO>,
+    /// Discrete input column `Bd` (motor torque, Nm).
+    pub bd: SVector<f64, NO>,
+    /// Measurement row `C` (picks the motor angle, or its delayed copy).
+    pub c: SMatrix<f64, 1, NO>,
+    /// Filtered (current-estimator) gain `M = P C^T (C P C^T + R)^-1`.
+    pub m: SVector<f64, NO>,
+    /// Predictor gain `L = Ad M` (for reports; the step uses `M`).
+    pub l: SVector<f64, NO>,
+    /// Steady-state a-priori error covariance `P` (the DARE solution).
+    pub p: SMatrix<f64, NO, NO>,
+    /// Steady-state a-posteriori error covariance `(I - M C) P`: the
+    /// covariance of the estimate a step returns.
+    pub p_post: SMatrix<f64, NO, NO>,
+    /// Process noise covariance per period `Q`.
+    pub q: SMatrix<f64, NO, NO>,
+    /// Measurement noise variance `R`, rad^2.
+    pub r: f64,
+    /// Static solution per radian of measured angle (priming).
+    pub static_per_angle: SVector<f64, NO>,
+    /// Static solution per Nm of motor torque (priming).
+    pub static_per_torque: SVector<f64, NO>,
+    /// Weight of the period-end torque sample (see [`TorqueSample`]).
+    pub end_weight: f64,
+    /// Pinion stiffness `k_s2`, Nm/rad (for [`Estimate::pinion_torque`]).
+    pub pinion_stiffness: f64,
+    /// Pinion radius `r_p`, m.
+    pub pinion_radius: f64,
+    /// Age of the angle sample, ticks.
+    pub delay_ticks: u8,
+    /// The period, s.
+    pub dt: f64,
+}
+
+impl ObserverDesign {
+    /// Error dynamics of the filtered estimate, `(I - M C) Ad`.
+    pub fn error_dynamics(&self) -> SMatrix<f64, NO, NO> {
+        (SMatrix::<f64, NO, NO>::identity() - self.m * self.c) * self.ad
+    }
+
+    /// Steady-state standard deviation of each estimated state (square
+    /// roots of the diagonal of [`ObserverDesign::p_post`]).
+    pub fn std_dev(&self) -> SVector<f64, NO> {
+        SVector::<f64, NO>::from_fn(|i, _| libm::sqrt(self.p_post[(i, i)].max(0.0)))
+    }
+}
+
+/// The continuous observer model: 6 mechanical states plus `tau_d`, input
+/// the motor torque.
+fn continuous_model(axle: &FrontAxleParams) -> StateSpace<NC, 1> {
+    let fa = axle.state_space();
+    let k = axle.motor.motor_constant;
+    let mut a = SMatrix::<f64, NC, NC>::zeros();
+    let mut b = SMatrix::<f64, NC, 1>::zeros();
+    for (i, &ai) in AXLE_INDEX.iter().enumerate() {
+        for (j, &aj) in AXLE_INDEX.iter().enumerate() {
+            a[(i, j)] = fa.a[(ai, aj)];
+        }
+        // the current column over k: the motor torque's input column
+        b[i] = fa.a[(ai, 2)] / k;
+        // the road-torque column of the front axle's input matrix
+        a[(i, idx::ROAD_TORQUE)] = fa.b[(ai, 1)];
+    }
+    StateSpace { a, b }
+}
+
+/// Designs the observer for `axle` at period `dt`.
+pub fn design(
+    axle: &FrontAxleParams,
+    tuning: &ObserverTuning,
+    dt: f64,
+) -> Result<ObserverDesign, ObserverError> {
+    axle.validate()?;
+    tuning.validate()?;
+    ParamError::range("period", dt, 1e-6, 1.0)?;
+    let cm = continuous_model(axle);
+    let d = cm.discretize(dt).map_err(|_| ObserverError::Discretize)?;
+    let mut ad = SMatrix::<f64, NO, NO>::zeros();
+    ad.fixed_view_mut::<NC, NC>(0, 0).copy_from(&d.ad);
+    ad[(idx::DELAYED_MOTOR_ANGLE, idx::MOTOR_ANGLE)] = 1.0;
+    let mut bd = SVector::<f64, NO>::zeros();
+    bd.fixed_rows_mut::<NC>(0).copy_from(&d.bd);
+    let mut c = SMatrix::<f64, 1, NO>::zeros();
+    let measured = if tuning.delay_ticks == 0 {
+        idx::MOTOR_ANGLE
+    } else {
+        idx::DELAYED_MOTOR_ANGLE
+    };
+    c[measured] = 1.0;
+
+    let w = match tuning.torque_sample {
+        TorqueSample::Mean => 0.5,
+        TorqueSample::End => 1.0,
+    };
+    let k = axle.motor.motor_constant;
+    let sigma_i = tuning.current_noise_a;
+    let var_u = k * k * sigma_i * sigma_i * (w * w + (1.0 - w) * (1.0 - w));
+    let walk = tuning.disturbance_rate_nm_sqrt_s;
+    let mut q = bd * bd.transpose() * var_u;
+    q[(idx::ROAD_TORQUE, idx::ROAD_TORQUE)] += walk * walk * dt;
+    let step = tuning.quantization_step();
+    let r = step * step / 12.0 + tuning.angle_noise_rad * tuning.angle_noise_rad;
+    let rm = SMatrix::<f64, 1, 1>::new(r);
+
+    let sol = dare(&ad.transpose(), &c.transpose(), &q, &rm).map_err(ObserverError::Lqr)?;
+    let p = (sol.x + sol.x.transpose()) * 0.5;
+    let s = (c * p * c.transpose())[0] + r;
+    if !(s.is_finite() && s > 0.0) {
+        return Err(ObserverError::Lqr(LqrError::Singular));
+    }
+    let m = p * c.transpose() / s;
+    let l = ad * m;
+    let p_post = (SMatrix::<f64, NO, NO>::identity() - m * c) * p;
+    let p_post = (p_post + p_post.transpose()) * 0.5;
+
+    // Static solution: all rates zero, the motor angle given, the road
+    // torque whatever balances the motor torque. Rows 0..6 of `A x + B u =
+    // 0` (row 6, tau_d' = 0, is empty) with row 6 replaced by `x0 = angle`.
+    let mut e = cm.a;
+    e.row_mut(idx::ROAD_TORQUE).fill(0.0);
+    e[(idx::ROAD_TORQUE, idx::MOTOR_ANGLE)] = 1.0;
+    let lu = e.lu();
+    let mut rhs_angle = SVector::<f64, NC>::zeros();
+    rhs_angle[idx::ROAD_TORQUE] = 1.0;
+    let mut rhs_torque = -cm.b;
+    rhs_torque[idx::ROAD_TORQUE] = 0.0;
+    let sa = lu.solve(&rhs_angle).ok_or(ObserverError::SingularStatics)?;
+    let st = lu
+        .solve(&rhs_torque)
+        .ok_or(ObserverError::SingularStatics)?;
+    let mut static_per_angle = SVector::<f64, NO>::zeros();
+    static_per_angle.fixed_rows_mut::<NC>(0).copy_from(&sa);
+    static_per_angle[idx::DELAYED_MOTOR_ANGLE] = sa[idx::MOTOR_ANGLE];
+    let mut static_per_torque = SVector::<f64, NO>::zeros();
+    static_per_torque.fixed_rows_mut::<NC>(0).copy_from(&st);
+    static_per_torque[idx::DELAYED_MOTOR_ANGLE] = st[idx::MOTOR_ANGLE];
+
+    let finite = |s: &[f64]| s.iter().all(|v| v.is_finite());
+    if !(finite(m.as_slice())
+        && finite(p_post.as_slice())
+        && finite(static_per_angle.as_slice())
+        && finite(static_per_torque.as_slice()))
+    {
+        return Err(ObserverError::Lqr(LqrError::NonFinite));
+    }
+    Ok(ObserverDesign {
+        ad,
+        bd,
+        c,
+        m,
+        l,
+        p,
+        p_post,
+        q,
+        r,
+        static_per_angle,
+        static_per_torque,
+        end_weight: w,
+        pinion_stiffness: axle.pinion_stiffness,
+        pinion_radius: axle.pinion_radius,
+        delay_ticks: tuning.delay_ticks,
+        dt,
+    })
+}
+
+/// What the observer knows after a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Estimate {
+    /// Motor angle, rad.
+    pub motor_angle: f64,
+    /// Motor rate, rad/s.
+    pub motor_rate: f64,
+    /// Rack position, m.
+    pub rack_position: f64,
+    /// Rack velocity, m/s.
+    pub rack_velocity: f64,
+    /// Road-wheel angle, rad.
+    pub road_wheel_angle: f64,
+    /// Road-wheel rate, rad/s.
+    pub road_wheel_rate: f64,
+    /// Road torque `tau_d` on the road wheels about the kingpins, Nm
+    /// (the self-aligning torque and any other load).
+    pub road_torque: f64,
+    /// Torque in the pinion spring `k_s2 (theta - y / r_p)`, Nm: what a
+    /// torque sensor on the pinion would read.
+    pub pinion_torque: f64,
+    /// Measured minus predicted angle this tick, rad (0 without a sample):
+    /// a fault monitor's input (encoder slip, a stuck axle).
+    pub innovation: f64,
+    /// This tick's angle sample was used.
+    pub measured: bool,
+    /// An input this tick was not finite and was refused.
+    pub refused: bool,
+}
+
+impl Estimate {
+    /// The estimate in the 7-state front-axle layout `[motor angle, rate,
+    /// current, rack position, velocity, road-wheel angle, rate]` (as
+    /// `crate::wheel_sync` takes it), with `current` (A) at index 2.
+    pub fn front_axle_state(&self, current: f64) -> SVector<f64, 7> {
+        SVector::<f64, 7>::from([
+            self.motor_angle,
+            self.motor_rate,
+            current,
+            self.rack_position,
+            self.rack_velocity,
+            self.road_wheel_angle,
+            self.road_wheel_rate,
+        ])
+    }
+}
+
+/// Observer state: the estimate, the previous torque sample, the primed
+/// flag. The design is passed to every call, so a new design (a parameter
+/// change) takes over at the next tick with the estimate intact.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Observer {
+    x: SVector<f64, NO>,
+    last_torque: f64,
+    primed: bool,
+    last: Estimate,
+}
+
+impl Observer {
+    /// A fresh observer; the first [`Observer::step`] primes it.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// One tick with a fresh angle sample: predicts over the period just
+    /// ended with the motor torque `motor_torque` (Nm, `k i_measured` at
+    /// this tick; see [`TorqueSample`]) and corrects with
+    /// `measured_motor_angle` (rad, multi-turn, the model's motor angle;
+    /// taken `delay_ticks` ago). O(1), no allocation, no panic.
+    ///
+    /// Refusals: a non-finite torque is replaced by the previous sample; a
+    /// non-finite angle skips the correction (the result is the
+    /// prediction); a result that would not be finite (absurd inputs) is
+    /// dropped and the previous estimate kept. Each sets
+    /// [`Estimate::refused`]. Until primed, a step with a finite sample
+    /// primes (see the module doc) and one without does nothing.
+    pub fn step(
+        &mut self,
+        d: &ObserverDesign,
+        motor_torque: f64,
+        measured_motor_angle: f64,
+    ) -> Estimate {
+        self.advance(d, motor_torque, Some(measured_motor_angle))
+    }
+
+    /// One tick without a fresh angle sample (stale sample, skipped
+    /// deadline): the prediction over one period. Call it once per period
+    /// without a sample. Refusals as in [`Observer::step`]; an unprimed
+    /// observer stays unprimed.
+    pub fn predict(&mut self, d: &ObserverDesign, motor_torque: f64) -> Estimate {
+        self.advance(d, motor_torque, None)
+    }
+
+    /// The latest estimate.
+    pub fn estimate(&self) -> Estimate {
+        self.last
+    }
+
+    /// The raw state vector (indices in [`idx`]).
+    pub fn state(&self) -> &SVector<f64, NO> {
+        &self.x
+    }
+
+    /// Whether the observer has been primed.
+    pub fn is_primed(&self) -> bool {
+        self.primed
+    }
+
+    /// Forgets everything: the next sample primes.
+    pub fn reset(&mut self) {
+        *self = Self::default();
+    }
+
+    fn advance(&mut self, d: &ObserverDesign, motor_torque: f64, angle: Option<f64>) -> Estimate {
+        let torque_ok = motor_torque.is_finite();
+        let angle_ok = angle.is_none_or(f64::is_finite);
+        let refused = !(torque_ok && angle_ok);
+        if !self.primed {
+            if let (Some(y), true, true) = (angle, torque_ok, angle_ok) {
+                let x = d.static_per_angle * y + d.static_per_torque * motor_torque;
+                if x.iter().all(|v| v.is_finite()) {
+                    self.x = x;
+                    self.last_torque = motor_torque;
+                    self.primed = true;
+                    self.last = self.estimate_of(d, 0.0, true, false);
+                    return self.last;
+                }
+            }
+            self.last.refused = refused;
+            self.last.measured = false;
+            return self.last;
+        }
+        let tau = if torque_ok {
+            motor_torque
+        } else {
+            self.last_torque
+        };
+        let u = d.end_weight * tau + (1.0 - d.end_weight) * self.last_torque;
+        let predicted = d.ad * self.x + d.bd * u;
+        let (x, innovation, measured) = match angle {
+            Some(y) if angle_ok => {
+                let mut c_x = 0.0;
+                for i in 0..NO {
+                    c_x += d.c[i] * predicted[i];
+                }
+                let innovation = y - c_x;
+                (predicted + d.m * innovation, innovation, true)
+            }
+            _ => (predicted, 0.0, false),
+        };
+        if x.iter().all(|v| v.is_finite()) && innovation.is_finite() {
+            self.x = x;
+            self.last_torque = tau;
+            self.last = self.estimate_of(d, innovation, measured, refused);
+        } else {
+            self.last.refused = true;
+            self.last.measured = false;
+            self.last.innovation = 0.0;
+        }
+        self.last
+    }
+
+    fn estimate_of(
+        &self,
+        d: &ObserverDesign,
+        innovation: f64,
+        measured: bool,
+        refused: bool,
+    ) -> Estimate {
+        let x = &self.x;
+        Estimate {
+            motor_angle: x[idx::MOTOR_ANGLE],
+            motor_rate: x[idx::MOTOR_RATE],
+            rack_position: x[idx::RACK_POSITION],
+            rack_velocity: x[idx::RACK_VELOCITY],
+            road_wheel_angle: x[idx::ROAD_WHEEL_ANGLE],
+            road_wheel_rate: x[idx::ROAD_WHEEL_RATE],
+            road_torque: x[idx::ROAD_TORQUE],
+            pinion_torque: d.pinion_stiffness
+                * (x[idx::MOTOR_ANGLE] - x[idx::RACK_POSITION] / d.pinion_radius),
+            innovation,
+            measured,
+            refused,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn axle() -> FrontAxleParams {
+        // The `passenger` preset's front axle (configs/presets/passenger.toml).
+        FrontAxleParams {
+            motor: sbw_model::motor::DcMotorParams {
+                resistance: 0.12,
+                inductance: 0.00015,
+                motor_constant: 0.9,
+                inertia: 0.015,
+                damping: 0.05,
+                voltage_limit: 12.0,
+            },
+            pinion_stiffness: 2000.0,
+            pinion_radius: 0.008,
+            rack_mass: 8.0,
+            rack_damping: 2000.0,
+            linkage_stiffness: 15000.0,
+            steering_arm: 0.12,
+            kingpin_damping: 30.0,
+            wheel_inertia: 1.2,
+        }
+    }
+
+    #[test]
+    fn static_solution_balances_the_motor_torque() {
+        // Closed form: k_s2 (th - y/r_p) = tau_m, 2 k_lf (y/r_L - d) =
+        // tau_m r_L / r_p, and the road torque is -tau_m r_L / r_p.
+        let a = axle();
+        let d = design(&a, &ObserverTuning::default(), 1e-3).unwrap();
+        let (th, tau) = (0.7, 3.0);
+        let x = d.static_per_angle * th + d.static_per_torque * tau;
+        let (ks, rp, rl, k2) = (
+            a.pinion_stiffness,
+            a.pinion_radius,
+            a.steering_arm,
+            2.0 * a.linkage_stiffness,
+        );
+        let y = rp * (th - tau / ks);
+        let delta = y / rl - tau * rl / rp / k2;
+        assert!((x[idx::MOTOR_ANGLE] - th).abs() < 1e-14);
+        assert!((x[idx::RACK_POSITION] - y).abs() < 1e-14);
+        assert!((x[idx::ROAD_WHEEL_ANGLE] - delta).abs() < 1e-13);
+        assert!((x[idx::ROAD_TORQUE] + tau * rl / rp).abs() < 1e-10);
+        assert!(x[idx::MOTOR_RATE].abs() < 1e-14 && x[idx::ROAD_WHEEL_RATE].abs() < 1e-14);
+        assert!((x[idx::DELAYED_MOTOR_ANGLE] - th).abs() < 1e-14);
+    }
+
+    #[test]
+    fn refuses_non_finite_inputs_and_primes_again_after_reset() {
+        let d = design(&axle(), &ObserverTuning::default(), 1e-3).unwrap();
+        let mut o = Observer::new();
+        assert!(o.step(&d, f64::NAN, 0.1).refused);
+        assert!(!o.is_primed());
+        assert!(!o.predict(&d, 0.0).measured);
+        assert!(!o.is_primed());
+        let e = o.step(&d, 0.0, 0.1);
+        assert!(o.is_primed() && !e.refused);
+        assert_eq!(e.motor_angle, 0.1);
+        let before = *o.state();
+        let e = o.step(&d, f64::INFINITY, f64::NAN);
+        assert!(e.refused && !e.measured);
+        // at rest with zero torque the prediction is the state itself, to
+        // the roundoff of the static solve (its road torque is ~1e-13 Nm)
+        assert!((o.state() - before).norm() < 1e-9, "{before} {}", o.state());
+        let e = o.step(&d, 1e308, 1e308);
+        assert!(e.refused && o.state().iter().all(|v| v.is_finite()));
+        o.reset();
+        assert!(!o.is_primed());
+        assert_eq!(o.step(&d, 0.0, -0.2).motor_angle, -0.2);
+    }
+
+    #[test]
+    fn rejects_bad_tuning_naming_the_field() {
+        let a = axle();
+        let bad = |t: ObserverTuning| match design(&a, &t, 1e-3) {
+            Err(ObserverError::Param(e)) => e.field,
+            _ => "no parameter error",
+        };
+        let t = ObserverTuning::default();
+        assert_eq!(
+            bad(ObserverTuning {
+                delay_ticks: 2,
+                ..t
+            }),
+            "observer.delay_ticks"
+        );
+        assert_eq!(
+            bad(ObserverTuning {
+                encoder_counts: 0,
+                ..t
+            }),
+            "observer.encoder_counts"
+        );
+        assert_eq!(
+            bad(ObserverTuning {
+                current_noise_a: f64::NAN,
+                ..t
+            }),
+            "observer.current_noise_a"
+        );
+        assert_eq!(
+            bad(ObserverTuning {
+                disturbance_rate_nm_sqrt_s: -1.0,
+                ..t
+            }),
+            "observer.disturbance_rate_nm_sqrt_s"
+        );
+        assert!(matches!(
+            design(&a, &t, 0.0),
+            Err(ObserverError::Param(ParamError {
+                field: "period",
+                ..
+            }))
+        ));
+    }
+}

@@ -1,0 +1,164 @@
+//! Realistic sensors for the simulated drives: encoder quantization, a
+//! drive-style velocity estimate from the quantized encoder, current-sensor
+//! noise of a stated level, and a measurement delay of whole periods.
+//!
+//! Noise is deterministic: a seeded xorshift64* generator, each sample the
+//! sum of four uniform draws scaled to unit variance (an Irwin-Hall
+//! approximation of a Gaussian, bounded at +/-3.46 sigma, no elementary
+//! functions). White noise of rms `sigma` per sample at period `dt` has a
+//! one-sided density `sigma * sqrt(2 dt)` (A/sqrt(Hz)); at 1 ms, 0.1 A rms
+//! is 4.5 mA/sqrt(Hz).
+
+use crate::clock::Nanos;
+use serde::{Deserialize, Serialize};
+
+/// Sensor settings of one simulated drive.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// Encoder counts per turn of the modelled shaft (steering-wheel shaft,
+    /// pinion); 0: the exact angle.
+    pub encoder_counts: u32,
+    /// Current-sensor noise, A rms per sample (0: none).
+    pub current_noise_a: f64,
+    /// Bandwidth of the drive's velocity estimate, Hz (a first-order
+    /// filter on the encoder's differences, like a drive's encoder PLL).
+    pub velocity_bandwidth_hz: f64,
+    /// Measurement delay, periods (0 or 1): with 1 a read returns the
+    /// measurement of the period before (a CAN round trip).
+    pub delay_ticks: u32,
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        SensorConfig {
+            encoder_counts: 0,
+            current_noise_a: 0.0,
+            velocity_bandwidth_hz: 160.0,
+            delay_ticks: 0,
+        }
+    }
+}
+
+/// What a sensor reports.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Measured {
+    /// When measured (`None` before the first period: measured "now").
+    pub at: Option<Nanos>,
+    /// Quantized position, rad.
+    pub position: f64,
+    /// Velocity estimate, rad/s.
+    pub velocity: f64,
+    /// Noisy current, A.
+    pub current: f64,
+    /// An auxiliary exact quantity (an optional second sensor).
+    pub aux: f64,
+}
+
+/// Deterministic noise source.
+#[derive(Debug, Clone, Copy)]
+pub struct Noise(u64);
+
+impl Noise {
+    /// A generator from a non-zero seed.
+    pub fn new(seed: u64) -> Noise {
+        Noise(seed.max(1))
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        let mut x = self.0;
+        x ^= x >> 12;
+        x ^= x << 25;
+        x ^= x >> 27;
+        self.0 = x;
+        x.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Zero mean, unit variance (sum of four uniforms, scaled).
+    pub fn unit(&mut self) -> f64 {
+        let s = self.uniform() + self.uniform() + self.uniform() + self.uniform();
+        // variance of the sum is 4/12; sqrt(3) scales it to 1
+        (s - 2.0) * 1.732_050_807_568_877_2
+    }
+}
+
+/// One drive's sensors.
+#[derive(Debug, Clone, Copy)]
+pub struct Sensor {
+    cfg: SensorConfig,
+    q: f64,
+    dt: f64,
+    alpha: f64,
+    noise: Noise,
+    prev_q: Option<f64>,
+    velocity: f64,
+    now: Measured,
+    before: Measured,
+}
+
+impl Sensor {
+    /// Sensors at period `dt` with noise seed `seed`.
+    pub fn new(cfg: SensorConfig, dt: f64, seed: u64) -> Sensor {
+        Sensor {
+            cfg,
+            q: if cfg.encoder_counts == 0 {
+                0.0
+            } else {
+                2.0 * core::f64::consts::PI / cfg.encoder_counts as f64
+            },
+            dt,
+            alpha: 1.0 - libm::exp(-2.0 * core::f64::consts::PI * cfg.velocity_bandwidth_hz * dt),
+            noise: Noise::new(seed),
+            prev_q: None,
+            velocity: 0.0,
+            now: Measured::default(),
+            before: Measured::default(),
+        }
+    }
+
+    /// The encoder's reading of `angle`.
+    pub fn quantize(&self, angle: f64) -> f64 {
+        if self.q > 0.0 {
+            libm::round(angle / self.q) * self.q
+        } else {
+            angle
+        }
+    }
+
+    /// Measures the true state at time `at`.
+    pub fn sample(&mut self, at: Nanos, angle: f64, current: f64) {
+        self.sample_with(at, angle, current, 0.0);
+    }
+
+    /// Measures the true state and an auxiliary quantity at time `at`.
+    pub fn sample_with(&mut self, at: Nanos, angle: f64, current: f64, aux: f64) {
+        let p = self.quantize(angle);
+        if let Some(prev) = self.prev_q {
+            self.velocity += self.alpha * ((p - prev) / self.dt - self.velocity);
+        }
+        self.prev_q = Some(p);
+        let i = current + self.cfg.current_noise_a * self.noise.unit();
+        self.before = self.now;
+        self.now = Measured {
+            at: Some(at),
+            position: p,
+            velocity: self.velocity,
+            current: i,
+            aux,
+        };
+    }
+
+    /// The measurement a read returns (the delayed one with a delay).
+    pub fn measured(&self) -> Measured {
+        if self.cfg.delay_ticks >= 1 && self.before.at.is_some() {
+            self.before
+        } else {
+            self.now
+        }
+    }
+}

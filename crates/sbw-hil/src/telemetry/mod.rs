@@ -1,0 +1,78 @@
+//! What leaves the real-time thread: the per-tick [`TickRecord`] and the
+//! state-transition [`Event`]s, pushed by the engine into preallocated
+//! wait-free queues (`rtrb`) and read by non-real-time consumers. The
+//! iceoryx2 publisher and the MCAP logger of later issues read these.
+//!
+//! A record is replay-ready: it holds the exact [`Inputs`] the controller
+//! was given, the [`ControllerState`] the step started from and the
+//! [`Outputs`] it produced, so `Controller::from_parts(design, before)`
+//! stepped with `inputs` gives `outputs` to the bit; and the raw samples,
+//! their health, the commands sent, the wake time and the tick's timing.
+
+use crate::backend::{Command, DriveSample, Health};
+use crate::clock::Nanos;
+use sbw_control::{ControllerState, Inputs, Outputs};
+
+/// Timing of one tick, measured by the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct Timing {
+    /// Wake-up latency past the deadline, ns.
+    pub latency_ns: u64,
+    /// Compute time of the previous tick, ns.
+    pub compute_ns: u64,
+    /// Deadlines skipped before this tick (a late wake-up is never made up).
+    pub skipped: u64,
+}
+
+/// One tick, as the engine saw and did it (plain data, `Copy`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickRecord {
+    /// Tick number.
+    pub tick: u64,
+    /// Wake time on the loop's clock, ns.
+    pub wake_ns: Nanos,
+    /// Timing of this tick.
+    pub timing: Timing,
+    /// Engine state at the start of the tick (`State as u8`).
+    pub state: u8,
+    /// Engine state at its end.
+    pub state_after: u8,
+    /// The steering-wheel sample as read (default when the read failed).
+    pub wheel: DriveSample,
+    /// The front-axle sample as read (default when not read).
+    pub axle: DriveSample,
+    /// Health of the steering-wheel sample.
+    pub wheel_health: Health,
+    /// Health of the front-axle sample.
+    pub axle_health: Health,
+    /// Whether the controller stepped this tick (it does not while
+    /// enabling, nor on a stale steering-wheel sample).
+    pub stepped: bool,
+    /// The exact inputs of the step (when `stepped`).
+    pub inputs: Inputs,
+    /// The controller state the step started from (when `stepped`).
+    pub before: ControllerState,
+    /// The step's outputs (when `stepped`).
+    pub outputs: Outputs,
+    /// The command sent to the steering wheel.
+    pub wheel_command: Command,
+    /// The command sent to the front axle (`None`: nothing sent, the axle
+    /// is lost or faulted).
+    pub axle_command: Option<Command>,
+}
+
+/// Engine states, as numbers in [`TickRecord::state`].
+pub use crate::engine::State;
+
+/// A state transition.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Event {
+    /// Tick at which it happened.
+    pub tick: u64,
+    /// Old state.
+    pub from: State,
+    /// New state.
+    pub to: State,
+    /// Why.
+    pub reason: crate::engine::Reason,
+}
