@@ -8,25 +8,25 @@ use sbw_control::{
     config::{Actuation, Scheduling},
     envelope::Faults,
     lqr::spectral_radius,
-    wheel_sync, ControlConfig, Controller, Inputs,
+    wheel_sync, AxleInputs, AxleStatus, ControlConfig, Controller, Inputs,
 };
-use sbw_model::{
-    eps::WheelMotion,
-    plant::{Operating, RoadWheelPlant},
-};
-use sbw_study::sim::{ClosedLoop, DriverInput, DriverParams, SimOptions};
+use sbw_hil::backend::sim::driver::Profile;
+use sbw_model::plant::{Operating, RoadWheelPlant};
+use sbw_study::sim::{SimOptions, Simulation};
 use sbw_tests::preset;
 
 const DT: f64 = 1e-3;
 
+/// The daemon's engine on the simulated clock with ideal sensors (exact
+/// angles and currents, no delay): the closed-form checks below are exact.
 fn opts(kmh: f64) -> SimOptions {
-    SimOptions {
-        speed_kmh: kmh,
-        mu: 1.0,
-        dt: DT,
-        encoder_counts: 0,
-        driver: DriverParams::default(),
-        eps: false,
+    SimOptions::new(kmh, 1.0, DT).ideal_sensors()
+}
+
+/// The driver holds the wheel at `deg`.
+fn hold(deg: f64) -> Profile {
+    Profile::Table {
+        points: vec![[0.0, deg]],
     }
 }
 
@@ -71,23 +71,25 @@ fn road_wheel_follows_the_steering_wheel_with_zero_steady_state_error() {
     // Step of 15 deg at the steering wheel, held by the driver: the road
     // wheels must settle at 1 deg (15:1), integral action removing the
     // aligning torque's effect. Ideal encoder, so the target is exact.
+    // Both front-axle actuation modes: our voltage loop, and a drive that
+    // closes its own current loop (torque commands).
     let p = preset("passenger");
-    for kmh in [10.0, 80.0, 120.0] {
-        let mut cl = ClosedLoop::new(&p, &ControlConfig::default(), opts(kmh)).unwrap();
-        let target = 15f64.to_radians();
-        let mut r = *cl.last();
-        for _ in 0..5000 {
-            r = cl
-                .step(DriverInput::Angle(WheelMotion {
-                    angle: target,
-                    rate: 0.0,
-                    acceleration: 0.0,
-                }))
-                .unwrap();
-        }
+    for (kmh, mode) in [10.0, 80.0, 120.0]
+        .into_iter()
+        .flat_map(|v| [(v, Actuation::Voltage), (v, Actuation::Torque)])
+    {
+        let cfg = ControlConfig {
+            front_axle_actuation: mode,
+            ..Default::default()
+        };
+        let mut sim = Simulation::new(&p, &cfg, hold(15.0), opts(kmh)).unwrap();
+        let r = sim.run_last(5000).unwrap();
         let want = r.steering_angle / p.steering_ratio;
         let err = (r.road.road_wheel_angle - want).abs();
-        assert!(err < 1e-6 * want.abs(), "{kmh} km/h: error {err} rad");
+        assert!(
+            err < 1e-6 * want.abs(),
+            "{kmh} km/h {mode:?}: error {err} rad"
+        );
         assert!(r.road.aligning_torque.abs() > 1.0, "the load is real");
     }
 }
@@ -97,17 +99,14 @@ fn torque_loop_delivers_the_commanded_torque() {
     // Wheel held still by the driver: in steady state the motor current
     // must be exactly the commanded torque over the motor constant.
     let p = preset("passenger");
-    let mut cl = ClosedLoop::new(&p, &ControlConfig::default(), opts(80.0)).unwrap();
-    let mut r = *cl.last();
-    for _ in 0..5000 {
-        r = cl
-            .step(DriverInput::Angle(WheelMotion {
-                angle: 0.5,
-                rate: 0.0,
-                acceleration: 0.0,
-            }))
-            .unwrap();
-    }
+    let mut sim = Simulation::new(
+        &p,
+        &ControlConfig::default(),
+        hold(0.5f64.to_degrees()),
+        opts(80.0),
+    )
+    .unwrap();
+    let r = sim.run_last(5000).unwrap();
     let delivered = r.steering_current * p.steering_wheel.motor_constant;
     assert!(r.control.motor_torque.abs() > 1.0);
     assert!(
@@ -124,22 +123,14 @@ fn torque_actuation_runs_the_same_law() {
     // to the torque-loop dynamics; the wheel held still, so in steady state
     // both deliver k i = motor_torque.
     let p = preset("passenger");
-    let hold = DriverInput::Angle(WheelMotion {
-        angle: 0.5,
-        rate: 0.0,
-        acceleration: 0.0,
-    });
     let mut results = Vec::new();
     for act in [Actuation::Voltage, Actuation::Torque] {
         let cfg = ControlConfig {
             actuation: act,
             ..Default::default()
         };
-        let mut cl = ClosedLoop::new(&p, &cfg, opts(80.0)).unwrap();
-        let mut r = *cl.last();
-        for _ in 0..5000 {
-            r = cl.step(hold).unwrap();
-        }
+        let mut sim = Simulation::new(&p, &cfg, hold(0.5f64.to_degrees()), opts(80.0)).unwrap();
+        let r = sim.run_last(5000).unwrap();
         let delivered = r.steering_current * p.steering_wheel.motor_constant;
         assert!(
             (delivered - r.control.motor_torque).abs() < 1e-6 * r.control.motor_torque.abs(),
@@ -236,18 +227,20 @@ fn feel_loop_settles_at_the_closed_form_and_goes_unstable_only_well_above_one() 
     assert!(lo > 1.5, "stability margin at k_feel = 1: critical {lo}");
 }
 
+/// Measured inputs: the front-axle motor where a rigid axle puts it
+/// (motor angle = road-wheel angle x 15 = steering angle for 15:1 and the
+/// passenger preset's 1/15 kinematic ratio).
 fn inputs(angle: f64, kmh: f64, i1: f64, i2: f64) -> Inputs {
-    let mut fa = [0.0; 7];
-    fa[2] = i2;
-    fa[5] = angle / 15.0;
-    fa[0] = angle;
     Inputs {
         steering_angle: angle,
         steering_current: i1,
-        front_axle: fa,
+        front_axle: AxleInputs {
+            motor_angle: angle,
+            motor_current: i2,
+            status: AxleStatus::Fresh,
+        },
         speed_kmh: kmh,
-        ramp_down: false,
-        torque_scale: 1.0,
+        ..Inputs::default()
     }
 }
 
@@ -351,22 +344,16 @@ fn fixed_gains_variant_uses_its_k_feel() {
     assert_eq!(c.step(&inputs(0.5, 80.0, 0.0, 5.0)).terms.k_feel, 0.60);
 }
 
-fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, [f64; 7])> {
+fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, f64)> {
     (
         -7.0f64..7.0,
         0.0f64..250.0,
         -400.0f64..400.0,
         -400.0f64..400.0,
-        proptest::array::uniform7(-1.0f64..1.0),
+        // the front-axle motor anywhere inside its physical range
+        -sbw_control::controller::MAX_AXLE_MOTOR_ANGLE
+            ..sbw_control::controller::MAX_AXLE_MOTOR_ANGLE,
     )
-        .prop_map(|(a, v, i1, i2, unit)| {
-            // front-axle states anywhere inside their physical ranges
-            let mut fa = [0.0; 7];
-            for k in 0..7 {
-                fa[k] = unit[k] * sbw_control::controller::FRONT_AXLE_RANGE[k];
-            }
-            (a, v, i1, i2, fa)
-        })
 }
 
 proptest! {
@@ -381,10 +368,11 @@ proptest! {
         let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
         let slew = c.envelope().slew_step();
         let mut prev = 0.0;
-        for (angle, kmh, i1, i2, mut fa) in seq {
-            fa[2] = i2;
-            let o = c.step(&Inputs { steering_angle: angle, steering_current: i1, front_axle: fa, speed_kmh: kmh, ramp_down: false, torque_scale: 1.0 });
-            for v in [o.motor_torque, o.steering_voltage, o.front_axle_voltage, o.terms.tau_total] {
+        for (angle, kmh, i1, i2, motor) in seq {
+            let mut i = inputs(angle, kmh, i1, i2);
+            i.front_axle.motor_angle = motor;
+            let o = c.step(&i);
+            for v in [o.motor_torque, o.steering_voltage, o.front_axle_command, o.terms.tau_total] {
                 prop_assert!(v.is_finite());
             }
             let env = c.envelope();
@@ -392,7 +380,7 @@ proptest! {
             prop_assert!(env.limit() <= env.params().max_torque);
             prop_assert!((o.motor_torque - prev).abs() <= slew * (1.0 + 1e-12));
             prop_assert!(o.steering_voltage.abs() <= p.steering_wheel.voltage_limit);
-            prop_assert!(o.front_axle_voltage.abs() <= p.front_axle.motor.voltage_limit);
+            prop_assert!(o.front_axle_command.abs() <= c.design().front_axle_limit());
             prop_assert!(o.faults.is_empty());
             prev = o.motor_torque;
         }
@@ -401,7 +389,7 @@ proptest! {
     #[test]
     fn non_finite_inputs_raise_a_fault_and_ramp_the_torque_to_zero(
         warmup in 1usize..500,
-        field in 0usize..10,
+        field in 0usize..5,
         bad in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), Just(f64::NEG_INFINITY)],
     ) {
         let p = preset("passenger");
@@ -414,7 +402,8 @@ proptest! {
             0 => i.steering_angle = bad,
             1 => i.steering_current = bad,
             2 => i.speed_kmh = bad,
-            k => i.front_axle[k - 3] = bad,
+            3 => i.front_axle.motor_angle = bad,
+            _ => i.front_axle.motor_current = bad,
         }
         let before = c.last().motor_torque.abs();
         let o = c.step(&i);
@@ -426,7 +415,7 @@ proptest! {
             // the fault is latched even when inputs recover
             let o = c.step(&inputs(0.8, 100.0, 0.0, 15.0));
             prop_assert!(o.motor_torque.abs() <= last);
-            prop_assert!(o.steering_voltage.is_finite() && o.front_axle_voltage.is_finite());
+            prop_assert!(o.steering_voltage.is_finite() && o.front_axle_command.is_finite());
             last = o.motor_torque.abs();
         }
         prop_assert_eq!(last, 0.0);
@@ -450,7 +439,7 @@ fn a_wild_finite_sample_is_clamped_flagged_and_forgotten_after_clearing() {
             o.terms.tau_sm,
             o.motor_torque,
             o.steering_voltage,
-            o.front_axle_voltage,
+            o.front_axle_command,
         ] {
             assert!(v.is_finite());
         }

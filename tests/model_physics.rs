@@ -175,7 +175,7 @@ fn motor_energy_balance_closes() {
         let (mut e_in, mut e_cu, mut e_fr) = (0.0, 0.0, 0.0);
         for k in 0..2000 {
             let t = k as f64 * DT;
-            let v = m.voltage_limit * 0.7 * (2.0 * core::f64::consts::PI * 3.0 * t).sin();
+            let v = m.voltage_limit * 0.7 * libm::sin(2.0 * core::f64::consts::PI * 3.0 * t);
             let u = Vector2::new(v, 0.0);
             let mut pts = Vec::with_capacity(sub + 1);
             pts.push(x);
@@ -331,7 +331,7 @@ fn explicit_euler_would_fail_the_rack_mode() {
     assert!((zeta - 0.00043).abs() < 0.00001);
     let re = -zeta * wn * DT;
     let im = wn * (1.0 - zeta * zeta).sqrt() * DT;
-    let growth = ((1.0 + re).powi(2) + im * im).sqrt();
+    let growth = ((1.0 + re) * (1.0 + re) + im * im).sqrt();
     assert!(growth > 1.1);
 }
 
@@ -353,9 +353,9 @@ fn eps_rk4_matches_fine_step_reference() {
             let w = 2.0 * core::f64::consts::PI * 0.5;
             let amp = 0.8;
             let m = WheelMotion {
-                angle: amp * (w * t).sin(),
-                rate: amp * w * (w * t).cos(),
-                acceleration: -amp * w * w * (w * t).sin(),
+                angle: amp * libm::sin(w * t),
+                rate: amp * w * libm::cos(w * t),
+                acceleration: -amp * w * w * libm::sin(w * t),
             };
             let c = coarse.step(m).unwrap();
             // the fine model follows the same linear-in-period angle

@@ -134,6 +134,60 @@ fn same_scenario_same_bits() {
     }
 }
 
+/// FNV-1a, 64 bit: a fixed, dependency-free digest (collision resistance
+/// is not needed here; any change of any byte changes it).
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// The CSV of shipped runs, to the byte, against digests committed in
+/// `tests/scenarios/expected/csv_digests.txt`. The simulator and the
+/// control law use plain `f64` arithmetic in a fixed order and `libm` for
+/// every elementary function (clippy's `disallowed-methods` forbids the
+/// platform's), so these digests are the same on every machine and
+/// compiler: a change means the results changed. `UPDATE_EXPECT=1`
+/// rewrites the file.
+#[test]
+fn shipped_csv_digests_are_the_committed_ones() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+    let mut lines = Vec::new();
+    for fixture in ["sine_45", "step_15"] {
+        let study = Study::load(&dir.join(format!("{fixture}.toml"))).unwrap();
+        for spec in &study.runs {
+            let out = runner::run(spec, &study.dir).unwrap();
+            let mut buf = Vec::new();
+            runner::write_csv(&mut buf, &out.records).unwrap();
+            lines.push(format!(
+                "{fixture}/{} {:016x} {}",
+                spec.name,
+                fnv1a(&buf),
+                buf.len()
+            ));
+        }
+    }
+    let got = lines.join("\n") + "\n";
+    let path = dir.join("expected/csv_digests.txt");
+    if std::env::var_os("UPDATE_EXPECT").is_some() {
+        std::fs::write(&path, &got).unwrap();
+        return;
+    }
+    let want = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e}; run UPDATE_EXPECT=1 cargo test -p sbw-tests --test scenarios",
+            path.display()
+        )
+    });
+    assert_eq!(
+        want, got,
+        "CSV digests changed (run, FNV-1a, bytes): the simulation's results are not the committed ones"
+    );
+}
+
 fn parse(text: &str) -> String {
     match Study::parse(text, "bad.toml", Path::new(".")) {
         Ok(_) => panic!("accepted:\n{text}"),

@@ -37,30 +37,40 @@ pub fn max_abs<const N: usize>(x: &SVector<f64, N>) -> f64 {
     x.iter().fold(0.0f64, |m, v| m.max(v.abs()))
 }
 
-/// A steering-wheel backend that corrupts its reading once, at read number
-/// `at` (fault injection for the daemon tests).
-pub struct GlitchWheel<B> {
-    /// The wrapped backend.
+/// A drive that corrupts its reading once, at read number `at` (fault
+/// injection for the daemon tests).
+pub struct GlitchDrive<B> {
+    /// The wrapped drive.
     pub inner: B,
     /// Which read to corrupt (0-based).
     pub at: u64,
     /// Reads so far.
     pub n: u64,
     /// The corruption.
-    pub f: fn(&mut sbw_hil::backend::WheelSample),
+    pub f: fn(&mut sbw_hil::backend::DriveSample),
 }
 
-impl<B: sbw_hil::backend::SteeringWheelBackend> sbw_hil::backend::SteeringWheelBackend
-    for GlitchWheel<B>
-{
-    fn enable(&mut self) -> Result<(), sbw_hil::backend::BackendError> {
-        self.inner.enable()
+impl<B: sbw_hil::backend::Drive> sbw_hil::backend::Drive for GlitchDrive<B> {
+    fn name(&self) -> &'static str {
+        "glitching drive"
+    }
+    fn capabilities(&self) -> sbw_hil::backend::Capabilities {
+        self.inner.capabilities()
+    }
+    fn request_enable(
+        &mut self,
+        kind: sbw_hil::backend::CommandKind,
+    ) -> Result<(), sbw_hil::backend::BackendError> {
+        self.inner.request_enable(kind)
     }
     fn disable(&mut self) -> Result<(), sbw_hil::backend::BackendError> {
         self.inner.disable()
     }
-    fn read(&mut self) -> Result<sbw_hil::backend::WheelSample, sbw_hil::backend::BackendError> {
-        let mut s = self.inner.read()?;
+    fn read(
+        &mut self,
+        now: u64,
+    ) -> Result<sbw_hil::backend::DriveSample, sbw_hil::backend::BackendError> {
+        let mut s = self.inner.read(now)?;
         if self.n == self.at {
             (self.f)(&mut s);
         }
@@ -69,8 +79,9 @@ impl<B: sbw_hil::backend::SteeringWheelBackend> sbw_hil::backend::SteeringWheelB
     }
     fn write(
         &mut self,
-        c: sbw_hil::backend::WheelCommand,
+        now: u64,
+        c: sbw_hil::backend::Command,
     ) -> Result<(), sbw_hil::backend::BackendError> {
-        self.inner.write(c)
+        self.inner.write(now, c)
     }
 }

@@ -6,21 +6,7 @@ use sbw_hil::daemon::{self, DaemonError};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Exit codes of `sbw daemon` (docs/daemon.md).
-pub(crate) mod exit {
-    /// Clean stop (signal or `--for` elapsed).
-    pub(crate) const CLEAN: u8 = 0;
-    /// Configuration error (file, key, value, range on stderr).
-    pub(crate) const CONFIG: u8 = 2;
-    /// Stopped on a fault (torque ramped to zero, motors disabled).
-    pub(crate) const FAULT: u8 = 3;
-    /// Real-time scheduling required but not available.
-    pub(crate) const NO_RT: u8 = 4;
-    /// Any other runtime error.
-    pub(crate) const RUNTIME: u8 = 1;
-    /// Usage error: arguments that do not go together.
-    pub(crate) const USAGE: u8 = 64;
-}
+use crate::exit;
 
 /// Arguments of `sbw daemon`.
 #[derive(Debug, clap::Args)]
@@ -87,7 +73,7 @@ pub(crate) fn config(a: &ConfigArgs) -> Result<ExitCode> {
             }
             Err(e) => {
                 eprintln!("error: {e}");
-                Ok(ExitCode::from(exit::CONFIG))
+                Ok(ExitCode::from(exit::BAD_INPUT))
             }
         },
     }
@@ -99,7 +85,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             Ok(c) => c,
             Err(e) => {
                 eprintln!("error: {e}");
-                return Ok(ExitCode::from(exit::CONFIG));
+                return Ok(ExitCode::from(exit::BAD_INPUT));
             }
         },
         None => DaemonConfig::builtin_default(),
@@ -114,7 +100,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             Ok(s) => s,
             Err(e) => {
                 eprintln!("error: {e}");
-                return Ok(ExitCode::from(exit::CONFIG));
+                return Ok(ExitCode::from(exit::BAD_INPUT));
             }
         };
         let spec = match &a.run {
@@ -123,7 +109,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         };
         let Some(spec) = spec else {
             eprintln!("error: {}: no run named {:?}", path.display(), a.run);
-            return Ok(ExitCode::from(exit::CONFIG));
+            return Ok(ExitCode::from(exit::BAD_INPUT));
         };
         cfg.preset = if sbw_hil::BUILTIN_PRESETS
             .iter()
@@ -155,7 +141,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     if let Some(s) = run_for {
         if !(s.is_finite() && s > 0.0) {
             eprintln!("error: --for: value {s} is out of range: expected a finite value > 0");
-            return Ok(ExitCode::from(exit::CONFIG));
+            return Ok(ExitCode::from(exit::BAD_INPUT));
         }
     }
     if a.require_rt {
@@ -166,7 +152,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     if a.sim_clock {
         let Some(secs) = run_for else {
             eprintln!("error: --sim-clock needs --for SECONDS or --scenario");
-            return Ok(ExitCode::from(exit::CONFIG));
+            return Ok(ExitCode::from(exit::BAD_INPUT));
         };
         return match daemon::run_simulated(&cfg, secs) {
             Ok(r) => finish(a, r),
@@ -191,7 +177,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             eprintln!(
                 "error: --report-every: value {s} is out of range: expected a finite value >= 0.1"
             );
-            return Ok(ExitCode::from(exit::CONFIG));
+            return Ok(ExitCode::from(exit::BAD_INPUT));
         }
     }
     let on_stats: Option<(f64, daemon::StatsCallback)> =
@@ -302,6 +288,6 @@ fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
     Ok(ExitCode::from(if report.faulted {
         exit::FAULT
     } else {
-        exit::CLEAN
+        exit::OK
     }))
 }

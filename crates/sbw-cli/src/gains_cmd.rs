@@ -38,7 +38,7 @@ fn lqr(out: &mut String, r: &LqrReport) {
         let _ = writeln!(
             out,
             "      {re:>13.6e} {im:>+13.6e}i  |{:.6}|",
-            re.hypot(*im)
+            libm::hypot(*re, *im)
         );
     }
 }

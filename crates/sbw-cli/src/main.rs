@@ -38,6 +38,77 @@ enum Command {
     Config(daemon_cmd::ConfigArgs),
 }
 
+/// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
+pub(crate) mod exit {
+    /// Success; for the daemon, a clean stop (signal, `--for` elapsed).
+    pub(crate) const OK: u8 = 0;
+    /// A runtime failure: I/O, a thread, anything not listed below.
+    pub(crate) const RUNTIME: u8 = 1;
+    /// Bad input: a config, scenario or preset file that does not parse,
+    /// or a value out of range (the message names file, key, value, range).
+    pub(crate) const BAD_INPUT: u8 = 2;
+    /// Stopped on a fault: the torque was ramped to zero and the drives
+    /// disabled (`sbw daemon`), or a simulated run faulted (`sbw sim`).
+    pub(crate) const FAULT: u8 = 3;
+    /// Real-time scheduling required (`--require-rt`) but not available.
+    pub(crate) const NO_RT: u8 = 4;
+    /// A check failed: a study's expectations (`sbw sim`).
+    pub(crate) const CHECK_FAILED: u8 = 5;
+    /// Usage: unknown or missing arguments, arguments that do not go
+    /// together (sysexits' EX_USAGE).
+    pub(crate) const USAGE: u8 = 64;
+}
+
+/// An error with its exit code.
+#[derive(Debug)]
+pub(crate) struct Coded {
+    /// The exit code.
+    pub(crate) code: u8,
+    /// The message.
+    pub(crate) message: String,
+}
+
+impl core::fmt::Display for Coded {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl core::error::Error for Coded {}
+
+/// An error that exits with `code`.
+pub(crate) fn coded(code: u8, message: impl Into<String>) -> anyhow::Error {
+    anyhow::Error::new(Coded {
+        code,
+        message: message.into(),
+    })
+}
+
+/// The exit code of an error: its own, or by what caused it.
+fn code_of(e: &anyhow::Error) -> u8 {
+    for cause in e.chain() {
+        if let Some(c) = cause.downcast_ref::<Coded>() {
+            return c.code;
+        }
+        if let Some(sbw_study::runner::RunError::Sim {
+            error: sbw_study::sim::SimError::Fault { .. },
+            ..
+        }) = cause.downcast_ref::<sbw_study::runner::RunError>()
+        {
+            return exit::FAULT;
+        }
+        if cause.is::<sbw_hil::config::ConfigError>()
+            || cause.is::<sbw_hil::PresetError>()
+            || cause.is::<sbw_model::ParamError>()
+            || cause.is::<sbw_control::DesignError>()
+            || cause.is::<sbw_study::runner::RunError>()
+        {
+            return exit::BAD_INPUT;
+        }
+    }
+    exit::RUNTIME
+}
+
 /// Writes text to stdout; a closed pipe (`sbw model | head`) is not an error.
 pub(crate) fn emit(text: &str) -> Result<()> {
     use std::io::Write;
@@ -49,7 +120,20 @@ pub(crate) fn emit(text: &str) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            let code = match e.kind() {
+                ErrorKind::DisplayHelp
+                | ErrorKind::DisplayVersion
+                | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => exit::OK,
+                _ => exit::USAGE,
+            };
+            let _ = e.print();
+            return std::process::ExitCode::from(code);
+        }
+    };
     let coded = match &cli.command {
         Command::Daemon(a) => Some(daemon_cmd::daemon(a).context("sbw daemon")),
         Command::Config(a) => Some(daemon_cmd::config(a).context("sbw config")),
@@ -60,7 +144,7 @@ fn main() -> std::process::ExitCode {
             Ok(code) => code,
             Err(e) => {
                 eprintln!("error: {e:#}");
-                std::process::ExitCode::from(daemon_cmd::exit::RUNTIME)
+                std::process::ExitCode::from(code_of(&e))
             }
         };
     }
@@ -75,7 +159,7 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::from(2)
+            std::process::ExitCode::from(code_of(&e))
         }
     }
 }

@@ -1,6 +1,6 @@
 //! `sbw sim`: run a scenario file on the simulated clock.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use core::fmt::Write as _;
 use sbw_study::{runner, scenario::Study};
 use std::path::{Path, PathBuf};
@@ -38,7 +38,10 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
     if let Some(name) = &a.run {
         study.runs.retain(|r| &r.name == name);
         if study.runs.is_empty() {
-            bail!("no run named `{name}` in {}", a.scenario.display());
+            return Err(crate::coded(
+                crate::exit::BAD_INPUT,
+                format!("no run named `{name}` in {}", a.scenario.display()),
+            ));
         }
         study.expect.clear();
     }
@@ -116,7 +119,7 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
                     (true, None) => " ok ",
                     (false, None) => "FAIL",
                     (false, Some(_)) => "DIFF",
-                    (true, Some(_)) => "HOLDS",
+                    (true, Some(_)) => "HOLDS?",
                 };
                 let _ = writeln!(s, "  [{tag}] {}", v.what);
                 if let Some(why) = &v.differs {
@@ -128,7 +131,10 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
     }
     let failed = verdicts.iter().filter(|v| v.fails()).count();
     if failed > 0 {
-        bail!("{failed} expectation(s) failed");
+        return Err(crate::coded(
+            crate::exit::CHECK_FAILED,
+            format!("{failed} expectation(s) failed"),
+        ));
     }
     Ok(())
 }

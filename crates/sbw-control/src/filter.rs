@@ -199,10 +199,10 @@ mod tests {
         let (mut s, mut c) = (0.0, 0.0);
         for k in 0..n_settle + n {
             let t = k as f64 * dt;
-            let y = lp.step((w * t).sin());
+            let y = lp.step(libm::sin(w * t));
             if k >= n_settle {
-                s += y * (w * t).sin();
-                c += y * (w * t).cos();
+                s += y * libm::sin(w * t);
+                c += y * libm::cos(w * t);
             }
         }
         2.0 * (s * s + c * c).sqrt() / n as f64
@@ -211,7 +211,7 @@ mod tests {
     #[test]
     fn five_hz_at_one_ms_measured_from_sines() {
         let g = measured_gain(5.0, 5.0, 1e-3);
-        let db = 20.0 * g.log10();
+        let db = 20.0 * libm::log10(g);
         assert!((db + 3.0103).abs() < 0.02, "{db} dB at 5 Hz");
         // DC gain 1: a constant goes through unchanged
         let mut lp = LowPass2::new(5.0, 1e-3, "fc").unwrap();
@@ -229,7 +229,7 @@ mod tests {
     #[test]
     fn cutoff_holds_at_other_periods() {
         for dt in [0.5e-3, 2e-3, 4e-3] {
-            let db = 20.0 * measured_gain(5.0, 5.0, dt).log10();
+            let db = 20.0 * libm::log10(measured_gain(5.0, 5.0, dt));
             assert!((db + 3.0103).abs() < 0.03, "{dt}: {db}");
         }
         assert!(LowPass2::new(600.0, 1e-3, "fc").is_err());
@@ -278,12 +278,14 @@ mod tests {
         let delay = 2.0 / (2.0 * core::f64::consts::PI * 15.0) + dt;
         for k in 0..5000 {
             let t = k as f64 * dt;
-            let theta = ((0.5 * (w * t).sin()) / q).round() * q;
+            let theta = ((0.5 * libm::sin(w * t)) / q).round() * q;
             let o = d.step(theta);
             if k > 500 {
                 let raw = (theta - prev) / dt;
-                e_raw += (raw - 0.5 * w * (w * (t - dt / 2.0)).cos()).powi(2);
-                e_filt += (o.rate - 0.5 * w * (w * (t - delay)).cos()).powi(2);
+                let er = raw - 0.5 * w * libm::cos(w * (t - dt / 2.0));
+                e_raw += er * er;
+                let ef = o.rate - 0.5 * w * libm::cos(w * (t - delay));
+                e_filt += ef * ef;
             }
             prev = theta;
         }

@@ -501,10 +501,15 @@ impl Observer {
     }
 
     /// One tick with a fresh angle sample: predicts over the period just
-    /// ended with the motor torque `motor_torque` (Nm, `k i_measured` at
-    /// this tick; see [`TorqueSample`]) and corrects with
-    /// `measured_motor_angle` (rad, multi-turn, the model's motor angle;
-    /// taken `delay_ticks` ago). O(1), no allocation, no panic.
+    /// ended and corrects with `measured_motor_angle` (rad, multi-turn, the
+    /// model's motor angle, taken `delay_ticks` ago). O(1), no allocation,
+    /// no panic.
+    ///
+    /// `motor_torque` is this tick's torque *sample*, `k i_measured` (Nm),
+    /// not a period average: the observer keeps the previous sample and
+    /// forms the torque held over the period itself, by the design's
+    /// [`TorqueSample`] rule (averaging before the call would average
+    /// twice).
     ///
     /// Refusals: a non-finite torque is replaced by the previous sample; a
     /// non-finite angle skips the correction (the result is the
@@ -523,8 +528,9 @@ impl Observer {
 
     /// One tick without a fresh angle sample (stale sample, skipped
     /// deadline): the prediction over one period. Call it once per period
-    /// without a sample. Refusals as in [`Observer::step`]; an unprimed
-    /// observer stays unprimed.
+    /// without a sample, with the latest torque sample (the last one held
+    /// when there is no new one). Refusals as in [`Observer::step`]; an
+    /// unprimed observer stays unprimed.
     pub fn predict(&mut self, d: &ObserverDesign, motor_torque: f64) -> Estimate {
         self.advance(d, motor_torque, None)
     }
@@ -695,6 +701,45 @@ mod tests {
         o.reset();
         assert!(!o.is_primed());
         assert_eq!(o.step(&d, 0.0, -0.2).motor_angle, -0.2);
+    }
+
+    #[test]
+    fn control_config_validates_the_observer() {
+        let mut cfg = crate::ControlConfig::default();
+        assert_eq!(cfg.validate(), Ok(()));
+        cfg.observer.encoder_gear_ratio = 0.0;
+        assert!(matches!(
+            cfg.validate(),
+            Err(ParamError {
+                field: "observer.encoder_gear_ratio",
+                ..
+            })
+        ));
+    }
+
+    #[cfg(feature = "serde")]
+    #[test]
+    fn tuning_and_actuation_parse_from_toml() {
+        let cfg: crate::ControlConfig = toml::from_str(
+            "front_axle_actuation = \"torque\"\n\
+             [observer]\n\
+             encoder_counts = 4096\n\
+             encoder_gear_ratio = 18.0\n\
+             angle_noise_rad = 0.0\n\
+             current_noise_a = 0.2\n\
+             disturbance_rate_nm_sqrt_s = 50.0\n\
+             delay_ticks = 1\n\
+             torque_sample = \"end\"\n",
+        )
+        .expect("parses");
+        assert_eq!(cfg.front_axle_actuation, crate::config::Actuation::Torque);
+        assert_eq!(cfg.observer.encoder_counts, 4096);
+        assert_eq!(cfg.observer.delay_ticks, 1);
+        assert_eq!(cfg.observer.torque_sample, TorqueSample::End);
+        assert_eq!(cfg.validate(), Ok(()));
+        let unknown: Result<crate::ControlConfig, _> =
+            toml::from_str("[observer]\nencoder_cpr = 8192\n");
+        assert!(unknown.is_err(), "unknown keys are rejected");
     }
 
     #[test]

@@ -52,6 +52,16 @@
 //! (the voltage design already treats `max_current_fraction` of the stall
 //! current as the largest acceptable current); a drive's own current limit,
 //! when lower, belongs in that fraction.
+//!
+//! Torque mode, motor rate: a current-controlled drive takes away the
+//! back-EMF damping `k^2 / R` the voltage design gets from the motor for
+//! free, and it stays an ideal torque source only while it has voltage
+//! headroom (`R i + k w < V_lim`). Its Bryson maximum motor rate is
+//! therefore at most half the no-load speed, `V_lim / (2 k)`: the motor's
+//! maximum-power point, where half the stall torque is still available.
+//! With the voltage mode's 50 rad/s instead (the `passenger` preset's
+//! no-load speed is 13 rad/s) a 5 deg road-wheel step saturates the torque
+//! into a bang-bang limit cycle.
 
 use crate::config::Actuation;
 use crate::lqr::{bryson, dare, LqrError};
@@ -285,16 +295,23 @@ pub fn design(
     let stall_current = m.voltage_limit / m.resistance * tuning.max_current_fraction;
     let inf = f64::INFINITY;
     let bad = |_| WheelSyncError::Lqr(LqrError::NonFinite);
-    let (d_ad, d_bd, max_current, limit) = match mode {
+    let (d_ad, d_bd, max_current, max_rate, limit) = match mode {
         Actuation::Voltage => {
             let d = StateSpace { a, b: fa.b }.discretize(dt).map_err(bad)?;
             let bd = d.bd.fixed_view::<NX, 1>(0, 0).into_owned();
-            (d.ad, bd, stall_current, m.voltage_limit)
+            (
+                d.ad,
+                bd,
+                stall_current,
+                tuning.max_motor_rate,
+                m.voltage_limit,
+            )
         }
         Actuation::Torque => {
             let mut d = torque_model(&a, k_m).discretize(dt).map_err(bad)?;
             drop_current(&mut d.ad, &mut d.bd);
-            (d.ad, d.bd, inf, k_m * stall_current)
+            let max_rate = tuning.max_motor_rate.min(0.5 * m.voltage_limit / k_m);
+            (d.ad, d.bd, inf, max_rate, k_m * stall_current)
         }
     };
     let mut ad = SMatrix::<f64, NA, NA>::zeros();
@@ -305,7 +322,7 @@ pub fn design(
     bd.fixed_view_mut::<NX, 1>(0, 0).copy_from(&d_bd);
     let q = bryson(&[
         inf,
-        tuning.max_motor_rate,
+        max_rate,
         max_current,
         inf,
         inf,

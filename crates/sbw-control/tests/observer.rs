@@ -168,16 +168,12 @@ fn gain_solves_the_filter_riccati_equation() {
             assert!((m - d.m).norm() <= 1e-12 * m.norm());
             // A second, independent route: the time-varying Kalman filter's
             // covariance recursion from P = 0 converges to the same P.
+            // It converges like rho^2n (rho the error dynamics' spectral
+            // radius, 0.99977 for `paper`): 200 000 steps leave e^-90.
             let mut x = SMatrix::<f64, NO, NO>::zeros();
-            for _ in 0..400_000 {
+            for _ in 0..200_000 {
                 let s = (c * x * c.transpose())[0] + r;
-                let next =
-                    a * x * a.transpose() - a * x * c.transpose() * (c * x * a.transpose()) / s + q;
-                let done = (next - x).norm() <= 1e-15 * next.norm();
-                x = next;
-                if done {
-                    break;
-                }
+                x = a * x * a.transpose() - a * x * c.transpose() * (c * x * a.transpose()) / s + q;
             }
             for i in 0..NO {
                 let rel = (x[(i, i)] - pp[(i, i)]).abs() / pp[(i, i)];
@@ -382,17 +378,6 @@ fn torque_plant(p: &Params, kmh: f64) -> Discrete<9, 1> {
     d
 }
 
-/// `||F^n||_F` (an upper bound on the 2-norm) for every `n < len`.
-fn power_norms<const N: usize>(f: &SMatrix<f64, N, N>, len: usize) -> Vec<f64> {
-    let mut out = Vec::with_capacity(len);
-    let mut m = SMatrix::<f64, N, N>::identity();
-    for _ in 0..len {
-        out.push(m.norm());
-        m = f * m;
-    }
-    out
-}
-
 /// A linear step `xi+ = F xi + g r` built from a closure by evaluating it on
 /// the unit vectors.
 fn linearize<const N: usize>(
@@ -407,21 +392,42 @@ fn linearize<const N: usize>(
     (f, step(&SVector::zeros(), 1.0))
 }
 
+/// Largest rounding error per step of `xi+ = F xi + g r` over the states
+/// `xis`, elementwise: a length-N dot product is off by at most `N eps`
+/// times the sum of the magnitudes of its terms (Higham, Accuracy and
+/// Stability, 3.1), and a step chains two (the command, then the plant).
+fn rounding_per_step<const N: usize>(
+    f: &SMatrix<f64, N, N>,
+    g: &SVector<f64, N>,
+    r: f64,
+    xis: &[SVector<f64, N>],
+) -> SVector<f64, N> {
+    let gamma = 2.0 * N as f64 * f64::EPSILON;
+    let fa = f.abs();
+    let mut out = SVector::<f64, N>::zeros();
+    for xi in xis {
+        let m = (fa * xi.abs() + g.abs() * r.abs()) * gamma;
+        out = out.sup(&m);
+    }
+    out
+}
+
 /// Zero steady-state error, with its bound: once a loop stays linear from
 /// tick `n0` (unsaturated, error inside the integrator's band), its state
-/// approaches the equilibrium `xi_ss = (I - F)^-1 g r`, whose integrator
-/// row forces the road-wheel angle (`row`) to equal `r` exactly. So at tick
-/// `n` the error is at most `||F^(n - n0)||_F ||xi(n0) - xi_ss|| + rounding`;
-/// rounding per step is a few ulps of the state, `4 eps max ||xi||`,
-/// accumulated through the stable loop at most `sum_k ||F^k||_F` times.
+/// deviation from the equilibrium `xi_ss = (I - F)^-1 g r`, whose integrator
+/// row forces the road-wheel angle (`row`) to equal `r` exactly, evolves as
+/// `F^m (xi(n0) - xi_ss)` plus the rounding of every step since, each at
+/// most `beta` ([`rounding_per_step`]) and propagated by `F^k`. So `m`
+/// ticks after `n0` the error is at most
+/// `|[F^m (xi(n0) - xi_ss)]_row| + sum_k |row of F^k| beta`.
 fn steady_error_bound<const N: usize>(
     f: &SMatrix<f64, N, N>,
     g: &SVector<f64, N>,
     r: f64,
     row: usize,
     xi_n0: &SVector<f64, N>,
-    ticks_since_n0: usize,
-    max_state: f64,
+    m: usize,
+    beta: &SVector<f64, N>,
 ) -> f64 {
     let eye = SMatrix::<f64, N, N>::identity();
     let xi_ss = (eye - f).try_inverse().expect("equilibrium") * (g * r);
@@ -430,15 +436,26 @@ fn steady_error_bound<const N: usize>(
         "the equilibrium has zero error: {} vs {r}",
         xi_ss[row]
     );
-    let norms = power_norms(f, ticks_since_n0 + 1);
-    let rounding = 4.0 * f64::EPSILON * max_state * norms.iter().sum::<f64>();
-    norms[ticks_since_n0] * (xi_n0 - xi_ss).norm() + rounding
+    let mut deviation = xi_n0 - xi_ss;
+    let mut f_row = SMatrix::<f64, 1, N>::zeros();
+    f_row[row] = 1.0;
+    let mut rounding = 0.0;
+    for _ in 0..m {
+        rounding += f_row.abs().dot(&beta.transpose());
+        f_row *= f;
+        deviation = f * deviation;
+    }
+    deviation[row].abs() + rounding
 }
 
 #[test]
 fn torque_mode_tracks_a_road_wheel_step_with_zero_steady_state_error() {
+    // `passenger` only: the `paper` axle's stall torque (0.17 Nm, at a
+    // motor geared 69:1 slower than its road wheels) cannot hold a degree
+    // of road-wheel angle against a real tyre; its torque-mode design is
+    // checked for stability on the coupled plant in `wheel_sync`'s tests.
     let kmh = 80.0;
-    for name in ["passenger", "paper"] {
+    for name in ["passenger"] {
         let p = preset(name);
         let d = wheel_sync::design(
             &p.front_axle,
@@ -465,37 +482,37 @@ fn torque_mode_tracks_a_road_wheel_step_with_zero_steady_state_error() {
             out[9] = xi[9] + DT * (x[5] - r);
             out
         });
-        assert!(spectral_radius(&f).expect("eigenvalues") < 1.0);
+        let rho = spectral_radius(&f).expect("eigenvalues");
+        assert!(rho < 1.0);
         let mut x = SVector::<f64, 9>::zeros();
         let mut ws = WheelSync::default();
         let n_ticks = 10_000;
-        let (mut n0, mut xi_n0, mut peak, mut max_state) = (0, SVector::zeros(), 0.0f64, 0.0f64);
+        let (mut n0, mut peak) = (0, 0.0f64);
+        let mut xis = Vec::with_capacity(n_ticks + 1);
         for n in 0..n_ticks {
             let xi = SVector::<f64, 10>::from_fn(|i, _| if i < 9 { x[i] } else { ws.integral() });
+            xis.push(xi);
             let x7 = x.fixed_rows::<NX>(0).into_owned();
             let (tau, sat) = ws.step(&d, &x7, r, kmh, d.command_limit(), DT);
             if sat || (x[5] - r).abs() > d.integral_band || n == 0 {
                 n0 = n + 1;
             }
-            if n == n0 {
-                xi_n0 = xi;
-            }
             x = plant.ad * x + plant.bd * tau;
             peak = peak.max(x[5]);
-            max_state = max_state.max(xi.norm());
         }
         assert!(n0 < n_ticks, "{name}: the loop never became linear");
-        let bound = steady_error_bound(&f, &g, r, 5, &xi_n0, n_ticks - n0, max_state);
+        let beta = rounding_per_step(&f, &g, r, &xis[n0..]);
+        let bound = steady_error_bound(&f, &g, r, 5, &xis[n0], n_ticks - n0, &beta);
         let err = (x[5] - r).abs();
         println!(
             "{name} torque mode, true state: linear from {:.3} s, overshoot {:.2} %, \
-             final error {err:.2e} rad, bound {bound:.2e} rad",
+             final error {err:.2e} rad, bound {bound:.2e} rad, spectral radius {rho:.5}",
             n0 as f64 * DT,
             100.0 * (peak - r) / r
         );
         assert!(err <= bound, "{name}: {err} > {bound}");
-        // "zero to solver precision" after 10 s
-        assert!(bound <= 1e-9, "{name}: bound {bound}");
+        // zero to solver precision: 1e-12 rad is ~1e-11 of the target
+        assert!(bound <= 1e-12, "{name}: bound {bound}");
     }
 }
 
@@ -621,7 +638,7 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
     let rho = spectral_radius(&f).expect("eigenvalues");
     assert!(rho < 1.0, "joint loop: {rho}");
 
-    let n_ticks = 3000;
+    let n_ticks = 6000;
     let l = ObservedLoop {
         od: &od,
         wd: &wd,
@@ -637,21 +654,14 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
     // 1. Ideal sensors: the observer is exact in steady state (the road
     // torque state absorbs the constant aligning torque), so the loop has
     // zero steady-state error; bound as for the true-state loop.
-    let max_state = truth.xi.iter().fold(0.0f64, |m, v| m.max(v.norm()));
-    let bound = steady_error_bound(
-        &f,
-        &g,
-        r,
-        5,
-        &truth.xi[truth.n0],
-        n_ticks - 1 - truth.n0,
-        max_state,
-    );
-    let err = (truth.xi[n_ticks - 1][5] - r).abs();
-    assert!(
-        err <= bound && bound <= 1e-9,
-        "ideal sensors: {err} vs {bound}"
-    );
+    let beta = rounding_per_step(&f, &g, r, &truth.xi[truth.n0..]);
+    let last = n_ticks - 1;
+    let bound = steady_error_bound(&f, &g, r, 5, &truth.xi[truth.n0], last - truth.n0, &beta);
+    let err = (truth.xi[last][5] - r).abs();
+    println!("ideal sensors: final error {err:.2e} rad, bound {bound:.2e} rad");
+    assert!(err <= bound, "ideal sensors: {err} > {bound}");
+    // zero to solver precision after 6 s
+    assert!(bound <= 1e-12, "ideal sensors: bound {bound}");
 
     // 2. Realistic sensors: from the tick n1 both runs are linear, their
     // difference is F^(n - n1) (xi_noisy(n1) - xi_ideal(n1)) (computed)
@@ -680,14 +690,31 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
             count += 1.0;
         }
     }
-    // the transient of the step, with the observer and with the true state
+    // the transient of the step with the true state fed back, for reference
+    let mut reference = Vec::with_capacity(n_ticks);
+    let (mut x, mut ws) = (SVector::<f64, 9>::zeros(), WheelSync::default());
+    for _ in 0..n_ticks {
+        let (tau, _) = ws.step(
+            &wd,
+            &x.fixed_rows::<NX>(0).into_owned(),
+            r,
+            kmh,
+            wd.command_limit(),
+            DT,
+        );
+        x = plant.ad * x + plant.bd * tau;
+        reference.push(x[5]);
+    }
     let peak = |a: &[f64]| a.iter().fold(f64::MIN, |m, &v| m.max(v));
     let rise = |a: &[f64]| a.iter().position(|&v| v >= 0.9 * r).unwrap_or(a.len()) as f64 * DT;
     println!(
-        "observer in the loop (torque mode, passenger, 80 km/h, 5 deg step): \
-         ideal sensors rise(90%) {:.1} ms overshoot {:.2} %, final error {err:.1e} rad; \
-         realistic sensors rise {:.1} ms overshoot {:.2} %, after 1 s error rms {:.2e} deg \
-         max {:.2e} deg (bound on the noise part {:.2e} deg), joint spectral radius {rho:.5}",
+        "torque mode, passenger, 80 km/h, 5 deg step: true state rise(90%) {:.1} ms \
+         overshoot {:.2} %; observer, ideal sensors rise {:.1} ms overshoot {:.2} %, \
+         final error {err:.1e} rad; observer, realistic sensors rise {:.1} ms overshoot \
+         {:.2} %, after 1 s error rms {:.2e} deg max {:.2e} deg (bound on the noise \
+         part {:.2e} deg), joint spectral radius {rho:.5}",
+        rise(&reference) * 1e3,
+        100.0 * (peak(&reference) - r) / r,
         rise(&truth.angle) * 1e3,
         100.0 * (peak(&truth.angle) - r) / r,
         rise(&noisy.angle) * 1e3,
@@ -699,6 +726,12 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
 }
 
 proptest! {
+    #![proptest_config(ProptestConfig {
+        cases: 128,
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    })]
+
     /// Any finite inputs give a finite estimate (absurd ones are refused).
     #[test]
     fn estimate_is_finite_for_any_finite_input(

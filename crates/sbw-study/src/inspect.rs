@@ -161,7 +161,7 @@ pub fn model_report(
                 ("rate_per_hand_torque", {
                     // V = 0: the shorted winding adds k^2 / R of damping.
                     let m = &p.steering_wheel;
-                    m.resistance / (m.resistance * m.damping + m.motor_constant.powi(2))
+                    m.resistance / (m.resistance * m.damping + m.motor_constant * m.motor_constant)
                 }),
                 ("stall_torque_nm", p.steering_wheel.stall_torque()),
                 (
@@ -398,7 +398,9 @@ where
         q: rows(q),
         r: vec![vec![r]],
         k: rows(k),
-        spectral_radius: poles.iter().fold(0.0f64, |m, p| m.max(p.0.hypot(p.1))),
+        spectral_radius: poles
+            .iter()
+            .fold(0.0f64, |m, p| m.max(libm::hypot(p.0, p.1))),
         closed_loop_poles: poles.iter().map(|&(a, b)| [a, b]).collect(),
     })
 }

@@ -274,7 +274,7 @@ mod tests {
     fn crossings_and_slope_on_known_signals() {
         // y = sin(t), x = t: zero crossings at k pi
         let t: Vec<f64> = (0..10_000).map(|i| i as f64 * 1e-3).collect();
-        let y: Vec<f64> = t.iter().map(|v| v.sin()).collect();
+        let y: Vec<f64> = t.iter().map(|v| libm::sin(*v)).collect();
         let c = crossings(&y, &t, 0.1);
         assert_eq!(c.len(), 3);
         for (k, v) in c.iter().enumerate() {
@@ -288,9 +288,9 @@ mod tests {
         assert!((s.unwrap() - 3.0).abs() < 1e-9);
         // an ellipse y = sin, x = sin(t + phi): x at y = 0 is +/- sin(phi)
         let phi = 0.3f64;
-        let x: Vec<f64> = t.iter().map(|v| (v + phi).sin()).collect();
+        let x: Vec<f64> = t.iter().map(|v| libm::sin(v + phi)).collect();
         let c = crossings(&y, &x, 0.1);
-        assert!(c.iter().all(|v| (v.abs() - phi.sin()).abs() < 1e-5));
+        assert!(c.iter().all(|v| (v.abs() - libm::sin(phi)).abs() < 1e-5));
     }
 
     #[test]
@@ -299,9 +299,12 @@ mod tests {
         // 10 tau the residual is exp(-10) = 0.0045 %
         let tau = 0.1;
         let t: Vec<f64> = (0..=10_000).map(|i| i as f64 * 1e-4).collect();
-        let y: Vec<f64> = t.iter().map(|v| 2.0 * (1.0 - (-v / tau).exp())).collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|v| 2.0 * (1.0 - libm::exp(-v / tau)))
+            .collect();
         let (rise, os, ess) = step_response(&t, &y, 2.0, 0.0).unwrap();
-        assert!((rise - tau * 9f64.ln()).abs() < 2e-4);
+        assert!((rise - tau * libm::log(9.0)).abs() < 2e-4);
         assert_eq!(os, 0.0);
         assert!(ess.abs() < 0.01);
     }

@@ -123,10 +123,15 @@ pub struct Verdict {
 }
 
 impl Verdict {
-    /// Whether this verdict fails the study: it did not hold and is not a
-    /// documented difference.
+    /// Whether this verdict fails the study: a plain expectation that did
+    /// not hold, or a documented difference that no longer differs (it now
+    /// holds: news, to be looked at and the fixture updated, never a silent
+    /// pass).
     pub fn fails(&self) -> bool {
-        !self.ok && self.differs.is_none()
+        match self.differs {
+            None => !self.ok,
+            Some(_) => self.ok,
+        }
     }
 }
 

@@ -75,7 +75,7 @@ impl<D: Drive> Run<D> {
         }
         let r = self.d.write(self.now, cmd);
         if let Err(e) = r {
-            if !(e == BackendError::Unsupported && !self.d.capabilities().accepts(&cmd)) {
+            if e != BackendError::Unsupported || self.d.capabilities().accepts(&cmd) {
                 self.fail("write succeeds on a healthy drive", format!("{cmd:?}: {e}"));
             }
         }

@@ -161,9 +161,9 @@ fn smooth_step(t: f64, rise: f64) -> (f64, f64, f64) {
     } else {
         let w = core::f64::consts::PI / rise;
         (
-            0.5 * (1.0 - (w * t).cos()),
-            0.5 * w * (w * t).sin(),
-            0.5 * w * w * (w * t).cos(),
+            0.5 * (1.0 - libm::cos(w * t)),
+            0.5 * w * libm::sin(w * t),
+            0.5 * w * w * libm::cos(w * t),
         )
     }
 }
@@ -315,9 +315,10 @@ impl Profile {
                 let (e, de, dde) = smooth_step(tau, *fade_s);
                 let a = *amplitude_deg;
                 motion(
-                    a * e * x.sin(),
-                    a * (de * x.sin() + e * w * x.cos()),
-                    a * (dde * x.sin() + 2.0 * de * w * x.cos() - e * w * w * x.sin()),
+                    a * e * libm::sin(x),
+                    a * (de * libm::sin(x) + e * w * libm::cos(x)),
+                    a * (dde * libm::sin(x) + 2.0 * de * w * libm::cos(x)
+                        - e * w * w * libm::sin(x)),
                 )
             }
             Profile::DoubleLaneChange {
@@ -343,9 +344,9 @@ impl Profile {
                 let a = sign * amplitude_deg * 4.0 / (3.0 * 3f64.sqrt());
                 let y = w * x;
                 motion(
-                    a * (y.sin() - 0.5 * (2.0 * y).sin()),
-                    a * w * (y.cos() - (2.0 * y).cos()),
-                    a * w * w * (-y.sin() + 2.0 * (2.0 * y).sin()),
+                    a * (libm::sin(y) - 0.5 * libm::sin(2.0 * y)),
+                    a * w * (libm::cos(y) - libm::cos(2.0 * y)),
+                    a * w * w * (-libm::sin(y) + 2.0 * libm::sin(2.0 * y)),
                 )
             }
             Profile::Ramp {
