@@ -1,7 +1,20 @@
-//! Shared helpers for the workspace-level tests: preset loading and an
-//! independent fine-step reference integrator.
+//! Shared helpers for the workspace-level tests: preset loading, an
+//! independent fine-step reference integrator, and for the daemon tests
+//! the engine over the simulated drives, drive wrappers that inject faults
+//! or count what the engine does to a drive, scripted stop requests and a
+//! simulated clock that stalls once. None of the per-tick helpers
+//! allocates (`tests/no_alloc.rs` runs them under a counting allocator).
 
+use core::cell::Cell;
 use nalgebra::SVector;
+use sbw_control::Design;
+use sbw_hil::{
+    backend::{BackendError, Capabilities, Command, CommandKind, Drive, DriveSample},
+    clock::{Clock, Nanos, SimClock},
+    config::DaemonConfig,
+    daemon::{run_loop, sim_drives, LoopStats, StopSource},
+    engine::{Consumers, Engine, EngineSettings, Event, TickRecord},
+};
 use sbw_model::{linear::rk4_step, Params, StateSpace};
 
 /// Loads a built-in preset or panics with the loader's message (tests only).
@@ -37,6 +50,87 @@ pub fn max_abs<const N: usize>(x: &SVector<f64, N>) -> f64 {
     x.iter().fold(0.0f64, |m, v| m.max(v.abs()))
 }
 
+/// The built-in default daemon configuration with `extra` TOML appended
+/// (extra tables such as `[health]` or `[sim.steering_wheel]`), parsed and
+/// validated as a file would be.
+pub fn config_with(extra: &str) -> DaemonConfig {
+    let text = format!("{}\n{extra}\n", sbw_hil::config::DEFAULT_CONFIG);
+    DaemonConfig::parse(&text, "test.toml", std::path::Path::new("."))
+        .unwrap_or_else(|e| panic!("test config: {e}"))
+}
+
+/// The controller design of a configuration.
+pub fn design(cfg: &DaemonConfig) -> Design {
+    let params = preset(&cfg.preset);
+    Design::new(&params, &cfg.control, cfg.period_ms * 1e-3)
+        .unwrap_or_else(|e| panic!("design: {e}"))
+}
+
+/// The simulated drives of a configuration.
+pub fn drives(cfg: &DaemonConfig) -> (sbw_hil::backend::sim::SimWheel, sbw_hil::backend::sim::SimAxle) {
+    sim_drives(cfg, &preset(&cfg.preset)).unwrap_or_else(|e| panic!("drives: {e}"))
+}
+
+/// The engine of a configuration over the given drives, not yet started.
+pub fn engine_over<W: Drive, A: Drive>(
+    cfg: &DaemonConfig,
+    run_for: Option<f64>,
+    wheel: W,
+    axle: A,
+) -> (Engine<W, A>, Consumers) {
+    Engine::new(design(cfg), EngineSettings::of(cfg, run_for), wheel, axle)
+        .unwrap_or_else(|e| panic!("engine: {e}"))
+}
+
+/// The engine over the configuration's own simulated drives, started.
+pub fn started(
+    cfg: &DaemonConfig,
+    run_for: Option<f64>,
+) -> (
+    Engine<sbw_hil::backend::sim::SimWheel, sbw_hil::backend::sim::SimAxle>,
+    Consumers,
+) {
+    let (w, a) = drives(cfg);
+    let (mut e, c) = engine_over(cfg, run_for, w, a);
+    e.start().unwrap_or_else(|e| panic!("start: {e}"));
+    (e, c)
+}
+
+/// What a run left in the queues.
+#[derive(Debug, Clone, Default)]
+pub struct Recorded {
+    /// Every tick record, in order (none dropped: the queue is drained
+    /// after every tick).
+    pub records: Vec<TickRecord>,
+    /// Every state transition, in order.
+    pub events: Vec<Event>,
+}
+
+/// Runs `run_loop` until the engine stops (or `stop` pauses it), draining
+/// both queues after every tick so that nothing is dropped.
+pub fn run_recorded<W: Drive, A: Drive>(
+    e: &mut Engine<W, A>,
+    c: &mut Consumers,
+    clock: &mut impl Clock,
+    stop: &impl StopSource,
+) -> Recorded {
+    let stats = LoopStats::default();
+    let mut out = Recorded::default();
+    run_loop(e, clock, stop, &stats, &mut |_| {
+        while let Ok(r) = c.telemetry.pop() {
+            out.records.push(r);
+        }
+        while let Ok(ev) = c.events.pop() {
+            out.events.push(ev);
+        }
+    });
+    while let Ok(ev) = c.events.pop() {
+        out.events.push(ev);
+    }
+    assert_eq!(e.counters().telemetry_dropped, 0, "records were dropped");
+    out
+}
+
 /// A drive that corrupts its reading once, at read number `at` (fault
 /// injection for the daemon tests).
 pub struct GlitchDrive<B> {
@@ -47,29 +141,23 @@ pub struct GlitchDrive<B> {
     /// Reads so far.
     pub n: u64,
     /// The corruption.
-    pub f: fn(&mut sbw_hil::backend::DriveSample),
+    pub f: fn(&mut DriveSample),
 }
 
-impl<B: sbw_hil::backend::Drive> sbw_hil::backend::Drive for GlitchDrive<B> {
+impl<B: Drive> Drive for GlitchDrive<B> {
     fn name(&self) -> &'static str {
         "glitching drive"
     }
-    fn capabilities(&self) -> sbw_hil::backend::Capabilities {
+    fn capabilities(&self) -> Capabilities {
         self.inner.capabilities()
     }
-    fn request_enable(
-        &mut self,
-        kind: sbw_hil::backend::CommandKind,
-    ) -> Result<(), sbw_hil::backend::BackendError> {
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
         self.inner.request_enable(kind)
     }
-    fn disable(&mut self) -> Result<(), sbw_hil::backend::BackendError> {
+    fn disable(&mut self) -> Result<(), BackendError> {
         self.inner.disable()
     }
-    fn read(
-        &mut self,
-        now: u64,
-    ) -> Result<sbw_hil::backend::DriveSample, sbw_hil::backend::BackendError> {
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
         let mut s = self.inner.read(now)?;
         if self.n == self.at {
             (self.f)(&mut s);
@@ -77,11 +165,165 @@ impl<B: sbw_hil::backend::Drive> sbw_hil::backend::Drive for GlitchDrive<B> {
         self.n += 1;
         Ok(s)
     }
-    fn write(
-        &mut self,
-        now: u64,
-        c: sbw_hil::backend::Command,
-    ) -> Result<(), sbw_hil::backend::BackendError> {
+    fn write(&mut self, now: Nanos, c: Command) -> Result<(), BackendError> {
         self.inner.write(now, c)
+    }
+}
+
+/// A drive that counts what the engine does to it (no allocation: plain
+/// counters, readable through `Engine::wheel()` / `Engine::axle()`).
+#[derive(Debug)]
+pub struct Counted<B> {
+    /// The wrapped drive.
+    pub inner: B,
+    /// `request_enable` calls.
+    pub enables: u32,
+    /// `disable` calls.
+    pub disables: u32,
+    /// `read` calls.
+    pub reads: u64,
+    /// `write` calls.
+    pub writes: u64,
+    /// `write` calls with anything but `Command::Idle`.
+    pub non_idle_writes: u64,
+    /// `read` calls after the first `disable`.
+    pub reads_after_disable: u64,
+    /// `write` calls after the first `disable`.
+    pub writes_after_disable: u64,
+    /// The last command written.
+    pub last: Option<Command>,
+}
+
+impl<B> Counted<B> {
+    /// Wraps `inner` with every counter at zero.
+    pub fn new(inner: B) -> Self {
+        Counted {
+            inner,
+            enables: 0,
+            disables: 0,
+            reads: 0,
+            writes: 0,
+            non_idle_writes: 0,
+            reads_after_disable: 0,
+            writes_after_disable: 0,
+            last: None,
+        }
+    }
+}
+
+impl<B: Drive> Drive for Counted<B> {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+    fn capabilities(&self) -> Capabilities {
+        self.inner.capabilities()
+    }
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
+        self.enables += 1;
+        self.inner.request_enable(kind)
+    }
+    fn disable(&mut self) -> Result<(), BackendError> {
+        self.disables += 1;
+        self.inner.disable()
+    }
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        self.reads += 1;
+        if self.disables > 0 {
+            self.reads_after_disable += 1;
+        }
+        self.inner.read(now)
+    }
+    fn write(&mut self, now: Nanos, c: Command) -> Result<(), BackendError> {
+        self.writes += 1;
+        if c != Command::Idle {
+            self.non_idle_writes += 1;
+        }
+        if self.disables > 0 {
+            self.writes_after_disable += 1;
+        }
+        self.last = Some(c);
+        self.inner.write(now, c)
+    }
+}
+
+/// Stop requests scripted on the loop's own iterations: level 0 for the
+/// first `clean_at` checks, then 1 (a clean stop) until check `now_at`,
+/// then 2 (stop now). `u64::MAX` leaves a level out. `run_loop` checks
+/// once per tick, so check `n` (0-based) comes just before tick `n`.
+#[derive(Debug)]
+pub struct ScriptedStop {
+    /// Checks so far.
+    pub calls: Cell<u64>,
+    /// First check answering 1.
+    pub clean_at: u64,
+    /// First check answering 2.
+    pub now_at: u64,
+}
+
+impl ScriptedStop {
+    /// A clean stop request before tick `clean_at`, an immediate one before
+    /// tick `now_at`.
+    pub fn new(clean_at: u64, now_at: u64) -> Self {
+        ScriptedStop {
+            calls: Cell::new(0),
+            clean_at,
+            now_at,
+        }
+    }
+}
+
+impl StopSource for ScriptedStop {
+    fn level(&self) -> u32 {
+        let n = self.calls.get();
+        self.calls.set(n + 1);
+        if n >= self.now_at {
+            2
+        } else if n >= self.clean_at {
+            1
+        } else {
+            0
+        }
+    }
+}
+
+/// The simulated clock, stalling once by `stall` ns at the first sleep for
+/// a deadline at or after `at` ns (as a loaded hypervisor does), through
+/// [`SimClock::stall_once`].
+#[derive(Debug, Clone, Copy)]
+pub struct StallClock {
+    /// The clock.
+    pub inner: SimClock,
+    /// Stall at the first deadline at or after this, ns.
+    pub at: Nanos,
+    /// For this long, ns.
+    pub stall: Nanos,
+    /// Whether it has stalled.
+    pub done: bool,
+}
+
+impl StallClock {
+    /// A clock at 0 that stalls by `stall` ns at the deadline of tick
+    /// `tick` (deadline `(tick + 1) * period`: `run_loop` starts one period
+    /// after the clock's time).
+    pub fn at_tick(tick: u64, period: Nanos, stall: Nanos) -> Self {
+        StallClock {
+            inner: SimClock::new(),
+            at: (tick + 1) * period,
+            stall,
+            done: false,
+        }
+    }
+}
+
+impl Clock for StallClock {
+    fn now(&mut self) -> Nanos {
+        self.inner.now()
+    }
+    fn sleep_until(&mut self, t: Nanos) {
+        if !self.done && t >= self.at {
+            self.done = true;
+            self.inner.stall_once = self.stall;
+        }
+        self.inner.sleep_until(t);
     }
 }

@@ -170,7 +170,9 @@ impl Default for ObserverTuning {
     ///   brisk steering; a walk of 100 Nm/sqrt(s) changes by 100 Nm rms in
     ///   1 s and by 10 Nm rms in 10 ms, i.e. it also covers a 1000 Nm/s
     ///   ramp (a 1 Hz lane change of +/-150 Nm) on the filter's time scale.
-    /// - `delay_ticks` 0: the sample is taken in the tick it is used.
+    /// - `delay_ticks` 1: a drive on a bus reports the encoder estimate it
+    ///   measured in the previous period (a CAN round trip at 1 kHz); the
+    ///   daemon's simulated front axle does the same by default.
     /// - `torque_sample` `Mean`: our own voltage loop.
     fn default() -> Self {
         ObserverTuning {
@@ -179,7 +181,7 @@ impl Default for ObserverTuning {
             angle_noise_rad: 0.0,
             current_noise_a: 0.1,
             disturbance_rate_nm_sqrt_s: 100.0,
-            delay_ticks: 0,
+            delay_ticks: 1,
             torque_sample: TorqueSample::Mean,
         }
     }

@@ -36,9 +36,8 @@
 //! ```
 //!
 //! with `u` the voltage or the torque, `dt` the time since the previous
-//! step (a multiple of the period after skipped deadlines),
-//!
-//! where `d*` is the target after a first-order reference filter
+//! step (a multiple of the period after skipped deadlines), and `d*` the
+//! target after a first-order reference filter
 //! (`reference_time`, 10 ms): a two-degree-of-freedom design that keeps the
 //! feedback stiff against the road while a fast steer does not ring the
 //! lightly damped wheel-on-linkage mode.

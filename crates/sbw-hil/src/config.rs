@@ -138,13 +138,13 @@ pub struct SimConfig {
 }
 
 impl Default for SimConfig {
-    /// Realistic sensors: the paper's 500-line encoder on the steering
-    /// wheel (2000 counts with quadrature), a 14-bit encoder referred to
-    /// the pinion through the 18:1 gear of the passenger preset's
-    /// road-wheel actuator (16384 x 18 = 294912 counts per pinion turn),
-    /// 0.1 A rms current noise on both (a drive's Iq measurement at 1 kHz),
-    /// a one-period measurement delay on the front axle (a CAN round
-    /// trip), and a two-tick enable handshake.
+    /// Realistic sensors, matching the observer's default tuning
+    /// (`control.observer`): the paper's 500-line encoder on the steering
+    /// wheel (2000 counts with quadrature), an 8192-count encoder (a
+    /// 2048-line encoder with quadrature, as on an ODrive) on the pinion,
+    /// the front-axle motor angle as modelled, 0.1 A rms current noise on both (a drive's Iq measurement
+    /// at 1 kHz: 4.5 mA/sqrt(Hz)), a one-period measurement delay on the
+    /// front axle (a CAN round trip), and a two-tick enable handshake.
     fn default() -> Self {
         SimConfig {
             steering_wheel: SimSideConfig {
@@ -157,7 +157,7 @@ impl Default for SimConfig {
             },
             front_axle: SimSideConfig {
                 sensors: SensorConfig {
-                    encoder_counts: 294_912,
+                    encoder_counts: 8192,
                     current_noise_a: 0.1,
                     delay_ticks: 1,
                     ..SensorConfig::default()

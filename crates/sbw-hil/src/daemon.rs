@@ -50,6 +50,9 @@ pub struct LoopStats {
     pub latency: Histogram,
     /// Compute time of each tick.
     pub compute: Histogram,
+    /// Ticks run (the consumer thread pings the systemd watchdog only while
+    /// this advances).
+    pub ticks: core::sync::atomic::AtomicU64,
 }
 
 /// Summaries of [`LoopStats`].
@@ -143,6 +146,7 @@ pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
         let end = clock.now();
         last_compute = end.saturating_sub(wake);
         stats.compute.record(last_compute);
+        stats.ticks.fetch_add(1, Ordering::Relaxed);
         if flow == Flow::Done {
             break;
         }
@@ -353,6 +357,19 @@ pub fn run(
             let mut evs = Vec::new();
             let watch = crate::clock::Stopwatch::start();
             let mut next_report = on_stats.as_ref().map(|(every, _)| *every);
+            // systemd (Type=notify): READY once the drives are in closed
+            // loop and the loop runs, WATCHDOG while ticks advance,
+            // STOPPING when the stop begins; errors are counted, never fatal
+            let notifier = crate::notify::Notifier::from_env();
+            let ping_every = crate::notify::watchdog_interval().map(|d| d.as_secs_f64());
+            let mut next_ping = 0.0;
+            let mut pinged_ticks = 0u64;
+            let mut notify_errors = 0u64;
+            let mut count = |r: std::io::Result<()>| {
+                if r.is_err() {
+                    notify_errors += 1;
+                }
+            };
             loop {
                 let finished = done.load(Ordering::SeqCst);
                 if let (Some(t), Some((every, f))) = (next_report, &on_stats) {
@@ -363,7 +380,28 @@ pub fn run(
                 }
                 while let Ok(e) = events.pop() {
                     on_event(&e);
+                    if let Some(n) = &notifier {
+                        match e.to {
+                            State::Active => {
+                                count(n.ready());
+                                count(n.status("active"));
+                            }
+                            State::Fault | State::Stopping => {
+                                count(n.stopping());
+                                count(n.status(&format!("{:?}: {:?}", e.to, e.reason)));
+                            }
+                            _ => {}
+                        }
+                    }
                     evs.push(e);
+                }
+                if let (Some(n), Some(every)) = (&notifier, ping_every) {
+                    let ticks = stats.ticks.load(Ordering::Relaxed);
+                    if watch.elapsed_s() >= next_ping && ticks > pinged_ticks {
+                        count(n.watchdog());
+                        pinged_ticks = ticks;
+                        next_ping = watch.elapsed_s() + every;
+                    }
                 }
                 while telemetry.pop().is_ok() {
                     got += 1;
