@@ -67,7 +67,12 @@ pub fn design(cfg: &DaemonConfig) -> Design {
 }
 
 /// The simulated drives of a configuration.
-pub fn drives(cfg: &DaemonConfig) -> (sbw_hil::backend::sim::SimWheel, sbw_hil::backend::sim::SimAxle) {
+pub fn drives(
+    cfg: &DaemonConfig,
+) -> (
+    sbw_hil::backend::sim::SimWheel,
+    sbw_hil::backend::sim::SimAxle,
+) {
     sim_drives(cfg, &preset(&cfg.preset)).unwrap_or_else(|e| panic!("drives: {e}"))
 }
 

@@ -10,6 +10,7 @@ mod bench_cmd;
 mod daemon_cmd;
 mod gains_cmd;
 mod model_cmd;
+mod observer_cmd;
 mod sim_cmd;
 
 /// Steer-by-wire force-feedback control daemon and tools.
@@ -28,6 +29,9 @@ enum Command {
     /// Print the LQR designs of every Table 4 band: design matrices,
     /// Bryson's Q and R, the gain and the closed-loop poles.
     Gains(gains_cmd::GainsArgs),
+    /// The front-axle observer against full-state feedback: estimation and
+    /// tracking errors (docs/control.md).
+    Observer(observer_cmd::ObserverArgs),
     /// Run a scenario file on the simulated clock: metrics, CSV, figures.
     Sim(sim_cmd::SimArgs),
     /// Benchmarks that print figures.
@@ -153,6 +157,7 @@ fn main() -> std::process::ExitCode {
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
         Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),
+        Command::Observer(a) => observer_cmd::run(&a).context("sbw observer"),
         Command::Bench(a) => bench_cmd::run(&a).context("sbw bench"),
     };
     match result {

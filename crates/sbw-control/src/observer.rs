@@ -14,25 +14,47 @@
 //! observer serves a drive that closes its own current loop and our own
 //! voltage loop), augmented with the road torque `tau_d` (the torque on the
 //! road wheels about the kingpins: the self-aligning torque and anything
-//! else) as a random walk, and with one delayed copy of the motor angle so
-//! that a measurement one tick old can be modelled. State ([`NO`] = 8,
-//! indices in [`idx`]):
+//! else) as a random walk. State ([`NO`] = 7, indices in [`idx`]):
 //!
 //! ```text
 //! [motor angle, motor rate, rack position, rack velocity,
-//!  road-wheel angle, road-wheel rate, tau_d, motor angle one tick ago]
+//!  road-wheel angle, road-wheel rate, tau_d]
 //! ```
 //!
-//! The first seven are discretized exactly (zero-order hold over the
-//! period) from the continuous model; the eighth is `x7+ = x0`. With
-//! `delay_ticks = 0` the filter measures `x0`, with `delay_ticks = 1` it
-//! measures `x7`; the state size is the same either way.
+//! discretized exactly (zero-order hold over the period) from the
+//! continuous model. The filter measures the motor angle (`C = e_0`).
+//!
+//! # Measurement delay
+//!
+//! `delay_ticks` is the age of the *whole* sample, angle and current
+//! together, when a tick delivers it: a drive on a bus (an ODrive over CAN)
+//! reports the encoder estimate and the Iq it measured in the previous
+//! period, in the same frames.
+//!
+//! - `delay_ticks = 0`: the sample was measured at the tick's time; the
+//!   filter's state is the estimate.
+//! - `delay_ticks = 1`: the sample was measured one period before the tick
+//!   that delivers it. The filter runs at the sample's time, with the same
+//!   model, measurement and gain as for delay 0 (its torque input is the
+//!   torque samples as delivered: they are the sample-time torques), and
+//!   its state stays at the sample's time, so the next tick continues from
+//!   it. The estimate a tick returns is that state predicted one period
+//!   forward, to the tick's time, with the last torque sample held over
+//!   that period: `x_now = Ad x + Bd tau_last`. The torque over that period
+//!   is not known yet (its sample comes with the next tick), so the
+//!   prediction's error is `Ad e + Bd (tau_true - tau_last)`: the filter's
+//!   error at the sample's time carried one period, plus the input column
+//!   times the motor torque's change over a period (see
+//!   [`ObserverDesign::p_now`]).
+//!
+//! The design ([`design`]) is the same for both delays except for
+//! `delay_ticks` and [`ObserverDesign::p_now`].
 //!
 //! # Input over a period
 //!
 //! The exact discretization assumes the motor torque constant over a period.
-//! The torque held over the period that ends at a tick is taken from the
-//! torque samples at its two ends, `u = w tau_k + (1 - w) tau_{k-1}`, with
+//! The torque held over the period that ends at a sample's time is taken
+//! from the torque samples at its two ends, `u = w tau_k + (1 - w) tau_{k-1}`, with
 //! `w` set by [`TorqueSample`]: `Mean` (`w = 1/2`, the default) is the
 //! trapezoid rule, exact for a current that moves linearly across the period,
 //! which is what our own voltage loop produces (the current is continuous,
@@ -63,10 +85,13 @@
 //! x- = Ad x + Bd u,    x = x- + M (y - C x-)
 //! ```
 //!
-//! so the estimate a tick returns already uses that tick's sample: the
-//! predictor form (`L = Ad M`, estimate one tick behind) would add a full
+//! so the filter's state at a sample's time already uses that sample: the
+//! predictor form (`L = Ad M`, estimate one sample behind) would add a full
 //! period of lag inside the wheel-sync loop. Error dynamics: `(I - M C) Ad`,
-//! which has the eigenvalues of the predictor's `Ad - L C`.
+//! which has the eigenvalues of the predictor's `Ad - L C`. With
+//! `delay_ticks = 1` the returned estimate is the filter's state carried one
+//! period forward (see *Measurement delay*): the predictor's estimate of the
+//! tick's state, with the held torque sample as its input.
 //!
 //! # Priming
 //!
@@ -74,16 +99,16 @@
 //! solution for the measured angle and the measured motor torque, all rates
 //! zero, with `tau_d` the road torque that holds that torque in balance
 //! (zero when the motor torque is zero: the unloaded static equilibrium).
+//! The static solution is an equilibrium of the model with that torque
+//! held, so with `delay_ticks = 1` the priming tick returns it too (the
+//! forward prediction would leave it unchanged up to rounding).
 
 use crate::lqr::{dare, LqrError};
 use nalgebra::{SMatrix, SVector};
 use sbw_model::{front_axle::FrontAxleParams, ParamError, StateSpace};
 
-/// Observer state size.
-pub const NO: usize = 8;
-
-/// Size of the continuous part (mechanics and road torque).
-const NC: usize = 7;
+/// Observer state size (mechanics and road torque).
+pub const NO: usize = 7;
 
 /// Front-axle (`sbw_model::front_axle`) state index of each mechanical
 /// observer state.
@@ -105,8 +130,6 @@ pub mod idx {
     pub const ROAD_WHEEL_RATE: usize = 5;
     /// Road torque `tau_d` on the road wheels about the kingpins, Nm.
     pub const ROAD_TORQUE: usize = 6;
-    /// Motor angle one tick ago, rad.
-    pub const DELAYED_MOTOR_ANGLE: usize = 7;
 }
 
 /// Which torque samples make the torque held over a period.
@@ -150,7 +173,11 @@ pub struct ObserverTuning {
     /// Random-walk rate of the road torque, Nm/sqrt(s): its change over a
     /// time `h` has an rms of this times `sqrt(h)`.
     pub disturbance_rate_nm_sqrt_s: f64,
-    /// Age of the angle sample when it reaches the observer, ticks (0 or 1).
+    /// Age of the whole sample (the angle and the current, measured
+    /// together) when a tick delivers it, ticks (0 or 1). With 1 the filter
+    /// runs at the sample's time and the estimate is its state predicted one
+    /// period forward to the tick's time, the last torque sample held (see
+    /// the module doc, *Measurement delay*).
     pub delay_ticks: u8,
     /// Which torque samples make the torque held over a period.
     pub torque_sample: TorqueSample,
@@ -170,9 +197,10 @@ impl Default for ObserverTuning {
     ///   brisk steering; a walk of 100 Nm/sqrt(s) changes by 100 Nm rms in
     ///   1 s and by 10 Nm rms in 10 ms, i.e. it also covers a 1000 Nm/s
     ///   ramp (a 1 Hz lane change of +/-150 Nm) on the filter's time scale.
-    /// - `delay_ticks` 1: a drive on a bus reports the encoder estimate it
-    ///   measured in the previous period (a CAN round trip at 1 kHz); the
-    ///   daemon's simulated front axle does the same by default.
+    /// - `delay_ticks` 1: a drive on a bus reports the encoder estimate and
+    ///   the Iq it measured in the previous period (a CAN round trip at
+    ///   1 kHz), the whole sample one period old; the daemon's simulated
+    ///   front axle does the same by default.
     /// - `torque_sample` `Mean`: our own voltage loop.
     fn default() -> Self {
         ObserverTuning {
@@ -270,13 +298,16 @@ impl From<ParamError> for ObserverError {
 
 /// A designed observer: model, gain and noise, plain data. Swap designs at
 /// a tick boundary; the [`Observer`] state carries over.
+///
+/// Everything but [`ObserverDesign::p_now`] describes the filter at the
+/// sample's time and is the same for both `delay_ticks`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObserverDesign {
     /// Discrete model `Ad`.
     pub ad: SMatrix<f64, NO, NO>,
     /// Discrete input column `Bd` (motor torque, Nm).
     pub bd: SVector<f64, NO>,
-    /// Measurement row `C` (picks the motor angle, or its delayed copy).
+    /// Measurement row `C` (picks the motor angle).
     pub c: SMatrix<f64, 1, NO>,
     /// Filtered (current-estimator) gain `M = P C^T (C P C^T + R)^-1`.
     pub m: SVector<f64, NO>,
@@ -285,8 +316,20 @@ pub struct ObserverDesign {
     /// Steady-state a-priori error covariance `P` (the DARE solution).
     pub p: SMatrix<f64, NO, NO>,
     /// Steady-state a-posteriori error covariance `(I - M C) P`: the
-    /// covariance of the estimate a step returns.
+    /// covariance of the filter's state at the sample's time (the estimate a
+    /// step returns with `delay_ticks = 0`).
     pub p_post: SMatrix<f64, NO, NO>,
+    /// Covariance of the estimate a step returns, at the tick's time:
+    /// [`ObserverDesign::p_post`] with `delay_ticks = 0`; with
+    /// `delay_ticks = 1` one period of the model's open-loop uncertainty on
+    /// top, `Ad p_post Ad^T + Q` (the filter's error carried one period
+    /// plus one period of process noise: the input noise through `Bd` and
+    /// the road torque's walk), which is the a-priori `P` of the steady
+    /// state. It is the model's figure: it counts the held torque sample's
+    /// error as the model's input noise, not the motor torque's actual
+    /// change over the period (`Bd` times that change adds to the error;
+    /// the model cannot know it).
+    pub p_now: SMatrix<f64, NO, NO>,
     /// Process noise covariance per period `Q`.
     pub q: SMatrix<f64, NO, NO>,
     /// Measurement noise variance `R`, rad^2.
@@ -301,32 +344,43 @@ pub struct ObserverDesign {
     pub pinion_stiffness: f64,
     /// Pinion radius `r_p`, m.
     pub pinion_radius: f64,
-    /// Age of the angle sample, ticks.
+    /// Age of the whole sample (angle and current), ticks: with 1 the
+    /// estimate is the filter's state predicted one period forward.
     pub delay_ticks: u8,
     /// The period, s.
     pub dt: f64,
 }
 
 impl ObserverDesign {
-    /// Error dynamics of the filtered estimate, `(I - M C) Ad`.
+    /// Error dynamics of the filter at the sample's time, `(I - M C) Ad`
+    /// (the same for both delays: the forward prediction of `delay_ticks =
+    /// 1` is outside the loop of the filter).
     pub fn error_dynamics(&self) -> SMatrix<f64, NO, NO> {
         (SMatrix::<f64, NO, NO>::identity() - self.m * self.c) * self.ad
     }
 
-    /// Steady-state standard deviation of each estimated state (square
-    /// roots of the diagonal of [`ObserverDesign::p_post`]).
+    /// Steady-state standard deviation of each state of the filter at the
+    /// sample's time (square roots of the diagonal of
+    /// [`ObserverDesign::p_post`]).
     pub fn std_dev(&self) -> SVector<f64, NO> {
         SVector::<f64, NO>::from_fn(|i, _| libm::sqrt(self.p_post[(i, i)].max(0.0)))
+    }
+
+    /// Steady-state standard deviation of each state of the returned
+    /// estimate, at the tick's time (square roots of the diagonal of
+    /// [`ObserverDesign::p_now`]).
+    pub fn std_dev_now(&self) -> SVector<f64, NO> {
+        SVector::<f64, NO>::from_fn(|i, _| libm::sqrt(self.p_now[(i, i)].max(0.0)))
     }
 }
 
 /// The continuous observer model: 6 mechanical states plus `tau_d`, input
 /// the motor torque.
-fn continuous_model(axle: &FrontAxleParams) -> StateSpace<NC, 1> {
+fn continuous_model(axle: &FrontAxleParams) -> StateSpace<NO, 1> {
     let fa = axle.state_space();
     let k = axle.motor.motor_constant;
-    let mut a = SMatrix::<f64, NC, NC>::zeros();
-    let mut b = SMatrix::<f64, NC, 1>::zeros();
+    let mut a = SMatrix::<f64, NO, NO>::zeros();
+    let mut b = SMatrix::<f64, NO, 1>::zeros();
     for (i, &ai) in AXLE_INDEX.iter().enumerate() {
         for (j, &aj) in AXLE_INDEX.iter().enumerate() {
             a[(i, j)] = fa.a[(ai, aj)];
@@ -350,18 +404,10 @@ pub fn design(
     ParamError::range("period", dt, 1e-6, 1.0)?;
     let cm = continuous_model(axle);
     let d = cm.discretize(dt).map_err(|_| ObserverError::Discretize)?;
-    let mut ad = SMatrix::<f64, NO, NO>::zeros();
-    ad.fixed_view_mut::<NC, NC>(0, 0).copy_from(&d.ad);
-    ad[(idx::DELAYED_MOTOR_ANGLE, idx::MOTOR_ANGLE)] = 1.0;
-    let mut bd = SVector::<f64, NO>::zeros();
-    bd.fixed_rows_mut::<NC>(0).copy_from(&d.bd);
+    let ad = d.ad;
+    let bd = d.bd;
     let mut c = SMatrix::<f64, 1, NO>::zeros();
-    let measured = if tuning.delay_ticks == 0 {
-        idx::MOTOR_ANGLE
-    } else {
-        idx::DELAYED_MOTOR_ANGLE
-    };
-    c[measured] = 1.0;
+    c[idx::MOTOR_ANGLE] = 1.0;
 
     let w = match tuning.torque_sample {
         TorqueSample::Mean => 0.5,
@@ -387,6 +433,12 @@ pub fn design(
     let l = ad * m;
     let p_post = (SMatrix::<f64, NO, NO>::identity() - m * c) * p;
     let p_post = (p_post + p_post.transpose()) * 0.5;
+    let p_now = if tuning.delay_ticks == 0 {
+        p_post
+    } else {
+        let pn = ad * p_post * ad.transpose() + q;
+        (pn + pn.transpose()) * 0.5
+    };
 
     // Static solution: all rates zero, the motor angle given, the road
     // torque whatever balances the motor torque. Rows 0..6 of `A x + B u =
@@ -395,24 +447,19 @@ pub fn design(
     e.row_mut(idx::ROAD_TORQUE).fill(0.0);
     e[(idx::ROAD_TORQUE, idx::MOTOR_ANGLE)] = 1.0;
     let lu = e.lu();
-    let mut rhs_angle = SVector::<f64, NC>::zeros();
+    let mut rhs_angle = SVector::<f64, NO>::zeros();
     rhs_angle[idx::ROAD_TORQUE] = 1.0;
     let mut rhs_torque = -cm.b;
     rhs_torque[idx::ROAD_TORQUE] = 0.0;
-    let sa = lu.solve(&rhs_angle).ok_or(ObserverError::SingularStatics)?;
-    let st = lu
+    let static_per_angle = lu.solve(&rhs_angle).ok_or(ObserverError::SingularStatics)?;
+    let static_per_torque = lu
         .solve(&rhs_torque)
         .ok_or(ObserverError::SingularStatics)?;
-    let mut static_per_angle = SVector::<f64, NO>::zeros();
-    static_per_angle.fixed_rows_mut::<NC>(0).copy_from(&sa);
-    static_per_angle[idx::DELAYED_MOTOR_ANGLE] = sa[idx::MOTOR_ANGLE];
-    let mut static_per_torque = SVector::<f64, NO>::zeros();
-    static_per_torque.fixed_rows_mut::<NC>(0).copy_from(&st);
-    static_per_torque[idx::DELAYED_MOTOR_ANGLE] = st[idx::MOTOR_ANGLE];
 
     let finite = |s: &[f64]| s.iter().all(|v| v.is_finite());
     if !(finite(m.as_slice())
         && finite(p_post.as_slice())
+        && finite(p_now.as_slice())
         && finite(static_per_angle.as_slice())
         && finite(static_per_torque.as_slice()))
     {
@@ -426,6 +473,7 @@ pub fn design(
         l,
         p,
         p_post,
+        p_now,
         q,
         r,
         static_per_angle,
@@ -438,7 +486,9 @@ pub fn design(
     })
 }
 
-/// What the observer knows after a tick.
+/// What the observer knows after a tick: the estimate at the tick's time
+/// (with `delay_ticks = 1`, the filter's state predicted one period
+/// forward).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Estimate {
     /// Motor angle, rad.
@@ -459,8 +509,9 @@ pub struct Estimate {
     /// Torque in the pinion spring `k_s2 (theta - y / r_p)`, Nm: what a
     /// torque sensor on the pinion would read.
     pub pinion_torque: f64,
-    /// Measured minus predicted angle this tick, rad (0 without a sample):
-    /// a fault monitor's input (encoder slip, a stuck axle).
+    /// Measured minus predicted angle this tick, at the sample's time, rad
+    /// (0 without a sample): a fault monitor's input (encoder slip, a stuck
+    /// axle).
     pub innovation: f64,
     /// This tick's angle sample was used.
     pub measured: bool,
@@ -471,7 +522,10 @@ pub struct Estimate {
 impl Estimate {
     /// The estimate in the 7-state front-axle layout `[motor angle, rate,
     /// current, rack position, velocity, road-wheel angle, rate]` (as
-    /// `crate::wheel_sync` takes it), with `current` (A) at index 2.
+    /// `crate::wheel_sync` takes it), at the tick's time, with `current`
+    /// (A) at index 2 as the caller gives it (the observer does not estimate
+    /// the current; with `delay_ticks = 1` the measured current is the
+    /// sample's, one period old).
     pub fn front_axle_state(&self, current: f64) -> SVector<f64, 7> {
         SVector::<f64, 7>::from([
             self.motor_angle,
@@ -485,12 +539,14 @@ impl Estimate {
     }
 }
 
-/// Observer state: the estimate, the previous torque sample, the primed
-/// flag. The design is passed to every call, so a new design (a parameter
-/// change) takes over at the next tick with the estimate intact.
+/// Observer state: the filter's state (at the sample's time), the estimate
+/// at the tick's time, the previous torque sample, the primed flag. The
+/// design is passed to every call, so a new design (a parameter change)
+/// takes over at the next tick with the estimate intact.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Observer {
     x: SVector<f64, NO>,
+    now: SVector<f64, NO>,
     last_torque: f64,
     primed: bool,
     last: Estimate,
@@ -502,16 +558,20 @@ impl Observer {
         Self::default()
     }
 
-    /// One tick with a fresh angle sample: predicts over the period just
-    /// ended and corrects with `measured_motor_angle` (rad, multi-turn, the
-    /// model's motor angle, taken `delay_ticks` ago). O(1), no allocation,
-    /// no panic.
+    /// One tick with a fresh sample: advances the filter over the period
+    /// that ends at the sample's time, corrects it with
+    /// `measured_motor_angle` (rad, multi-turn, the model's motor angle) and
+    /// returns the estimate at the tick's time. O(1), no allocation, no
+    /// panic.
     ///
-    /// `motor_torque` is this tick's torque *sample*, `k i_measured` (Nm),
-    /// not a period average: the observer keeps the previous sample and
-    /// forms the torque held over the period itself, by the design's
-    /// [`TorqueSample`] rule (averaging before the call would average
-    /// twice).
+    /// `motor_torque` is the sample's torque *sample*, `k i_measured` (Nm),
+    /// measured with the angle (both `delay_ticks` old), not a period
+    /// average: the observer keeps the previous sample and forms the torque
+    /// held over the period itself, by the design's [`TorqueSample`] rule
+    /// (averaging before the call would average twice). With
+    /// `delay_ticks = 1` the filter's state stays at the sample's time and
+    /// the estimate is that state predicted one period forward with this
+    /// torque sample held, `Ad x + Bd motor_torque`.
     ///
     /// Refusals: a non-finite torque is replaced by the previous sample; a
     /// non-finite angle skips the correction (the result is the
@@ -528,23 +588,34 @@ impl Observer {
         self.advance(d, motor_torque, Some(measured_motor_angle))
     }
 
-    /// One tick without a fresh angle sample (stale sample, skipped
-    /// deadline): the prediction over one period. Call it once per period
-    /// without a sample, with the latest torque sample (the last one held
-    /// when there is no new one). Refusals as in [`Observer::step`]; an
-    /// unprimed observer stays unprimed.
+    /// One tick without a fresh sample (stale sample, skipped deadline): the
+    /// filter advances one period without a correction (to the time the
+    /// missing sample would have had) and the estimate is predicted from it
+    /// as in [`Observer::step`]. Call it once per period without a sample,
+    /// with the latest torque sample (the last one held when there is no
+    /// new one). Refusals as in [`Observer::step`]; an unprimed observer
+    /// stays unprimed.
     pub fn predict(&mut self, d: &ObserverDesign, motor_torque: f64) -> Estimate {
         self.advance(d, motor_torque, None)
     }
 
-    /// The latest estimate.
+    /// The latest estimate, at the tick's time.
     pub fn estimate(&self) -> Estimate {
         self.last
     }
 
-    /// The raw state vector (indices in [`idx`]).
+    /// The filter's state vector, at the sample's time (indices in
+    /// [`idx`]): the state the next step continues from. With
+    /// `delay_ticks = 0` it is the estimate's.
     pub fn state(&self) -> &SVector<f64, NO> {
         &self.x
+    }
+
+    /// The estimate's state vector, at the tick's time (indices in
+    /// [`idx`]): [`Observer::state`] predicted one period forward with
+    /// `delay_ticks = 1`, the same with `delay_ticks = 0`.
+    pub fn state_now(&self) -> &SVector<f64, NO> {
+        &self.now
     }
 
     /// Whether the observer has been primed.
@@ -565,7 +636,10 @@ impl Observer {
             if let (Some(y), true, true) = (angle, torque_ok, angle_ok) {
                 let x = d.static_per_angle * y + d.static_per_torque * motor_torque;
                 if x.iter().all(|v| v.is_finite()) {
+                    // an equilibrium with this torque held: the same at the
+                    // tick's time
                     self.x = x;
+                    self.now = x;
                     self.last_torque = motor_torque;
                     self.primed = true;
                     self.last = self.estimate_of(d, 0.0, true, false);
@@ -594,8 +668,18 @@ impl Observer {
             }
             _ => (predicted, 0.0, false),
         };
-        if x.iter().all(|v| v.is_finite()) && innovation.is_finite() {
+        // to the tick's time: one period forward, the torque sample held
+        let now = if d.delay_ticks == 0 {
+            x
+        } else {
+            d.ad * x + d.bd * tau
+        };
+        if x.iter().all(|v| v.is_finite())
+            && now.iter().all(|v| v.is_finite())
+            && innovation.is_finite()
+        {
             self.x = x;
+            self.now = now;
             self.last_torque = tau;
             self.last = self.estimate_of(d, innovation, measured, refused);
         } else {
@@ -613,7 +697,7 @@ impl Observer {
         measured: bool,
         refused: bool,
     ) -> Estimate {
-        let x = &self.x;
+        let x = &self.now;
         Estimate {
             motor_angle: x[idx::MOTOR_ANGLE],
             motor_rate: x[idx::MOTOR_RATE],
@@ -678,7 +762,6 @@ mod tests {
         assert!((x[idx::ROAD_WHEEL_ANGLE] - delta).abs() < 1e-13);
         assert!((x[idx::ROAD_TORQUE] + tau * rl / rp).abs() < 1e-10);
         assert!(x[idx::MOTOR_RATE].abs() < 1e-14 && x[idx::ROAD_WHEEL_RATE].abs() < 1e-14);
-        assert!((x[idx::DELAYED_MOTOR_ANGLE] - th).abs() < 1e-14);
     }
 
     #[test]

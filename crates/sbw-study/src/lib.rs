@@ -9,6 +9,7 @@
 
 pub mod inspect;
 pub mod metrics;
+pub mod observer_study;
 pub mod plot;
 pub mod runner;
 pub mod scenario;
