@@ -1,20 +1,26 @@
 //! The real-time path allocates nothing: a counting global allocator
-//! watches this thread while the real loop code (`daemon::run_loop`, on the
-//! simulated clock) runs thousands of ticks through every path: fade-in,
-//! steady running, a stall with skipped ticks and an overrun escalation to a
-//! fault, a backend loss, a clean stop with its ramp, and a NaN from a
-//! sensor. Everything is built before counting starts.
+//! watches this thread while the real loop code (`daemon::run_loop` around
+//! `Engine::tick`, on the simulated clock) runs thousands of ticks through
+//! every path: the enable handshake and its timeout, fade-in, steady
+//! running, a stall with skipped deadlines (the controller sub-stepping
+//! the gap, and restarting after a gap too long), overrun escalation to a
+//! fault, late frames on either side, a lost wheel, a lost axle, drive
+//! faults, a NaN and an angle jump from a sensor, one and two stop
+//! requests, and a full telemetry queue (it is never drained while
+//! counting). Everything is built before counting starts.
 
 use core::alloc::{GlobalAlloc, Layout};
 use core::cell::Cell;
 use core::sync::atomic::{AtomicU64, Ordering};
+use sbw_control::controller::MAX_GAP_TICKS;
 use sbw_hil::{
-    backend::{SimAxle, SimWheel, SteeringWheelBackend},
-    clock::SimClock,
+    backend::{sim::SIM_ERROR_INJECTED, Drive},
+    clock::{Clock, SimClock},
     config::DaemonConfig,
-    daemon::{run_loop, LoopStats, NoStop},
-    engine::{Engine, State},
+    daemon::{run_loop, LoopStats, NoStop, StopSource},
+    engine::{Consumers, Engine, Reason, Side, State, TELEMETRY_CAPACITY},
 };
+use sbw_tests::{drives, engine_over, GlitchDrive, ScriptedStop, StallClock};
 use std::alloc::System;
 
 struct Counting;
@@ -52,52 +58,34 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
-fn engine(
-    wheel: Box<dyn SteeringWheelBackend>,
-    cfg: &DaemonConfig,
-    run_for: Option<f64>,
-) -> Engine {
-    let params = sbw_hil::load_preset(&cfg.preset).unwrap();
-    let axle = SimAxle::new(&params, cfg.speed_kmh, cfg.mu, cfg.period_ms * 1e-3).unwrap();
-    let (mut e, consumers) = Engine::new(cfg, &params, wheel, Box::new(axle), run_for).unwrap();
-    // The consumers are dropped: the queues fill up and records are
-    // dropped and counted, which is the RT side's path under a slow logger.
-    drop(consumers);
-    e.start().unwrap();
-    e
+/// Runs the loop to its end under watch; the allocations seen. The
+/// consumers stay alive and undrained: once the queue holds
+/// `TELEMETRY_CAPACITY` records every further one is dropped and counted,
+/// the RT side's path under a slow logger.
+fn counted<W: Drive, A: Drive>(
+    e: &mut Engine<W, A>,
+    clock: &mut impl Clock,
+    stop: &impl StopSource,
+) -> u64 {
+    let stats = Box::new(LoopStats::default());
+    ALLOCS.store(0, Ordering::SeqCst);
+    WATCH.with(|w| w.set(true));
+    run_loop(e, clock, stop, &stats, &mut |_| {});
+    WATCH.with(|w| w.set(false));
+    ALLOCS.load(Ordering::SeqCst)
 }
 
-/// Level 1 from the 3000th check, level 2 from the 3003rd.
-struct Signals2(Cell<u32>);
-
-impl sbw_hil::daemon::StopSource for Signals2 {
-    fn level(&self) -> u32 {
-        let n = self.0.get() + 1;
-        self.0.set(n);
-        match n {
-            0..3000 => 0,
-            3000..3003 => 1,
-            _ => 2,
+/// The records of ticks `at..` still in the (full) queue, after counting.
+fn record_at(c: &mut Consumers, tick: u64) -> sbw_hil::engine::TickRecord {
+    loop {
+        let r = c.telemetry.pop().expect("record still queued");
+        if r.tick == tick {
+            return r;
         }
     }
 }
 
-fn counted(e: Engine, clock: SimClock) -> (u64, Engine) {
-    counted_with(e, clock, &NoStop)
-}
-
-fn counted_with(
-    mut e: Engine,
-    mut clock: SimClock,
-    stop: &impl sbw_hil::daemon::StopSource,
-) -> (u64, Engine) {
-    let stats = Box::new(LoopStats::default());
-    ALLOCS.store(0, Ordering::SeqCst);
-    WATCH.with(|w| w.set(true));
-    run_loop(&mut e, &mut clock, stop, &stats);
-    WATCH.with(|w| w.set(false));
-    (ALLOCS.load(Ordering::SeqCst), e)
-}
+const P: u64 = 1_000_000;
 
 #[test]
 fn the_loop_allocates_nothing_on_any_path() {
@@ -113,64 +101,186 @@ fn the_loop_allocates_nothing_on_any_path() {
     );
 
     let cfg = DaemonConfig::builtin_default();
-    let params = sbw_hil::load_preset(&cfg.preset).unwrap();
-    let dt = cfg.period_ms * 1e-3;
-    let wheel = |lose: Option<f64>| {
-        let mut w =
-            SimWheel::new(&params, cfg.driver.input.clone(), cfg.driver.arm, 2000, dt).unwrap();
-        w.lose_after = lose;
-        w
+    let run = 6.0;
+    let long = (run / (cfg.period_ms * 1e-3)) as u64;
+    assert!(long > TELEMETRY_CAPACITY as u64, "runs overflow the queue");
+    let plain = |run_for: Option<f64>| {
+        let (w, a) = drives(&cfg);
+        let (mut e, c) = engine_over(&cfg, run_for, w, a);
+        e.start().unwrap();
+        (e, c)
     };
 
-    // 1. fade-in, 6 s of running, clean stop with ramp
-    let (n, e) = counted(
-        engine(Box::new(wheel(None)), &cfg, Some(6.0)),
-        SimClock::new(),
+    // 1. handshake, fade-in, 6 s of running, clean stop with ramp, and the
+    //    queue full from tick 4096 on
+    let (mut e, _c) = plain(Some(run));
+    assert_eq!(
+        counted(&mut e, &mut SimClock::new(), &NoStop),
+        0,
+        "clean run"
     );
-    assert_eq!(n, 0, "allocations in a clean run");
+    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
     assert_eq!(e.state(), State::Stopped);
-    assert!(e.counters().ticks >= 6000);
+    assert!(e.counters().ticks >= long);
     assert!(
         e.counters().telemetry_dropped > 0,
         "queue-full path exercised"
     );
 
-    // 2. compute over budget every tick: overrun escalation, fault, ramp
+    // 2. compute over budget every tick (2 ms per clock read): skipped
+    //    deadlines, overrun escalation, fault, ramp
+    let (mut e, _c) = plain(Some(run));
     let mut clock = SimClock::new();
-    clock.step_cost = 2_000_000; // 2 ms per now(): every tick over budget
-    let (n, e) = counted(engine(Box::new(wheel(None)), &cfg, Some(6.0)), clock);
-    assert_eq!(n, 0, "allocations in an overrun escalation");
-    assert!(e.faulted() && e.counters().skipped > 0);
-
-    // 3. the wheel backend is lost after 2 s
-    let (n, e) = counted(
-        engine(Box::new(wheel(Some(2.0))), &cfg, Some(6.0)),
-        SimClock::new(),
-    );
-    assert_eq!(n, 0, "allocations on a backend loss");
-    assert!(e.faulted());
-
-    // 4. a NaN current at tick 3000: controller fault, ramp, stop
-    let nan = sbw_tests::GlitchWheel {
-        inner: wheel(None),
-        at: 3000,
-        n: 0,
-        f: |s| s.current = f64::NAN,
-    };
-    let (n, e) = counted(engine(Box::new(nan), &cfg, Some(6.0)), SimClock::new());
-    assert_eq!(n, 0, "allocations on a controller fault");
-    assert!(e.faulted());
-
-    // 5. one signal (clean stop with ramp), then a second (immediate stop)
-    let (n, e) = counted_with(
-        engine(Box::new(wheel(None)), &cfg, None),
-        SimClock::new(),
-        &Signals2(Cell::new(0)),
-    );
-    assert_eq!(n, 0, "allocations on the signal paths");
-    assert_eq!(e.state(), State::Stopped);
+    clock.step_cost = 2_000_000;
     assert_eq!(
-        e.exit_reason(),
-        Some(sbw_hil::engine::Reason::StopRequested)
+        counted(&mut e, &mut clock, &NoStop),
+        0,
+        "overrun escalation"
     );
+    assert_eq!(e.exit_reason(), Some(Reason::OverrunEscalation));
+    assert!(e.counters().skipped > 0);
+
+    // 3. stalls: 2.5 ms (the sample is fresh, the step sub-steps 3
+    //    periods), 9.5 ms (a stale tick, then 11 periods), and 25 ms with
+    //    a wider lost limit and overrun policy (beyond MAX_GAP_TICKS: the
+    //    filters and the observer restart)
+    for (stall, elapsed_at, elapsed) in [(2_500_000, 1000, 3), (9_500_000, 1001, 11)] {
+        let (mut e, mut c) = plain(Some(run));
+        let mut clock = StallClock::at_tick(1000, P, stall);
+        assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "stall {stall} ns");
+        assert!(!e.faulted());
+        let r = record_at(&mut c, elapsed_at);
+        assert!(r.stepped);
+        assert_eq!(r.inputs.elapsed_ticks, elapsed);
+    }
+    let mut wide = cfg.clone();
+    wide.health.lost_after_ticks = 100;
+    wide.overrun.consecutive = 1000;
+    wide.overrun.max_in_window = 1000;
+    let (w, a) = drives(&wide);
+    let (mut e, mut c) = engine_over(&wide, Some(run), w, a);
+    e.start().unwrap();
+    let mut clock = StallClock::at_tick(1000, P, 25_000_000);
+    assert_eq!(
+        counted(&mut e, &mut clock, &NoStop),
+        0,
+        "restart after a gap"
+    );
+    assert!(!e.faulted());
+    let r = record_at(&mut c, 1001);
+    assert!(r.inputs.elapsed_ticks > MAX_GAP_TICKS && r.outputs.restarted);
+
+    // 4. late frames: five on the wheel (held command, no step), five on
+    //    the axle (stepped as stale)
+    let (mut w, mut a) = drives(&cfg);
+    w.faults_mut().stale_reads = Some((2000, 5));
+    a.faults_mut().stale_reads = Some((3000, 5));
+    let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
+    e.start().unwrap();
+    assert_eq!(
+        counted(&mut e, &mut SimClock::new(), &NoStop),
+        0,
+        "late frames"
+    );
+    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+    assert_eq!(e.counters().wheel_stale, 5);
+    assert!(e.counters().axle_stale >= 5);
+
+    // 5. losses and drive faults, each its own safe state
+    type Inject = fn(&mut sbw_hil::backend::sim::SimWheel, &mut sbw_hil::backend::sim::SimAxle);
+    let cases: [(Inject, Reason); 4] = [
+        (
+            |w, _| w.faults_mut().lose_after_s = Some(2.0),
+            Reason::SteeringWheelLost,
+        ),
+        (
+            |_, a| a.faults_mut().lose_after_s = Some(2.0),
+            Reason::FrontAxleLost,
+        ),
+        (
+            |w, _| w.faults_mut().drive_fault_after_s = Some(2.0),
+            Reason::DriveFault {
+                side: Side::SteeringWheel,
+                code: SIM_ERROR_INJECTED,
+            },
+        ),
+        (
+            |_, a| a.faults_mut().drive_fault_after_s = Some(2.0),
+            Reason::DriveFault {
+                side: Side::FrontAxle,
+                code: SIM_ERROR_INJECTED,
+            },
+        ),
+    ];
+    for (inject, want) in cases {
+        let (mut w, mut a) = drives(&cfg);
+        inject(&mut w, &mut a);
+        let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
+        e.start().unwrap();
+        assert_eq!(
+            counted(&mut e, &mut SimClock::new(), &NoStop),
+            0,
+            "{want:?}"
+        );
+        assert_eq!(e.exit_reason(), Some(want));
+        assert_eq!(e.state(), State::Stopped);
+    }
+
+    // 6. sensor glitches at tick 3000: a NaN current (controller fault),
+    //    an angle jump; each ramps and stops
+    let glitches: [(fn(&mut sbw_hil::backend::DriveSample), Reason); 2] = [
+        (
+            |s| s.current = f64::NAN,
+            Reason::ControllerFault(sbw_control::Faults::NON_FINITE.0),
+        ),
+        (|s| s.position += 0.5, Reason::AngleJump),
+    ];
+    for (f, want) in glitches {
+        let (w, a) = drives(&cfg);
+        let w = GlitchDrive {
+            inner: w,
+            at: 3000,
+            n: 0,
+            f,
+        };
+        let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
+        e.start().unwrap();
+        assert_eq!(
+            counted(&mut e, &mut SimClock::new(), &NoStop),
+            0,
+            "{want:?}"
+        );
+        assert_eq!(e.exit_reason(), Some(want));
+    }
+
+    // 7. the handshake never completes: enable timeout
+    let mut slow = cfg.clone();
+    slow.sim.front_axle.enable_ticks = 1001;
+    let (w, a) = drives(&slow);
+    let (mut e, _c) = engine_over(&slow, Some(run), w, a);
+    e.start().unwrap();
+    assert_eq!(
+        counted(&mut e, &mut SimClock::new(), &NoStop),
+        0,
+        "enable timeout"
+    );
+    assert_eq!(e.exit_reason(), Some(Reason::EnableTimeout));
+
+    // 8. one stop request (clean stop with ramp); then one followed by a
+    //    second three ticks later (immediate stop)
+    for (now_at, last) in [
+        (u64::MAX, Reason::RampComplete),
+        (5003, Reason::ImmediateStop),
+    ] {
+        let (mut e, mut c) = plain(None);
+        let stop = ScriptedStop::new(5000, now_at);
+        assert_eq!(counted(&mut e, &mut SimClock::new(), &stop), 0, "{last:?}");
+        assert_eq!(e.state(), State::Stopped);
+        assert_eq!(e.exit_reason(), Some(Reason::StopRequested));
+        let mut events = Vec::new();
+        while let Ok(ev) = c.events.pop() {
+            events.push(ev);
+        }
+        assert_eq!(events.last().map(|e| e.reason), Some(last));
+    }
 }

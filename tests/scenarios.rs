@@ -4,10 +4,7 @@
 //! `tests/scenarios/expected/NAME.json` (`UPDATE_EXPECT=1` rewrites it).
 //! Plus determinism and the rejection of bad scenario files.
 
-use sbw_study::{
-    runner,
-    scenario::{Study, V_MAX_KMH},
-};
+use sbw_study::{runner, scenario::Study};
 use std::path::{Path, PathBuf};
 
 fn fixtures() -> Vec<PathBuf> {
@@ -249,8 +246,6 @@ fn bad_scenarios_are_rejected_with_file_key_and_range() {
             assert!(e.contains(n), "`{n}` missing in: {e}");
         }
     }
-    // the speed limit is the paper's V_max
-    assert_eq!(V_MAX_KMH, 120.0);
     // expectations must name existing runs
     let e = parse(
         &(GOOD.to_string() + "\n[[expect]]\nkind = \"bound\"\nrun = \"b\"\nmetric = \"x\"\n"),

@@ -331,6 +331,7 @@ pub struct ControllerState {
     faults: Faults,
     last_good: Inputs,
     stepped: bool,
+    axle_command: f64,
 }
 
 impl ControllerState {
@@ -346,6 +347,7 @@ impl ControllerState {
             faults: Faults::NONE,
             last_good: Inputs::default(),
             stepped: false,
+            axle_command: 0.0,
         }
     }
 
@@ -576,20 +578,30 @@ impl Controller {
         let k2 = d.params.front_axle.motor.motor_constant;
         let torque_now = k2 * inp.front_axle.motor_current;
         let torque_prev = k2 * prev.front_axle.motor_current;
+        // with torque actuation the torque over the period since the sample
+        // is our own last command, known better than the (older) sample;
+        // with voltage actuation the sample's torque is held
+        let hold = match d.cfg.front_axle_actuation {
+            Actuation::Torque => s.axle_command,
+            Actuation::Voltage => torque_now,
+        };
         let (estimate, usable) = match inp.front_axle.status {
             AxleStatus::Fresh => {
                 for _ in 1..sub {
-                    s.observer.predict(&d.observer, torque_prev);
+                    s.observer.predict_with_hold(&d.observer, torque_prev, hold);
                 }
-                let e = s
-                    .observer
-                    .step(&d.observer, torque_now, inp.front_axle.motor_angle);
+                let e = s.observer.step_with_hold(
+                    &d.observer,
+                    torque_now,
+                    inp.front_axle.motor_angle,
+                    hold,
+                );
                 (e, true)
             }
             AxleStatus::Stale if s.observer.is_primed() => {
                 let mut e = s.observer.estimate();
                 for _ in 0..sub {
-                    e = s.observer.predict(&d.observer, torque_prev);
+                    e = s.observer.predict_with_hold(&d.observer, torque_prev, hold);
                 }
                 (e, true)
             }
@@ -597,21 +609,14 @@ impl Controller {
         };
         let target = inp.steering_angle / d.params.steering_ratio;
         let (fa_cmd, ws_sat) = if usable {
-            let x = SVector::<f64, NX>::from([
-                estimate.motor_angle,
-                estimate.motor_rate,
-                inp.front_axle.motor_current,
-                estimate.rack_position,
-                estimate.rack_velocity,
-                estimate.road_wheel_angle,
-                estimate.road_wheel_rate,
-            ]);
+            let x: SVector<f64, NX> = estimate.front_axle_state(inp.front_axle.motor_current);
             s.sync
                 .step(&d.sync, &x, target, v, d.front_axle_limit(), elapsed)
         } else {
             (0.0, false)
         };
         let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
+        s.axle_command = finite_or_zero(fa_cmd);
         self.last = Outputs {
             motor_torque,
             steering_voltage: finite_or_zero(steering_voltage),

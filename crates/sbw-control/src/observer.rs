@@ -50,6 +50,19 @@
 //! The design ([`design`]) is the same for both delays except for
 //! `delay_ticks` and [`ObserverDesign::p_now`].
 //!
+//! The held torque sample is what the observer knows, and it is right for
+//! our own voltage loop, where the current over the coming period is not
+//! commanded. Under torque actuation the caller knows better: the drive
+//! holds over that period the command sent at the previous tick, while the
+//! sample's torque is the command of the tick before. Holding the sample
+//! then feeds the previous command back a tick late (the estimate moves
+//! with `Bd tau_n-2` where the plant moves with `Bd tau_n-1`), and a stiff
+//! torque-mode wheel-sync loop goes unstable with it (the `passenger`
+//! preset at 80 km/h: spectral radius 1.20 against 0.994 with the command
+//! held; crates/sbw-control/tests/observer.rs). [`Observer::step_with_hold`]
+//! and [`Observer::predict_with_hold`] take the torque to hold from the
+//! caller.
+//!
 //! # Input over a period
 //!
 //! The exact discretization assumes the motor torque constant over a period.
@@ -100,8 +113,9 @@
 //! zero, with `tau_d` the road torque that holds that torque in balance
 //! (zero when the motor torque is zero: the unloaded static equilibrium).
 //! The static solution is an equilibrium of the model with that torque
-//! held, so with `delay_ticks = 1` the priming tick returns it too (the
-//! forward prediction would leave it unchanged up to rounding).
+//! held, so with `delay_ticks = 1` the priming tick returns it too, without
+//! a forward prediction (which, holding the sample's torque, would leave it
+//! unchanged up to rounding).
 
 use crate::lqr::{dare, LqrError};
 use nalgebra::{SMatrix, SVector};
@@ -585,7 +599,33 @@ impl Observer {
         motor_torque: f64,
         measured_motor_angle: f64,
     ) -> Estimate {
-        self.advance(d, motor_torque, Some(measured_motor_angle))
+        self.advance(d, motor_torque, Some(measured_motor_angle), None)
+    }
+
+    /// [`Observer::step`] with the motor torque over the period from the
+    /// sample's time to the tick's given by the caller, `hold_torque` (Nm),
+    /// instead of the sample's torque held: for a caller that knows it
+    /// better than the sample does. Torque actuation is the case: the drive
+    /// holds the command sent at the previous tick over that period, and a
+    /// forward prediction that holds the sample's torque (the command of
+    /// two ticks ago) instead feeds the previous command back one tick late,
+    /// which destabilizes a stiff torque-mode wheel-sync loop (see the
+    /// module doc, *Measurement delay*). The filter itself is the same as in
+    /// [`Observer::step`]; with `delay_ticks = 0` `hold_torque` is unused. A
+    /// non-finite `hold_torque` is refused and the sample's torque held.
+    pub fn step_with_hold(
+        &mut self,
+        d: &ObserverDesign,
+        motor_torque: f64,
+        measured_motor_angle: f64,
+        hold_torque: f64,
+    ) -> Estimate {
+        self.advance(
+            d,
+            motor_torque,
+            Some(measured_motor_angle),
+            Some(hold_torque),
+        )
     }
 
     /// One tick without a fresh sample (stale sample, skipped deadline): the
@@ -596,7 +636,18 @@ impl Observer {
     /// new one). Refusals as in [`Observer::step`]; an unprimed observer
     /// stays unprimed.
     pub fn predict(&mut self, d: &ObserverDesign, motor_torque: f64) -> Estimate {
-        self.advance(d, motor_torque, None)
+        self.advance(d, motor_torque, None, None)
+    }
+
+    /// [`Observer::predict`] with the torque of the forward prediction
+    /// given, as in [`Observer::step_with_hold`].
+    pub fn predict_with_hold(
+        &mut self,
+        d: &ObserverDesign,
+        motor_torque: f64,
+        hold_torque: f64,
+    ) -> Estimate {
+        self.advance(d, motor_torque, None, Some(hold_torque))
     }
 
     /// The latest estimate, at the tick's time.
@@ -628,10 +679,17 @@ impl Observer {
         *self = Self::default();
     }
 
-    fn advance(&mut self, d: &ObserverDesign, motor_torque: f64, angle: Option<f64>) -> Estimate {
+    fn advance(
+        &mut self,
+        d: &ObserverDesign,
+        motor_torque: f64,
+        angle: Option<f64>,
+        hold: Option<f64>,
+    ) -> Estimate {
         let torque_ok = motor_torque.is_finite();
         let angle_ok = angle.is_none_or(f64::is_finite);
-        let refused = !(torque_ok && angle_ok);
+        let hold_ok = d.delay_ticks == 0 || hold.is_none_or(f64::is_finite);
+        let refused = !(torque_ok && angle_ok && hold_ok);
         if !self.primed {
             if let (Some(y), true, true) = (angle, torque_ok, angle_ok) {
                 let x = d.static_per_angle * y + d.static_per_torque * motor_torque;
@@ -668,11 +726,16 @@ impl Observer {
             }
             _ => (predicted, 0.0, false),
         };
-        // to the tick's time: one period forward, the torque sample held
+        // to the tick's time: one period forward, the torque sample (or the
+        // caller's torque) held
         let now = if d.delay_ticks == 0 {
             x
         } else {
-            d.ad * x + d.bd * tau
+            let held = match hold {
+                Some(h) if h.is_finite() => h,
+                _ => tau,
+            };
+            d.ad * x + d.bd * held
         };
         if x.iter().all(|v| v.is_finite())
             && now.iter().all(|v| v.is_finite())
@@ -786,6 +849,83 @@ mod tests {
         o.reset();
         assert!(!o.is_primed());
         assert_eq!(o.step(&d, 0.0, -0.2).motor_angle, -0.2);
+    }
+
+    #[test]
+    fn delay_one_predicts_the_filter_state_one_period_forward() {
+        let a = axle();
+        let t1 = ObserverTuning::default();
+        assert_eq!(t1.delay_ticks, 1);
+        let t0 = ObserverTuning {
+            delay_ticks: 0,
+            ..t1
+        };
+        let (d1, d0) = (
+            design(&a, &t1, 1e-3).unwrap(),
+            design(&a, &t0, 1e-3).unwrap(),
+        );
+        let (mut o1, mut o0, mut oh) = (Observer::new(), Observer::new(), Observer::new());
+        // priming returns the static solution at once
+        let e = o1.step(&d1, 2.0, 0.3);
+        assert_eq!(o1.state_now(), o1.state());
+        assert_eq!(e.motor_angle, 0.3);
+        o0.step(&d0, 2.0, 0.3);
+        oh.step_with_hold(&d1, 2.0, 0.3, 5.0);
+        for (n, (tau, y)) in [(2.5, 0.301), (3.0, 0.303), (1.0, 0.304)]
+            .into_iter()
+            .enumerate()
+        {
+            let hold = 4.0 + n as f64;
+            let e1 = if n == 1 {
+                o1.predict(&d1, tau)
+            } else {
+                o1.step(&d1, tau, y)
+            };
+            let eh = if n == 1 {
+                oh.predict_with_hold(&d1, tau, hold)
+            } else {
+                oh.step_with_hold(&d1, tau, y, hold)
+            };
+            let e0 = if n == 1 {
+                o0.predict(&d0, tau)
+            } else {
+                o0.step(&d0, tau, y)
+            };
+            // the same filter at the sample's time
+            assert_eq!(o1.state(), o0.state());
+            assert_eq!(oh.state(), o0.state());
+            assert_eq!(e0.motor_angle, o0.state()[idx::MOTOR_ANGLE]);
+            // the estimate one period forward, the sample's (or the given)
+            // torque held
+            let x1 = d1.ad * o0.state() + d1.bd * tau;
+            let xh = d1.ad * o0.state() + d1.bd * hold;
+            assert_eq!(*o1.state_now(), x1);
+            assert_eq!(*oh.state_now(), xh);
+            assert_eq!(e1.road_wheel_angle, x1[idx::ROAD_WHEEL_ANGLE]);
+            assert_eq!(eh.road_torque, xh[idx::ROAD_TORQUE]);
+            assert_eq!(e1.innovation, e0.innovation);
+            assert!(!e1.refused && !eh.refused);
+        }
+        // a non-finite hold torque is refused: the sample's torque is held
+        let before = oh;
+        let e = oh.step_with_hold(&d1, 1.0, 0.304, f64::NAN);
+        assert!(e.refused && e.measured);
+        let mut plain = before;
+        plain.step(&d1, 1.0, 0.304);
+        assert_eq!(oh.state_now(), plain.state_now());
+        // with delay 0 the hold torque is unused
+        let mut a0 = o0;
+        let mut b0 = o0;
+        a0.step_with_hold(&d0, 1.0, 0.304, f64::NAN);
+        assert!(!a0.estimate().refused);
+        b0.step(&d0, 1.0, 0.304);
+        assert_eq!(a0, b0);
+        // the design: p_now is one period of open-loop uncertainty on top
+        // of p_post with delay 1 (the a-priori P), p_post itself with 0
+        assert_eq!(d0.p_now, d0.p_post);
+        let pn = d1.ad * d1.p_post * d1.ad.transpose() + d1.q;
+        assert!((pn - d1.p_now).norm() <= 1e-9 * pn.norm());
+        assert!(d1.std_dev_now()[idx::ROAD_WHEEL_ANGLE] > d1.std_dev()[idx::ROAD_WHEEL_ANGLE]);
     }
 
     #[test]

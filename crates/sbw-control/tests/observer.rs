@@ -1,14 +1,16 @@
 //! The front-axle observer against an exact simulation of the plant with
-//! realistic sensors (a quantized encoder, a noisy current), and wheel
-//! synchronization in torque mode, with the true state and with the
+//! realistic sensors (a quantized encoder, a noisy current, and a drive on
+//! a bus that delivers the whole sample, angle and current, one period
+//! late), and wheel synchronization with the true state and with the
 //! observer's estimate in the loop.
 //!
 //! Every tolerance is derived next to its assertion from the noise model,
-//! the steady-state error covariance or the closed loop's linear algebra,
-//! never fitted to the result. Independent of the code under test: the
-//! plant simulations (the 7-state front axle with the exact mean current
-//! per period; the 9-state coupled plant with an ideal current drive), the
-//! Riccati residual, the error decompositions.
+//! the steady-state error covariance, the truth's own motion or the closed
+//! loop's linear algebra, never fitted to the result. Independent of the
+//! code under test: the plant simulations (the 7-state front axle with the
+//! exact mean current per period; the 9-state coupled plant with an ideal
+//! current drive or with the voltage), the Riccati residual, the error
+//! decompositions.
 
 use core::f64::consts::TAU;
 use nalgebra::{SMatrix, SVector};
@@ -78,14 +80,18 @@ fn lyapunov<const N: usize>(f: &SMatrix<f64, N, N>, w: &SMatrix<f64, N, N>) -> S
     s
 }
 
-/// `sum_j |row^T F^j g|`: the l1 norm of the impulse response from a
-/// scalar input entering through `g` to the linear combination `row`, so a
+/// `sum_j |h^T F^j g|`: the l1 norm of the impulse response from a scalar
+/// input entering through `g` to the linear combination `h^T xi`, so a
 /// bounded input `|v| <= b` moves it by at most this times `b`.
-fn l1_gain<const N: usize>(f: &SMatrix<f64, N, N>, g: &SVector<f64, N>, row: usize) -> f64 {
+fn l1_gain<const N: usize>(
+    f: &SMatrix<f64, N, N>,
+    g: &SVector<f64, N>,
+    h: &SVector<f64, N>,
+) -> f64 {
     let mut v = *g;
     let mut sum = 0.0;
     for _ in 0..10_000_000 {
-        sum += v[row].abs();
+        sum += h.dot(&v).abs();
         v = f * v;
         if v.norm() < 1e-18 * g.norm() {
             return sum;
@@ -94,31 +100,93 @@ fn l1_gain<const N: usize>(f: &SMatrix<f64, N, N>, g: &SVector<f64, N>, row: usi
     f64::INFINITY
 }
 
-/// The observer layout of a front-axle state (7) given the road torque and
-/// the motor angle one tick ago.
-fn to_observer(x: &SVector<f64, 8>, road_torque: f64, previous_angle: f64) -> SVector<f64, NO> {
-    SVector::<f64, NO>::from([
-        x[0],
-        x[1],
-        x[3],
-        x[4],
-        x[5],
-        x[6],
-        road_torque,
-        previous_angle,
-    ])
+/// The unit vector `e_i`.
+fn unit<const N: usize>(i: usize) -> SVector<f64, N> {
+    let mut e = SVector::<f64, N>::zeros();
+    e[i] = 1.0;
+    e
+}
+
+/// The observer layout of a front-axle state (7, or 8 with the current's
+/// integral) given the road torque.
+fn to_observer<const N: usize>(x: &SVector<f64, N>, road_torque: f64) -> SVector<f64, NO> {
+    SVector::<f64, NO>::from([x[0], x[1], x[3], x[4], x[5], x[6], road_torque])
+}
+
+/// The noise part of the estimate error, per state, derived from the
+/// design alone (before any run):
+///
+/// - current noise: the filter at the sample's time sees the input error
+///   `k (w n_j + (1 - w) n_j-1)` (the weighting of [`TorqueSample`], an
+///   MA(1) sequence for `Mean`), so its error and the latest sample's noise
+///   form a linear system driven by white noise, `z = [e (7), n_j]`,
+///   `z+ = [Phi e - g_u k ((1-w) n_j + w n_j+1); n_j+1]`, `g_u = (I - M C)
+///   Bd`, whose steady-state covariance is exact. The returned estimate is
+///   `H z`: `e` with delay 0, `Ad e - Bd k n_j` with delay 1 (the forward
+///   prediction holds the noisy latest sample). Bound: 4 sigma of `H z`.
+/// - quantization: `e` takes `-M v` each sample and the estimate `Ad e`
+///   (delay 1), so a bounded `|v| <= q/2` of any colour moves state `i` by
+///   at most `sum_j |h^T Phi^j M| q/2`, `h = e_i` or row `i` of `Ad`.
+///
+/// Returns `(4 sigma of the current-noise part, quantization worst case)`.
+fn noise_parts(
+    d: &ObserverDesign,
+    motor_constant: f64,
+    sigma_i: f64,
+    q_step: f64,
+) -> (SVector<f64, NO>, SVector<f64, NO>) {
+    let k = motor_constant;
+    let w = d.end_weight;
+    let eye = SMatrix::<f64, NO, NO>::identity();
+    let i_mc = eye - d.m * d.c;
+    let phi = i_mc * d.ad;
+    let g_u = i_mc * d.bd;
+    let mut f = SMatrix::<f64, 8, 8>::zeros();
+    f.fixed_view_mut::<NO, NO>(0, 0).copy_from(&phi);
+    f.fixed_view_mut::<NO, 1>(0, NO)
+        .copy_from(&(-g_u * (k * (1.0 - w))));
+    let mut g = SVector::<f64, 8>::zeros();
+    g.fixed_rows_mut::<NO>(0).copy_from(&(-g_u * (k * w)));
+    g[NO] = 1.0;
+    let cov = lyapunov(&f, &(g * g.transpose() * (sigma_i * sigma_i)));
+    let mut h = SMatrix::<f64, NO, 8>::zeros();
+    if d.delay_ticks == 0 {
+        h.fixed_view_mut::<NO, NO>(0, 0).copy_from(&eye);
+    } else {
+        h.fixed_view_mut::<NO, NO>(0, 0).copy_from(&d.ad);
+        h.fixed_view_mut::<NO, 1>(0, NO).copy_from(&(-d.bd * k));
+    }
+    let cov_now = h * cov * h.transpose();
+    let current = SVector::<f64, NO>::from_fn(|i, _| 4.0 * cov_now[(i, i)].sqrt());
+    let quant = SVector::<f64, NO>::from_fn(|i, _| {
+        let row = if d.delay_ticks == 0 {
+            unit::<NO>(i)
+        } else {
+            d.ad.row(i).transpose()
+        };
+        l1_gain(&phi, &(-d.m), &row) * q_step / 2.0
+    });
+    (current, quant)
 }
 
 #[test]
 fn error_dynamics_are_stable_for_both_presets_and_delays() {
     for name in ["passenger", "paper"] {
         let p = preset(name);
+        let d0 = observer::design(&p.front_axle, &ObserverTuning::default(), DT).expect("design");
         for delay_ticks in [0, 1] {
             let t = ObserverTuning {
                 delay_ticks,
                 ..Default::default()
             };
             let d = observer::design(&p.front_axle, &t, DT).expect("design");
+            // the filter runs at the sample's time with the same model,
+            // measurement and gain whatever the delay
+            assert_eq!(
+                (d.ad, d.bd, d.c, d.m, d.p),
+                (d0.ad, d0.bd, d0.c, d0.m, d0.p)
+            );
+            assert_eq!(d.c[idx::MOTOR_ANGLE], 1.0);
             // (I - M C) Ad and the predictor's Ad - L C, L = Ad M, formed here
             let eye = SMatrix::<f64, NO, NO>::identity();
             let filtered = (eye - d.m * d.c) * d.ad;
@@ -152,20 +220,39 @@ fn gain_solves_the_filter_riccati_equation() {
             let res =
                 a * pp * a.transpose() - a * pp * c.transpose() * (c * pp * a.transpose()) / s + q
                     - pp;
-            for i in 0..NO {
-                for j in 0..NO {
-                    let scale = (pp[(i, i)] * pp[(j, j)]).sqrt();
-                    assert!(
-                        res[(i, j)].abs() <= 1e-8 * scale,
-                        "{name} delay {delay_ticks}: residual ({i},{j}) {} vs {scale}",
-                        res[(i, j)]
-                    );
+            let scaled = |m: &SMatrix<f64, NO, NO>, tol: f64, what: &str| {
+                for i in 0..NO {
+                    for j in 0..NO {
+                        let scale = (pp[(i, i)] * pp[(j, j)]).sqrt();
+                        assert!(
+                            m[(i, j)].abs() <= tol * scale,
+                            "{name} delay {delay_ticks}: {what} ({i},{j}) {} vs {scale}",
+                            m[(i, j)]
+                        );
+                    }
                 }
-            }
+            };
+            scaled(&res, 1e-8, "residual");
             assert!(pp.cholesky().is_some(), "P positive definite");
             // the filtered gain and covariance follow from P
             let m = pp * c.transpose() / s;
             assert!((m - d.m).norm() <= 1e-12 * m.norm());
+            let p_post = (SMatrix::<f64, NO, NO>::identity() - m * c) * pp;
+            scaled(&(p_post - d.p_post), 1e-10, "p_post");
+            // the returned estimate's covariance: p_post at the sample's
+            // time, one period of open-loop uncertainty on top with delay 1,
+            // which is the a-priori P again (the Riccati equation's
+            // time update)
+            if delay_ticks == 0 {
+                assert_eq!(d.p_now, d.p_post);
+            } else {
+                scaled(
+                    &(a * d.p_post * a.transpose() + q - d.p_now),
+                    1e-10,
+                    "p_now",
+                );
+                scaled(&(d.p_now - pp), 1e-8, "p_now vs P");
+            }
             // A second, independent route: the time-varying Kalman filter's
             // covariance recursion from P = 0 converges to the same P.
             // It converges like rho^2n (rho the error dynamics' spectral
@@ -196,8 +283,11 @@ struct Figures {
 /// voltage `v_hold + 3 V sin(2 pi 1 Hz t)` (`v_hold` holds the road torque
 /// at rest, so the axle swings about +/-2 deg of road-wheel angle, the motor
 /// up to 4 counts per tick) and a constant 60 Nm road torque; the encoder
-/// angle quantized at 8192 counts per turn (`delay_ticks` old), the current
-/// with 0.1 A rms Gaussian noise.
+/// angle quantized at 8192 counts per turn, the current with 0.1 A rms
+/// Gaussian noise, the whole sample (angle and current, measured together)
+/// delivered `delay_ticks` after it was measured, as a drive on a bus does.
+/// The estimate a tick returns is compared with the true state at the
+/// tick's time.
 fn observe_front_axle(delay_ticks: u8, seed: u64) -> Figures {
     let p = preset("passenger");
     let fa = p.front_axle;
@@ -207,9 +297,20 @@ fn observe_front_axle(delay_ticks: u8, seed: u64) -> Figures {
     };
     assert_eq!(tuning.torque_sample, TorqueSample::Mean, "our voltage loop");
     let d = observer::design(&fa, &tuning, DT).expect("design");
+    // the same filter without the forward prediction, for a cross-check
+    let d0 = observer::design(
+        &fa,
+        &ObserverTuning {
+            delay_ticks: 0,
+            ..tuning
+        },
+        DT,
+    )
+    .expect("design");
 
     // Truth: the 7-state front axle with the integral of the current as an
-    // 8th state, so the exact mean current of each period is known.
+    // 8th state, so the exact mean current of each period is known. It does
+    // not depend on the observer: simulated first.
     let ss = fa.state_space();
     let mut a = SMatrix::<f64, 8, 8>::zeros();
     a.fixed_view_mut::<7, 7>(0, 0).copy_from(&ss.a);
@@ -226,72 +327,116 @@ fn observe_front_axle(delay_ticks: u8, seed: u64) -> Figures {
     let voltage = |n: usize| v_hold + 3.0 * libm::sin(TAU * n as f64 * DT);
     let q_step = tuning.quantization_step();
     let sigma_i = tuning.current_noise_a;
+    let n_ticks = 5000;
+    let mut xs = Vec::with_capacity(n_ticks + 1);
+    let mut x = SVector::<f64, 8>::zeros();
+    for n in 0..=n_ticks {
+        xs.push(x);
+        x = truth.ad * x + truth.bd * nalgebra::Vector2::new(voltage(n), road_torque);
+    }
+    // the exact mean current over the period j -> j+1
+    let mean_current = |j: usize| (xs[j + 1][7] - xs[j][7]) / DT;
 
     // --- Tolerance, derived before the run ---------------------------
-    // The error e = x - x_hat (observer layout) of a linear filter is the
-    // sum of three parts:
+    // The filter runs at the samples' times. Its error e = x - x_hat
+    // (observer layout) at a sample's time is, for a linear filter, the sum
+    // of three parts:
     // 1. the priming error e0 propagated by the error dynamics,
-    //    Phi^n e0, Phi = (I - M C) Ad (deterministic, computed below);
+    //    Phi^j e0, Phi = (I - M C) Ad (deterministic, computed below);
     // 2. the response to the input error of the trapezoid rule (the
-    //    observer holds k (i_n + i_n+1)/2 over a period, the truth applies
-    //    the exact mean k i_bar_n): m+ = Phi m + (I - M C) Bd du_n, du_n from
+    //    observer holds k (i_j + i_j+1)/2 over a period, the truth applies
+    //    the exact mean k i_bar_j): m+ = Phi m + (I - M C) Bd du_j, du_j from
     //    the truth alone (deterministic, computed below). The remaining
     //    model error, the torque's slope within a period acting on the
     //    mechanics (O(dt^3 |A B| |u'|) ~ 1e-7 rad of motor angle per period
     //    here, 1e-4 of a count), is neglected;
-    // 3. the response to the noises, zero mean. Its steady-state standard
-    //    deviation is at most sqrt(P_post) if the noises were white: the
-    //    design's P_post includes the road torque's random walk, which the
-    //    truth does not have. Two colourings are not white: the two-sample
-    //    mean of the current noise is MA(1) (at most twice the white
-    //    model's low-frequency power) and the quantization error is
-    //    correlated where the motor turns slowly. A bound that needs no
-    //    whiteness for quantization: 4 sigma of the current noise alone
-    //    (covariance with 2x its white power) plus the worst case of a
-    //    bounded |v| <= q/2, l1 gain times q/2. The noise bound used is
-    //    the larger of the two, 4 sqrt(P_post) and that one.
+    // 3. the response to the noises, zero mean ([`noise_parts`]): 4 sigma
+    //    of the exact covariance of the current noise's part (its MA(1)
+    //    colouring included) plus the worst case of the quantization,
+    //    bounded |v| <= q/2 of any colour (correlated where the motor turns
+    //    slowly), l1 gain times q/2. Or 4 sqrt(p_now) from the design if
+    //    larger: it includes the road torque's random walk, which the truth
+    //    does not have. The noise bound is the larger of the two.
+    // 4. With delay 1 the estimate is the filter's state at the sample's
+    //    time j predicted one period forward, to the tick j + 1, with the
+    //    sample's torque k i_meas_j held: its error is
+    //    Ad e_j + Bd (k i_bar_j - k i_meas_j). Parts 1 and 2 arrive through
+    //    Ad; the noise of i_meas_j is in part 3 (noise_parts carries the
+    //    forward prediction); the rest, Bd k (i_bar_j - i_j), is the truth's
+    //    own current change over a period, bounded by |Bd| k
+    //    max_j |i_bar_j - i_j| computed from the truth here.
     let eye = SMatrix::<f64, NO, NO>::identity();
     let i_mc = eye - d.m * d.c;
     let phi = i_mc * d.ad;
     let g_u = i_mc * d.bd;
     let w_end = d.end_weight;
-    let var_u = 2.0 * k * k * sigma_i * sigma_i * (w_end * w_end + (1.0 - w_end) * (1.0 - w_end));
-    let cov_current = lyapunov(&phi, &(g_u * g_u.transpose() * var_u));
-    let g_v = -d.m;
-    let noise_bound = |i: usize| {
-        let p_bound = 4.0 * d.p_post[(i, i)].sqrt();
-        let worst = 4.0 * cov_current[(i, i)].sqrt() + l1_gain(&phi, &g_v, i) * q_step / 2.0;
-        println!(
-            "  state {i}: 4 sqrt(P_post) {p_bound:.3e}, 4 sigma(current) + l1 q/2 {worst:.3e}"
-        );
-        p_bound.max(worst)
+    let (current_part, quant_part) = noise_parts(&d, k, sigma_i, q_step);
+    let hold_change = if delay_ticks == 0 {
+        0.0
+    } else {
+        (0..n_ticks)
+            .map(|j| (mean_current(j) - xs[j][2]).abs())
+            .fold(0.0, f64::max)
     };
-    let bound_torque = noise_bound(idx::ROAD_TORQUE);
-    let bound_angle = noise_bound(idx::ROAD_WHEEL_ANGLE);
+    let bound = |i: usize| {
+        let p_bound = 4.0 * d.p_now[(i, i)].sqrt();
+        let worst = current_part[i] + quant_part[i];
+        let hold = d.bd[i].abs() * k * hold_change;
+        println!(
+            "  state {i}: 4 sqrt(p_now) {p_bound:.3e}, 4 sigma(current) + l1 q/2 \
+             {worst:.3e}, held-torque term {hold:.3e}"
+        );
+        p_bound.max(worst) + hold
+    };
+    let bound_torque = bound(idx::ROAD_TORQUE);
+    let bound_angle = bound(idx::ROAD_WHEEL_ANGLE);
 
     let mut rng = Rng(seed);
     let mut obs = Observer::new();
-    let mut x = SVector::<f64, 8>::zeros();
-    let mut prev_angle = x[0];
+    let mut filter0 = Observer::new();
+    let mut samples = Vec::with_capacity(n_ticks);
     let mut e_det = SVector::<f64, NO>::zeros();
     let mut e_model = SVector::<f64, NO>::zeros();
     let settle = 500;
-    let n_ticks = 5000;
     let (mut t2, mut tmax, mut a2, mut amax) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let delay = usize::from(delay_ticks);
     for n in 0..n_ticks {
-        let angle = if delay_ticks == 0 { x[0] } else { prev_angle };
-        let current = x[2] + sigma_i * rng.normal();
-        obs.step(&d, k * current, quantize(angle, q_step));
-        let truth_obs = to_observer(&x, road_torque, prev_angle);
-        if n == 0 {
-            e_det = truth_obs - obs.state();
+        // the drive measures at the tick and delivers `delay` ticks later
+        samples.push((
+            quantize(xs[n][0], q_step),
+            xs[n][2] + sigma_i * rng.normal(),
+        ));
+        if n < delay {
+            continue;
         }
-        let e = truth_obs - obs.state();
+        let j = n - delay;
+        let (angle, current) = samples[j];
+        obs.step(&d, k * current, angle);
+        // the filter is the delay-0 filter on the same samples, and the
+        // estimate its state predicted one period with the torque held
+        filter0.step(&d0, k * current, angle);
+        assert_eq!(obs.state(), filter0.state());
+        let forward = if delay == 0 {
+            *obs.state()
+        } else {
+            d.ad * obs.state() + d.bd * (k * current)
+        };
+        assert!((obs.state_now() - forward).norm() <= 1e-12 * forward.norm());
+        if j == 0 {
+            e_det = to_observer(&xs[0], road_torque) - obs.state();
+        }
+        // the estimate against the truth at the tick's time
+        let e = to_observer(&xs[n], road_torque) - obs.state_now();
+        let (det, model) = if delay == 0 {
+            (e_det, e_model)
+        } else {
+            (d.ad * e_det, d.ad * e_model)
+        };
         for (i, bound) in [
             (idx::ROAD_TORQUE, bound_torque),
             (idx::ROAD_WHEEL_ANGLE, bound_angle),
         ] {
-            let envelope = e_det[i].abs() + e_model[i].abs() + bound;
+            let envelope = det[i].abs() + model[i].abs() + bound;
             assert!(
                 e[i].abs() <= envelope,
                 "delay {delay_ticks}, tick {n}, state {i}: error {} > {envelope}",
@@ -305,14 +450,11 @@ fn observe_front_axle(delay_ticks: u8, seed: u64) -> Figures {
             tmax = tmax.max(et.abs());
             amax = amax.max(ea.abs());
         }
-        let next = truth.ad * x + truth.bd * nalgebra::Vector2::new(voltage(n), road_torque);
-        let mean_current = (next[7] - x[7]) / DT;
-        let sample_rule = w_end * next[2] + (1.0 - w_end) * x[2];
-        let du = k * (mean_current - sample_rule);
+        // the period j -> j+1, from the truth alone
+        let sample_rule = w_end * xs[j + 1][2] + (1.0 - w_end) * xs[j][2];
+        let du = k * (mean_current(j) - sample_rule);
         e_det = phi * e_det;
         e_model = phi * e_model + g_u * du;
-        prev_angle = x[0];
-        x = next;
     }
     let count = (n_ticks - settle) as f64;
     assert!(
@@ -320,7 +462,8 @@ fn observe_front_axle(delay_ticks: u8, seed: u64) -> Figures {
         "the priming transient has died out"
     );
     println!(
-        "  model-error part at the end: torque {:.3e} Nm, angle {:.3e} rad",
+        "  model-error part at the end: torque {:.3e} Nm, angle {:.3e} rad; \
+         largest current change over a period (truth) {hold_change:.3e} A",
         e_model[idx::ROAD_TORQUE],
         e_model[idx::ROAD_WHEEL_ANGLE]
     );
@@ -347,11 +490,11 @@ fn road_torque_estimate_converges_on_the_simulated_front_axle() {
 }
 
 #[test]
-fn one_tick_delay_variant_converges_on_a_delayed_measurement() {
+fn one_tick_delay_variant_converges_on_a_whole_sample_delay() {
     let f = observe_front_axle(1, 2);
     println!(
-        "delay 1, after 0.5 s: road torque error rms {:.3} Nm max {:.3} Nm; \
-         road-wheel angle error rms {:.2e} deg max {:.2e} deg",
+        "delay 1 (whole sample), after 0.5 s, against the truth at the tick: road torque \
+         error rms {:.3} Nm max {:.3} Nm; road-wheel angle error rms {:.2e} deg max {:.2e} deg",
         f.torque_rms,
         f.torque_max,
         f.angle_rms.to_degrees(),
@@ -516,13 +659,18 @@ fn torque_mode_tracks_a_road_wheel_step_with_zero_steady_state_error() {
     }
 }
 
+/// Joint loop state of the observer in the wheel-sync loop: `[plant (9),
+/// filter state (7), z, tau_n-1, tau_n-2, motor angle at n-1]` (the last
+/// three: the commands of the two previous ticks and the previous angle,
+/// what a drive delivering the whole sample one tick late reports).
+const NJ: usize = 20;
+
 /// The observer in the wheel-sync loop, torque mode, on the coupled plant.
 struct ObservedRun {
     /// Road-wheel angle per tick, rad.
     angle: Vec<f64>,
-    /// Joint loop state per tick: `[plant (9), previous estimate (8), z,
-    /// previous torque command]`.
-    xi: Vec<SVector<f64, 19>>,
+    /// Joint loop state per tick.
+    xi: Vec<SVector<f64, NJ>>,
     /// First tick from which the loop stayed linear.
     n0: usize,
 }
@@ -535,10 +683,63 @@ struct ObservedLoop<'a> {
     motor_constant: f64,
     kmh: f64,
     target: f64,
+    /// Age of the whole sample (angle and current) the drive delivers,
+    /// ticks.
+    sensor_delay: usize,
+    /// The observer's forward prediction holds the previous command
+    /// ([`Observer::step_with_hold`]) instead of the sample's torque.
+    hold_command: bool,
+}
+
+impl ObservedLoop<'_> {
+    /// One step of the joint loop in its linear regime ([`NJ`]), inputs the
+    /// target and the two noises of the delivered sample. The observer as
+    /// its module doc states it: the filter at the sample's time (End
+    /// rule), the estimate its state predicted one period with the sample's
+    /// torque or the previous command held (delay 1).
+    fn joint(&self, xi: &SVector<f64, NJ>, r: f64, n_i: f64, v: f64) -> SVector<f64, NJ> {
+        let (od, wd, plant, k) = (self.od, self.wd, self.plant, self.motor_constant);
+        let (n_x, n_u) = wd.feedforward(self.kmh);
+        let xp = xi.fixed_rows::<9>(0).into_owned();
+        let xh = xi.fixed_rows::<NO>(9).into_owned();
+        let (z, tau1, tau2, angle1) = (xi[16], xi[17], xi[18], xi[19]);
+        let (angle, tau_s) = if self.sensor_delay == 0 {
+            (xp[0], tau1)
+        } else {
+            (angle1, tau2)
+        };
+        let tau_m = tau_s + k * n_i;
+        let pred = od.ad * xh + od.bd * tau_m;
+        let est = pred + od.m * (angle + v - (od.c * pred)[0]);
+        let now = if od.delay_ticks == 0 {
+            est
+        } else if self.hold_command {
+            od.ad * est + od.bd * tau1
+        } else {
+            od.ad * est + od.bd * tau_m
+        };
+        let x7 = [now[0], now[1], 0.0, now[2], now[3], now[4], now[5]];
+        let mut tau = n_u * r - wd.k[(0, NX)] * z;
+        for i in 0..NX {
+            tau -= wd.k[(0, i)] * (x7[i] - n_x[i] * r);
+        }
+        let mut out = SVector::<f64, NJ>::zeros();
+        out.fixed_rows_mut::<9>(0)
+            .copy_from(&(plant.ad * xp + plant.bd * tau));
+        out.fixed_rows_mut::<NO>(9).copy_from(&est);
+        out[16] = z + DT * (now[4] - r);
+        out[17] = tau;
+        out[18] = tau1;
+        out[19] = xp[0];
+        out
+    }
 }
 
 /// Runs the loop from rest; `sensors` = `(quantization step, current noise
-/// rms, seed)`, `None` for ideal sensors.
+/// rms, seed)`, `None` for ideal sensors. The drive measures the angle and
+/// the current it held over the period just ended at each tick and
+/// delivers them together `sensor_delay` ticks later; until the first
+/// delivery the command is zero (nothing to estimate from).
 fn run_with_observer(
     l: &ObservedLoop<'_>,
     n_ticks: usize,
@@ -549,51 +750,103 @@ fn run_with_observer(
     let mut x = SVector::<f64, 9>::zeros();
     let mut obs = Observer::new();
     let mut ws = WheelSync::default();
-    let mut tau_prev = 0.0;
+    let (mut tau1, mut tau2, mut angle1) = (0.0, 0.0, 0.0);
+    let mut pending = None;
     let mut out = ObservedRun {
         angle: Vec::with_capacity(n_ticks),
         xi: Vec::with_capacity(n_ticks),
         n0: 0,
     };
     for n in 0..n_ticks {
-        let mut xi = SVector::<f64, 19>::zeros();
+        let mut xi = SVector::<f64, NJ>::zeros();
         xi.fixed_rows_mut::<9>(0).copy_from(&x);
         xi.fixed_rows_mut::<NO>(9).copy_from(obs.state());
-        xi[17] = ws.integral();
-        xi[18] = tau_prev;
+        xi[16] = ws.integral();
+        xi[17] = tau1;
+        xi[18] = tau2;
+        xi[19] = angle1;
         out.xi.push(xi);
         // the drive reports the current it held over the period just ended
-        let (mut current, mut angle) = (tau_prev / k, x[0]);
+        let (mut current, mut angle) = (tau1 / k, x[0]);
         if let Some((q_step, sigma_i, _)) = sensors {
             current += sigma_i * rng.normal();
             angle = quantize(angle, q_step);
         }
-        let e = obs.step(od, k * current, angle);
-        let (tau, sat) = ws.step(
-            wd,
-            &e.front_axle_state(current),
-            r,
-            kmh,
-            wd.command_limit(),
-            DT,
-        );
-        if n == 0 || sat || (e.road_wheel_angle - r).abs() > wd.integral_band {
-            out.n0 = n + 1;
-        }
+        let delivered = if l.sensor_delay == 0 {
+            Some((current, angle))
+        } else {
+            pending.replace((current, angle))
+        };
+        let was_primed = obs.is_primed();
+        let tau = match delivered {
+            Some((current, angle)) => {
+                let e = if l.hold_command {
+                    obs.step_with_hold(od, k * current, angle, tau1)
+                } else {
+                    obs.step(od, k * current, angle)
+                };
+                let (tau, sat) = ws.step(
+                    wd,
+                    &e.front_axle_state(current),
+                    r,
+                    kmh,
+                    wd.command_limit(),
+                    DT,
+                );
+                if !was_primed || sat || (e.road_wheel_angle - r).abs() > wd.integral_band {
+                    out.n0 = n + 1;
+                }
+                tau
+            }
+            None => {
+                out.n0 = n + 1;
+                0.0
+            }
+        };
+        angle1 = x[0];
         x = plant.ad * x + plant.bd * tau;
-        tau_prev = tau;
+        tau2 = tau1;
+        tau1 = tau;
         out.angle.push(x[5]);
     }
     out
 }
 
-#[test]
-fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
+/// The true-state loop's step transient, for reference.
+fn true_state_step(
+    wd: &WheelSyncDesign,
+    plant: &Discrete<9, 1>,
+    kmh: f64,
+    r: f64,
+    n: usize,
+) -> Vec<f64> {
+    let mut reference = Vec::with_capacity(n);
+    let (mut x, mut ws) = (SVector::<f64, 9>::zeros(), WheelSync::default());
+    for _ in 0..n {
+        let (tau, _) = ws.step(
+            wd,
+            &x.fixed_rows::<NX>(0).into_owned(),
+            r,
+            kmh,
+            wd.command_limit(),
+            DT,
+        );
+        x = plant.ad * x + plant.bd * tau;
+        reference.push(x[5]);
+    }
+    reference
+}
+
+/// The step test with the observer in the loop, the sensors and the
+/// observer both `delay_ticks` (the whole sample), the forward prediction
+/// holding the previous command when `hold_command`.
+fn torque_mode_with_observer(delay_ticks: u8, hold_command: bool) {
     let p = preset("passenger");
     let kmh = 80.0;
     let r = 5f64.to_radians();
     let tuning = ObserverTuning {
         torque_sample: TorqueSample::End,
+        delay_ticks,
         ..Default::default()
     };
     let od = observer::design(&p.front_axle, &tuning, DT).expect("observer");
@@ -606,39 +859,14 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
         DT,
     )
     .expect("wheel sync");
+    assert_eq!(
+        od.end_weight, 1.0,
+        "End: the torque over a period is its end sample"
+    );
+    assert_eq!(wd.k[(0, 2)], 0.0, "torque mode: no gain on the current");
     let plant = torque_plant(&p, kmh);
     let k = p.front_axle.motor.motor_constant;
     let (q_step, sigma_i) = (tuning.quantization_step(), tuning.current_noise_a);
-    let (n_x, n_u) = wd.feedforward(kmh);
-
-    // The joint loop in its linear regime, state [plant (9), previous
-    // estimate (8), z, previous torque], inputs r and the two noises.
-    let joint = |xi: &SVector<f64, 19>, r: f64, n_i: f64, v: f64| {
-        let xp = xi.fixed_rows::<9>(0).into_owned();
-        let xh = xi.fixed_rows::<NO>(9).into_owned();
-        let pred = od.ad * xh + od.bd * (xi[18] + k * n_i);
-        let est = pred + od.m * (xp[0] + v - (od.c * pred)[0]);
-        let x7 = [est[0], est[1], 0.0, est[2], est[3], est[4], est[5]];
-        let mut tau = n_u * r - wd.k[(0, NX)] * xi[17];
-        for i in 0..NX {
-            tau -= wd.k[(0, i)] * (x7[i] - n_x[i] * r);
-        }
-        let mut out = SVector::<f64, 19>::zeros();
-        out.fixed_rows_mut::<9>(0)
-            .copy_from(&(plant.ad * xp + plant.bd * tau));
-        out.fixed_rows_mut::<NO>(9).copy_from(&est);
-        out[17] = xi[17] + DT * (est[4] - r);
-        out[18] = tau;
-        out
-    };
-    let (f, g) = linearize::<19>(|xi, r| joint(xi, r, 0.0, 0.0));
-    let zero = SVector::<f64, 19>::zeros();
-    let g_i = joint(&zero, 0.0, 1.0, 0.0);
-    let g_v = joint(&zero, 0.0, 0.0, 1.0);
-    let rho = spectral_radius(&f).expect("eigenvalues");
-    assert!(rho < 1.0, "joint loop: {rho}");
-
-    let n_ticks = 6000;
     let l = ObservedLoop {
         od: &od,
         wd: &wd,
@@ -646,22 +874,38 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
         motor_constant: k,
         kmh,
         target: r,
+        sensor_delay: usize::from(delay_ticks),
+        hold_command,
     };
+
+    let (f, g) = linearize::<NJ>(|xi, r| l.joint(xi, r, 0.0, 0.0));
+    let zero = SVector::<f64, NJ>::zeros();
+    let g_i = l.joint(&zero, 0.0, 1.0, 0.0);
+    let g_v = l.joint(&zero, 0.0, 0.0, 1.0);
+    let rho = spectral_radius(&f).expect("eigenvalues");
+    assert!(rho < 1.0, "delay {delay_ticks}: joint loop {rho}");
+
+    let n_ticks = 6000;
     let truth = run_with_observer(&l, n_ticks, None);
     let noisy = run_with_observer(&l, n_ticks, Some((q_step, sigma_i, 7)));
     assert!(truth.n0 < n_ticks / 2 && noisy.n0 < n_ticks / 2, "settles");
 
     // 1. Ideal sensors: the observer is exact in steady state (the road
-    // torque state absorbs the constant aligning torque), so the loop has
-    // zero steady-state error; bound as for the true-state loop.
+    // torque state absorbs the constant aligning torque, and at rest the
+    // held torque is the true one), so the loop has zero steady-state
+    // error; bound as for the true-state loop.
     let beta = rounding_per_step(&f, &g, r, &truth.xi[truth.n0..]);
     let last = n_ticks - 1;
     let bound = steady_error_bound(&f, &g, r, 5, &truth.xi[truth.n0], last - truth.n0, &beta);
     let err = (truth.xi[last][5] - r).abs();
-    println!("ideal sensors: final error {err:.2e} rad, bound {bound:.2e} rad");
+    println!(
+        "delay {delay_ticks}, ideal sensors: final error {err:.2e} rad, bound {bound:.2e} rad"
+    );
     assert!(err <= bound, "ideal sensors: {err} > {bound}");
-    // zero to solver precision after 6 s
-    assert!(bound <= 1e-12, "ideal sensors: bound {bound}");
+    // zero to solver precision after 6 s: 1e-11 rad is ~1e-10 of the
+    // target (the rounding part, 2 N eps per step over the slow integrator
+    // mode's ~1/(1 - rho) = 180 steps, is ~1e-12 for the 20-state loop)
+    assert!(bound <= 1e-11, "ideal sensors: bound {bound}");
 
     // 2. Realistic sensors: from the tick n1 both runs are linear, their
     // difference is F^(n - n1) (xi_noisy(n1) - xi_ideal(n1)) (computed)
@@ -670,7 +914,7 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
     // since n1 does not exceed) and the quantization error, bounded by
     // q/2 whatever its colour (l1 gain times q/2).
     let cov = lyapunov(&f, &(g_i * g_i.transpose() * (sigma_i * sigma_i)));
-    let noise_bound = 4.0 * cov[(5, 5)].sqrt() + l1_gain(&f, &g_v, 5) * q_step / 2.0;
+    let noise_bound = 4.0 * cov[(5, 5)].sqrt() + l1_gain(&f, &g_v, &unit(5)) * q_step / 2.0;
     let n1 = truth.n0.max(noisy.n0);
     let mut diff = noisy.xi[n1] - truth.xi[n1];
     let settle = 1000;
@@ -679,7 +923,7 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
         let d_angle = noisy.xi[n][5] - truth.xi[n][5];
         assert!(
             d_angle.abs() <= diff[5].abs() + noise_bound,
-            "tick {n}: {d_angle} > {} + {noise_bound}",
+            "delay {delay_ticks}, tick {n}: {d_angle} > {} + {noise_bound}",
             diff[5].abs()
         );
         diff = f * diff;
@@ -690,29 +934,16 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
             count += 1.0;
         }
     }
-    // the transient of the step with the true state fed back, for reference
-    let mut reference = Vec::with_capacity(n_ticks);
-    let (mut x, mut ws) = (SVector::<f64, 9>::zeros(), WheelSync::default());
-    for _ in 0..n_ticks {
-        let (tau, _) = ws.step(
-            &wd,
-            &x.fixed_rows::<NX>(0).into_owned(),
-            r,
-            kmh,
-            wd.command_limit(),
-            DT,
-        );
-        x = plant.ad * x + plant.bd * tau;
-        reference.push(x[5]);
-    }
+    let reference = true_state_step(&wd, &plant, kmh, r, n_ticks);
     let peak = |a: &[f64]| a.iter().fold(f64::MIN, |m, &v| m.max(v));
     let rise = |a: &[f64]| a.iter().position(|&v| v >= 0.9 * r).unwrap_or(a.len()) as f64 * DT;
     println!(
-        "torque mode, passenger, 80 km/h, 5 deg step: true state rise(90%) {:.1} ms \
-         overshoot {:.2} %; observer, ideal sensors rise {:.1} ms overshoot {:.2} %, \
-         final error {err:.1e} rad; observer, realistic sensors rise {:.1} ms overshoot \
-         {:.2} %, after 1 s error rms {:.2e} deg max {:.2e} deg (bound on the noise \
-         part {:.2e} deg), joint spectral radius {rho:.5}",
+        "torque mode, passenger, 80 km/h, 5 deg step, whole-sample delay {delay_ticks} \
+         (hold command {hold_command}): true state rise(90%) {:.1} ms overshoot {:.2} %; \
+         observer, ideal sensors rise {:.1} ms overshoot {:.2} %, final error {err:.1e} \
+         rad; observer, realistic sensors rise {:.1} ms overshoot {:.2} %, after 1 s \
+         error rms {:.2e} deg max {:.2e} deg (bound on the noise part {:.2e} deg), joint \
+         spectral radius {rho:.5}",
         rise(&reference) * 1e3,
         100.0 * (peak(&reference) - r) / r,
         rise(&truth.angle) * 1e3,
@@ -723,6 +954,296 @@ fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
         emax.to_degrees(),
         noise_bound.to_degrees()
     );
+}
+
+#[test]
+fn observer_in_the_loop_tracks_the_step_in_torque_mode() {
+    torque_mode_with_observer(0, false);
+}
+
+#[test]
+fn observer_in_the_loop_tracks_the_step_with_the_whole_sample_one_tick_old() {
+    // The forward prediction holding the sample's torque, the command of
+    // two ticks ago, feeds the previous command back one tick late: the
+    // joint loop (the same linearization as the runs) is unstable with the
+    // stiff torque-mode gains. Holding the command the drive holds over
+    // that period (Observer::step_with_hold) restores the loop.
+    let p = preset("passenger");
+    let kmh = 80.0;
+    let tuning = ObserverTuning {
+        torque_sample: TorqueSample::End,
+        ..Default::default()
+    };
+    assert_eq!(tuning.delay_ticks, 1);
+    let od = observer::design(&p.front_axle, &tuning, DT).expect("observer");
+    let wd = wheel_sync::design(
+        &p.front_axle,
+        &p.vehicle,
+        &p.tire,
+        &WheelSyncTuning::default(),
+        Actuation::Torque,
+        DT,
+    )
+    .expect("wheel sync");
+    let plant = torque_plant(&p, kmh);
+    let mut l = ObservedLoop {
+        od: &od,
+        wd: &wd,
+        plant: &plant,
+        motor_constant: p.front_axle.motor.motor_constant,
+        kmh,
+        target: 0.0,
+        sensor_delay: 1,
+        hold_command: false,
+    };
+    let rho_sample =
+        spectral_radius(&linearize::<NJ>(|xi, r| l.joint(xi, r, 0.0, 0.0)).0).expect("eigenvalues");
+    l.hold_command = true;
+    let rho_command =
+        spectral_radius(&linearize::<NJ>(|xi, r| l.joint(xi, r, 0.0, 0.0)).0).expect("eigenvalues");
+    println!(
+        "torque mode, whole sample one tick old: joint spectral radius {rho_sample:.4} \
+         holding the sample's torque, {rho_command:.5} holding the previous command"
+    );
+    assert!(rho_sample > 1.0 && rho_command < 1.0);
+    torque_mode_with_observer(1, true);
+}
+
+/// The default (voltage) actuation in closed loop: wheel sync on the
+/// observer's estimate, the 9-state coupled plant driven by the voltage at
+/// 80 km/h, the road-wheel target a 45 deg steering-wheel sine at 0.5 Hz
+/// (the driver input of configs/paper.toml; 3 deg at the road wheels
+/// through the 15:1 ratio), the drive delivering the whole sample (angle
+/// and current) one tick after it measured it.
+struct SineRun {
+    /// True plant state per tick.
+    xs: Vec<SVector<f64, 9>>,
+    /// The filter's state after each tick (zero before the first sample).
+    filter: Vec<SVector<f64, NO>>,
+    /// The estimate returned at each tick.
+    now: Vec<SVector<f64, NO>>,
+}
+
+const SINE_TICKS: usize = 6000;
+
+fn sine_with_delayed_sensors(
+    p: &Params,
+    od: &ObserverDesign,
+    kmh: f64,
+    sensors: Option<(f64, f64, u64)>,
+) -> SineRun {
+    let wd = wheel_sync::design(
+        &p.front_axle,
+        &p.vehicle,
+        &p.tire,
+        &WheelSyncTuning::default(),
+        Actuation::Voltage,
+        DT,
+    )
+    .expect("wheel sync");
+    let op = Operating {
+        speed: sbw_model::kmh_to_ms(kmh),
+        mu: 1.0,
+    };
+    let plant = coupled_state_space(&p.front_axle, &p.vehicle, &p.tire, op)
+        .discretize(DT)
+        .expect("discretize");
+    let k = p.front_axle.motor.motor_constant;
+    let amplitude = 45f64.to_radians() / p.steering_ratio;
+    let target = |n: usize| amplitude * libm::sin(TAU * 0.5 * n as f64 * DT);
+    let mut rng = Rng(sensors.map_or(0, |s| s.2));
+    let mut x = SVector::<f64, 9>::zeros();
+    let mut obs = Observer::new();
+    let mut ws = WheelSync::default();
+    let mut pending: Option<(f64, f64)> = None;
+    let mut run = SineRun {
+        xs: Vec::with_capacity(SINE_TICKS),
+        filter: Vec::with_capacity(SINE_TICKS),
+        now: Vec::with_capacity(SINE_TICKS),
+    };
+    for n in 0..SINE_TICKS {
+        run.xs.push(x);
+        let (mut current, mut angle) = (x[2], x[0]);
+        if let Some((q_step, sigma_i, _)) = sensors {
+            current += sigma_i * rng.normal();
+            angle = quantize(angle, q_step);
+        }
+        // measured now, delivered at the next tick
+        let voltage = match pending.replace((current, angle)) {
+            Some((current, angle)) => {
+                let e = obs.step(od, k * current, angle);
+                // as the controller does: the sample's current in the state
+                ws.step(
+                    &wd,
+                    &e.front_axle_state(current),
+                    target(n),
+                    kmh,
+                    wd.command_limit(),
+                    DT,
+                )
+                .0
+            }
+            None => 0.0,
+        };
+        run.filter.push(*obs.state());
+        run.now.push(*obs.state_now());
+        x = plant.ad * x + plant.bd * nalgebra::Vector2::new(voltage, 0.0);
+    }
+    run
+}
+
+/// One tick of [`road_wheel_envelope`].
+struct EnvelopeTick {
+    /// The estimate's road-wheel angle error against the truth at the tick,
+    /// rad.
+    error: f64,
+    /// Its bound, rad.
+    bound: f64,
+    /// The deterministic part of the error of an estimate of the tick's
+    /// state from the sample one tick old (the bound without the noise
+    /// part and with the truth's own one-period residual at this tick), rad.
+    deterministic: f64,
+    /// The truth's road-wheel motion over the last period, rad.
+    motion: f64,
+}
+
+/// Per tick, the bound on the road-wheel angle error of an estimate of the
+/// tick's state made by the filter `d` from the samples one tick old, and
+/// the estimate's actual error against the truth at the tick. Derived from
+/// the truth alone (the same decomposition as [`observe_front_axle`]): the
+/// filter's error at the sample's time j is the priming error through
+/// `Phi^j`, plus the truth's residual against the model, `w_j = X_j - Ad
+/// X_j-1 - Bd k (w i_j + (1-w) i_j-1)` (the aligning torque moving with the
+/// vehicle instead of walking, the current's curvature within a period)
+/// through `m+ = Phi m + (I - M C) w`, plus the noise part `noise` (derived
+/// before the run); the forward prediction carries the first two by `Ad`
+/// and adds the truth's own change over the period not explained by the
+/// held sample, `X_j+1 - Ad X_j - Bd k i_j`, bounded by its largest value
+/// over the run. Rounding: 1e-12 rad, 1e-10 of the 3 deg amplitude, far
+/// above the filter's (a few eps of the states per step through the stable
+/// error dynamics).
+fn road_wheel_envelope(
+    p: &Params,
+    d: &ObserverDesign,
+    kmh: f64,
+    run: &SineRun,
+    noise: f64,
+) -> Vec<EnvelopeTick> {
+    let fa = &p.front_axle;
+    let k = fa.motor.motor_constant;
+    let v = sbw_model::kmh_to_ms(kmh);
+    let c_align = p.vehicle.c_f * p.tire.total_trail();
+    // the plant's aligning torque c (beta + l_f r / V - delta_f), mu = 1
+    let truth =
+        |x: &SVector<f64, 9>| to_observer(x, c_align * (x[8] + p.vehicle.l_f * x[7] / v - x[5]));
+    let xs: Vec<SVector<f64, NO>> = run.xs.iter().map(truth).collect();
+    let current = |j: usize| run.xs[j][2];
+    let eye = SMatrix::<f64, NO, NO>::identity();
+    let i_mc = eye - d.m * d.c;
+    let phi = i_mc * d.ad;
+    let w_end = d.end_weight;
+    let i = idx::ROAD_WHEEL_ANGLE;
+    let forward_residual = |j: usize| xs[j + 1] - d.ad * xs[j] - d.bd * (k * current(j));
+    let hold = (0..SINE_TICKS - 1)
+        .map(|j| forward_residual(j)[i].abs())
+        .fold(0.0, f64::max);
+    let rounding = 1e-12;
+    // sample 0 primes at tick 1
+    let mut e_det = xs[0] - run.filter[1];
+    let mut e_model = SVector::<f64, NO>::zeros();
+    let mut out = Vec::with_capacity(SINE_TICKS);
+    for j in 0..SINE_TICKS - 1 {
+        if j > 0 {
+            let residual = xs[j]
+                - d.ad * xs[j - 1]
+                - d.bd * (k * (w_end * current(j) + (1.0 - w_end) * current(j - 1)));
+            e_det = phi * e_det;
+            e_model = phi * e_model + i_mc * residual;
+        }
+        let n = j + 1;
+        let (det, model) = ((d.ad * e_det)[i], (d.ad * e_model)[i]);
+        out.push(EnvelopeTick {
+            error: (xs[n] - run.now[n])[i],
+            bound: det.abs() + model.abs() + hold + noise + rounding,
+            deterministic: det + model + forward_residual(j)[i],
+            motion: xs[n][i] - xs[j][i],
+        });
+    }
+    out
+}
+
+#[test]
+fn whole_sample_delay_needs_the_forward_prediction_in_closed_loop() {
+    let p = preset("passenger");
+    let kmh = 80.0;
+    let t1 = ObserverTuning::default();
+    assert_eq!(t1.delay_ticks, 1);
+    let t0 = ObserverTuning {
+        delay_ticks: 0,
+        ..t1
+    };
+    let d1 = observer::design(&p.front_axle, &t1, DT).expect("design");
+    let d0 = observer::design(&p.front_axle, &t0, DT).expect("design");
+    let k = p.front_axle.motor.motor_constant;
+    let (q_step, sigma_i) = (t1.quantization_step(), t1.current_noise_a);
+    // the noise part of an estimate of the tick's state from a sample one
+    // tick old, derived before the runs ([`noise_parts`] for delay 1)
+    let (current_part, quant_part) = noise_parts(&d1, k, sigma_i, q_step);
+    let noise = current_part[idx::ROAD_WHEEL_ANGLE] + quant_part[idx::ROAD_WHEEL_ANGLE];
+    let settle = 1000;
+    for (ideal, sensors, noise) in [
+        (true, None, 0.0),
+        (false, Some((q_step, sigma_i, 11)), noise),
+    ] {
+        for (delay_ticks, od) in [(1, &d1), (0, &d0)] {
+            let run = sine_with_delayed_sensors(&p, od, kmh, sensors);
+            // the bound is the delay-1 filter's (the same filter as delay
+            // 0's), on this run's truth
+            let env = road_wheel_envelope(&p, &d1, kmh, &run, noise);
+            let outside = env.iter().filter(|t| t.error.abs() > t.bound).count();
+            let settled = &env[settle..];
+            let rms = (settled.iter().map(|t| t.error * t.error).sum::<f64>()
+                / settled.len() as f64)
+                .sqrt();
+            let max = settled.iter().fold(0.0f64, |m, t| m.max(t.error.abs()));
+            let bound = settled.iter().fold(0.0f64, |m, t| m.max(t.bound));
+            // how much of a period the estimate lags the tick: the least
+            // squares slope of what the decomposition leaves (the noise
+            // part, for an estimate at the tick's time) on the truth's
+            // motion over the period (a diagnostic, not a bound)
+            let (sxy, sxx) = settled.iter().fold((0.0, 0.0), |(a, b), t| {
+                (
+                    a + (t.error - t.deterministic) * t.motion,
+                    b + t.motion * t.motion,
+                )
+            });
+            println!(
+                "{}, whole sample one tick old, delay-{delay_ticks} observer: road-wheel \
+                 estimate error after 1 s rms {:.2e} deg max {:.2e} deg, bound up to {:.2e} \
+                 deg, outside it at {outside} of {} ticks; lag {:.3} periods",
+                if ideal {
+                    "ideal sensors"
+                } else {
+                    "realistic sensors"
+                },
+                rms.to_degrees(),
+                max.to_degrees(),
+                bound.to_degrees(),
+                env.len(),
+                sxy / sxx
+            );
+            if delay_ticks == 1 {
+                assert_eq!(outside, 0, "the delay-1 estimate is the tick's state");
+            } else if ideal {
+                // one period of motion the bound does not have: the
+                // estimate is the sample's state
+                assert!(outside > 0, "the delay-0 estimate is one tick old");
+            }
+            // with realistic sensors the delay-0 estimate's age (3 deg at
+            // 0.5 Hz: at most 1.6e-4 rad a period) is inside the noise part
+            // of the bound; the lag figure shows it
+        }
+    }
 }
 
 proptest! {

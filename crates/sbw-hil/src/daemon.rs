@@ -146,7 +146,10 @@ pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
         let end = clock.now();
         last_compute = end.saturating_sub(wake);
         stats.compute.record(last_compute);
-        stats.ticks.fetch_add(1, Ordering::Relaxed);
+        // one writer (this thread): a plain store, no locked increment
+        stats
+            .ticks
+            .store(stats.ticks.load(Ordering::Relaxed) + 1, Ordering::Relaxed);
         if flow == Flow::Done {
             break;
         }

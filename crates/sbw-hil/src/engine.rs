@@ -210,6 +210,10 @@ pub struct EngineSettings {
     pub health: crate::config::HealthConfig,
     /// Stop after this long, s.
     pub run_for: Option<f64>,
+    /// Length of the record queue (the daemon: [`TELEMETRY_CAPACITY`]; a
+    /// consumer that drains every tick, as `sbw sim` does, needs a few and
+    /// keeps them in cache).
+    pub record_capacity: usize,
 }
 
 impl EngineSettings {
@@ -223,6 +227,7 @@ impl EngineSettings {
             overrun: cfg.overrun.clone(),
             health: cfg.health.clone(),
             run_for,
+            record_capacity: TELEMETRY_CAPACITY,
         }
     }
 }
@@ -303,7 +308,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             }
         }
         let dt = settings.dt;
-        let (tp, tc) = rtrb::RingBuffer::new(TELEMETRY_CAPACITY);
+        let (tp, tc) = rtrb::RingBuffer::new(settings.record_capacity.max(1));
         let (ep, ec) = rtrb::RingBuffer::new(EVENT_CAPACITY);
         Ok((
             Engine {
@@ -691,7 +696,6 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 ramp_down: matches!(self.state, State::Fault | State::Stopping),
                 torque_scale: scale,
             };
-            rec.before = *self.controller.state();
             let out = self.controller.step(&inputs);
             self.pending_ticks = 0;
             self.counters.steps += 1;

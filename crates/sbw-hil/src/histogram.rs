@@ -59,15 +59,23 @@ pub struct Summary {
 impl Histogram {
     /// Records one duration (wait-free).
     #[inline]
+    ///
+    /// One writer only (the loop thread): each counter is read and stored
+    /// back rather than incremented with a locked read-modify-write, which
+    /// costs a bus lock per counter per tick; readers on other threads still
+    /// see whole values (relaxed atomics), at most one tick behind.
     pub fn record(&self, ns: u64) {
+        let bump = |c: &AtomicU64, by: u64| c.store(c.load(Relaxed).wrapping_add(by), Relaxed);
         let b = (ns / 1000) as usize;
         match self.counts.get(b) {
-            Some(c) => c.fetch_add(1, Relaxed),
-            None => self.overflow.fetch_add(1, Relaxed),
+            Some(c) => bump(c, 1),
+            None => bump(&self.overflow, 1),
         };
-        self.total.fetch_add(1, Relaxed);
-        self.sum_ns.fetch_add(ns, Relaxed);
-        self.max_ns.fetch_max(ns, Relaxed);
+        bump(&self.total, 1);
+        bump(&self.sum_ns, ns);
+        if ns > self.max_ns.load(Relaxed) {
+            self.max_ns.store(ns, Relaxed);
+        }
     }
 
     /// Number of samples.

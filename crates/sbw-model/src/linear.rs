@@ -195,7 +195,7 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Matrix1, Matrix2, Vector1, Vector2};
+    use nalgebra::{Matrix1, Matrix2, Vector2};
 
     #[test]
     fn scalar_matches_closed_form() {
@@ -248,6 +248,5 @@ mod tests {
             b: Matrix1::new(1.0),
         };
         assert_eq!(bad.discretize(1e-3), Err(DiscretizeError::NonFinite));
-        let _ = Vector1::new(0.0);
     }
 }

@@ -10,16 +10,18 @@
 //!   the observer);
 //! - *observer*: the plant is measured by the daemon's simulated sensors
 //!   (`sbw_hil::backend::sim::sensors`: quantized encoder, current noise,
-//!   optional one-period delay of the whole sample) and wheel sync reads
-//!   the observer's estimate, exactly as `Controller::step` feeds it.
+//!   optional one-period delay of the whole sample) and commanded by a
+//!   `Controller` (its observer and wheel sync, the daemon's code) fed those
+//!   measurements and a steering-wheel angle of `target x ratio`; its
+//!   steering-wheel outputs are not used.
 //!
 //! Figures: the observer arm's estimation error of the road-wheel angle,
 //! the road torque (Nm about the kingpins) and the rack force it implies
 //! (`road torque / r_L`), and both arms' road-wheel tracking error.
 
 use sbw_control::{
-    config::Actuation, observer::Observer, wheel_sync::WheelSync, ControlConfig, Design,
-    DesignError,
+    config::Actuation, wheel_sync::WheelSync, AxleInputs, AxleStatus, ControlConfig, Controller,
+    Design, DesignError, Inputs,
 };
 use sbw_hil::backend::sim::{
     driver::{DriverCommand, Profile},
@@ -99,11 +101,10 @@ pub fn compare(
     let new_plant = || RoadWheelPlant::new(params.front_axle, params.vehicle, params.tire, op, dt);
     let mut full = new_plant()?;
     let mut obs_plant = new_plant()?;
-    let (mut sync_full, mut sync_obs) = (WheelSync::default(), WheelSync::default());
-    let mut observer = Observer::default();
+    let mut sync_full = WheelSync::default();
+    let mut controller = Controller::from_design(design);
     let mut sensor = Sensor::new(sensors, dt, 0x5eed_0002);
-    let sd = design.wheel_sync_design();
-    let od = design.observer_design();
+    let sd = *design.wheel_sync_design();
     let motor = params.front_axle.motor;
     let k = motor.motor_constant;
     let limit = design.front_axle_limit();
@@ -133,27 +134,32 @@ pub fn compare(
     sensor.sample_with(0, x0[idx::MOTOR_ANGLE], x0[idx::MOTOR_CURRENT], 0.0);
     for n in 0..ticks {
         let t = n as f64 * dt;
-        let target = match profile.at(t) {
-            DriverCommand::Angle(m) => m.angle / params.steering_ratio,
+        let steering = match profile.at(t) {
+            DriverCommand::Angle(m) => m.angle,
             DriverCommand::Torque(_) => 0.0,
         };
+        // the controller's own target, bit for bit
+        let target = steering / params.steering_ratio;
         // full state
         let x = *full.state();
         let xs = x.fixed_rows::<7>(0).into_owned();
-        let (u, _) = sync_full.step(sd, &xs, target, speed_kmh, limit, dt);
+        let (u, _) = sync_full.step(&sd, &xs, target, speed_kmh, limit, dt);
         let _ = full.step(volts(u, &x), 0.0);
         // observer on the measured signals
         let m = sensor.measured();
-        let est = observer.step(od, k * m.current, m.position);
-        let xo = *obs_plant.state();
-        let (u, _) = sync_obs.step(
-            sd,
-            &est.front_axle_state(m.current),
-            target,
+        let out = controller.step(&Inputs {
+            steering_angle: steering,
+            front_axle: AxleInputs {
+                motor_angle: m.position,
+                motor_current: m.current,
+                status: AxleStatus::Fresh,
+            },
             speed_kmh,
-            limit,
-            dt,
-        );
+            ..Inputs::default()
+        });
+        let est = out.estimate;
+        let u = out.front_axle_command;
+        let xo = *obs_plant.state();
         if n >= settle_ticks {
             let road = obs_plant.outputs();
             e_angle.add((est.road_wheel_angle - xo[idx::ROAD_WHEEL_ANGLE]).to_degrees());

@@ -192,6 +192,8 @@ impl Simulation {
             },
             health: HealthConfig::default(),
             run_for: None,
+            // drained after every tick
+            record_capacity: 4,
         };
         let (mut engine, consumers) = Engine::new(design, settings, wheel, axle)?;
         engine.start()?;
@@ -254,7 +256,8 @@ impl Simulation {
             &UntilTick(core::cell::Cell::new(0), ticks),
             &self.stats,
             &mut |e: &Engine<SimWheel, SimAxle>| {
-                let Ok(rec) = consumers.telemetry.pop() else {
+                // read in place, then release the slot
+                let Ok(rec) = consumers.telemetry.peek() else {
                     return;
                 };
                 let w = e.wheel().truth();
@@ -283,7 +286,10 @@ impl Simulation {
                     eps: eps_out,
                     state: rec.state_after,
                 };
-                f(&out, &rec);
+                f(&out, rec);
+                if let Ok(c) = consumers.telemetry.read_chunk(1) {
+                    c.commit_all();
+                }
             },
         );
         while let Ok(e) = self.consumers.events.pop() {

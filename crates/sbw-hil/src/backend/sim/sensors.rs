@@ -124,7 +124,11 @@ impl Sensor {
     /// The encoder's reading of `angle`.
     pub fn quantize(&self, angle: f64) -> f64 {
         if self.q > 0.0 {
-            libm::round(angle / self.q) * self.q
+            // round half away from zero through an integer conversion
+            // (exact, and no libm call on the per-tick path)
+            let v = angle / self.q;
+            let n = (v + if v >= 0.0 { 0.5 } else { -0.5 }) as i64;
+            n as f64 * self.q
         } else {
             angle
         }
