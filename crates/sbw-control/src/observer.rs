@@ -201,8 +201,20 @@ impl Default for ObserverTuning {
     /// Defaults for a real drive on a mid-size car:
     ///
     /// - `encoder_counts` 8192: an ODrive with the usual 2048-line encoder.
-    /// - `encoder_gear_ratio` 1: the model's motor angle is the encoder's.
-    /// - `angle_noise_rad` 0: quantization is the encoder's only error.
+    /// - `encoder_gear_ratio` 18: the `passenger` preset refers its
+    ///   road-wheel motor to the pinion through an 18:1 gear, so the motor's
+    ///   encoder reads 147456 counts per turn of the model's motor angle.
+    /// - `angle_noise_rad` 2.2e-4 rad (`2 pi / 8192 / sqrt(12)`): not a
+    ///   sensor noise but the model error the filter must not trust the
+    ///   encoder beyond. The model lumps the vehicle's dynamic share of the
+    ///   aligning torque into a random walk; with `R` from the fine encoder's
+    ///   quantization alone (1.2e-5 rad rms) the filter's gain is so high
+    ///   that wheel sync on its estimate, around the coupled plant, limit-
+    ///   cycles into saturation (85 A rms of front-axle current with the
+    ///   wheels at rest, the command at the supply). With this term the
+    ///   loop settles (0.6 A rms, the holding current plus the current
+    ///   noise). Chosen after seeing that result, as one pinion-side count
+    ///   of a 2048-line encoder (docs/control.md).
     /// - `current_noise_a` 0.1 A: the rms Iq noise of an ODrive-class drive
     ///   at a 1 kHz sample rate.
     /// - `disturbance_rate_nm_sqrt_s` 100: the aligning torque of a mid-size
@@ -219,8 +231,8 @@ impl Default for ObserverTuning {
     fn default() -> Self {
         ObserverTuning {
             encoder_counts: 8192,
-            encoder_gear_ratio: 1.0,
-            angle_noise_rad: 0.0,
+            encoder_gear_ratio: 18.0,
+            angle_noise_rad: 2.0 * core::f64::consts::PI / 8192.0 / 3.464_101_615_137_754_6,
             current_noise_a: 0.1,
             disturbance_rate_nm_sqrt_s: 100.0,
             delay_ticks: 1,

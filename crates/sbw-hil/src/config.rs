@@ -141,8 +141,9 @@ impl Default for SimConfig {
     /// Realistic sensors, matching the observer's default tuning
     /// (`control.observer`): the paper's 500-line encoder on the steering
     /// wheel (2000 counts with quadrature), an 8192-count encoder (a
-    /// 2048-line encoder with quadrature, as on an ODrive) on the pinion,
-    /// the front-axle motor angle as modelled, 0.1 A rms current noise on both (a drive's Iq measurement
+    /// 2048-line encoder with quadrature, as on an ODrive) on the front-axle
+    /// motor behind the passenger preset's 18:1 gear (147456 counts per turn
+    /// of the motor angle as modelled, at the pinion), 0.1 A rms current noise on both (a drive's Iq measurement
     /// at 1 kHz: 4.5 mA/sqrt(Hz)), a one-period measurement delay on the
     /// front axle (a CAN round trip), and a two-tick enable handshake.
     fn default() -> Self {
@@ -157,7 +158,7 @@ impl Default for SimConfig {
             },
             front_axle: SimSideConfig {
                 sensors: SensorConfig {
-                    encoder_counts: 8192,
+                    encoder_counts: 147_456,
                     current_noise_a: 0.1,
                     delay_ticks: 1,
                     ..SensorConfig::default()

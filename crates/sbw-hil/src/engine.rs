@@ -622,9 +622,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             Health::Lost => {}
         }
         // the handshake: wait for both drives to report closed loop
-        if self.state == State::Enabling
-            || (state_before == State::Enabling && self.state == State::Stopping)
-        {
+        if state_before == State::Enabling {
             let wheel_ok = self.wheel_sample.state == DriveState::ClosedLoop;
             let axle_ok = self.axle_sample.state == DriveState::ClosedLoop;
             if self.state == State::Enabling && wheel_ok && axle_ok {

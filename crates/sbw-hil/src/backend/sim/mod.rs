@@ -207,6 +207,33 @@ impl DriveCore {
         self.kind = None;
     }
 
+    /// A read at `now`: lost, or the sensor's measurement as a sample (or
+    /// the previous sample again for an injected late frame).
+    fn read(
+        &mut self,
+        now: Nanos,
+        m: sensors::Measured,
+        bus_voltage: f64,
+        road_wheel_angle: Option<f64>,
+    ) -> Result<DriveSample, BackendError> {
+        if self.lost(now) {
+            return Err(BackendError::Lost);
+        }
+        let s = DriveSample {
+            measured_at: m.at.unwrap_or(now),
+            position: m.position,
+            velocity: m.velocity,
+            current: m.current,
+            torque: None,
+            bus_voltage,
+            state: self.state,
+            error: self.error,
+            road_wheel_angle,
+            rack_position: None,
+        };
+        Ok(self.sample(s))
+    }
+
     /// Wraps a fresh sample, or repeats the last one for an injected late
     /// frame.
     fn sample(&mut self, fresh: DriveSample) -> DriveSample {
@@ -345,23 +372,8 @@ impl Drive for SimWheel {
     }
 
     fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
-        if self.core.lost(now) {
-            return Err(BackendError::Lost);
-        }
         let m = self.sensor.measured();
-        let s = DriveSample {
-            measured_at: m.at.unwrap_or(now),
-            position: m.position,
-            velocity: m.velocity,
-            current: m.current,
-            torque: None,
-            bus_voltage: self.supply,
-            state: self.core.state,
-            error: self.core.error,
-            road_wheel_angle: None,
-            rack_position: None,
-        };
-        Ok(self.core.sample(s))
+        self.core.read(now, m, self.supply, None)
     }
 
     fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
@@ -530,23 +542,13 @@ impl Drive for SimAxle {
     }
 
     fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
-        if self.core.lost(now) {
-            return Err(BackendError::Lost);
-        }
         let m = self.sensor.measured();
-        let s = DriveSample {
-            measured_at: m.at.unwrap_or(now),
-            position: m.position,
-            velocity: m.velocity,
-            current: m.current,
-            torque: None,
-            bus_voltage: self.plant.axle().motor.voltage_limit,
-            state: self.core.state,
-            error: self.core.error,
-            road_wheel_angle: self.road_wheel_sensor.then_some(m.aux),
-            rack_position: None,
-        };
-        Ok(self.core.sample(s))
+        self.core.read(
+            now,
+            m,
+            self.plant.axle().motor.voltage_limit,
+            self.road_wheel_sensor.then_some(m.aux),
+        )
     }
 
     fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
