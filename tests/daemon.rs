@@ -112,9 +112,10 @@ fn sim_axle(cfg: &DaemonConfig, noise: bool, (torque, voltage): (bool, bool)) ->
 
 /// Runs the suite on a simulated drive with its realistic sensors.
 ///
-/// "No current" bound, derived: the simulated drive measures `true current
-/// + sigma * n`, where `n` is a sum of four uniforms on [0, 1) minus 2,
-/// times sqrt(3): |n| < 2 sqrt(3), so the noise is below 2 sqrt(3) sigma.
+/// "No current" bound, derived: the simulated drive measures the true
+/// current plus `sigma * n`, where `n` is a sum of four uniforms on [0, 1)
+/// minus 2, times sqrt(3): |n| < 2 sqrt(3), so the noise is below
+/// 2 sqrt(3) sigma.
 /// The true current is not zero either when the emulated bridge is open:
 /// the emulation drives it to zero by the end of each period assuming the
 /// rate constant over the period, so a rate that changes leaves a residual
@@ -381,11 +382,9 @@ fn states_enabling_fade_in_and_stop_ramp() {
     assert_stopped_and_disabled(&e);
 }
 
-fn assert_stopped_and_disabled<W: Drive, A: Drive>(e: &Engine<Counted<W>, Counted<A>>)
-where
-    W: SimState,
-    A: SimState,
-{
+fn assert_stopped_and_disabled<W: Drive + SimState, A: Drive + SimState>(
+    e: &Engine<Counted<W>, Counted<A>>,
+) {
     assert_eq!(e.state(), State::Stopped);
     for (side, d, n, after) in [
         (
@@ -700,22 +699,14 @@ fn a_stall_skips_deadlines_and_the_controller_is_told_the_real_elapsed_time() {
             .windows(2)
             .all(|w| w[1].wake_ns - w[0].wake_ns == P));
         assert_eq!(recs.iter().filter(|r| r.timing.skipped > 0).count(), 1);
-        // the drives measured at the end of the period before the stall:
-        // within `stale_after_ticks` the sample is fresh and the step is
-        // told 1 + skipped periods; beyond, the sample is stale, the step
-        // waits for the next tick and is told the whole gap
-        let stale_after = cfg.health.stale_after_ticks as u64;
-        if skipped <= stale_after {
-            assert_eq!(late.wheel_health, Health::Fresh);
-            assert!(late.stepped);
-            assert_eq!(late.inputs.elapsed_ticks as u64, 1 + skipped);
-        } else {
-            assert_eq!(late.wheel_health, Health::Stale(skipped as u32));
-            assert!(!late.stepped);
-            assert_eq!(late.wheel_command, recs[at as usize - 1].wheel_command);
-            assert!(next.stepped);
-            assert_eq!(next.inputs.elapsed_ticks as u64, 2 + skipped);
-        }
+        // the plant did not wait for the loop: the read after the wake-up
+        // brings the simulated drives to the wake time (the last command
+        // held), so the sample is fresh, at most half a period old, and the
+        // step is told the whole gap, 1 + skipped periods
+        assert_eq!(late.wheel_health, Health::Fresh);
+        assert!(late.wake_ns - late.wheel.measured_at < P);
+        assert!(late.stepped);
+        assert_eq!(late.inputs.elapsed_ticks as u64, 1 + skipped);
         assert_elapsed_is_wake_gap(&recs);
         // sub-stepped, not restarted: the gap is within MAX_GAP_TICKS
         assert!(recs.iter().all(|r| !r.outputs.restarted));
@@ -865,6 +856,67 @@ fn late_steering_wheel_frames_hold_the_command_without_a_fault() {
     assert!(after.stepped);
     assert_eq!(after.inputs.elapsed_ticks as u64, 1 + count);
     assert_elapsed_is_wake_gap(&r.records);
+}
+
+/// A drive whose every sample is new but `age` periods old (a bus that
+/// always delivers three periods late).
+struct AlwaysOld<D> {
+    inner: D,
+    age: Nanos,
+}
+
+impl<D: Drive> Drive for AlwaysOld<D> {
+    fn name(&self) -> &'static str {
+        "always-old drive"
+    }
+    fn capabilities(&self) -> Capabilities {
+        self.inner.capabilities()
+    }
+    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
+        self.inner.request_enable(kind)
+    }
+    fn disable(&mut self) -> Result<(), BackendError> {
+        self.inner.disable()
+    }
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        let mut s = self.inner.read(now)?;
+        s.measured_at = now.saturating_sub(self.age);
+        Ok(s)
+    }
+    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
+        self.inner.write(now, cmd)
+    }
+}
+
+#[test]
+fn samples_that_are_always_old_make_the_wheel_lost_not_stale_forever() {
+    // every sample is new but 3 periods old (> stale_after_ticks = 2):
+    // stale on every tick; after lost_after_ticks stale ticks in a row the
+    // wheel is lost and the engine stops (it used to wait for ever)
+    let cfg = cfg();
+    let lost_after = cfg.health.lost_after_ticks as u64;
+    assert!(cfg.health.stale_after_ticks < 3);
+    let (w, a) = drives(&cfg);
+    let w = AlwaysOld {
+        inner: w,
+        age: 3 * P,
+    };
+    let (mut e, mut c) = engine_over(&cfg, Some(2.0), w, a);
+    e.start().unwrap();
+    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(e.exit_reason(), Some(Reason::SteeringWheelLost));
+    let last = r.records.last().unwrap();
+    assert_eq!(last.wheel_health, Health::Lost);
+    // exactly lost_after stale ticks in a row, then lost (the first ticks
+    // of the run have samples younger than 3 periods: time starts at 0)
+    let stale = r
+        .records
+        .iter()
+        .filter(|r| matches!(r.wheel_health, Health::Stale(_)))
+        .count() as u64;
+    assert_eq!(stale, lost_after, "{:?}", r.events);
+    assert!(r.records.iter().all(|r| !r.stepped));
+    assert_eq!(e.state(), State::Stopped);
 }
 
 #[test]
@@ -1174,9 +1226,9 @@ fn a_plant_step_that_fails_is_a_drive_fault() {
     assert_eq!(last.axle_health, Health::DriveFault(SIM_ERROR_PLANT));
     assert_eq!(last.axle_command, None, "a faulted axle is not written");
     assert_eq!(e.state(), State::Stopped);
-    // (not asserted, a known engine defect: in that same tick the engine
-    // leaves the handshake branch, steps the controller and sends the
-    // steering wheel a non-Idle command; see the report)
+    // nothing but Idle was ever sent, the controller never stepped
+    assert!(r.records.iter().all(|r| !r.stepped));
+    assert!(r.records.iter().all(|r| r.wheel_command == Command::Idle));
 }
 
 // ---------------------------------------------------------------------
@@ -1371,7 +1423,7 @@ fn torque_mode_delivers_the_commanded_torque_one_period_later() {
     // inside the period, and then d(s) exceeds |w1 - w0|. Round-off adds a
     // few ulps of the torques and currents involved (all below 100).
     let tau_e = l / r_;
-    let a = (-t / tau_e).exp();
+    let a = libm::exp(-t / tau_e);
     let cc = (1.0 - a) / r_;
     let gain = k * k / l * (t * tau_e - tau_e * tau_e * (1.0 - a));
     let widen = 1.0 - 2.0 * (k * k * cc + b) * t / j;
@@ -1542,7 +1594,7 @@ fn an_actuation_the_drive_does_not_accept_is_refused_naming_the_key() {
     ] {
         assert!(msg.contains(n), "`{n}` missing in: {msg}");
     }
-    let cfg = self::cfg();
+    let cfg = DaemonConfig::builtin_default();
     let (mut w, a) = drives(&cfg);
     w.voltage_capable = false;
     let msg = match Engine::new(design(&cfg), EngineSettings::of(&cfg, None), w, a) {
@@ -1619,8 +1671,9 @@ fn one_stop_request_ramps_a_second_one_stops_at_once() {
     );
     assert!(r.records.iter().all(|r| r.outputs.motor_torque == 0.0));
     assert_stopped_and_disabled(&e);
-    // (not asserted, a known engine defect: the request comes from the
-    // loop before the tick, the tick starts in Stopping and misses the
-    // handshake branch, so the controller steps and both drives get one
-    // non-Idle command before the handshake completed; see the report)
+    // the request lands before the tick (the loop asks first): the engine
+    // never reached Active, so it never stepped the controller and sent
+    // only Idle
+    assert_eq!(e.wheel().non_idle_writes + e.axle().non_idle_writes, 0);
+    assert!(r.records.iter().all(|r| !r.stepped));
 }

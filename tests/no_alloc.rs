@@ -129,10 +129,8 @@ fn the_loop_allocates_nothing_on_any_path() {
 
     // 2. compute over budget every tick (0.5 ms per clock read: latency
     //    plus compute 1 ms > 0.9 ms): overrun escalation, fault, ramp; and
-    //    a 19.5 ms stall, 19 skipped deadlines escalating at once.
-    //    (Not 2 ms per read as before the redesign: every sample is then
-    //    3 periods old, stale, the ramp never steps and the run never ends;
-    //    a defect of the engine, see tests/daemon.rs.)
+    //    a 19.5 ms stall, 19 skipped deadlines escalating at once; and 2 ms
+    //    per read (every tick late: escalation again)
     let (mut e, _c) = plain(Some(run));
     let mut clock = SimClock::new();
     clock.step_cost = 500_000;
@@ -149,12 +147,18 @@ fn the_loop_allocates_nothing_on_any_path() {
     assert_eq!(e.exit_reason(), Some(Reason::OverrunEscalation));
     assert_eq!(e.counters().skipped, 19);
     assert_eq!(e.state(), State::Stopped);
+    let (mut e, _c) = plain(Some(run));
+    let mut clock = SimClock::new();
+    clock.step_cost = 2_000_000;
+    assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "stale every tick");
+    assert_eq!(e.state(), State::Stopped);
+    assert!(e.faulted());
 
-    // 3. stalls: 2.5 ms (the sample is fresh, the step sub-steps 3
-    //    periods), 9.5 ms (a stale tick, then 11 periods), and 25 ms with
-    //    a wider lost limit and overrun policy (beyond MAX_GAP_TICKS: the
-    //    filters and the observer restart)
-    for (stall, elapsed_at, elapsed) in [(2_500_000, 1000, 3), (9_500_000, 1001, 11)] {
+    // 3. stalls: 2.5 ms and 9.5 ms (the plant moved on during the stall
+    //    and the sample after it is fresh: the step sub-steps 3 and 10
+    //    periods), and 25 ms with a wider overrun policy (beyond
+    //    MAX_GAP_TICKS: the filters and the observer restart)
+    for (stall, elapsed_at, elapsed) in [(2_500_000, 1000, 3), (9_500_000, 1000, 10)] {
         let (mut e, mut c) = plain(Some(run));
         let mut clock = StallClock::at_tick(1000, P, stall);
         assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "stall {stall} ns");
@@ -177,7 +181,7 @@ fn the_loop_allocates_nothing_on_any_path() {
         "restart after a gap"
     );
     assert!(!e.faulted());
-    let r = record_at(&mut c, 1001);
+    let r = record_at(&mut c, 1000);
     assert!(r.inputs.elapsed_ticks > MAX_GAP_TICKS && r.outputs.restarted);
 
     // 4. late frames: five on the wheel (held command, no step), five on
@@ -238,7 +242,8 @@ fn the_loop_allocates_nothing_on_any_path() {
 
     // 6. sensor glitches at tick 3000: a NaN current (controller fault),
     //    an angle jump; each ramps and stops
-    let glitches: [(fn(&mut sbw_hil::backend::DriveSample), Reason); 2] = [
+    type Glitch = fn(&mut sbw_hil::backend::DriveSample);
+    let glitches: [(Glitch, Reason); 2] = [
         (
             |s| s.current = f64::NAN,
             Reason::ControllerFault(sbw_control::Faults::NON_FINITE.0),

@@ -5,7 +5,7 @@ use anyhow::Result;
 use core::fmt::Write as _;
 use sbw_control::{config::Actuation, ControlConfig};
 use sbw_hil::{backend::sim::driver::Profile, config::SimConfig};
-use sbw_study::observer_study::{compare, ErrorStats};
+use sbw_study::observer_study::{compare, ErrorStats, Manoeuvre};
 
 /// Arguments of `sbw observer`.
 #[derive(Debug, clap::Args)]
@@ -78,7 +78,15 @@ pub(crate) fn run(a: &ObserverArgs) -> Result<()> {
                 // the observer is told the sample's age, as a configured
                 // daemon would be
                 cfg.observer.delay_ticks = delay;
-                let f = compare(&params, &cfg, sensors, profile, *kmh, 1.0, dt, 10_000, 500)?;
+                let m = Manoeuvre {
+                    profile: profile.clone(),
+                    speed_kmh: *kmh,
+                    mu: 1.0,
+                    dt,
+                    ticks: 10_000,
+                    settle_ticks: 500,
+                };
+                let f = compare(&params, &cfg, sensors, &m)?;
                 rows.push((*name, mode_name, sensor_name, f));
             }
         }

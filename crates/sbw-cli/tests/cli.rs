@@ -1,31 +1,15 @@
-//! The `sbw` binary end to end: exit codes, signals, configuration errors,
-//! and the JSON interfaces other tools build on.
+//! The `sbw` binary end to end: the exit-code table, configuration
+//! errors, what `--scenario` overrides, real signals, and the JSON
+//! interfaces other tools build on. What the loop does on a stop request,
+//! a fault or a stall is tested on the simulated clock in
+//! `tests/daemon.rs`; here only what needs the process.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
 
-/// Daemon tests spawn real-time processes; run them one at a time.
+/// Real-clock daemon runs compete for the two CPUs; run them one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// The default configuration with an overrun policy that never escalates
-/// (these tests are about exits and signals; a loaded test machine stalls,
-/// and overrun escalation is tested on the simulated clock), optionally
-/// with a slower stop ramp. Returns the file's path.
-fn lenient_config(tag: &str, ramp_time: f64) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("sbw-cli-{}-{tag}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let text = sbw_hil::config::DEFAULT_CONFIG
-        .replace("consecutive = 20", "consecutive = 1000000")
-        .replace("max_in_window = 100", "max_in_window = 1000")
-        .replace(
-            "# [control.envelope]\n# max_torque = 15.0\n# speed_limit = [[0.0, 8.0], [60.0, 12.0], [120.0, 15.0]]\n# slew_rate = 500.0\n# ramp_time = 0.2",
-            &format!("[control.envelope]\nmax_torque = 15.0\nspeed_limit = [[0.0, 8.0], [60.0, 12.0], [120.0, 15.0]]\nslew_rate = 500.0\nramp_time = {ramp_time:?}"),
-        );
-    assert!(text.contains("consecutive = 1000000") && text.contains("ramp_time ="));
-    let p = dir.join("lenient.toml");
-    std::fs::write(&p, text).unwrap();
-    p
-}
 
 fn sbw() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_sbw"));
@@ -33,44 +17,346 @@ fn sbw() -> Command {
     c
 }
 
+/// A fresh directory for one test's files.
+fn scratch(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sbw-cli-{}-{tag}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// The default configuration for runs on the real clock of a shared,
+/// loaded test machine: overrun escalation off, and late samples neither
+/// stale nor lost within 10 s (these tests are about exits and signals;
+/// overruns and sample health are tested on the simulated clock).
+fn lenient_config(dir: &Path) -> PathBuf {
+    let text = sbw_hil::config::DEFAULT_CONFIG
+        .replace("consecutive = 20", "consecutive = 1000000")
+        .replace("max_in_window = 100", "max_in_window = 1000")
+        + "\n[health]\nstale_after_ticks = 1000\nlost_after_ticks = 10000\n";
+    assert!(text.contains("consecutive = 1000000") && text.contains("max_in_window = 1000"));
+    write(dir, "lenient.toml", &text)
+}
+
+/// A short scenario file: one run of a 5 deg step at 80 km/h for 0.3 s,
+/// with `expect` appended.
+fn scenario(dir: &Path, name: &str, expect: &str) -> PathBuf {
+    let text = format!(
+        "description = \"cli fixture\"\n\
+         [defaults]\nspeed_kmh = 80.0\nduration_s = 0.3\neps = false\n\
+         input = {{ kind = \"step\", amplitude_deg = 5.0, start_s = 0.05, rise_s = 0.05 }}\n\
+         [[run]]\nname = \"a\"\npreset = \"passenger\"\n{expect}"
+    );
+    write(dir, name, &text)
+}
+
+/// A preset that diverges at 120 km/h under the controller: the passenger
+/// car with the printed (oversteering) Table 3 vehicle. The closed loop
+/// faults on an out-of-range front-axle current after about 8 s
+/// (`tests/daemon.rs`, `a_diverging_plant_is_a_fault_not_ignored`).
+fn diverging_preset(dir: &Path) -> PathBuf {
+    let text = |name: &str| {
+        sbw_hil::BUILTIN_PRESETS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .unwrap()
+            .1
+    };
+    let vehicle = |t: &'static str| {
+        let from = t.find("[vehicle]").unwrap();
+        let to = from + t[from..].find("\n[tire]").unwrap();
+        &t[from..to]
+    };
+    let passenger = text("passenger");
+    let out = passenger.replace(vehicle(passenger), vehicle(text("paper-printed")));
+    assert!(out.contains("l_f = 1.4"));
+    write(dir, "diverging.toml", &out)
+}
+
 #[test]
-fn daemon_runs_for_a_while_and_stops_cleanly() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let cfg = lenient_config("run", 0.2);
+fn every_exit_code_of_the_table() {
+    let dir = scratch("codes");
+    let ok = scenario(&dir, "ok.toml", "");
+    // 0: a clean stop, a passing study, a valid file
+    let out = sbw()
+        .args(["daemon", "--sim-clock", "--for", "0.5", "--json"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["faulted"], false);
+    assert_eq!(v["reason"]["reason"], "duration_elapsed");
+    let out = sbw().args(["sim", s(&ok)]).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let out = sbw()
+        .args(["config", "check", "configs/default.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0));
+    // 1: a runtime failure (the CSV cannot be created)
+    let missing = dir.join("no-such-dir").join("x.csv");
+    let out = sbw()
+        .args(["sim", s(&ok), "--out", s(&missing)])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    assert!(stderr(&out).contains("x.csv"), "{}", stderr(&out));
+    // 2: bad input: a value out of range in a config, a scenario, an
+    // argument; an unknown preset
+    let bad_cfg = write(
+        &dir,
+        "bad.toml",
+        &sbw_hil::config::DEFAULT_CONFIG.replace("mu = 1.0", "mu = 9.0"),
+    );
+    let bad_scenario = write(
+        &dir,
+        "bad_scenario.toml",
+        &std::fs::read_to_string(&ok)
+            .unwrap()
+            .replace("speed_kmh = 80.0", "speed_kmh = 500.0"),
+    );
+    for args in [
+        vec!["daemon", "--config", s(&bad_cfg)],
+        vec!["config", "check", s(&bad_cfg)],
+        vec!["sim", s(&bad_scenario)],
+        vec!["daemon", "--sim-clock", "--scenario", s(&bad_scenario)],
+        // (`--for -1` would be a usage error: clap reads `-1` as a flag)
+        vec!["daemon", "--for=-1"],
+        vec!["model", "--preset", "nonesuch"],
+    ] {
+        let out = sbw().args(&args).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
+    }
+    // 3: a fault stop, the daemon's and a study's
+    let preset = diverging_preset(&dir);
+    let fault_cfg = write(
+        &dir,
+        "fault.toml",
+        &sbw_hil::config::DEFAULT_CONFIG
+            .replace("preset = \"passenger\"", "preset = \"diverging.toml\"")
+            .replace("speed_kmh = 80.0", "speed_kmh = 120.0"),
+    );
     let out = sbw()
         .args([
             "daemon",
+            "--sim-clock",
             "--config",
-            cfg.to_str().unwrap(),
+            s(&fault_cfg),
             "--for",
-            "0.5",
-            "--json",
+            "20",
         ])
         .output()
         .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(
+        err.contains("Active -> Fault (ControllerFault(2))") && err.contains("RampComplete"),
+        "{err}"
+    );
+    let diverging = write(
+        &dir,
+        "diverging_scenario.toml",
+        &std::fs::read_to_string(&ok)
+            .unwrap()
+            .replace(
+                "preset = \"passenger\"",
+                &format!("preset = {:?}", s(&preset)),
+            )
+            .replace("speed_kmh = 80.0", "speed_kmh = 120.0")
+            .replace("duration_s = 0.3", "duration_s = 20.0"),
+    );
+    let out = sbw().args(["sim", s(&diverging)]).output().unwrap();
+    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
+    assert!(stderr(&out).contains("fault"), "{}", stderr(&out));
+    // 4: real-time required and not available
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = without_rt_privileges(&lenient_config(&dir), &["--require-rt"]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(4), "{err}");
+    assert!(err.contains("require-rt"), "{err}");
+    // 5: a study's expectation failed (an RMS cannot be negative)
+    let fails = scenario(
+        &dir,
+        "fails.toml",
+        "[[expect]]\nkind = \"bound\"\nrun = \"a\"\nmetric = \"rms_feedback_torque_nm\"\nmax = -1.0\n",
+    );
+    let out = sbw().args(["sim", s(&fails)]).output().unwrap();
+    assert_eq!(out.status.code(), Some(5), "{}", stderr(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("[FAIL]"));
+    // 64: usage: an unknown flag, arguments that do not go together
+    for args in [
+        vec!["daemon", "--no-such-flag"],
+        vec!["daemon", "--run", "a"],
+        vec!["daemon", "--for", "-1"],
+        vec!["sim"],
+    ] {
+        let out = sbw().args(&args).output().unwrap();
+        assert_eq!(out.status.code(), Some(64), "{args:?}: {}", stderr(&out));
+    }
+}
+
+/// `sbw daemon` on the real clock without CAP_SYS_NICE (we may be root)
+/// and with a zero RT-priority rlimit.
+fn without_rt_privileges(cfg: &Path, extra: &[&str]) -> Output {
+    Command::new("setpriv")
+        .args([
+            "--bounding-set=-sys_nice,-ipc_lock",
+            "--inh-caps=-sys_nice,-ipc_lock",
+            "--",
+            "prlimit",
+            "--rtprio=0",
+            "--memlock=65536",
+            "--",
+            env!("CARGO_BIN_EXE_sbw"),
+            "daemon",
+            "--config",
+            s(cfg),
+            "--for",
+            "0.3",
+        ])
+        .args(extra)
+        .output()
+        .expect("setpriv and prlimit (util-linux) are part of the base system")
+}
+
+#[test]
+fn without_rt_privileges_it_warns_and_runs() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch("nort");
+    let out = without_rt_privileges(&lenient_config(&dir), &[]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("no real-time privileges"), "{err}");
+}
+
+#[test]
+fn configuration_errors_name_the_file_and_the_key() {
+    let dir = scratch("cfg");
+    let bad = write(
+        &dir,
+        "bad.toml",
+        &sbw_hil::config::DEFAULT_CONFIG.replace("mu = 1.0", "mu = 9.0"),
+    );
+    for args in [
+        vec!["daemon", "--config", s(&bad)],
+        vec!["config", "check", s(&bad)],
+    ] {
+        let out = sbw().args(&args).output().unwrap();
+        let err = stderr(&out);
+        assert!(
+            err.contains("bad.toml") && err.contains("mu") && err.contains("value 9"),
+            "{err}"
+        );
+    }
+    let health = write(
+        &dir,
+        "health.toml",
+        &format!(
+            "{}\n[health]\nlost_after_ticks = 1\n",
+            sbw_hil::config::DEFAULT_CONFIG
+        ),
+    );
+    let out = sbw()
+        .args(["config", "check", s(&health)])
+        .output()
+        .unwrap();
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("health.lost_after_ticks") && err.contains("[2, 10000]"),
+        "{err}"
+    );
+    let out = sbw()
+        .args(["config", "check", "configs/can.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("steering_wheel.backend"));
+    // `config default` prints a file that checks
+    let out = sbw().args(["config", "default"]).output().unwrap();
+    let p = write(
+        &dir,
+        "default.toml",
+        &String::from_utf8(out.stdout).unwrap(),
+    );
+    let out = sbw().args(["config", "check", s(&p)]).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+}
+
+#[test]
+fn a_scenario_says_which_settings_it_overrides() {
+    let dir = scratch("overrides");
+    let sc = scenario(&dir, "ok.toml", "");
+    let cfg = write(&dir, "plain.toml", sbw_hil::config::DEFAULT_CONFIG);
+    let fields = "preset, speed_kmh, mu, period_ms, sim.steering_wheel.encoder_counts, \
+                  driver.input and the whole [control] section";
+    for (with_config, prefix) in [(true, "overrides the config's "), (false, "overrides ")] {
+        let mut c = sbw();
+        c.args(["daemon", "--sim-clock", "--scenario", s(&sc), "--json"]);
+        if with_config {
+            c.args(["--config", s(&cfg)]);
+        }
+        let out = c.output().unwrap();
+        let err = stderr(&out);
+        assert_eq!(out.status.code(), Some(0), "{err}");
+        let line = err
+            .lines()
+            .find(|l| l.contains("scenario") && l.contains("run a"))
+            .unwrap_or_else(|| panic!("no override line in: {err}"));
+        assert!(line.ends_with(&format!("{prefix}{fields}")), "{line}");
+        // the scenario's duration (0.3 s) is the run's length
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["reason"]["reason"], "duration_elapsed");
+        let stop = v["events"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|e| e["to"] == "stopping")
+            .unwrap();
+        assert_eq!(stop["tick"], 300);
+    }
+}
+
+#[test]
+fn the_daemon_runs_on_the_real_clock_and_stops_cleanly() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch("run");
+    let cfg = lenient_config(&dir);
+    let out = sbw()
+        .args(["daemon", "--config", s(&cfg), "--for", "0.5", "--json"])
+        .output()
+        .unwrap();
+    let err = stderr(&out);
     assert_eq!(out.status.code(), Some(0), "{err}");
     assert!(
-        err.contains("Ready -> Active") && err.contains("RampComplete"),
+        err.contains("Init -> Enabling")
+            && err.contains("Enabling -> Active")
+            && err.contains("RampComplete"),
         "{err}"
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["state"], "stopped");
     assert_eq!(v["faulted"], false);
-    assert!(v["counters"]["ticks"].as_u64().unwrap() >= 500);
-    assert!(v["stats"]["wake_latency"]["p99_us"].as_f64().unwrap() >= 0.0);
-}
-
-fn wait_for_active(child: &mut std::process::Child) -> BufReader<std::process::ChildStderr> {
-    let mut r = BufReader::new(child.stderr.take().unwrap());
-    let mut line = String::new();
-    loop {
-        line.clear();
-        assert!(r.read_line(&mut line).unwrap() > 0, "daemon exited early");
-        if line.contains("Ready -> Active") {
-            return r;
-        }
-    }
+    assert_eq!(v["reason"]["reason"], "duration_elapsed");
+    // the run counts ticks, not seconds: 500 before the stop, then the ramp
+    let ticks = v["counters"]["ticks"].as_u64().unwrap();
+    assert!(ticks > 500, "{ticks}");
+    // every tick's wake-up and compute time reached the histograms
+    assert_eq!(v["stats"]["wake_latency"]["count"].as_u64(), Some(ticks));
+    assert_eq!(v["stats"]["compute"]["count"].as_u64(), Some(ticks));
 }
 
 fn signal(pid: u32, sig: &str) {
@@ -82,122 +368,62 @@ fn signal(pid: u32, sig: &str) {
 }
 
 #[test]
-fn sigint_ramps_to_zero_and_exits_0_a_second_stops_at_once() {
-    // A slow (2 s) stop ramp, and signals sent once the weave has built up
-    // torque, so the second signal surely lands inside the ramp.
+fn sigint_and_sigterm_stop_cleanly() {
+    // A real signal reaches the handler and the loop stops cleanly. What
+    // a second request during the ramp does is tested on the simulated
+    // clock (tests/daemon.rs): here its timing would be luck.
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    // ramp_time is the time from full torque: 10 s (the largest allowed)
-    // makes the ramp from the weave's few Nm last about 2 s
-    let cfg = lenient_config("sig", 10.0);
-    for (sigs, want) in [(1, "RampComplete"), (2, "ImmediateStop")] {
+    let dir = scratch("sig");
+    let cfg = lenient_config(&dir);
+    for sig in ["-INT", "-TERM"] {
         let mut child = sbw()
-            .args(["daemon", "--config", cfg.to_str().unwrap()])
+            .args(["daemon", "--config", s(&cfg), "--json"])
             .stderr(Stdio::piped())
-            .stdout(Stdio::null())
+            .stdout(Stdio::piped())
             .spawn()
             .unwrap();
-        let mut r = wait_for_active(&mut child);
-        sbw_hil::clock::idle_ms(2500);
-        for _ in 0..sigs {
-            signal(child.id(), "-INT");
-            sbw_hil::clock::idle_ms(50);
+        let mut r = BufReader::new(child.stderr.take().unwrap());
+        let mut seen = String::new();
+        loop {
+            let mut line = String::new();
+            assert!(r.read_line(&mut line).unwrap() > 0, "exited early: {seen}");
+            seen.push_str(&line);
+            if line.contains("Enabling -> Active") {
+                break;
+            }
         }
-        let mut rest = String::new();
-        std::io::Read::read_to_string(&mut r, &mut rest).unwrap();
+        signal(child.id(), sig);
+        r.read_to_string(&mut seen).unwrap();
+        let mut stdout = Vec::new();
+        child
+            .stdout
+            .take()
+            .unwrap()
+            .read_to_end(&mut stdout)
+            .unwrap();
         let status = child.wait().unwrap();
-        assert_eq!(status.code(), Some(0), "{rest}");
-        assert!(rest.contains(want), "{sigs} signal(s): {rest}");
-    }
-    // SIGTERM too
-    let mut child = sbw()
-        .args(["daemon", "--config", cfg.to_str().unwrap()])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut r = wait_for_active(&mut child);
-    signal(child.id(), "-TERM");
-    let mut rest = String::new();
-    std::io::Read::read_to_string(&mut r, &mut rest).unwrap();
-    assert_eq!(child.wait().unwrap().code(), Some(0));
-    assert!(rest.contains("StopRequested"), "{rest}");
-}
-
-#[test]
-fn configuration_errors_exit_2_and_name_the_key() {
-    let dir = std::env::temp_dir().join(format!("sbw-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let bad = dir.join("bad.toml");
-    let text = sbw_hil::config::DEFAULT_CONFIG.replace("mu = 1.0", "mu = 9.0");
-    std::fs::write(&bad, text).unwrap();
-    for args in [
-        vec!["daemon", "--config", bad.to_str().unwrap()],
-        vec!["config", "check", bad.to_str().unwrap()],
-    ] {
-        let out = sbw().args(&args).output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(status.code(), Some(0), "{sig}: {seen}");
         assert!(
-            err.contains("bad.toml") && err.contains("mu") && err.contains('9'),
-            "{err}"
+            seen.contains("Active -> Stopping (StopRequested)"),
+            "{sig}: {seen}"
         );
+        let v: serde_json::Value = serde_json::from_slice(&stdout).unwrap();
+        assert_eq!(v["reason"]["reason"], "stop_requested", "{sig}");
+        assert_eq!(v["faulted"], false);
     }
-    let out = sbw()
-        .args(["config", "check", "configs/can.toml"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let out = sbw()
-        .args(["config", "check", "configs/default.toml"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(0));
-    // `config default` prints a file that checks
-    let out = sbw().args(["config", "default"]).output().unwrap();
-    let p = dir.join("default.toml");
-    std::fs::write(&p, &out.stdout).unwrap();
-    let out = sbw()
-        .args(["config", "check", p.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(0));
-    let out = sbw().args(["daemon", "--for", "-1"]).output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
 }
 
 #[test]
-fn without_rt_privileges_it_warns_or_with_require_rt_refuses() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let cfg = lenient_config("nort", 0.2);
-    // drop CAP_SYS_NICE (we may be root) and the RT rlimit
-    let base = [
-        "--bounding-set=-sys_nice,-ipc_lock",
-        "--inh-caps=-sys_nice,-ipc_lock",
-        "--",
-        "prlimit",
-        "--rtprio=0",
-        "--memlock=65536",
-        "--",
-        env!("CARGO_BIN_EXE_sbw"),
-        "daemon",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--for",
-        "0.3",
-    ];
-    let run = |extra: &[&str]| {
-        let mut c = Command::new("setpriv");
-        c.args(base).args(extra);
-        c.output()
-            .expect("setpriv (util-linux) is part of the base system")
+fn sim_clock_runs_are_deterministic() {
+    let run = || {
+        sbw()
+            .args(["daemon", "--sim-clock", "--for", "3", "--json"])
+            .output()
+            .unwrap()
     };
-    let out = run(&[]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "{err}");
-    assert!(err.contains("no real-time privileges"), "{err}");
-    let out = run(&["--require-rt"]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(4), "{err}");
-    assert!(err.contains("require-rt"), "{err}");
+    let (a, b) = (run(), run());
+    assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
+    assert_eq!(a.stdout, b.stdout);
 }
 
 #[test]
@@ -247,43 +473,4 @@ fn model_and_gains_json_have_the_documented_keys() {
             assert!(!b[k].is_null(), "band {k}");
         }
     }
-    let out = sbw()
-        .args(["model", "--preset", "nonesuch"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-}
-
-#[test]
-fn a_fault_stop_exits_3() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    // an impossible overrun budget (1 us) escalating on the first overrun
-    let dir = std::env::temp_dir().join(format!("sbw-cli-{}-fault", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let text = sbw_hil::config::DEFAULT_CONFIG
-        .replace("budget_us = 900.0", "budget_us = 1.0")
-        .replace("consecutive = 20", "consecutive = 1");
-    let p = dir.join("fault.toml");
-    std::fs::write(&p, text).unwrap();
-    let out = sbw()
-        .args(["daemon", "--config", p.to_str().unwrap(), "--for", "2"])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(3), "{err}");
-    assert!(
-        err.contains("OverrunEscalation") && err.contains("RampComplete"),
-        "{err}"
-    );
-    // and the same loop on the simulated clock: deterministic, clean
-    let a = sbw()
-        .args(["daemon", "--sim-clock", "--for", "3", "--json"])
-        .output()
-        .unwrap();
-    let b = sbw()
-        .args(["daemon", "--sim-clock", "--for", "3", "--json"])
-        .output()
-        .unwrap();
-    assert_eq!(a.status.code(), Some(0));
-    assert_eq!(a.stdout, b.stdout);
 }

@@ -390,7 +390,12 @@ impl Controller {
 
     /// A controller running `design` from `state` (replay: a recorded
     /// state and the recorded inputs reproduce the recorded outputs).
+    ///
+    /// The state's filters and envelope take their coefficients from
+    /// `design` (their dynamic values from `state`), so a replay runs the
+    /// design it is given, whatever design the state was recorded under.
     pub fn from_parts(design: Design, state: ControllerState) -> Self {
+        let state = reseat(&design, &state);
         Controller {
             design,
             state,
@@ -424,12 +429,7 @@ impl Controller {
         if new.cfg.front_axle_actuation != old.cfg.front_axle_actuation {
             return Err(DesignError::Incompatible("front_axle_actuation"));
         }
-        let mut law = new.law;
-        law.carry_state_from(&self.state.law);
-        let mut envelope = new.envelope;
-        envelope.carry_state_from(&self.state.envelope);
-        self.state.law = law;
-        self.state.envelope = envelope;
+        self.state = reseat(&new, &self.state);
         Ok(core::mem::replace(&mut self.design, new))
     }
 
@@ -633,6 +633,18 @@ impl Controller {
         };
         self.last
     }
+}
+
+/// `state` with the coefficients of `design`: the filters and the envelope
+/// carry a copy of their design's coefficients (for speed); this takes
+/// them from `design` and keeps the dynamic values of `state`.
+fn reseat(design: &Design, state: &ControllerState) -> ControllerState {
+    let mut s = *state;
+    s.law = design.law;
+    s.law.carry_state_from(&state.law);
+    s.envelope = design.envelope;
+    s.envelope.carry_state_from(&state.envelope);
+    s
 }
 
 /// Checks and sanitizes inputs: a non-finite value is replaced by the last

@@ -76,8 +76,16 @@ impl LoopStats {
 
 /// Where stop requests come from.
 pub trait StopSource {
-    /// 0: keep running, 1: clean stop, 2+: stop now.
+    /// 0: keep running, 1: clean stop, 2+: stop now. Asked once per tick,
+    /// after the wake-up.
     fn level(&self) -> u32;
+    /// Whether `run_loop` should return now, before sleeping to its next
+    /// deadline, leaving the engine as it is (the caller resumes it with
+    /// another `run_loop`; no deadline is consumed). Asked once per tick,
+    /// before the sleep.
+    fn pause(&self) -> bool {
+        false
+    }
 }
 
 /// The process's signal counter.
@@ -116,6 +124,9 @@ pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
     let mut k: u64 = 0;
     let mut last_compute: Nanos = 0;
     loop {
+        if stop.pause() {
+            break;
+        }
         let deadline = start + k * period;
         clock.sleep_until(deadline);
         let wake = clock.now();
@@ -129,7 +140,6 @@ pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
         match stop.level() {
             0 => {}
             1 => engine.request_stop(Reason::StopRequested),
-            PAUSE => break,
             _ => {
                 engine.stop_now();
                 break;
@@ -309,24 +319,22 @@ pub fn run_simulated(cfg: &DaemonConfig, run_for: f64) -> Result<RunReport, Daem
     ))
 }
 
-/// Pauses `run_loop` after a number of its ticks ([`PAUSE`]: the loop
-/// returns without touching the engine, and the caller resumes it).
+/// Pauses `run_loop` after a number of its ticks (the loop returns before
+/// sleeping to the next deadline, without touching the engine; the caller
+/// resumes it with another `run_loop`); never asks to stop.
 pub struct UntilTick(pub core::cell::Cell<u64>, pub u64);
 
 impl StopSource for UntilTick {
     fn level(&self) -> u32 {
+        0
+    }
+
+    fn pause(&self) -> bool {
         let n = self.0.get() + 1;
         self.0.set(n);
-        if n > self.1 {
-            PAUSE
-        } else {
-            0
-        }
+        n > self.1
     }
 }
-
-/// A stop level that makes `run_loop` return without stopping the engine.
-pub const PAUSE: u32 = u32::MAX;
 
 /// Called from the consumer thread with the loop's live timing figures.
 pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;

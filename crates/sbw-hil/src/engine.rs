@@ -232,6 +232,27 @@ impl EngineSettings {
     }
 }
 
+/// A side that has been stale for more than `lost_after` ticks in a row is
+/// lost, however old each of its samples is (a drive that always answers
+/// three periods late never becomes fresh again).
+fn escalate(h: Health, run: &mut u32, lost_after: u32) -> Health {
+    match h {
+        Health::Stale(_) => {
+            *run = run.saturating_add(1);
+            if *run > lost_after {
+                Health::Lost
+            } else {
+                h
+            }
+        }
+        Health::Fresh => {
+            *run = 0;
+            h
+        }
+        other => other,
+    }
+}
+
 fn kind_of(a: Actuation) -> CommandKind {
     match a {
         Actuation::Voltage => CommandKind::Voltage,
@@ -258,6 +279,9 @@ pub struct Engine<W: Drive, A: Drive> {
     last_angle: Option<f64>,
     wheel_seen: Option<Nanos>,
     axle_seen: Option<Nanos>,
+    wheel_stale_run: u32,
+    axle_stale_run: u32,
+    started: bool,
     wheel_sample: DriveSample,
     axle_sample: DriveSample,
     wheel_command: Command,
@@ -330,6 +354,9 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 last_angle: None,
                 wheel_seen: None,
                 axle_seen: None,
+                wheel_stale_run: 0,
+                axle_stale_run: 0,
+                started: false,
                 wheel_sample: DriveSample::default(),
                 axle_sample: DriveSample::default(),
                 wheel_command: Command::Idle,
@@ -556,7 +583,12 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
         // sense
         let wr = self.wheel.read(now);
-        let wheel_health = self.judge(&wr, self.wheel_seen, now);
+        let lost_after = self.s.health.lost_after_ticks;
+        let wheel_health = escalate(
+            self.judge(&wr, self.wheel_seen, now),
+            &mut self.wheel_stale_run,
+            lost_after,
+        );
         if let Ok(s) = wr {
             self.wheel_sample = s;
         }
@@ -564,7 +596,12 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             (Health::Lost, None)
         } else {
             let ar = self.axle.read(now);
-            (self.judge(&ar, self.axle_seen, now), Some(ar))
+            let h = escalate(
+                self.judge(&ar, self.axle_seen, now),
+                &mut self.axle_stale_run,
+                lost_after,
+            );
+            (h, Some(ar))
         };
         if let Some(Ok(s)) = ar {
             self.axle_sample = s;
@@ -622,10 +659,11 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             Health::Lost => {}
         }
         // the handshake: wait for both drives to report closed loop
-        if state_before == State::Enabling {
+        if !self.started {
             let wheel_ok = self.wheel_sample.state == DriveState::ClosedLoop;
             let axle_ok = self.axle_sample.state == DriveState::ClosedLoop;
             if self.state == State::Enabling && wheel_ok && axle_ok {
+                self.started = true;
                 self.active_since = self.tick;
                 self.pending_ticks = 1;
                 self.transition(State::Active, Reason::Started);
@@ -640,14 +678,14 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                     let _ = self.axle.write(now, Command::Idle);
                     rec.axle_command = Some(Command::Idle);
                 }
-                self.tick += 1;
-                self.counters.ticks += 1;
                 if matches!(self.state, State::Fault | State::Stopping) {
                     // no torque was ever produced: nothing to ramp
                     let _ = self.wheel.disable();
                     self.disable_axle();
                     self.transition(State::Stopped, Reason::RampComplete);
                 }
+                self.tick += 1;
+                self.counters.ticks += 1;
                 rec.state_after = self.state as u8;
                 self.push(rec);
                 return if self.state == State::Stopped {
@@ -739,9 +777,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 self.disable_axle();
             }
         }
-        self.tick += 1;
-        self.counters.ticks += 1;
-        // ramp complete: disable and stop
+        // ramp complete: disable and stop (the event carries this tick)
         let mut flow = Flow::Continue;
         if ramp && wheel_fresh && torque_now == 0.0 {
             let _ = self.wheel.disable();
@@ -749,6 +785,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             self.transition(State::Stopped, Reason::RampComplete);
             flow = Flow::Done;
         }
+        self.tick += 1;
+        self.counters.ticks += 1;
         rec.state_after = self.state as u8;
         self.push(rec);
         flow

@@ -80,19 +80,40 @@ pub struct ObserverFigures {
     pub tracking_full_state_deg: ErrorStats,
 }
 
-/// Runs both arms for `ticks` periods of `profile` at `speed_kmh`, with the
-/// observer arm measured by `sensors`; statistics after `settle_ticks`.
+/// One manoeuvre of the comparison.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Manoeuvre {
+    /// The steering-wheel profile (its angle over the steering ratio is the
+    /// road-wheel target).
+    pub profile: Profile,
+    /// Vehicle speed, km/h.
+    pub speed_kmh: f64,
+    /// Road friction.
+    pub mu: f64,
+    /// Period, s.
+    pub dt: f64,
+    /// Length, periods.
+    pub ticks: u64,
+    /// Statistics start after this many periods.
+    pub settle_ticks: u64,
+}
+
+/// Runs both arms through `m`, with the observer arm measured by `sensors`.
 pub fn compare(
     params: &Params,
     cfg: &ControlConfig,
     sensors: SensorConfig,
-    profile: &Profile,
-    speed_kmh: f64,
-    mu: f64,
-    dt: f64,
-    ticks: u64,
-    settle_ticks: u64,
+    m: &Manoeuvre,
 ) -> Result<ObserverFigures, DesignError> {
+    let Manoeuvre {
+        profile,
+        speed_kmh,
+        mu,
+        dt,
+        ticks,
+        settle_ticks,
+    } = m;
+    let (speed_kmh, mu, dt, ticks, settle_ticks) = (*speed_kmh, *mu, *dt, *ticks, *settle_ticks);
     let design = Design::new(params, cfg, dt)?;
     let op = Operating {
         speed: sbw_model::kmh_to_ms(speed_kmh),

@@ -171,7 +171,11 @@ impl Capabilities {
                 v.push(k.name());
             }
         }
-        v.join(", ")
+        if v.is_empty() {
+            "no command at all".to_string()
+        } else {
+            v.join(", ")
+        }
     }
 }
 

@@ -10,11 +10,13 @@
 //! whatever the rotor does). Position commands are not emulated: both
 //! report `position: false`.
 //!
-//! Time: a drive's model advances on `write`, to the period after the
-//! write's `now` (the command holds until then). On the simulated clock
+//! Time: a drive's model advances with the loop's time, not with the
+//! loop's calls: a `read` at `now` first brings the plant to `now` with the
+//! command it holds, a `write` does so too and then advances one period
+//! with the new command (it holds until the next). On the simulated clock
 //! that is one period per tick; after a stall on the real clock the plant
-//! moves through every period the stall swallowed with the last command
-//! held, as a real plant would.
+//! has moved through every period the stall swallowed, and the read after
+//! the wake-up measures that, as a real drive's would.
 //!
 //! A plant step that fails (a diverged or non-finite state) is a drive
 //! fault ([`DriveState::Fault`], code [`SIM_ERROR_PLANT`]), never ignored.
@@ -88,6 +90,7 @@ struct DriveCore {
     steps: u64,
     reads: u64,
     error: u32,
+    held: Command,
     faults: SimFaults,
     last_sample: Option<DriveSample>,
 }
@@ -105,6 +108,7 @@ impl DriveCore {
             steps: 0,
             reads: 0,
             error: 0,
+            held: Command::Idle,
             faults: SimFaults::default(),
             last_sample: None,
         }
@@ -145,12 +149,22 @@ impl DriveCore {
             self.state = DriveState::Idle;
         }
         self.kind = None;
+        self.held = Command::Idle;
     }
 
-    /// Periods the model must advance for a write at `now`.
-    fn periods_due(&mut self, now: Nanos) -> u64 {
-        let t0 = *self.t0.get_or_insert(now);
-        let target = now.saturating_sub(t0) / self.period.max(1) + 1;
+    /// Periods the model must advance to reach `now` (the plant does not
+    /// wait for the loop: after a late wake-up it has moved on with the
+    /// last command held), plus `ahead` (1 for a write: the command holds
+    /// over the period that starts now).
+    fn periods_due(&mut self, now: Nanos, ahead: u64) -> u64 {
+        let Some(t0) = self.t0 else {
+            if ahead == 0 {
+                return 0;
+            }
+            self.t0 = Some(now);
+            return ahead;
+        };
+        let target = now.saturating_sub(t0) / self.period.max(1) + ahead;
         target.saturating_sub(self.steps).min(MAX_CATCH_UP_PERIODS)
     }
 
@@ -205,6 +219,7 @@ impl DriveCore {
         self.state = DriveState::Fault;
         self.error |= code;
         self.kind = None;
+        self.held = Command::Idle;
     }
 
     /// A read at `now`: lost, or the sensor's measurement as a sample (or
@@ -372,6 +387,10 @@ impl Drive for SimWheel {
     }
 
     fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        if !self.core.lost(now) {
+            let n = self.core.periods_due(now, 0);
+            self.advance(n, self.core.held);
+        }
         let m = self.sensor.measured();
         self.core.read(now, m, self.supply, None)
     }
@@ -381,9 +400,20 @@ impl Drive for SimWheel {
             return Err(BackendError::Lost);
         }
         let caps = self.capabilities();
-        let n = self.core.periods_due(now);
+        let behind = self.core.periods_due(now, 0);
+        self.advance(behind, self.core.held);
         let exec = self.core.executed(now, caps, cmd);
         let run = *exec.as_ref().unwrap_or(&Command::Idle);
+        self.core.held = run;
+        let n = self.core.periods_due(now, 1);
+        self.advance(n, run);
+        exec.map(|_| ())
+    }
+}
+
+impl SimWheel {
+    /// Advances the model `n` periods with `run` executed.
+    fn advance(&mut self, n: u64, run: Command) {
         let p = *self.model.params();
         let dt = self.core.dt;
         for _ in 0..n {
@@ -434,7 +464,6 @@ impl Drive for SimWheel {
                 }
             }
         }
-        exec.map(|_| ())
     }
 }
 
@@ -542,6 +571,10 @@ impl Drive for SimAxle {
     }
 
     fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        if !self.core.lost(now) {
+            let n = self.core.periods_due(now, 0);
+            self.advance(n, self.core.held);
+        }
         let m = self.sensor.measured();
         self.core.read(
             now,
@@ -556,9 +589,20 @@ impl Drive for SimAxle {
             return Err(BackendError::Lost);
         }
         let caps = self.capabilities();
-        let n = self.core.periods_due(now);
+        let behind = self.core.periods_due(now, 0);
+        self.advance(behind, self.core.held);
         let exec = self.core.executed(now, caps, cmd);
         let run = *exec.as_ref().unwrap_or(&Command::Idle);
+        self.core.held = run;
+        let n = self.core.periods_due(now, 1);
+        self.advance(n, run);
+        exec.map(|_| ())
+    }
+}
+
+impl SimAxle {
+    /// Advances the plant `n` periods with `run` executed.
+    fn advance(&mut self, n: u64, run: Command) {
         let m = self.plant.axle().motor;
         let dt = self.core.dt;
         use sbw_model::plant::idx::{MOTOR_ANGLE, MOTOR_CURRENT, MOTOR_RATE, ROAD_WHEEL_ANGLE};
@@ -588,6 +632,5 @@ impl Drive for SimAxle {
                 }
             }
         }
-        exec.map(|_| ())
     }
 }
