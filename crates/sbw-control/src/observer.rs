@@ -212,8 +212,7 @@ impl Default for ObserverTuning {
     ///   that wheel sync on its estimate, around the coupled plant, limit-
     ///   cycles into saturation (85 A rms of front-axle current with the
     ///   wheels at rest, the command at the supply). With this term the
-    ///   loop settles (0.6 A rms, the holding current plus the current
-    ///   noise). Chosen after seeing that result, as one pinion-side count
+    ///   loop settles (about 0.4 A rms with the wheels at rest). Chosen after seeing that result, as one pinion-side count
     ///   of a 2048-line encoder (docs/control.md).
     /// - `current_noise_a` 0.1 A: the rms Iq noise of an ODrive-class drive
     ///   at a 1 kHz sample rate.
