@@ -210,9 +210,10 @@ pub struct EngineSettings {
     pub health: crate::config::HealthConfig,
     /// Stop after this long, s.
     pub run_for: Option<f64>,
-    /// Length of the record queue (the daemon: [`TELEMETRY_CAPACITY`]; a
-    /// consumer that drains every tick, as `sbw sim` does, needs a few and
-    /// keeps them in cache).
+    /// Length of the record queue (the daemon: [`TELEMETRY_CAPACITY`]). 0:
+    /// no queue; the record of the last tick is still kept
+    /// ([`Engine::last_record`]), for a caller on the same thread (`sbw
+    /// sim` reads it in place after every tick).
     pub record_capacity: usize,
 }
 
@@ -290,7 +291,8 @@ pub struct Engine<W: Drive, A: Drive> {
     window_overruns: u32,
     window_start: u64,
     stop_at_tick: Option<u64>,
-    telemetry: rtrb::Producer<TickRecord>,
+    telemetry: Option<rtrb::Producer<TickRecord>>,
+    last_record: Option<TickRecord>,
     events: rtrb::Producer<Event>,
     counters: Counters,
     exit_reason: Option<Reason>,
@@ -333,6 +335,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
         let dt = settings.dt;
         let (tp, tc) = rtrb::RingBuffer::new(settings.record_capacity.max(1));
+        let tp = (settings.record_capacity > 0).then_some(tp);
         let (ep, ec) = rtrb::RingBuffer::new(EVENT_CAPACITY);
         Ok((
             Engine {
@@ -365,6 +368,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 window_overruns: 0,
                 window_start: 0,
                 telemetry: tp,
+                last_record: None,
                 events: ep,
                 counters: Counters::default(),
                 exit_reason: None,
@@ -384,6 +388,12 @@ impl<W: Drive, A: Drive> Engine<W, A> {
     /// Counters.
     pub fn counters(&self) -> Counters {
         self.counters
+    }
+
+    /// The record of the last tick (also pushed to the queue when there is
+    /// one).
+    pub fn last_record(&self) -> Option<&TickRecord> {
+        self.last_record.as_ref()
     }
 
     /// The controller (design and state).
@@ -559,9 +569,12 @@ impl<W: Drive, A: Drive> Engine<W, A> {
     }
 
     fn push(&mut self, rec: TickRecord) {
-        if self.telemetry.push(rec).is_err() {
-            self.counters.telemetry_dropped += 1;
+        if let Some(q) = &mut self.telemetry {
+            if q.push(rec).is_err() {
+                self.counters.telemetry_dropped += 1;
+            }
         }
+        self.last_record = Some(rec);
     }
 
     /// One period, woken at `now` (loop clock, ns). Never allocates,

@@ -192,8 +192,8 @@ impl Simulation {
             },
             health: HealthConfig::default(),
             run_for: None,
-            // drained after every tick
-            record_capacity: 4,
+            // no queue: the hook reads the engine's last record in place
+            record_capacity: 0,
         };
         let (mut engine, consumers) = Engine::new(design, settings, wheel, axle)?;
         engine.start()?;
@@ -248,7 +248,6 @@ impl Simulation {
     ) -> Result<(), SimError> {
         let dt = self.dt;
         let mut eps_err = None;
-        let consumers = &mut self.consumers;
         let eps = &mut self.eps;
         run_loop(
             &mut self.engine,
@@ -256,8 +255,7 @@ impl Simulation {
             &UntilTick(core::cell::Cell::new(0), ticks),
             &self.stats,
             &mut |e: &Engine<SimWheel, SimAxle>| {
-                // read in place, then release the slot
-                let Ok(rec) = consumers.telemetry.peek() else {
+                let Some(rec) = e.last_record() else {
                     return;
                 };
                 let w = e.wheel().truth();
@@ -287,9 +285,6 @@ impl Simulation {
                     state: rec.state_after,
                 };
                 f(&out, rec);
-                if let Ok(c) = consumers.telemetry.read_chunk(1) {
-                    c.commit_all();
-                }
             },
         );
         while let Ok(e) = self.consumers.events.pop() {
@@ -327,13 +322,12 @@ impl Simulation {
     pub fn stop(&mut self) -> Result<u64, SimError> {
         self.engine.request_stop(Reason::StopRequested);
         let from = self.engine.tick_count();
-        let consumers = &mut self.consumers;
         run_loop(
             &mut self.engine,
             &mut self.clock,
             &UntilTick(core::cell::Cell::new(0), 1_000_000),
             &self.stats,
-            &mut |_| while consumers.telemetry.pop().is_ok() {},
+            &mut |_| {},
         );
         while let Ok(e) = self.consumers.events.pop() {
             self.events.push(e);

@@ -160,11 +160,8 @@ fn smooth_step(t: f64, rise: f64) -> (f64, f64, f64) {
         (1.0, 0.0, 0.0)
     } else {
         let w = core::f64::consts::PI / rise;
-        (
-            0.5 * (1.0 - libm::cos(w * t)),
-            0.5 * w * libm::sin(w * t),
-            0.5 * w * w * libm::cos(w * t),
-        )
+        let (s, c) = (libm::sin(w * t), libm::cos(w * t));
+        (0.5 * (1.0 - c), 0.5 * w * s, 0.5 * w * w * c)
     }
 }
 
@@ -314,11 +311,11 @@ impl Profile {
                 let x = w * tau;
                 let (e, de, dde) = smooth_step(tau, *fade_s);
                 let a = *amplitude_deg;
+                let (sx, cx) = (libm::sin(x), libm::cos(x));
                 motion(
-                    a * e * libm::sin(x),
-                    a * (de * libm::sin(x) + e * w * libm::cos(x)),
-                    a * (dde * libm::sin(x) + 2.0 * de * w * libm::cos(x)
-                        - e * w * w * libm::sin(x)),
+                    a * e * sx,
+                    a * (de * sx + e * w * cx),
+                    a * (dde * sx + 2.0 * de * w * cx - e * w * w * sx),
                 )
             }
             Profile::DoubleLaneChange {
@@ -343,10 +340,12 @@ impl Profile {
                 // sin x - sin(2x)/2, normalized to a peak of 1
                 let a = sign * amplitude_deg * 4.0 / (3.0 * 3f64.sqrt());
                 let y = w * x;
+                let (s1, c1) = (libm::sin(y), libm::cos(y));
+                let (s2, c2) = (libm::sin(2.0 * y), libm::cos(2.0 * y));
                 motion(
-                    a * (libm::sin(y) - 0.5 * libm::sin(2.0 * y)),
-                    a * w * (libm::cos(y) - libm::cos(2.0 * y)),
-                    a * w * w * (-libm::sin(y) + 2.0 * libm::sin(2.0 * y)),
+                    a * (s1 - 0.5 * s2),
+                    a * w * (c1 - c2),
+                    a * w * w * (-s1 + 2.0 * s2),
                 )
             }
             Profile::Ramp {

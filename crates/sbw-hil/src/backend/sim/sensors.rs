@@ -92,7 +92,8 @@ impl Noise {
 pub struct Sensor {
     cfg: SensorConfig,
     q: f64,
-    dt: f64,
+    inv_q: f64,
+    inv_dt: f64,
     alpha: f64,
     noise: Noise,
     prev_q: Option<f64>,
@@ -111,7 +112,8 @@ impl Sensor {
             } else {
                 2.0 * core::f64::consts::PI / cfg.encoder_counts as f64
             },
-            dt,
+            inv_q: cfg.encoder_counts as f64 / (2.0 * core::f64::consts::PI),
+            inv_dt: 1.0 / dt,
             alpha: 1.0 - libm::exp(-2.0 * core::f64::consts::PI * cfg.velocity_bandwidth_hz * dt),
             noise: Noise::new(seed),
             prev_q: None,
@@ -126,7 +128,7 @@ impl Sensor {
         if self.q > 0.0 {
             // round half away from zero through an integer conversion
             // (exact, and no libm call on the per-tick path)
-            let v = angle / self.q;
+            let v = angle * self.inv_q;
             let n = (v + if v >= 0.0 { 0.5 } else { -0.5 }) as i64;
             n as f64 * self.q
         } else {
@@ -143,10 +145,14 @@ impl Sensor {
     pub fn sample_with(&mut self, at: Nanos, angle: f64, current: f64, aux: f64) {
         let p = self.quantize(angle);
         if let Some(prev) = self.prev_q {
-            self.velocity += self.alpha * ((p - prev) / self.dt - self.velocity);
+            self.velocity += self.alpha * ((p - prev) * self.inv_dt - self.velocity);
         }
         self.prev_q = Some(p);
-        let i = current + self.cfg.current_noise_a * self.noise.unit();
+        let i = if self.cfg.current_noise_a > 0.0 {
+            current + self.cfg.current_noise_a * self.noise.unit()
+        } else {
+            current
+        };
         self.before = self.now;
         self.now = Measured {
             at: Some(at),
