@@ -344,7 +344,7 @@ fn fixed_gains_variant_uses_its_k_feel() {
     assert_eq!(c.step(&inputs(0.5, 80.0, 0.0, 5.0)).terms.k_feel, 0.60);
 }
 
-fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, f64)> {
+fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, f64, u32, usize)> {
     (
         -7.0f64..7.0,
         0.0f64..250.0,
@@ -353,6 +353,14 @@ fn bounded_input() -> impl Strategy<Value = (f64, f64, f64, f64, f64)> {
         // the front-axle motor anywhere inside its physical range
         -sbw_control::controller::MAX_AXLE_MOTOR_ANGLE
             ..sbw_control::controller::MAX_AXLE_MOTOR_ANGLE,
+        // gaps: one period, sub-stepped gaps, and restarts beyond
+        // MAX_GAP_TICKS
+        prop_oneof![
+            Just(1u32),
+            1u32..=sbw_control::controller::MAX_GAP_TICKS + 10
+        ],
+        // front-axle sample fresh, stale or lost
+        0usize..3,
     )
 }
 
@@ -363,14 +371,24 @@ proptest! {
     fn finite_bounded_inputs_give_finite_outputs_inside_the_envelope(
         seq in proptest::collection::vec(bounded_input(), 1..300),
         preset_ix in 0usize..2,
+        wheel_mode in 0usize..2,
+        axle_mode in 0usize..2,
     ) {
         let p = preset(["passenger", "paper"][preset_ix]);
-        let mut c = Controller::new(&p, &ControlConfig::default(), DT).unwrap();
+        let modes = [Actuation::Voltage, Actuation::Torque];
+        let cfg = ControlConfig {
+            actuation: modes[wheel_mode],
+            front_axle_actuation: modes[axle_mode],
+            ..Default::default()
+        };
+        let mut c = Controller::new(&p, &cfg, DT).unwrap();
         let slew = c.envelope().slew_step();
         let mut prev = 0.0;
-        for (angle, kmh, i1, i2, motor) in seq {
+        for (angle, kmh, i1, i2, motor, elapsed, status) in seq {
             let mut i = inputs(angle, kmh, i1, i2);
             i.front_axle.motor_angle = motor;
+            i.elapsed_ticks = elapsed;
+            i.front_axle.status = [AxleStatus::Fresh, AxleStatus::Stale, AxleStatus::Lost][status];
             let o = c.step(&i);
             for v in [o.motor_torque, o.steering_voltage, o.front_axle_command, o.terms.tau_total] {
                 prop_assert!(v.is_finite());
@@ -380,6 +398,9 @@ proptest! {
             prop_assert!(env.limit() <= env.params().max_torque);
             prop_assert!((o.motor_torque - prev).abs() <= slew * (1.0 + 1e-12));
             prop_assert!(o.steering_voltage.abs() <= p.steering_wheel.voltage_limit);
+            if status == 2 {
+                prop_assert_eq!(o.front_axle_command, 0.0, "no command for a lost axle");
+            }
             prop_assert!(o.front_axle_command.abs() <= c.design().front_axle_limit());
             prop_assert!(o.faults.is_empty());
             prev = o.motor_torque;
@@ -452,4 +473,62 @@ fn a_wild_finite_sample_is_clamped_flagged_and_forgotten_after_clearing() {
     }
     assert!(o.faults.is_empty());
     assert!(o.terms.tau_total.is_finite() && o.motor_torque.abs() > 1.0);
+}
+
+#[test]
+fn a_new_design_swapped_in_keeps_the_state_and_the_torque_continuous() {
+    // Retune k_feel and the torque map at a tick boundary while the wheel
+    // is loaded: the filters, the integrators, the observer and the
+    // envelope carry over, so the first step under the new design moves
+    // the torque by at most one slew step, and the new gain shows after.
+    let p = preset("passenger");
+    let cfg = ControlConfig::default();
+    let mut c = Controller::new(&p, &cfg, DT).unwrap();
+    for _ in 0..3000 {
+        c.step(&inputs(0.8, 80.0, 0.0, 15.0));
+    }
+    let before = *c.state();
+    let t0 = c.last().motor_torque;
+    assert!(t0.abs() > 1.0);
+    let mut tuned = cfg;
+    for cell in &mut tuned.schedule.cells {
+        cell.k_feel = 0.9;
+    }
+    tuned.torque_map.t_in *= 1.2;
+    let new = sbw_control::Design::new(&p, &tuned, DT).unwrap();
+    let old = c.swap_design(new).unwrap();
+    assert_eq!(old.config(), &cfg);
+    assert_eq!(c.config(), &tuned);
+    // the state's dynamic values are the same; only coefficients changed
+    assert_eq!(c.state().estimate(), before.estimate());
+    assert_eq!(c.state().torque(), before.torque());
+    let slew = c.envelope().slew_step();
+    let o = c.step(&inputs(0.8, 80.0, 0.0, 15.0));
+    assert!((o.motor_torque - t0).abs() <= slew * (1.0 + 1e-12));
+    assert_eq!(o.terms.k_feel, 0.9);
+    for _ in 0..2000 {
+        c.step(&inputs(0.8, 80.0, 0.0, 15.0));
+    }
+    assert!(
+        c.last().motor_torque.abs() > t0.abs(),
+        "the higher gain shows"
+    );
+    // what cannot change while running is refused, and nothing changes
+    let other_period = sbw_control::Design::new(&p, &tuned, 2.0 * DT).unwrap();
+    let e = c.swap_design(other_period).unwrap_err();
+    assert_eq!(e, sbw_control::DesignError::Incompatible("period"));
+    let other_mode = sbw_control::Design::new(
+        &p,
+        &ControlConfig {
+            front_axle_actuation: Actuation::Torque,
+            ..tuned
+        },
+        DT,
+    )
+    .unwrap();
+    assert_eq!(
+        c.swap_design(other_mode).unwrap_err(),
+        sbw_control::DesignError::Incompatible("front_axle_actuation")
+    );
+    assert_eq!(c.config(), &tuned);
 }

@@ -715,9 +715,10 @@ fn a_stall_skips_deadlines_and_the_controller_is_told_the_real_elapsed_time() {
 
 #[test]
 fn a_gap_longer_than_max_gap_ticks_restarts_the_filters() {
-    // 25 ms: over MAX_GAP_TICKS (20). The overrun policy and the lost-
-    // sample limit are widened so that the stall is neither a fault nor a
-    // lost wheel (the sample after a stall is as old as the stall).
+    // 25 ms: over MAX_GAP_TICKS (20). The overrun policy is widened so
+    // that the stall is not a fault (the lost-sample limit too, though the
+    // simulated plant moves on during the stall and its sample after it is
+    // fresh).
     let mut cfg = config_with("[health]\nlost_after_ticks = 100");
     cfg.overrun.consecutive = 1000;
     cfg.overrun.max_in_window = 1000;
@@ -1493,7 +1494,7 @@ fn configuration_errors_name_file_key_value_and_range() {
         // the old key: encoder counts moved to [sim.steering_wheel]
         ("zeta = 0.9", "zeta = 0.9\nencoder_counts = 2000", &["encoder_counts", "driver"]),
     ];
-    let appended: [(&str, &[&str]); 10] = [
+    let appended: [(&str, &[&str]); 11] = [
         (
             "[health]\nstale_after_ticks = 0",
             &["health.stale_after_ticks", "0", "[1, 1000]"],
@@ -1536,6 +1537,14 @@ fn configuration_errors_name_file_key_value_and_range() {
             &["sim.front_axle.enable_ticks", "5000", "[0, 1000]"],
         ),
         ("[sim.front_axle]\nencoder = 5", &["encoder"]),
+        (
+            // the observer told a different sample age than the sim gives
+            "[sim.front_axle]\ndelay_ticks = 0",
+            &[
+                "control.observer.delay_ticks",
+                "sim.front_axle.delay_ticks = 0",
+            ],
+        ),
     ];
     let mut texts: Vec<(String, &[&str])> = Vec::new();
     for (from, to, needles) in edits {
@@ -1676,4 +1685,123 @@ fn one_stop_request_ramps_a_second_one_stops_at_once() {
     // only Idle
     assert_eq!(e.wheel().non_idle_writes + e.axle().non_idle_writes, 0);
     assert!(r.records.iter().all(|r| !r.stepped));
+}
+
+/// A clock whose wake-ups are late by a pseudo-random latency in
+/// `[0, max)` every tick (a real machine's jitter), deterministic.
+struct JitterClock {
+    t: Nanos,
+    max: Nanos,
+    seed: u64,
+}
+
+impl Clock for JitterClock {
+    fn now(&mut self) -> Nanos {
+        self.t
+    }
+    fn sleep_until(&mut self, t: Nanos) {
+        self.seed ^= self.seed << 13;
+        self.seed ^= self.seed >> 7;
+        self.seed ^= self.seed << 17;
+        self.t = self.t.max(t) + self.seed % self.max;
+    }
+}
+
+#[test]
+fn wake_up_jitter_within_half_a_period_never_makes_a_late_frame() {
+    // the simulated plants keep their own time: a tick that wakes earlier
+    // in its period than the first one did must still find a new sample
+    // (found on the real clock: 11-62 false late frames in 2 s)
+    let mut cfg = cfg();
+    cfg.overrun.budget_us = 1e6;
+    let (mut e, mut c) = started(&cfg, Some(2.0));
+    let mut clock = JitterClock {
+        t: 0,
+        max: P / 2,
+        seed: 0x9e37_79b9_7f4a_7c15,
+    };
+    let r = run_recorded(&mut e, &mut c, &mut clock, &NoStop);
+    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+    assert!(r.records.len() > 1900);
+    let stale: Vec<_> = r
+        .records
+        .iter()
+        .filter(|x| x.wheel_health != Health::Fresh || x.axle_health != Health::Fresh)
+        .map(|x| {
+            (
+                x.tick,
+                x.wake_ns,
+                x.wheel.measured_at,
+                x.axle.measured_at,
+                x.wheel_health,
+                x.axle_health,
+            )
+        })
+        .collect();
+    assert_eq!(e.counters().wheel_stale, 0, "{stale:?}");
+    assert_eq!(e.counters().axle_stale, 0, "{stale:?}");
+    // and no sample is stamped after the read that returned it
+    assert!(r.records.iter().all(|x| x.wheel.measured_at <= x.wake_ns));
+}
+
+/// A drive that refuses to enable.
+struct Refusing<D>(D);
+
+impl<D: Drive> Drive for Refusing<D> {
+    fn name(&self) -> &'static str {
+        "refusing drive"
+    }
+    fn capabilities(&self) -> Capabilities {
+        self.0.capabilities()
+    }
+    fn request_enable(&mut self, _: CommandKind) -> Result<(), BackendError> {
+        Err(BackendError::Refused)
+    }
+    fn disable(&mut self) -> Result<(), BackendError> {
+        self.0.disable()
+    }
+    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+        self.0.read(now)
+    }
+    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
+        self.0.write(now, cmd)
+    }
+}
+
+#[test]
+fn a_wheel_that_refuses_to_enable_takes_the_axle_back() {
+    let cfg = cfg();
+    let (w, a) = drives(&cfg);
+    let (mut e, _c) = engine_over(&cfg, Some(1.0), Refusing(w), Counted::new(a));
+    let err = e.start().unwrap_err();
+    assert!(matches!(
+        err,
+        EngineError::Enable {
+            side: Side::SteeringWheel,
+            error: BackendError::Refused
+        }
+    ));
+    // the axle was asked first; it is disabled again, not left enabling
+    assert_eq!(e.axle().enables, 1);
+    assert_eq!(e.axle().disables, 1);
+    assert_eq!(e.state(), State::Init);
+}
+
+#[test]
+fn a_partial_sim_section_keeps_that_sides_own_defaults() {
+    // the two sides' defaults differ (the front axle's encoder, its
+    // one-period delay); a file that sets one key of a side keeps the rest
+    // of that side's defaults, not the other side's
+    let def = sbw_hil::config::SimConfig::default();
+    let cfg = config_with(
+        "[sim.front_axle]\nenable_ticks = 3\n[sim.steering_wheel]\ncurrent_noise_a = 0.2",
+    );
+    assert_eq!(cfg.sim.front_axle.enable_ticks, 3);
+    assert_eq!(cfg.sim.front_axle.sensors, def.front_axle.sensors);
+    assert_eq!(cfg.sim.steering_wheel.sensors.current_noise_a, 0.2);
+    assert_eq!(
+        cfg.sim.steering_wheel.sensors.encoder_counts,
+        def.steering_wheel.sensors.encoder_counts
+    );
+    assert_ne!(def.front_axle.sensors, def.steering_wheel.sensors);
 }

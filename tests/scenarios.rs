@@ -19,11 +19,10 @@ fn fixtures() -> Vec<PathBuf> {
     v
 }
 
-/// Relative tolerance for the golden metrics. The runs are bit-identical on
-/// one machine (tested below); this allows for a different compiler's
-/// floating-point code paths in libm-free places, nothing more.
-const GOLDEN_RTOL: f64 = 1e-9;
-
+/// The golden metrics are compared exactly: the runs are bit-identical on
+/// every machine (plain `f64` in a fixed order, `libm`; the CSV digests
+/// below prove it, in debug and in release), so any difference is a change
+/// of results.
 fn check_fixture(path: &Path) {
     let study = Study::load(path).unwrap_or_else(|e| panic!("{e}"));
     let outs: Vec<_> = study
@@ -98,7 +97,7 @@ fn check_fixture(path: &Path) {
         for (k, w) in wm {
             let (w, g) = (w.as_f64().unwrap(), gm[k].as_f64().unwrap());
             assert!(
-                (w - g).abs() <= GOLDEN_RTOL * w.abs().max(1e-12),
+                w.to_bits() == g.to_bits(),
                 "{} {run}.{k}: golden {w}, now {g}",
                 path.display()
             );

@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use sbw_hil::config::{DaemonConfig, DEFAULT_CONFIG};
-use sbw_hil::daemon::{self, DaemonError};
+use sbw_hil::daemon;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -152,13 +152,13 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     if a.sim_clock {
         let Some(secs) = run_for else {
             eprintln!("error: --sim-clock needs --for SECONDS or --scenario");
-            return Ok(ExitCode::from(exit::BAD_INPUT));
+            return Ok(ExitCode::from(exit::USAGE));
         };
         return match daemon::run_simulated(&cfg, secs) {
             Ok(r) => finish(a, r),
             Err(e) => {
                 eprintln!("error: {e}");
-                Ok(ExitCode::from(exit::RUNTIME))
+                Ok(ExitCode::from(crate::daemon_error_code(&e)))
             }
         };
     }
@@ -234,13 +234,9 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     );
     let report = match result {
         Ok(r) => r,
-        Err(e @ DaemonError::NoRealTime(_)) => {
-            eprintln!("error: {e}");
-            return Ok(ExitCode::from(exit::NO_RT));
-        }
         Err(e) => {
             eprintln!("error: {e}");
-            return Ok(ExitCode::from(exit::RUNTIME));
+            return Ok(ExitCode::from(crate::daemon_error_code(&e)));
         }
     };
     finish(a, report)

@@ -88,24 +88,59 @@ pub(crate) fn coded(code: u8, message: impl Into<String>) -> anyhow::Error {
     })
 }
 
-/// The exit code of an error: its own, or by what caused it.
+/// The exit code of an engine error: a design or a command kind the
+/// configuration asks for is bad input; a drive refusing is a runtime
+/// failure.
+fn engine_error_code(e: &sbw_hil::engine::EngineError) -> u8 {
+    use sbw_hil::engine::EngineError as E;
+    match e {
+        E::Design(_) | E::Unsupported { .. } => exit::BAD_INPUT,
+        E::Enable { .. } => exit::RUNTIME,
+    }
+}
+
+/// The exit code of a daemon error (`sbw daemon`, `sbw bench loop`).
+pub(crate) fn daemon_error_code(e: &sbw_hil::daemon::DaemonError) -> u8 {
+    use sbw_hil::daemon::DaemonError as E;
+    match e {
+        E::Preset(_) | E::Param(_) => exit::BAD_INPUT,
+        E::Engine(e) => engine_error_code(e),
+        E::NoRealTime(_) => exit::NO_RT,
+        E::Thread(_) => exit::RUNTIME,
+    }
+}
+
+/// The exit code of a simulated run's error (`sbw sim`, `sbw bench sim`).
+fn run_error_code(e: &sbw_study::runner::RunError) -> u8 {
+    use sbw_study::{runner::RunError as R, sim::SimError as S};
+    match e {
+        R::Preset { .. } => exit::BAD_INPUT,
+        R::Sim { error, .. } => match error {
+            S::Param(_) | S::Design(_) => exit::BAD_INPUT,
+            S::Engine(e) => engine_error_code(e),
+            S::Step { .. } => exit::RUNTIME,
+            S::Fault { .. } => exit::FAULT,
+        },
+    }
+}
+
+/// The exit code of an error: its own, or by what caused it (one table for
+/// every subcommand).
 fn code_of(e: &anyhow::Error) -> u8 {
     for cause in e.chain() {
         if let Some(c) = cause.downcast_ref::<Coded>() {
             return c.code;
         }
-        if let Some(sbw_study::runner::RunError::Sim {
-            error: sbw_study::sim::SimError::Fault { .. },
-            ..
-        }) = cause.downcast_ref::<sbw_study::runner::RunError>()
-        {
-            return exit::FAULT;
+        if let Some(r) = cause.downcast_ref::<sbw_study::runner::RunError>() {
+            return run_error_code(r);
+        }
+        if let Some(d) = cause.downcast_ref::<sbw_hil::daemon::DaemonError>() {
+            return daemon_error_code(d);
         }
         if cause.is::<sbw_hil::config::ConfigError>()
             || cause.is::<sbw_hil::PresetError>()
             || cause.is::<sbw_model::ParamError>()
             || cause.is::<sbw_control::DesignError>()
-            || cause.is::<sbw_study::runner::RunError>()
         {
             return exit::BAD_INPUT;
         }

@@ -201,6 +201,7 @@ fn every_exit_code_of_the_table() {
         vec!["daemon", "--no-such-flag"],
         vec!["daemon", "--run", "a"],
         vec!["daemon", "--for", "-1"],
+        vec!["daemon", "--sim-clock"],
         vec!["sim"],
     ] {
         let out = sbw().args(&args).output().unwrap();
@@ -473,4 +474,61 @@ fn model_and_gains_json_have_the_documented_keys() {
             assert!(!b[k].is_null(), "band {k}");
         }
     }
+}
+
+#[test]
+fn under_systemd_the_daemon_notifies_ready_watchdog_and_stopping() {
+    // A real notification socket, as systemd gives a Type=notify service:
+    // READY=1 once the drives are in closed loop, WATCHDOG=1 while the
+    // loop ticks (WATCHDOG_USEC = 200 ms: a ping every 100 ms), STOPPING=1
+    // when the stop ramp begins, in that order.
+    use std::os::unix::net::UnixDatagram;
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch("notify");
+    let cfg = lenient_config(&dir);
+    let sock_path = dir.join("notify.sock");
+    let _ = std::fs::remove_file(&sock_path);
+    let sock = UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(core::time::Duration::from_millis(200)))
+        .unwrap();
+    let mut child = sbw()
+        .args(["daemon", "--config", s(&cfg), "--for", "1.0"])
+        .env("NOTIFY_SOCKET", &sock_path)
+        .env("WATCHDOG_USEC", "200000")
+        .env_remove("WATCHDOG_PID")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 2048];
+    loop {
+        match sock.recv(&mut buf) {
+            Ok(n) => got.push(String::from_utf8_lossy(&buf[..n]).into_owned()),
+            Err(_) => {
+                if child.try_wait().unwrap().is_some() {
+                    // drain what is left
+                    while let Ok(n) = sock.recv(&mut buf) {
+                        got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+                    }
+                    break;
+                }
+            }
+        }
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(0), "{got:?}");
+    let pos = |m: &str| got.iter().position(|g| g == m);
+    let ready = pos("READY=1").unwrap_or_else(|| panic!("no READY: {got:?}"));
+    let stopping = pos("STOPPING=1").unwrap_or_else(|| panic!("no STOPPING: {got:?}"));
+    assert!(ready < stopping, "{got:?}");
+    // a 1 s run with a 100 ms ping period: several pings, all while running
+    let pings: Vec<usize> = got
+        .iter()
+        .enumerate()
+        .filter(|(_, g)| *g == "WATCHDOG=1")
+        .map(|(i, _)| i)
+        .collect();
+    assert!(pings.len() >= 3, "{got:?}");
+    assert!(got.iter().any(|g| g.starts_with("STATUS=")), "{got:?}");
 }

@@ -101,9 +101,12 @@ pub enum AxleStatus {
     #[default]
     Fresh,
     /// No new measurement this tick (a late frame): the values are the last
-    /// ones and are not used; the observer predicts.
+    /// ones, held; the observer predicts instead of updating, and the feel
+    /// law's current filter sees the held current.
     Stale,
-    /// The front axle is lost or faulted: no estimate update, no command.
+    /// The front axle is lost or faulted: no estimate update, no command;
+    /// the feel law's current filter sees the last good current, held
+    /// (the torque ramps to zero anyway: a lost axle is a fault).
     Lost,
 }
 

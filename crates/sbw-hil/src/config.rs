@@ -107,8 +107,7 @@ impl Default for HealthConfig {
 }
 
 /// The simulated drives' sensors and handshake (used by `backend = "sim"`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SimSideConfig {
     /// Sensors.
     #[serde(flatten)]
@@ -127,9 +126,9 @@ impl SimSideConfig {
     }
 }
 
-/// The simulated plant's sensors, per side.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+/// The simulated plant's sensors, per side. A key a file leaves out keeps
+/// that side's own default (the two sides' defaults differ).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SimConfig {
     /// Steering-wheel drive.
     pub steering_wheel: SimSideConfig,
@@ -169,9 +168,54 @@ impl Default for SimConfig {
     }
 }
 
-impl Default for SimSideConfig {
-    fn default() -> Self {
-        SimConfig::default().steering_wheel
+/// One side as a file gives it: every key optional.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSimSide {
+    encoder_counts: Option<u32>,
+    current_noise_a: Option<f64>,
+    velocity_bandwidth_hz: Option<f64>,
+    delay_ticks: Option<u32>,
+    enable_ticks: Option<u32>,
+}
+
+impl RawSimSide {
+    fn over(self, d: SimSideConfig) -> SimSideConfig {
+        SimSideConfig {
+            sensors: SensorConfig {
+                encoder_counts: self.encoder_counts.unwrap_or(d.sensors.encoder_counts),
+                current_noise_a: self.current_noise_a.unwrap_or(d.sensors.current_noise_a),
+                velocity_bandwidth_hz: self
+                    .velocity_bandwidth_hz
+                    .unwrap_or(d.sensors.velocity_bandwidth_hz),
+                delay_ticks: self.delay_ticks.unwrap_or(d.sensors.delay_ticks),
+            },
+            enable_ticks: self.enable_ticks.unwrap_or(d.enable_ticks),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSim {
+    #[serde(default)]
+    steering_wheel: Option<RawSimSide>,
+    #[serde(default)]
+    front_axle: Option<RawSimSide>,
+}
+
+impl<'de> Deserialize<'de> for SimConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let raw = RawSim::deserialize(d)?;
+        let def = SimConfig::default();
+        Ok(SimConfig {
+            steering_wheel: raw
+                .steering_wheel
+                .map_or(def.steering_wheel, |s| s.over(def.steering_wheel)),
+            front_axle: raw
+                .front_axle
+                .map_or(def.front_axle, |s| s.over(def.front_axle)),
+        })
     }
 }
 
@@ -406,6 +450,22 @@ impl DaemonConfig {
         }
         // the daemon runs until stopped: profiles may span the longest run
         self.driver.input.validate(src, "driver.input", 3600.0)?;
+        // the observer must be told the age of the samples the simulated
+        // front axle gives (a mismatch puts the estimate a period off)
+        if self.front_axle.backend == BackendKind::Sim
+            && u32::from(self.control.observer.delay_ticks)
+                != self.sim.front_axle.sensors.delay_ticks
+        {
+            return Err(ConfigError {
+                source_name: src.to_string(),
+                key: "control.observer.delay_ticks".to_string(),
+                message: format!(
+                    "value {} does not match sim.front_axle.delay_ticks = {}: the observer must \
+                     model the age of the samples the front axle delivers",
+                    self.control.observer.delay_ticks, self.sim.front_axle.sensors.delay_ticks
+                ),
+            });
+        }
         self.control.validate().map_err(|e| ConfigError {
             source_name: src.to_string(),
             key: format!("control.{}", e.field),

@@ -496,12 +496,14 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 side: Side::FrontAxle,
                 error,
             })?;
-        self.wheel
-            .request_enable(self.wheel_kind)
-            .map_err(|error| EngineError::Enable {
+        if let Err(error) = self.wheel.request_enable(self.wheel_kind) {
+            // the front axle was asked already: take it back
+            let _ = self.axle.disable();
+            return Err(EngineError::Enable {
                 side: Side::SteeringWheel,
                 error,
-            })?;
+            });
+        }
         self.enabling_since = self.tick;
         self.transition(State::Enabling, Reason::EnableRequested);
         Ok(())
@@ -758,19 +760,23 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             torque_now = out.motor_torque;
             self.wheel_command = match self.wheel_kind {
                 CommandKind::Voltage => Command::Voltage(out.steering_voltage),
-                _ => Command::Torque(out.motor_torque),
+                CommandKind::Torque => Command::Torque(out.motor_torque),
+                // not configurable (`kind_of` maps only voltage and torque)
+                CommandKind::Position => Command::Idle,
             };
             if !self.axle_dead {
                 rec.axle_command = Some(match self.axle_kind {
                     CommandKind::Voltage => Command::Voltage(out.front_axle_command),
-                    _ => Command::Torque(out.front_axle_command),
+                    CommandKind::Torque => Command::Torque(out.front_axle_command),
+                    CommandKind::Position => Command::Idle,
                 });
             }
         } else if !self.axle_dead {
             // a late steering-wheel frame: both drives hold their commands
             rec.axle_command = Some(match self.axle_kind {
                 CommandKind::Voltage => Command::Voltage(self.controller.last().front_axle_command),
-                _ => Command::Torque(self.controller.last().front_axle_command),
+                CommandKind::Torque => Command::Torque(self.controller.last().front_axle_command),
+                CommandKind::Position => Command::Idle,
             });
         }
         // actuate

@@ -1,5 +1,9 @@
-//! The std side of `sbw`: loading presets and configurations, and (in later
-//! issues) the deterministic 1 ms loop, its backends, telemetry and logging.
+//! The std side of `sbw`, the real-time runtime: presets and
+//! configurations, the deterministic 1 ms loop and its engine
+//! ([`daemon`], [`engine`]), the clock, the hardware trait and the
+//! simulated drives ([`backend`]), the per-tick records ([`telemetry`]),
+//! real-time set-up and systemd notification. It never imports study code
+//! (`sbw-study` depends on it, not the other way).
 //!
 //! This crate is where files, clocks and threads live; the physics
 //! (`sbw-model`) and the control law (`sbw-control`) stay no_std and know

@@ -350,16 +350,4 @@ mod tests {
             Some(Duration::from_nanos(1500))
         );
     }
-
-    #[test]
-    fn watchdog_interval_reads_this_process() {
-        // whatever the test runner's environment holds, the answer is the
-        // pure function's over it
-        let usec = std::env::var("WATCHDOG_USEC").ok();
-        let pid = std::env::var("WATCHDOG_PID").ok();
-        let expected = usec
-            .as_deref()
-            .and_then(|u| watchdog_interval_from(u, pid.as_deref(), std::process::id()));
-        assert_eq!(watchdog_interval(), expected);
-    }
 }

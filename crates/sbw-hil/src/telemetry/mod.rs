@@ -37,9 +37,11 @@ pub struct TickRecord {
     pub state: u8,
     /// Engine state at its end.
     pub state_after: u8,
-    /// The steering-wheel sample as read (default when the read failed).
+    /// The steering-wheel sample as read (the last good one when the read
+    /// failed).
     pub wheel: DriveSample,
-    /// The front-axle sample as read (default when not read).
+    /// The front-axle sample as read (the last good one when the read
+    /// failed or the axle is no longer read).
     pub axle: DriveSample,
     /// Health of the steering-wheel sample.
     pub wheel_health: Health,

@@ -155,7 +155,13 @@ impl DriveCore {
     /// Periods the model must advance to reach `now` (the plant does not
     /// wait for the loop: after a late wake-up it has moved on with the
     /// last command held), plus `ahead` (1 for a write: the command holds
-    /// over the period that starts now).
+    /// over the period that starts now). The model's grid is anchored at
+    /// the first write, whose wake-up was late by some latency of its own;
+    /// rounding to the nearest grid point (not down) keeps a later tick
+    /// that wakes a little earlier in its period than that first one from
+    /// finding the plant where the previous tick left it (a false late
+    /// frame on the real clock). A sample is never stamped later than the
+    /// read that returns it.
     fn periods_due(&mut self, now: Nanos, ahead: u64) -> u64 {
         let Some(t0) = self.t0 else {
             if ahead == 0 {
@@ -164,7 +170,8 @@ impl DriveCore {
             self.t0 = Some(now);
             return ahead;
         };
-        let target = now.saturating_sub(t0) / self.period.max(1) + ahead;
+        let p = self.period.max(1);
+        let target = (now.saturating_sub(t0) + p / 2) / p + ahead;
         target.saturating_sub(self.steps).min(MAX_CATCH_UP_PERIODS)
     }
 
@@ -235,7 +242,7 @@ impl DriveCore {
             return Err(BackendError::Lost);
         }
         let s = DriveSample {
-            measured_at: m.at.unwrap_or(now),
+            measured_at: m.at.unwrap_or(now).min(now),
             position: m.position,
             velocity: m.velocity,
             current: m.current,

@@ -164,8 +164,11 @@ impl Sensor {
     }
 
     /// The measurement a read returns (the delayed one with a delay).
+    ///
+    /// Before the plant has moved (no period sampled yet) the measurement
+    /// is the plant at rest, stamped with the time of the read.
     pub fn measured(&self) -> Measured {
-        if self.cfg.delay_ticks >= 1 && self.before.at.is_some() {
+        if self.cfg.delay_ticks >= 1 {
             self.before
         } else {
             self.now
