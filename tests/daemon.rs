@@ -1805,3 +1805,67 @@ fn a_partial_sim_section_keeps_that_sides_own_defaults() {
     );
     assert_ne!(def.front_axle.sensors, def.steering_wheel.sensors);
 }
+
+#[test]
+fn a_design_swapped_in_between_ticks_runs_on_and_replays_with_its_generation() {
+    // Run 1 s, swap in a design with other k_feel between two ticks, run
+    // on: the torque stays within one slew step across the swap, the
+    // records name the design they ran, and each generation's records
+    // replay to the bit with that generation's design.
+    let cfg = cfg();
+    let (mut e, mut c) = started(&cfg, Some(2.0));
+    let mut clock = SimClock::new();
+    let stats = LoopStats::default();
+    let mut recs = Vec::new();
+    let mut collect = |c: &mut sbw_hil::engine::Consumers, recs: &mut Vec<TickRecord>| {
+        while let Ok(r) = c.telemetry.pop() {
+            recs.push(r);
+        }
+    };
+    run_loop(
+        &mut e,
+        &mut clock,
+        &sbw_hil::daemon::UntilTick(Default::default(), 1000),
+        &stats,
+        &mut |_| {},
+    );
+    collect(&mut c, &mut recs);
+    let first = design(&cfg);
+    let mut tuned = cfg.clone();
+    for cell in &mut tuned.control.schedule.cells {
+        cell.k_feel = 0.9;
+    }
+    let second = design(&tuned);
+    let old = e.swap_design(second).unwrap();
+    assert_eq!(old, first);
+    assert_eq!(e.design_generation(), 1);
+    run_loop(&mut e, &mut clock, &NoStop, &stats, &mut |_| {});
+    collect(&mut c, &mut recs);
+    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+    let at = recs.iter().position(|r| r.design_generation == 1).unwrap();
+    assert_eq!(at, 1000);
+    assert!(recs[..at].iter().all(|r| r.design_generation == 0));
+    assert!(recs[at..].iter().all(|r| r.design_generation == 1));
+    let slew = cfg.control.envelope.slew_rate * cfg.period_ms * 1e-3;
+    let jump = (recs[at].outputs.motor_torque - recs[at - 1].outputs.motor_torque).abs();
+    assert!(jump <= slew * (1.0 + 1e-12), "{jump} > {slew}");
+    assert_eq!(recs[at + 10].outputs.terms.k_feel, 0.9);
+    for r in recs.iter().filter(|r| r.stepped) {
+        let d = if r.design_generation == 0 {
+            first
+        } else {
+            second
+        };
+        assert_eq!(
+            Controller::from_parts(d, r.before).step(&r.inputs),
+            r.outputs,
+            "tick {}",
+            r.tick
+        );
+    }
+    // a design of another period is refused and changes nothing
+    let mut slow = cfg.clone();
+    slow.period_ms = 2.0;
+    assert!(e.swap_design(design(&slow)).is_err());
+    assert_eq!(e.design_generation(), 1);
+}

@@ -293,6 +293,7 @@ pub struct Engine<W: Drive, A: Drive> {
     stop_at_tick: Option<u64>,
     telemetry: Option<rtrb::Producer<TickRecord>>,
     last_record: Option<TickRecord>,
+    design_generation: u32,
     events: rtrb::Producer<Event>,
     counters: Counters,
     exit_reason: Option<Reason>,
@@ -369,6 +370,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 window_start: 0,
                 telemetry: tp,
                 last_record: None,
+                design_generation: 0,
                 events: ep,
                 counters: Counters::default(),
                 exit_reason: None,
@@ -394,6 +396,23 @@ impl<W: Drive, A: Drive> Engine<W, A> {
     /// one).
     pub fn last_record(&self) -> Option<&TickRecord> {
         self.last_record.as_ref()
+    }
+
+    /// Replaces the controller's design between two ticks, keeping its
+    /// state (`Controller::swap_design`: refused when the period or an
+    /// actuation mode would change). Every later record carries the new
+    /// design generation, so a replay knows which design a step ran. Call
+    /// it from the thread that ticks, between ticks (live tuning feeds it
+    /// through a queue with its issue).
+    pub fn swap_design(&mut self, design: Design) -> Result<Design, sbw_control::DesignError> {
+        let old = self.controller.swap_design(design)?;
+        self.design_generation = self.design_generation.wrapping_add(1);
+        Ok(old)
+    }
+
+    /// How many designs have been swapped in (0: the one built with).
+    pub fn design_generation(&self) -> u32 {
+        self.design_generation
     }
 
     /// The controller (design and state).
@@ -623,6 +642,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
         let mut rec = TickRecord {
             tick: self.tick,
+            design_generation: self.design_generation,
             wake_ns: now,
             timing,
             state: state_before as u8,

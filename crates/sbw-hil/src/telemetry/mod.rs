@@ -29,6 +29,9 @@ pub struct Timing {
 pub struct TickRecord {
     /// Tick number.
     pub tick: u64,
+    /// The controller design this tick ran (0: the one the engine was
+    /// built with; +1 per `Engine::swap_design`).
+    pub design_generation: u32,
     /// Wake time on the loop's clock, ns.
     pub wake_ns: Nanos,
     /// Timing of this tick.
