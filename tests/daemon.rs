@@ -1817,7 +1817,7 @@ fn a_design_swapped_in_between_ticks_runs_on_and_replays_with_its_generation() {
     let mut clock = SimClock::new();
     let stats = LoopStats::default();
     let mut recs = Vec::new();
-    let mut collect = |c: &mut sbw_hil::engine::Consumers, recs: &mut Vec<TickRecord>| {
+    let collect = |c: &mut sbw_hil::engine::Consumers, recs: &mut Vec<TickRecord>| {
         while let Ok(r) = c.telemetry.pop() {
             recs.push(r);
         }
