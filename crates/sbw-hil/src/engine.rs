@@ -292,7 +292,8 @@ pub struct Engine<W: Drive, A: Drive> {
     window_start: u64,
     stop_at_tick: Option<u64>,
     telemetry: Option<rtrb::Producer<TickRecord>>,
-    last_record: Option<TickRecord>,
+    rec: TickRecord,
+    has_record: bool,
     design_generation: u32,
     events: rtrb::Producer<Event>,
     counters: Counters,
@@ -338,9 +339,28 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         let (tp, tc) = rtrb::RingBuffer::new(settings.record_capacity.max(1));
         let tp = (settings.record_capacity > 0).then_some(tp);
         let (ep, ec) = rtrb::RingBuffer::new(EVENT_CAPACITY);
+        let controller = Controller::from_design(design);
+        let rec = TickRecord {
+            tick: 0,
+            design_generation: 0,
+            wake_ns: 0,
+            timing: Timing::default(),
+            state: State::Init as u8,
+            state_after: State::Init as u8,
+            wheel: DriveSample::default(),
+            axle: DriveSample::default(),
+            wheel_health: Health::Fresh,
+            axle_health: Health::Fresh,
+            stepped: false,
+            inputs: Inputs::default(),
+            before: *controller.state(),
+            outputs: Outputs::default(),
+            wheel_command: Command::Idle,
+            axle_command: None,
+        };
         Ok((
             Engine {
-                controller: Controller::from_design(design),
+                controller,
                 wheel,
                 axle,
                 wheel_kind,
@@ -369,7 +389,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 window_overruns: 0,
                 window_start: 0,
                 telemetry: tp,
-                last_record: None,
+                rec,
+                has_record: false,
                 design_generation: 0,
                 events: ep,
                 counters: Counters::default(),
@@ -395,7 +416,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
     /// The record of the last tick (also pushed to the queue when there is
     /// one).
     pub fn last_record(&self) -> Option<&TickRecord> {
-        self.last_record.as_ref()
+        self.has_record.then_some(&self.rec)
     }
 
     /// Replaces the controller's design between two ticks, keeping its
@@ -589,13 +610,15 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
     }
 
-    fn push(&mut self, rec: TickRecord) {
+    /// Publishes this tick's record (built in place in `self.rec`): a copy
+    /// into the queue when there is one.
+    fn push_record(&mut self) {
         if let Some(q) = &mut self.telemetry {
-            if q.push(rec).is_err() {
+            if q.push(self.rec).is_err() {
                 self.counters.telemetry_dropped += 1;
             }
         }
-        self.last_record = Some(rec);
+        self.has_record = true;
     }
 
     /// One period, woken at `now` (loop clock, ns). Never allocates,
@@ -640,7 +663,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         if let Some(Ok(s)) = ar {
             self.axle_sample = s;
         }
-        let mut rec = TickRecord {
+        self.rec = TickRecord {
             tick: self.tick,
             design_generation: self.design_generation,
             wake_ns: now,
@@ -668,8 +691,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                     _ => Reason::SteeringWheelLost,
                 });
                 self.stop_now();
-                rec.state_after = self.state as u8;
-                self.push(rec);
+                self.rec.state_after = self.state as u8;
+                self.push_record();
                 self.tick += 1;
                 self.counters.ticks += 1;
                 return Flow::Done;
@@ -711,7 +734,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 let _ = self.wheel.write(now, Command::Idle);
                 if !self.axle_dead {
                     let _ = self.axle.write(now, Command::Idle);
-                    rec.axle_command = Some(Command::Idle);
+                    self.rec.axle_command = Some(Command::Idle);
                 }
                 if matches!(self.state, State::Fault | State::Stopping) {
                     // no torque was ever produced: nothing to ramp
@@ -721,8 +744,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 }
                 self.tick += 1;
                 self.counters.ticks += 1;
-                rec.state_after = self.state as u8;
-                self.push(rec);
+                self.rec.state_after = self.state as u8;
+                self.push_record();
                 return if self.state == State::Stopped {
                     Flow::Done
                 } else {
@@ -770,9 +793,9 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             let out = self.controller.step(&inputs);
             self.pending_ticks = 0;
             self.counters.steps += 1;
-            rec.stepped = true;
-            rec.inputs = inputs;
-            rec.outputs = out;
+            self.rec.stepped = true;
+            self.rec.inputs = inputs;
+            self.rec.outputs = out;
             let f = out.faults.0 & !Faults::RAMP_REQUESTED.0;
             if f != 0 {
                 self.fault(Reason::ControllerFault(f));
@@ -785,7 +808,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 CommandKind::Position => Command::Idle,
             };
             if !self.axle_dead {
-                rec.axle_command = Some(match self.axle_kind {
+                self.rec.axle_command = Some(match self.axle_kind {
                     CommandKind::Voltage => Command::Voltage(out.front_axle_command),
                     CommandKind::Torque => Command::Torque(out.front_axle_command),
                     CommandKind::Position => Command::Idle,
@@ -793,24 +816,24 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             }
         } else if !self.axle_dead {
             // a late steering-wheel frame: both drives hold their commands
-            rec.axle_command = Some(match self.axle_kind {
+            self.rec.axle_command = Some(match self.axle_kind {
                 CommandKind::Voltage => Command::Voltage(self.controller.last().front_axle_command),
                 CommandKind::Torque => Command::Torque(self.controller.last().front_axle_command),
                 CommandKind::Position => Command::Idle,
             });
         }
         // actuate
-        rec.wheel_command = self.wheel_command;
+        self.rec.wheel_command = self.wheel_command;
         if self.wheel.write(now, self.wheel_command).is_err() {
             self.fault(Reason::SteeringWheelLost);
             self.stop_now();
-            rec.state_after = self.state as u8;
-            self.push(rec);
+            self.rec.state_after = self.state as u8;
+            self.push_record();
             self.tick += 1;
             self.counters.ticks += 1;
             return Flow::Done;
         }
-        if let Some(cmd) = rec.axle_command {
+        if let Some(cmd) = self.rec.axle_command {
             if self.axle.write(now, cmd).is_err() {
                 self.fault(Reason::FrontAxleLost);
                 self.disable_axle();
@@ -826,8 +849,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
         self.tick += 1;
         self.counters.ticks += 1;
-        rec.state_after = self.state as u8;
-        self.push(rec);
+        self.rec.state_after = self.state as u8;
+        self.push_record();
         flow
     }
 }
