@@ -137,6 +137,9 @@ pub struct Counters {
     pub wheel_stale: u64,
     /// Ticks with a stale front-axle sample.
     pub axle_stale: u64,
+    /// `disable` calls a drive refused or did not answer (its own watchdog
+    /// must then remove the torque; each is counted, never ignored).
+    pub disable_failures: u64,
     /// Records dropped because the queue was full.
     pub telemetry_dropped: u64,
     /// Events dropped because the queue was full.
@@ -517,10 +520,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
 
     /// Stops now: zero torque, both drives disabled.
     pub fn stop_now(&mut self) {
-        let _ = self.wheel.disable();
-        if !self.axle_dead {
-            let _ = self.axle.disable();
-        }
+        self.disable_wheel();
+        self.disable_axle();
         if self.exit_reason.is_none() {
             self.exit_reason = Some(Reason::ImmediateStop);
         }
@@ -538,7 +539,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             })?;
         if let Err(error) = self.wheel.request_enable(self.wheel_kind) {
             // the front axle was asked already: take it back
-            let _ = self.axle.disable();
+            self.disable_axle();
             return Err(EngineError::Enable {
                 side: Side::SteeringWheel,
                 error,
@@ -603,10 +604,20 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
     }
 
+    /// Disables the front axle once; it is never written again.
     fn disable_axle(&mut self) {
         if !self.axle_dead {
             self.axle_dead = true;
-            let _ = self.axle.disable();
+            if self.axle.disable().is_err() {
+                self.counters.disable_failures += 1;
+            }
+        }
+    }
+
+    /// Disables the steering wheel (again, if asked again).
+    fn disable_wheel(&mut self) {
+        if self.wheel.disable().is_err() {
+            self.counters.disable_failures += 1;
         }
     }
 
@@ -731,14 +742,19 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 {
                     self.fault(Reason::EnableTimeout);
                 }
-                let _ = self.wheel.write(now, Command::Idle);
+                if self.wheel.write(now, Command::Idle).is_err() {
+                    self.fault(Reason::SteeringWheelLost);
+                }
                 if !self.axle_dead {
-                    let _ = self.axle.write(now, Command::Idle);
                     self.rec.axle_command = Some(Command::Idle);
+                    if self.axle.write(now, Command::Idle).is_err() {
+                        self.fault(Reason::FrontAxleLost);
+                        self.disable_axle();
+                    }
                 }
                 if matches!(self.state, State::Fault | State::Stopping) {
                     // no torque was ever produced: nothing to ramp
-                    let _ = self.wheel.disable();
+                    self.disable_wheel();
                     self.disable_axle();
                     self.transition(State::Stopped, Reason::RampComplete);
                 }
@@ -842,7 +858,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         // ramp complete: disable and stop (the event carries this tick)
         let mut flow = Flow::Continue;
         if ramp && wheel_fresh && torque_now == 0.0 {
-            let _ = self.wheel.disable();
+            self.disable_wheel();
             self.disable_axle();
             self.transition(State::Stopped, Reason::RampComplete);
             flow = Flow::Done;

@@ -80,6 +80,30 @@ pub struct ObserverFigures {
     pub tracking_full_state_deg: ErrorStats,
 }
 
+/// Why the comparison could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum StudyError {
+    /// The controller (or a plant) could not be designed.
+    #[error("{0}")]
+    Design(#[from] DesignError),
+    /// A plant refused a step (diverged or a non-finite command).
+    #[error("{arm} plant step at t = {t} s: {error}")]
+    Step {
+        /// Which arm: `full state` or `observer`.
+        arm: &'static str,
+        /// When.
+        t: f64,
+        /// What.
+        error: sbw_model::StepError,
+    },
+}
+
+impl From<sbw_model::ParamError> for StudyError {
+    fn from(e: sbw_model::ParamError) -> Self {
+        StudyError::Design(e.into())
+    }
+}
+
 /// One manoeuvre of the comparison.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Manoeuvre {
@@ -104,7 +128,7 @@ pub fn compare(
     cfg: &ControlConfig,
     sensors: SensorConfig,
     m: &Manoeuvre,
-) -> Result<ObserverFigures, DesignError> {
+) -> Result<ObserverFigures, StudyError> {
     let Manoeuvre {
         profile,
         speed_kmh,
@@ -165,7 +189,12 @@ pub fn compare(
         let x = *full.state();
         let xs = x.fixed_rows::<7>(0).into_owned();
         let (u, _) = sync_full.step(&sd, &xs, target, speed_kmh, limit, dt);
-        let _ = full.step(volts(u, &x), 0.0);
+        full.step(volts(u, &x), 0.0)
+            .map_err(|error| StudyError::Step {
+                arm: "full state",
+                t,
+                error,
+            })?;
         // observer on the measured signals
         let m = sensor.measured();
         let out = controller.step(&Inputs {
@@ -190,7 +219,13 @@ pub fn compare(
             t_obs.add((xo[idx::ROAD_WHEEL_ANGLE] - target).to_degrees());
             t_full.add((x[idx::ROAD_WHEEL_ANGLE] - target).to_degrees());
         }
-        let _ = obs_plant.step(volts(u, &xo), 0.0);
+        obs_plant
+            .step(volts(u, &xo), 0.0)
+            .map_err(|error| StudyError::Step {
+                arm: "observer",
+                t,
+                error,
+            })?;
         let x1 = obs_plant.state();
         sensor.sample_with(
             (n + 1) * period,

@@ -139,7 +139,9 @@ pub fn check<D: Drive>(
                 );
             }
             r.now += r.period;
-            let _ = r.d.read(r.now);
+            if let Err(e) = r.d.read(r.now) {
+                r.fail("read succeeds on a healthy drive", format!("{e}"));
+            }
             if r.d.write(r.now, cmd) != Err(BackendError::Unsupported) {
                 r.fail(
                     "an unsupported command is refused as Unsupported",
@@ -211,8 +213,9 @@ pub fn check<D: Drive>(
                 format!("{}: {i} A", kind.name()),
             );
         }
-        // disable: no torque whatever is sent
-        let _ = r.settle(cmd, o.settle_ticks);
+        // disable: no torque whatever is sent (first the command runs for a
+        // while, so the disable has torque to remove)
+        r.settle(cmd, o.settle_ticks);
         if let Err(e) = r.d.disable() {
             r.fail("disable is accepted", format!("{e}"));
         }
