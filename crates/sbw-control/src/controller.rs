@@ -316,10 +316,7 @@ impl Design {
     /// The front-axle command limit: the supply voltage in voltage mode,
     /// the torque limit in torque mode.
     pub fn front_axle_limit(&self) -> f64 {
-        match self.cfg.front_axle_actuation {
-            Actuation::Voltage => self.params.front_axle.motor.voltage_limit,
-            Actuation::Torque => self.sync.command_limit(),
-        }
+        self.sync.command_limit()
     }
 }
 

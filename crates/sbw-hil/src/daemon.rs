@@ -50,9 +50,6 @@ pub struct LoopStats {
     pub latency: Histogram,
     /// Compute time of each tick.
     pub compute: Histogram,
-    /// Ticks run (the consumer thread pings the systemd watchdog only while
-    /// this advances).
-    pub ticks: core::sync::atomic::AtomicU64,
 }
 
 /// Summaries of [`LoopStats`].
@@ -156,10 +153,6 @@ pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
         let end = clock.now();
         last_compute = end.saturating_sub(wake);
         stats.compute.record(last_compute);
-        // one writer (this thread): a plain store, no locked increment
-        stats
-            .ticks
-            .store(stats.ticks.load(Ordering::Relaxed) + 1, Ordering::Relaxed);
         if flow == Flow::Done {
             break;
         }
@@ -407,7 +400,8 @@ pub fn run(
                     evs.push(e);
                 }
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {
-                    let ticks = stats.ticks.load(Ordering::Relaxed);
+                    // one latency sample per tick: the tick counter
+                    let ticks = stats.latency.count();
                     if watch.elapsed_s() >= next_ping && ticks > pinged_ticks {
                         count(n.watchdog());
                         pinged_ticks = ticks;

@@ -275,6 +275,61 @@ impl DriveCore {
     }
 }
 
+/// The `Drive` implementation of a simulated drive: the handshake, the
+/// command filter and the time keeping are `DriveCore`'s; the type gives
+/// its model's `advance(n, command)` and its `sample_parts()`.
+macro_rules! sim_drive {
+    ($t:ty, $name:expr) => {
+        impl Drive for $t {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn capabilities(&self) -> Capabilities {
+                Capabilities {
+                    torque: self.torque_capable,
+                    voltage: self.voltage_capable,
+                    position: false,
+                }
+            }
+
+            fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
+                let caps = self.capabilities();
+                self.core.request_enable(caps, kind)
+            }
+
+            fn disable(&mut self) -> Result<(), BackendError> {
+                self.core.disable();
+                Ok(())
+            }
+
+            fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+                if !self.core.lost(now) {
+                    let n = self.core.periods_due(now, 0);
+                    self.advance(n, self.core.held);
+                }
+                let (m, bus, road_wheel) = self.sample_parts();
+                self.core.read(now, m, bus, road_wheel)
+            }
+
+            fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
+                if self.core.lost(now) {
+                    return Err(BackendError::Lost);
+                }
+                let caps = self.capabilities();
+                let behind = self.core.periods_due(now, 0);
+                self.advance(behind, self.core.held);
+                let exec = self.core.executed(now, caps, cmd);
+                let run = *exec.as_ref().unwrap_or(&Command::Idle);
+                self.core.held = run;
+                let n = self.core.periods_due(now, 1);
+                self.advance(n, run);
+                exec.map(|_| ())
+            }
+        }
+    };
+}
+
 /// Configuration of a simulated drive's sensors and handshake.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimDriveConfig {
@@ -370,51 +425,12 @@ impl SimWheel {
     }
 }
 
-impl Drive for SimWheel {
-    fn name(&self) -> &'static str {
-        "sim wheel"
-    }
+sim_drive!(SimWheel, "sim wheel");
 
-    fn capabilities(&self) -> Capabilities {
-        Capabilities {
-            torque: self.torque_capable,
-            voltage: self.voltage_capable,
-            position: false,
-        }
-    }
-
-    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
-        let caps = self.capabilities();
-        self.core.request_enable(caps, kind)
-    }
-
-    fn disable(&mut self) -> Result<(), BackendError> {
-        self.core.disable();
-        Ok(())
-    }
-
-    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
-        if !self.core.lost(now) {
-            let n = self.core.periods_due(now, 0);
-            self.advance(n, self.core.held);
-        }
-        let m = self.sensor.measured();
-        self.core.read(now, m, self.supply, None)
-    }
-
-    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
-        if self.core.lost(now) {
-            return Err(BackendError::Lost);
-        }
-        let caps = self.capabilities();
-        let behind = self.core.periods_due(now, 0);
-        self.advance(behind, self.core.held);
-        let exec = self.core.executed(now, caps, cmd);
-        let run = *exec.as_ref().unwrap_or(&Command::Idle);
-        self.core.held = run;
-        let n = self.core.periods_due(now, 1);
-        self.advance(n, run);
-        exec.map(|_| ())
+impl SimWheel {
+    /// The measurement, bus voltage and optional sensors a read returns.
+    fn sample_parts(&self) -> (sensors::Measured, f64, Option<f64>) {
+        (self.sensor.measured(), self.supply, None)
     }
 }
 
@@ -554,56 +570,17 @@ impl SimAxle {
     }
 }
 
-impl Drive for SimAxle {
-    fn name(&self) -> &'static str {
-        "sim axle"
-    }
+sim_drive!(SimAxle, "sim axle");
 
-    fn capabilities(&self) -> Capabilities {
-        Capabilities {
-            torque: self.torque_capable,
-            voltage: self.voltage_capable,
-            position: false,
-        }
-    }
-
-    fn request_enable(&mut self, kind: CommandKind) -> Result<(), BackendError> {
-        let caps = self.capabilities();
-        self.core.request_enable(caps, kind)
-    }
-
-    fn disable(&mut self) -> Result<(), BackendError> {
-        self.core.disable();
-        Ok(())
-    }
-
-    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
-        if !self.core.lost(now) {
-            let n = self.core.periods_due(now, 0);
-            self.advance(n, self.core.held);
-        }
+impl SimAxle {
+    /// The measurement, bus voltage and optional sensors a read returns.
+    fn sample_parts(&self) -> (sensors::Measured, f64, Option<f64>) {
         let m = self.sensor.measured();
-        self.core.read(
-            now,
+        (
             m,
             self.plant.axle().motor.voltage_limit,
             self.road_wheel_sensor.then_some(m.aux),
         )
-    }
-
-    fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
-        if self.core.lost(now) {
-            return Err(BackendError::Lost);
-        }
-        let caps = self.capabilities();
-        let behind = self.core.periods_due(now, 0);
-        self.advance(behind, self.core.held);
-        let exec = self.core.executed(now, caps, cmd);
-        let run = *exec.as_ref().unwrap_or(&Command::Idle);
-        self.core.held = run;
-        let n = self.core.periods_due(now, 1);
-        self.advance(n, run);
-        exec.map(|_| ())
     }
 }
 
