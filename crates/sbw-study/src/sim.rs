@@ -22,7 +22,7 @@ use sbw_hil::{
     clock::SimClock,
     config::{HealthConfig, OverrunConfig, SimConfig},
     daemon::{run_loop, LoopStats, UntilTick},
-    engine::{Consumers, Engine, EngineError, EngineSettings, Event, Reason, State},
+    engine::{Consumers, Engine, EngineError, EngineSettings, Reason, State},
 };
 use sbw_model::{
     eps::{EpsOutputs, EpsReference},
@@ -140,7 +140,6 @@ pub struct Simulation {
     stats: Box<LoopStats>,
     eps: Option<EpsReference>,
     dt: f64,
-    events: Vec<Event>,
 }
 
 impl Simulation {
@@ -219,23 +218,12 @@ impl Simulation {
             stats: Box::default(),
             eps,
             dt: opts.dt,
-            events: Vec::new(),
         })
     }
 
     /// The engine (controller, drives, counters).
     pub fn engine(&self) -> &Engine<SimWheel, SimAxle> {
         &self.engine
-    }
-
-    /// The engine, mutable (fault injection).
-    pub fn engine_mut(&mut self) -> &mut Engine<SimWheel, SimAxle> {
-        &mut self.engine
-    }
-
-    /// Every state transition so far.
-    pub fn events(&self) -> &[Event] {
-        &self.events
     }
 
     /// Runs `ticks` ticks of the daemon's loop, calling `f` with each
@@ -287,9 +275,9 @@ impl Simulation {
                 f(&out, rec);
             },
         );
-        while let Ok(e) = self.consumers.events.pop() {
-            self.events.push(e);
-        }
+        // the transitions are the engine's business here (a fault ends
+        // the run below); drain them so the queue never fills
+        while self.consumers.events.pop().is_ok() {}
         if let Some(e) = eps_err {
             return Err(e);
         }
@@ -315,29 +303,5 @@ impl Simulation {
         let mut last = TickRecord::default();
         self.run_with(ticks, |r, _| last = *r)?;
         Ok(last)
-    }
-
-    /// Asks for a clean stop and runs until the engine has ramped the
-    /// torque to zero and disabled the drives; returns the ticks it took.
-    pub fn stop(&mut self) -> Result<u64, SimError> {
-        self.engine.request_stop(Reason::StopRequested);
-        let from = self.engine.tick_count();
-        run_loop(
-            &mut self.engine,
-            &mut self.clock,
-            &UntilTick(core::cell::Cell::new(0), 1_000_000),
-            &self.stats,
-            &mut |_| {},
-        );
-        while let Ok(e) = self.consumers.events.pop() {
-            self.events.push(e);
-        }
-        if self.engine.faulted() {
-            return Err(SimError::Fault {
-                t: self.engine.tick_count() as f64 * self.dt,
-                reason: self.engine.exit_reason().unwrap_or(Reason::ImmediateStop),
-            });
-        }
-        Ok(self.engine.tick_count() - from)
     }
 }

@@ -409,11 +409,6 @@ impl SimWheel {
         &mut self.core.faults
     }
 
-    /// Whether the drive is in closed loop.
-    pub fn is_enabled(&self) -> bool {
-        self.core.state == DriveState::ClosedLoop
-    }
-
     /// The drive's state.
     pub fn drive_state(&self) -> DriveState {
         self.core.state
@@ -547,11 +542,6 @@ impl SimAxle {
     /// Fault injection.
     pub fn faults_mut(&mut self) -> &mut SimFaults {
         &mut self.core.faults
-    }
-
-    /// Whether the drive is in closed loop.
-    pub fn is_enabled(&self) -> bool {
-        self.core.state == DriveState::ClosedLoop
     }
 
     /// The drive's state.
