@@ -118,6 +118,60 @@ impl Default for HealthConfig {
     }
 }
 
+/// Live telemetry and tuning over iceoryx2 shared memory (docs/telemetry.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelemetryConfig {
+    /// Publish the torque, angle and status streams and the events.
+    pub enabled: bool,
+    /// The services' prefix: `<prefix>/torque`, `<prefix>/angle`, ...
+    /// (`sbw/<instance>`). One daemon per prefix.
+    pub prefix: String,
+    /// Period of the status stream, ms (it is also published at every
+    /// state change).
+    pub status_every_ms: f64,
+    /// Accept live tuning requests on `<prefix>/tune` (docs/telemetry.md).
+    pub tuning: bool,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        TelemetryConfig {
+            enabled: true,
+            prefix: "sbw/default".to_string(),
+            status_every_ms: 100.0,
+            tuning: true,
+        }
+    }
+}
+
+/// The longest telemetry prefix: iceoryx2 service names are at most 255
+/// bytes, and the longest suffix is short.
+pub const MAX_PREFIX_LEN: usize = 200;
+
+impl TelemetryConfig {
+    /// `None` when `prefix` is a usable service prefix, else why not.
+    pub fn prefix_problem(prefix: &str) -> Option<String> {
+        let ok_char = |c: char| c.is_ascii_alphanumeric() || "_-./".contains(c);
+        if prefix.is_empty() || prefix.len() > MAX_PREFIX_LEN {
+            Some(format!(
+                "value {prefix:?} has {} bytes: expected 1 to {MAX_PREFIX_LEN}",
+                prefix.len()
+            ))
+        } else if let Some(c) = prefix.chars().find(|c| !ok_char(*c)) {
+            Some(format!(
+                "value {prefix:?} contains {c:?}: expected ASCII letters, digits, '_', '-', '.' and '/'"
+            ))
+        } else if prefix.starts_with('/') || prefix.ends_with('/') || prefix.contains("//") {
+            Some(format!(
+                "value {prefix:?}: expected no leading, trailing or doubled '/'"
+            ))
+        } else {
+            None
+        }
+    }
+}
+
 /// The simulated drives' sensors and handshake (used by `backend = "sim"`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SimSideConfig {
@@ -275,6 +329,9 @@ pub struct DaemonConfig {
     /// Control law settings; every section optional (defaults: docs/control.md).
     #[serde(default)]
     pub control: ControlConfig,
+    /// Live telemetry and tuning.
+    #[serde(default)]
+    pub telemetry: TelemetryConfig,
 }
 
 /// A configuration error: file, key, and what is wrong.
@@ -682,6 +739,20 @@ impl DaemonConfig {
                 0.0,
                 1000.0,
             )?;
+        }
+        range(
+            src,
+            "telemetry.status_every_ms",
+            self.telemetry.status_every_ms,
+            self.period_ms,
+            10_000.0,
+        )?;
+        if let Some(message) = TelemetryConfig::prefix_problem(&self.telemetry.prefix) {
+            return Err(ConfigError {
+                source_name: src.to_string(),
+                key: "telemetry.prefix".to_string(),
+                message,
+            });
         }
         self.validate_can(src)?;
         // the daemon runs until stopped: profiles may span the longest run
