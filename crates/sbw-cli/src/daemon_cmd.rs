@@ -215,6 +215,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             }
         },
         a.trace.as_deref(),
+        |t| eprintln!("sbw daemon: {}", t.notice()),
     );
     let report = match result {
         Ok(r) => r,
@@ -304,6 +305,7 @@ fn cfg_source(from_config: bool) -> &'static str {
 
 fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
     if a.sim_clock {
+        eprintln!("sbw daemon: {}", report.telemetry.notice());
         for e in &report.events {
             eprintln!(
                 "sbw daemon: tick {}: {:?} -> {:?} ({:?})",
@@ -356,6 +358,7 @@ fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
             "rt_problems": report.rt_problems,
             "events": report.events,
             "telemetry_received": report.telemetry_received,
+            "telemetry": report.telemetry,
         });
         crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"))?;
     }

@@ -76,6 +76,10 @@ pub struct LoopStats {
     pub latency: Histogram,
     /// Compute time of each tick.
     pub compute: Histogram,
+    /// The latest `run_loop` call's time origin: its tick `k` is due at
+    /// `start_ns + (k + 1) * period` (0 before the first call). The
+    /// publisher thread wakes half a period after the loop's deadlines.
+    pub start_ns: core::sync::atomic::AtomicU64,
 }
 
 /// Summaries of [`LoopStats`].
@@ -88,6 +92,14 @@ pub struct StatsSummary {
 }
 
 impl LoopStats {
+    /// The figures of the status stream.
+    pub fn timing_figures(&self) -> crate::telemetry::samples::TimingFigures {
+        crate::telemetry::samples::TimingFigures {
+            latency: self.latency.summary(),
+            compute: self.compute.summary(),
+        }
+    }
+
     /// The summaries.
     pub fn summary(&self) -> StatsSummary {
         StatsSummary {
@@ -143,7 +155,9 @@ pub fn run_loop<W: Drive, A: Drive, C: Clock, S: StopSource>(
     after_tick: &mut impl FnMut(&Engine<W, A>),
 ) {
     let period: Nanos = (engine.dt() * 1e9).round() as Nanos;
-    let start = clock.now() + period;
+    let origin = clock.now();
+    stats.start_ns.store(origin, Ordering::Relaxed);
+    let start = origin + period;
     let mut k: u64 = 0;
     let mut last_compute: Nanos = 0;
     loop {
@@ -351,6 +365,99 @@ pub struct RunReport {
     pub axle_bus: Option<BusReport>,
     /// Trace rows that could not be written.
     pub trace_failed: u64,
+    /// Live telemetry over iceoryx2.
+    pub telemetry: TelemetryReport,
+}
+
+/// What live telemetry did in a run (docs/telemetry.md).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct TelemetryReport {
+    /// `[telemetry] enabled`.
+    pub enabled: bool,
+    /// The services' prefix.
+    pub prefix: String,
+    /// Why publishing did not start (the run went on without it): for
+    /// example another live daemon publishing on the same prefix.
+    pub error: Option<String>,
+    /// What the publisher did.
+    pub published: crate::ipc::publish::PublishCounters,
+}
+
+impl TelemetryReport {
+    /// The one-line notice of a run's telemetry (for stderr).
+    pub fn notice(&self) -> String {
+        match (&self.error, self.enabled) {
+            (_, false) => "telemetry off ([telemetry] enabled = false)".to_string(),
+            (Some(e), true) => format!(
+                "WARNING: telemetry disabled for this run, control goes on: {e} \
+                 (another daemon on prefix {:?}? set [telemetry] prefix)",
+                self.prefix
+            ),
+            (None, true) => format!(
+                "telemetry: publishing on {}/{{torque,angle,status,events,samples}}",
+                self.prefix
+            ),
+        }
+    }
+}
+
+/// The node name of a daemon's publisher.
+pub const PUBLISHER_NODE: &str = "sbw-daemon";
+
+/// What the publisher needs from the engine and the configuration.
+struct PublisherSetup {
+    prefix: String,
+    motor_constant: f64,
+    speed_kmh: f64,
+    status_every_ticks: u64,
+}
+
+impl PublisherSetup {
+    fn of(cfg: &DaemonConfig) -> Result<PublisherSetup, DaemonError> {
+        let params = crate::load_preset(&cfg.preset)?;
+        Ok(PublisherSetup {
+            prefix: cfg.telemetry.prefix.clone(),
+            motor_constant: params.steering_wheel.motor_constant,
+            speed_kmh: cfg.speed_kmh,
+            status_every_ticks: ((cfg.telemetry.status_every_ms / cfg.period_ms).round() as u64)
+                .max(1),
+        })
+    }
+
+    /// Opens the publisher (a few tries: a subscriber may be creating the
+    /// services at the same moment); the last error otherwise.
+    fn open(&self) -> Result<crate::ipc::publish::StreamPublisher, String> {
+        let mut last = String::new();
+        for attempt in 0..5 {
+            if attempt > 0 {
+                crate::clock::idle_ms(20);
+            }
+            let conv =
+                crate::telemetry::samples::Converter::new(self.motor_constant, self.speed_kmh);
+            match crate::ipc::publish::StreamPublisher::open(
+                PUBLISHER_NODE,
+                &self.prefix,
+                conv,
+                self.status_every_ticks,
+            ) {
+                Ok(p) => return Ok(p),
+                Err(e) => last = e.to_string(),
+            }
+        }
+        Err(last)
+    }
+}
+
+/// `cfg` with telemetry off when the publisher did not open: the engine is
+/// then built without the publisher's queues.
+fn with_telemetry(cfg: &DaemonConfig, open: bool) -> std::borrow::Cow<'_, DaemonConfig> {
+    if open || !cfg.telemetry.enabled {
+        std::borrow::Cow::Borrowed(cfg)
+    } else {
+        let mut off = cfg.clone();
+        off.telemetry.enabled = false;
+        std::borrow::Cow::Owned(off)
+    }
 }
 
 impl RunReport {
@@ -376,6 +483,7 @@ impl RunReport {
             wheel_bus: engine.wheel().bus_report(),
             axle_bus: engine.axle().bus_report(),
             trace_failed: 0,
+            telemetry: TelemetryReport::default(),
         }
     }
 }
@@ -412,15 +520,34 @@ pub fn run_simulated(
     // a CAN side runs in lockstep with its emulator (`sbw motor-sim
     // --lockstep`): the simulated clock over the real bus
     let mut trace = open_trace(trace)?;
-    let (mut engine, mut consumers) = build_engine(cfg, Some(run_for), true)?;
+    // publishing on the simulated clock too (between loop slices, on this
+    // thread): the values are the deterministic run's
+    let mut telemetry = TelemetryReport {
+        enabled: cfg.telemetry.enabled,
+        prefix: cfg.telemetry.prefix.clone(),
+        ..TelemetryReport::default()
+    };
+    let mut publisher = None;
+    if cfg.telemetry.enabled {
+        match PublisherSetup::of(cfg)?.open() {
+            Ok(p) => publisher = Some(p),
+            Err(e) => telemetry.error = Some(e),
+        }
+    }
+    let cfg = with_telemetry(cfg, publisher.is_some());
+    let (mut engine, mut consumers) = build_engine(&cfg, Some(run_for), true)?;
     engine.start()?;
     let stats = Box::new(LoopStats::default());
     let mut clock = crate::clock::SimClock::new();
     let mut events = Vec::new();
     let mut received = 0u64;
-    // the loop in slices of one second of loop time, draining the queues
-    // in between as the consumer thread would
-    let slice = (1.0 / engine.dt()).round() as u64;
+    // the loop in slices of one second of loop time (at most the
+    // publisher queue's length), draining the queues in between as the
+    // consumer and publisher threads would
+    let mut slice = (1.0 / engine.dt()).round() as u64;
+    if publisher.is_some() {
+        slice = slice.min(crate::engine::PUBLISH_CAPACITY as u64 - 1);
+    }
     loop {
         run_loop(
             &mut engine,
@@ -435,6 +562,9 @@ pub fn run_simulated(
         while let Ok(r) = consumers.telemetry.pop() {
             trace_row(&mut trace, &r);
             received += 1;
+        }
+        if let (Some(p), Some(q)) = (&mut publisher, &mut consumers.publish) {
+            p.publish_batch(q, || stats.timing_figures());
         }
         if engine.state() == State::Stopped {
             break;
@@ -452,6 +582,10 @@ pub fn run_simulated(
         t.flush();
         report.trace_failed = t.failed;
     }
+    if let Some(p) = &publisher {
+        telemetry.published = p.counters.clone();
+    }
+    report.telemetry = telemetry;
     Ok(report)
 }
 
@@ -490,10 +624,17 @@ impl StopSource for UntilTick {
 pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 
 /// Runs the daemon on the real clock: a named real-time loop thread
-/// (`sbw-rt`) and a named consumer thread (`sbw-log`). `on_event` is called
-/// from the consumer thread for every transition (it may print);
+/// (`sbw-rt`), a named consumer thread (`sbw-log`) and, with `[telemetry]
+/// enabled`, a named publisher thread (`sbw-pub`, not real-time: it owns
+/// every iceoryx2 port and wakes half a period after each of the loop's
+/// deadlines to publish what the loop queued). `on_event` is called from
+/// the consumer thread for every transition (it may print);
 /// `on_stats = Some((every_s, f))` calls `f` with the live timing figures
-/// every `every_s` seconds, read lock-free from the loop's histograms.
+/// every `every_s` seconds, read lock-free from the loop's histograms;
+/// `on_telemetry` is called once, before the loop starts, with the
+/// telemetry's state (a publisher that could not open is reported there
+/// and the run goes on without telemetry).
+#[allow(clippy::too_many_arguments)] // one call site per front end; each argument is a hook
 pub fn run(
     cfg: &DaemonConfig,
     run_for: Option<f64>,
@@ -501,17 +642,93 @@ pub fn run(
     on_stats: Option<(f64, StatsCallback)>,
     on_rt_status: impl FnOnce(&crate::rt::RtStatus) -> Result<(), String> + Send + 'static,
     trace: Option<&std::path::Path>,
+    on_telemetry: impl FnOnce(&TelemetryReport),
 ) -> Result<RunReport, DaemonError> {
     let mut trace = open_trace(trace)?;
-    let (mut engine, consumers) = build_engine(cfg, run_for, false)?;
-    let rt_cfg = cfg.rt.clone();
     let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
+    let stats = std::sync::Arc::new(LoopStats::default());
+    let mut telemetry_report = TelemetryReport {
+        enabled: cfg.telemetry.enabled,
+        prefix: cfg.telemetry.prefix.clone(),
+        ..TelemetryReport::default()
+    };
+    // the publisher thread opens its ports first and says whether it could;
+    // then it is handed the engine's queues (none: the engine did not build)
+    type PubQueues = crate::engine::PublishConsumers;
+    let mut publisher: Option<(
+        std::sync::mpsc::Sender<PubQueues>,
+        std::thread::JoinHandle<crate::ipc::publish::PublishCounters>,
+    )> = None;
+    if cfg.telemetry.enabled {
+        let setup = PublisherSetup::of(cfg)?;
+        let period = (cfg.period_ms * 1e6).round() as Nanos;
+        let (opened_tx, opened_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+        let (queues_tx, queues_rx) = std::sync::mpsc::channel::<PubQueues>();
+        let (done_pub, stats_pub) = (done.clone(), stats.clone());
+        let handle = std::thread::Builder::new()
+            .name("sbw-pub".into())
+            .spawn(move || {
+                let mut p = match setup.open() {
+                    Ok(p) => {
+                        let _ = opened_tx.send(Ok(()));
+                        p
+                    }
+                    Err(e) => {
+                        let _ = opened_tx.send(Err(e));
+                        return Default::default();
+                    }
+                };
+                let Ok(mut q) = queues_rx.recv() else {
+                    return p.counters.clone();
+                };
+                publish_until_done(&mut p, &mut q, period, &done_pub, &stats_pub);
+                p.counters.clone()
+            })
+            .map_err(DaemonError::Thread)?;
+        match opened_rx.recv() {
+            Ok(Ok(())) => publisher = Some((queues_tx, handle)),
+            Ok(Err(e)) => {
+                telemetry_report.error = Some(e);
+                let _ = handle.join();
+            }
+            Err(_) => {
+                telemetry_report.error = Some("the publisher thread ended".to_string());
+                let _ = handle.join();
+            }
+        }
+    }
+    on_telemetry(&telemetry_report);
+    let built = build_engine(&with_telemetry(cfg, publisher.is_some()), run_for, false);
+    let (mut engine, consumers) = match built {
+        Ok(b) => b,
+        Err(e) => {
+            // the publisher thread sees its channel close and ends
+            if let Some((tx, h)) = publisher {
+                drop(tx);
+                let _ = h.join();
+            }
+            return Err(e);
+        }
+    };
+    let rt_cfg = cfg.rt.clone();
     let done_rt = done.clone();
     let Consumers {
         mut telemetry,
         mut events,
+        publish,
     } = consumers;
-    let stats = std::sync::Arc::new(LoopStats::default());
+    let publisher = match (publisher, publish) {
+        (Some((tx, h)), Some(q)) => {
+            let _ = tx.send(q);
+            Some(h)
+        }
+        (Some((tx, h)), None) => {
+            drop(tx);
+            let _ = h.join();
+            None
+        }
+        _ => None,
+    };
     let stats_rt = stats.clone();
     let logger = std::thread::Builder::new()
         .name("sbw-log".into())
@@ -617,6 +834,9 @@ pub fn run(
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
     let (received, events, trace_failed) = logger.join().unwrap_or_default();
+    if let Some(h) = publisher {
+        telemetry_report.published = h.join().unwrap_or_default();
+    }
     let (engine, stats, realtime, rt_problems) = match joined {
         Ok(r) => r?,
         Err(_) => {
@@ -627,5 +847,42 @@ pub fn run(
     };
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.trace_failed = trace_failed;
+    report.telemetry = telemetry_report;
     Ok(report)
+}
+
+/// The publisher thread's loop: wakes half a period after each of the
+/// loop's deadlines (absolute, `clock_nanosleep`; a late wake-up skips to
+/// the next), publishes what the loop queued, and after the loop is done
+/// publishes the rest.
+fn publish_until_done(
+    p: &mut crate::ipc::publish::StreamPublisher,
+    q: &mut crate::engine::PublishConsumers,
+    period: Nanos,
+    done: &core::sync::atomic::AtomicBool,
+    stats: &LoopStats,
+) {
+    let mut clock = crate::clock::RealClock;
+    let period = period.max(1);
+    loop {
+        let finished = done.load(Ordering::SeqCst);
+        p.publish_batch(q, || stats.timing_figures());
+        if finished {
+            break;
+        }
+        let now = clock.now();
+        let origin = stats.start_ns.load(Ordering::Relaxed);
+        let next = if origin == 0 {
+            now + period
+        } else {
+            // the loop's deadlines are origin + (k + 1) period
+            let base = origin + period + period / 2;
+            if now < base {
+                base
+            } else {
+                base + ((now - base) / period + 1) * period
+            }
+        };
+        clock.sleep_until(next);
+    }
 }

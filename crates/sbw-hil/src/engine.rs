@@ -29,7 +29,10 @@
 //!
 //! A tick ([`Engine::tick`]) never allocates, blocks, locks, formats text
 //! or panics: the queues are `rtrb` wait-free ring buffers allocated at
-//! construction, and a full queue drops the record and counts it.
+//! construction, and a full queue drops the record and counts it. With
+//! telemetry on (`EngineSettings::publish_capacity` > 0) every record and
+//! event is also pushed into a second pair of queues, read by the iceoryx2
+//! publisher thread (`crate::ipc::publish`); the tick never calls iceoryx2.
 
 use crate::backend::{self, Command, CommandKind, Drive, DriveSample, DriveState, Health};
 use crate::clock::Nanos;
@@ -135,6 +138,65 @@ pub enum Reason {
 }
 
 impl Reason {
+    /// The stable numeric code of the reason (the `reason` field of the
+    /// status stream, `sbw_msg::event::FAULT_BASE + code` on the `events`
+    /// service; docs/telemetry.md lists them). 0 is never a reason: it
+    /// means "none".
+    pub fn code(self) -> u32 {
+        match self {
+            Reason::EnableRequested => 1,
+            Reason::Started => 2,
+            Reason::EnableTimeout => 3,
+            Reason::StopRequested => 4,
+            Reason::DurationElapsed => 5,
+            Reason::ControllerFault(_) => 6,
+            Reason::OverrunEscalation => 7,
+            Reason::AngleJump => 8,
+            Reason::SteeringWheelLost => 9,
+            Reason::FrontAxleLost => 10,
+            Reason::DriveFault {
+                side: Side::SteeringWheel,
+                ..
+            } => 11,
+            Reason::DriveFault {
+                side: Side::FrontAxle,
+                ..
+            } => 12,
+            Reason::RampComplete => 13,
+            Reason::ImmediateStop => 14,
+        }
+    }
+
+    /// The detail that goes with [`Reason::code`]: the controller's fault
+    /// bits, a drive's error code, else 0.
+    pub fn detail(self) -> u32 {
+        match self {
+            Reason::ControllerFault(bits) => u32::from(bits),
+            Reason::DriveFault { code, .. } => code,
+            _ => 0,
+        }
+    }
+
+    /// Every reason code with its name, for docs and subscribers
+    /// (`REASON_NAMES[code]`; index 0 is "none").
+    pub const NAMES: [&'static str; 15] = [
+        "none",
+        "enable_requested",
+        "started",
+        "enable_timeout",
+        "stop_requested",
+        "duration_elapsed",
+        "controller_fault",
+        "overrun_escalation",
+        "angle_jump",
+        "steering_wheel_lost",
+        "front_axle_lost",
+        "steering_wheel_drive_fault",
+        "front_axle_drive_fault",
+        "ramp_complete",
+        "immediate_stop",
+    ];
+
     /// Whether this reason is a fault (as opposed to a requested stop).
     pub fn is_fault(self) -> bool {
         matches!(
@@ -172,6 +234,9 @@ pub struct Counters {
     pub telemetry_dropped: u64,
     /// Events dropped because the queue was full.
     pub events_dropped: u64,
+    /// Records the publisher's queue could not take (telemetry on, the
+    /// publisher thread behind).
+    pub publish_dropped: u64,
 }
 
 /// What the loop should do after a tick.
@@ -189,12 +254,32 @@ pub struct Consumers {
     pub telemetry: rtrb::Consumer<TickRecord>,
     /// State transitions.
     pub events: rtrb::Consumer<Event>,
+    /// The publisher's copies of both (telemetry on:
+    /// `EngineSettings::publish_capacity` > 0).
+    pub publish: Option<PublishConsumers>,
+}
+
+/// The consumer ends of the publisher's queues.
+pub struct PublishConsumers {
+    /// Per-tick records.
+    pub records: rtrb::Consumer<TickRecord>,
+    /// State transitions.
+    pub events: rtrb::Consumer<Event>,
+}
+
+/// The producer ends of the publisher's queues.
+struct PublishProducers {
+    records: rtrb::Producer<TickRecord>,
+    events: rtrb::Producer<Event>,
 }
 
 /// Record queue length: 4 s at 1 kHz.
 pub const TELEMETRY_CAPACITY: usize = 4096;
 /// Event queue length.
 pub const EVENT_CAPACITY: usize = 256;
+/// The publisher's record queue: 1 s at 1 kHz (it is drained every
+/// period; the simulated clock drains it every second of loop time).
+pub const PUBLISH_CAPACITY: usize = 1024;
 
 /// Why the engine could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -257,6 +342,9 @@ pub struct EngineSettings {
     /// ([`Engine::last_record`]), for a caller on the same thread (`sbw
     /// sim` reads it in place after every tick).
     pub record_capacity: usize,
+    /// Length of the publisher's record queue ([`PUBLISH_CAPACITY`] with
+    /// `[telemetry] enabled`); 0: no publisher queue, nothing is pushed.
+    pub publish_capacity: usize,
 }
 
 impl EngineSettings {
@@ -279,6 +367,11 @@ impl EngineSettings {
                     .as_ref()
                     .is_some_and(|c| c.mode == crate::backend::can::CanMode::Position),
             record_capacity: TELEMETRY_CAPACITY,
+            publish_capacity: if cfg.telemetry.enabled {
+                PUBLISH_CAPACITY
+            } else {
+                0
+            },
         }
     }
 }
@@ -345,6 +438,7 @@ pub struct Engine<W: Drive, A: Drive> {
     window_start: u64,
     stop_at_tick: Option<u64>,
     telemetry: Option<rtrb::Producer<TickRecord>>,
+    publish: Option<PublishProducers>,
     rec: TickRecord,
     has_record: bool,
     design_generation: u32,
@@ -404,6 +498,22 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         let (tp, tc) = rtrb::RingBuffer::new(settings.record_capacity.max(1));
         let tp = (settings.record_capacity > 0).then_some(tp);
         let (ep, ec) = rtrb::RingBuffer::new(EVENT_CAPACITY);
+        let (publish, publish_consumers) = if settings.publish_capacity > 0 {
+            let (rp, rc) = rtrb::RingBuffer::new(settings.publish_capacity);
+            let (ep, ec) = rtrb::RingBuffer::new(EVENT_CAPACITY);
+            (
+                Some(PublishProducers {
+                    records: rp,
+                    events: ep,
+                }),
+                Some(PublishConsumers {
+                    records: rc,
+                    events: ec,
+                }),
+            )
+        } else {
+            (None, None)
+        };
         let controller = Controller::from_design(design);
         let rec = TickRecord {
             tick: 0,
@@ -422,6 +532,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             outputs: Outputs::default(),
             wheel_command: Command::Idle,
             axle_command: None,
+            plant: None,
+            counters: Counters::default(),
         };
         let position_gains = Self::position_gains(&controller, settings.speed_kmh);
         Ok((
@@ -458,6 +570,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 window_overruns: 0,
                 window_start: 0,
                 telemetry: tp,
+                publish,
                 rec,
                 has_record: false,
                 design_generation: 0,
@@ -468,6 +581,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             Consumers {
                 telemetry: tc,
                 events: ec,
+                publish: publish_consumers,
             },
         ))
     }
@@ -563,6 +677,11 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         };
         if self.events.push(e).is_err() {
             self.counters.events_dropped += 1;
+        }
+        if let Some(p) = &mut self.publish {
+            if p.events.push(e).is_err() {
+                self.counters.events_dropped += 1;
+            }
         }
         if matches!(to, State::Fault | State::Stopping) {
             self.exit_reason = Some(reason);
@@ -685,9 +804,15 @@ impl<W: Drive, A: Drive> Engine<W, A> {
     /// Publishes this tick's record (built in place in `self.rec`): a copy
     /// into the queue when there is one.
     fn push_record(&mut self) {
+        self.rec.counters = self.counters;
         if let Some(q) = &mut self.telemetry {
             if q.push(self.rec).is_err() {
                 self.counters.telemetry_dropped += 1;
+            }
+        }
+        if let Some(p) = &mut self.publish {
+            if p.records.push(self.rec).is_err() {
+                self.counters.publish_dropped += 1;
             }
         }
         self.has_record = true;
@@ -763,6 +888,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         if let Some(Ok(s)) = ar {
             self.axle_sample = s;
         }
+        // the simulated plant's truth at the read (a real drive has none)
+        let plant = self.axle.plant_truth();
         // every field of the record, written in place (no temporary: the
         // record is a kilobyte)
         let rec = &mut self.rec;
@@ -782,6 +909,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         rec.outputs = Outputs::default();
         rec.wheel_command = Command::Idle;
         rec.axle_command = None;
+        rec.plant = plant;
+        rec.counters = self.counters;
         // a field added to the record must be written above: this pattern
         // names them all, so it stops compiling until it is
         let TickRecord {
@@ -801,6 +930,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             outputs: _,
             wheel_command: _,
             axle_command: _,
+            plant: _,
+            counters: _,
         } = rec;
         match wheel_health {
             Health::Lost | Health::DriveFault(_) => {

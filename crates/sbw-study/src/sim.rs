@@ -196,6 +196,8 @@ impl Simulation {
             axle_position: false,
             // no queue: the hook reads the engine's last record in place
             record_capacity: 0,
+            // no publisher: a study publishes nothing
+            publish_capacity: 0,
         };
         let (mut engine, consumers) = Engine::new(design, settings, wheel, axle)?;
         engine.start()?;

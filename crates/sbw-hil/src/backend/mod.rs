@@ -201,6 +201,24 @@ pub trait Drive: Send {
     fn bus_report(&self) -> Option<can::BusReport> {
         None
     }
+    /// What a simulated plant really does (its yaw rate, sideslip and
+    /// self-aligning torque), for telemetry; `None` for a real drive, which
+    /// measures none of it. Called every tick: must not allocate or block.
+    fn plant_truth(&self) -> Option<PlantTruth> {
+        None
+    }
+}
+
+/// The vehicle's truth a simulated front axle knows and a bench does not
+/// measure.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlantTruth {
+    /// Yaw rate, rad/s.
+    pub yaw_rate: f64,
+    /// Sideslip at the centre of gravity, rad.
+    pub sideslip: f64,
+    /// Self-aligning torque on the road wheels, Nm.
+    pub aligning_torque: f64,
 }
 
 impl<D: Drive + ?Sized> Drive for Box<D> {
@@ -224,6 +242,9 @@ impl<D: Drive + ?Sized> Drive for Box<D> {
     }
     fn bus_report(&self) -> Option<can::BusReport> {
         (**self).bus_report()
+    }
+    fn plant_truth(&self) -> Option<PlantTruth> {
+        (**self).plant_truth()
     }
 }
 

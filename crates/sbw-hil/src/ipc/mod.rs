@@ -10,6 +10,9 @@
 //! and allocate (`Publisher::send` updates its connections), so the loop
 //! hands its records to a publisher thread through a wait-free queue.
 
+pub mod publish;
+pub mod subscribe;
+
 use core::fmt::Debug;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};

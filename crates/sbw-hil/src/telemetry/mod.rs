@@ -9,7 +9,9 @@
 //! stepped with `inputs` gives `outputs` to the bit; and the raw samples,
 //! their health, the commands sent, the wake time and the tick's timing.
 
-use crate::backend::{Command, DriveSample, Health};
+pub mod samples;
+
+use crate::backend::{Command, DriveSample, Health, PlantTruth};
 use crate::clock::Nanos;
 use sbw_control::{ControllerState, Inputs, Outputs};
 
@@ -64,6 +66,12 @@ pub struct TickRecord {
     /// The command sent to the front axle (`None`: nothing sent, the axle
     /// is lost or faulted).
     pub axle_command: Option<Command>,
+    /// The simulated plant's truth at this tick's read
+    /// ([`crate::backend::Drive::plant_truth`]; `None` on real hardware).
+    pub plant: Option<PlantTruth>,
+    /// The engine's counters at the end of the tick (the status stream
+    /// reads them from here, off the real-time thread).
+    pub counters: crate::engine::Counters,
 }
 
 /// Engine states, as numbers in [`TickRecord::state`].

@@ -342,6 +342,10 @@ macro_rules! sim_drive {
                 self.advance(n, run);
                 exec.map(|_| ())
             }
+
+            fn plant_truth(&self) -> Option<crate::backend::PlantTruth> {
+                self.plant_truth_of()
+            }
         }
     };
 }
@@ -437,6 +441,13 @@ impl SimWheel {
 }
 
 sim_drive!(SimWheel, "sim wheel");
+
+impl SimWheel {
+    /// The steering wheel knows no vehicle truth.
+    fn plant_truth_of(&self) -> Option<crate::backend::PlantTruth> {
+        None
+    }
+}
 
 impl SimWheel {
     /// The measurement, bus voltage and optional sensors a read returns.
@@ -577,6 +588,18 @@ impl SimAxle {
 }
 
 sim_drive!(SimAxle, "sim axle");
+
+impl SimAxle {
+    /// The vehicle's truth after the last period.
+    fn plant_truth_of(&self) -> Option<crate::backend::PlantTruth> {
+        let o = self.plant.outputs();
+        Some(crate::backend::PlantTruth {
+            yaw_rate: o.yaw_rate,
+            sideslip: o.sideslip,
+            aligning_torque: o.aligning_torque,
+        })
+    }
+}
 
 impl SimAxle {
     /// The measurement, bus voltage and optional sensors a read returns.
