@@ -32,6 +32,7 @@ mod gains_cmd;
 mod model_cmd;
 mod observer_cmd;
 mod sim_cmd;
+mod telemetry_cmd;
 
 /// Steer-by-wire force-feedback control daemon and tools.
 #[derive(Debug, Parser)]
@@ -65,6 +66,9 @@ enum Command {
     MotorSim(can_cmd::MotorSimArgs),
     /// CAN bring-up: decode live traffic, find nodes by heartbeat.
     Can(can_cmd::CanArgs),
+    /// Subscribe to a daemon's live streams (iceoryx2): a live view, CSV
+    /// rows, drops and receive latency (docs/telemetry.md).
+    Telemetry(telemetry_cmd::TelemetryArgs),
 }
 
 /// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
@@ -210,6 +214,7 @@ fn main() -> std::process::ExitCode {
         Command::Config(a) => Some(daemon_cmd::config(a).context("sbw config")),
         Command::MotorSim(a) => Some(can_cmd::motor_sim(a).context("sbw motor-sim")),
         Command::Can(a) => Some(can_cmd::can(a).context("sbw can")),
+        Command::Telemetry(a) => Some(telemetry_cmd::telemetry(a).context("sbw telemetry")),
         _ => None,
     };
     if let Some(r) = coded {
@@ -222,7 +227,11 @@ fn main() -> std::process::ExitCode {
         };
     }
     let result: Result<()> = match cli.command {
-        Command::Daemon(_) | Command::Config(_) | Command::MotorSim(_) | Command::Can(_) => Ok(()),
+        Command::Daemon(_)
+        | Command::Config(_)
+        | Command::MotorSim(_)
+        | Command::Can(_)
+        | Command::Telemetry(_) => Ok(()),
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
         Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),
