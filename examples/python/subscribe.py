@@ -8,7 +8,8 @@ shortest round-trip form, so a reader recovers the exact f64).
 
 It opens (or creates) the services with the settings of sbw_msg.py, so it
 may start before the daemon and keeps receiving from a restarted one.
-Exits after --for seconds, or after --ticks torque samples.
+Exits after --for seconds, after --ticks torque samples, or with
+--until-stopped once a status sample says the daemon stopped.
 """
 
 import argparse
@@ -29,9 +30,10 @@ def main():
     ap.add_argument("--prefix", default="sbw/default")
     ap.add_argument("--for", dest="seconds", type=float, default=10.0)
     ap.add_argument("--ticks", type=int, default=0, help="stop after this many torque samples")
+    ap.add_argument("--until-stopped", action="store_true", help="stop when the status says stopped")
     args = ap.parse_args()
 
-    iox2.set_log_level_from_env_or(iox2.LogLevel.Warn)
+    iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().name(iox2.NodeName.new("sbw-python")).create(iox2.ServiceType.Ipc)
     subs = {}
     for suffix in (sbw_msg.TORQUE, sbw_msg.ANGLE, sbw_msg.STATUS):
@@ -48,7 +50,8 @@ def main():
 
     end = time.monotonic() + args.seconds
     torque = 0
-    while time.monotonic() < end and (args.ticks == 0 or torque < args.ticks):
+    stopped = False
+    while time.monotonic() < end and (args.ticks == 0 or torque < args.ticks) and not stopped:
         # wake on the daemon's "new samples" event (at most 50 ms asleep)
         listener.timed_wait(iox2.Duration.from_millis(50))
         for suffix, sub in subs.items():
@@ -60,6 +63,8 @@ def main():
                 out.write(",".join([suffix] + [repr(v) for v in fields(data)]) + "\n")
                 if suffix == sbw_msg.TORQUE:
                     torque += 1
+                if suffix == sbw_msg.STATUS and sbw_msg.STATE_NAMES[data.state] == "stopped":
+                    stopped = True
         out.flush()
     return 0
 

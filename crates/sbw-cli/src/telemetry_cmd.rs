@@ -66,6 +66,9 @@ pub(crate) struct TelemetryArgs {
     /// Busy-poll, or wait on the `samples` event.
     #[arg(long, value_enum, default_value = "event")]
     wait: WaitMode,
+    /// End once a status sample says the daemon stopped (or `--for`).
+    #[arg(long)]
+    until_stopped: bool,
     /// Print the exit summary as one JSON line on stderr too.
     #[arg(long)]
     json: bool,
@@ -325,7 +328,13 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
         lp.push(recv.saturating_sub(published));
         lt.push(recv.saturating_sub(stamp));
     };
+    let stopped = |s: &Option<StatusSample>| {
+        s.is_some_and(|s| STATE_NAMES.get(s.state as usize) == Some(&"stopped"))
+    };
     while !over(&watch) {
+        if a.until_stopped && stopped(&last_s) {
+            break;
+        }
         let mut got = 0u64;
         row.clear();
         while let Some(t) = sub.torque() {
