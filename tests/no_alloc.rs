@@ -7,7 +7,9 @@
 //! fault, late frames on either side, a lost wheel, a lost axle, drive
 //! faults, a NaN and an angle jump from a sensor, one and two stop
 //! requests, and a full telemetry queue (it is never drained while
-//! counting). Everything is built before counting starts.
+//! counting). Everything is built before counting starts. A second test
+//! runs the loop with telemetry on, a live publisher thread and a
+//! connected subscriber.
 
 use sbw_control::controller::MAX_GAP_TICKS;
 use sbw_hil::{
@@ -311,4 +313,65 @@ fn the_can_drive_allocates_nothing_per_tick() {
     let n = counted(&mut e, &mut clock, &NoStop);
     assert_eq!(n, 0, "lost wheel");
     assert_eq!(e.exit_reason(), Some(Reason::SteeringWheelLost));
+}
+
+/// With telemetry on and a subscriber connected, the loop's thread still
+/// allocates nothing: the engine only pushes into the publisher's queues,
+/// and the publisher thread (`ipc::publish::StreamPublisher`, as
+/// `daemon::run`'s `sbw-pub`) does every iceoryx2 call, the connection
+/// update that maps the subscriber's memory included, on its own thread.
+#[test]
+fn the_loop_allocates_nothing_with_a_live_publisher_and_subscriber() {
+    use core::sync::atomic::{AtomicBool, Ordering};
+    use sbw_hil::ipc::{publish::StreamPublisher, subscribe::StreamSubscriber};
+    use sbw_hil::telemetry::samples::Converter;
+    let cfg = DaemonConfig::builtin_default();
+    assert!(cfg.telemetry.enabled);
+    let prefix = format!("sbw/test-{}-no-alloc", std::process::id());
+    let (w, a) = drives(&cfg);
+    let (mut e, mut c) = engine_over(&cfg, Some(3.0), w, a);
+    let mut queues = c
+        .publish
+        .take()
+        .expect("telemetry on: the publisher's queues");
+    let sub = StreamSubscriber::open("sbw-test-sub", &prefix).expect("subscriber");
+    let done = std::sync::Arc::new(AtomicBool::new(false));
+    let done_pub = done.clone();
+    let p = prefix.clone();
+    let publisher = std::thread::spawn(move || {
+        let mut p = StreamPublisher::open("sbw-test-pub", &p, Converter::new(0.1, 80.0), 100)
+            .expect("publisher");
+        loop {
+            let finished = done_pub.load(Ordering::SeqCst);
+            p.publish_batch(&mut queues, Default::default);
+            if finished {
+                break;
+            }
+            sbw_hil::clock::idle_ms(1);
+        }
+        p.counters.clone()
+    });
+    e.start().unwrap();
+    // the loop on the simulated clock in slices of 200 ticks, so that the
+    // publisher keeps up; the subscriber reads between slices
+    let stats = Box::new(LoopStats::default());
+    let mut clock = SimClock::new();
+    let mut total = 0;
+    let mut got = 0;
+    while e.state() != State::Stopped {
+        let until = sbw_hil::daemon::UntilTick(core::cell::Cell::new(0), 200);
+        let ((), n) = allocations(|| run_loop(&mut e, &mut clock, &until, &stats, &mut |_| {}));
+        total += n;
+        // let the publisher drain (this thread is not watched here)
+        sbw_hil::clock::idle_ms(20);
+        while sub.torque().is_some() {
+            got += 1;
+        }
+    }
+    done.store(true, Ordering::SeqCst);
+    let counters = publisher.join().unwrap();
+    assert_eq!(total, 0, "allocations on the loop's thread");
+    assert!(counters.records >= 3000, "published: {counters:?}");
+    assert_eq!(e.counters().publish_dropped, 0);
+    assert!(got >= 1000, "the subscriber received {got}");
 }
