@@ -108,7 +108,7 @@ fn lines_after(child: &mut Child, ready: &str) -> std::sync::mpsc::Receiver<Stri
             }
         }
     });
-    let deadline = std::time::Duration::from_secs(60);
+    let deadline = core::time::Duration::from_secs(60);
     loop {
         let l = rx
             .recv_timeout(deadline)
@@ -132,7 +132,7 @@ fn stderr_until(child: &mut Child, what: &str) -> std::sync::mpsc::Receiver<Stri
     });
     loop {
         let l = rx
-            .recv_timeout(std::time::Duration::from_secs(60))
+            .recv_timeout(core::time::Duration::from_secs(60))
             .unwrap_or_else(|e| panic!("waiting for {what:?} on stderr: {e}"));
         if l.contains(what) {
             return rx;
