@@ -735,7 +735,7 @@ impl Clock for Periodic {
     }
     fn sleep_until(&mut self, t: Nanos) {
         self.n += 1;
-        if self.n % self.every == 0 {
+        if self.n.is_multiple_of(self.every) {
             self.inner.stall_once = 950_000;
         }
         self.inner.sleep_until(t);
@@ -1906,7 +1906,7 @@ impl Clock for RepeatedStalls {
     }
     fn sleep_until(&mut self, t: Nanos) {
         self.sleeps += 1;
-        if self.sleeps % self.every == 0 {
+        if self.sleeps.is_multiple_of(self.every) {
             self.inner.stall_once = self.stall;
         }
         self.inner.sleep_until(t)

@@ -257,7 +257,7 @@ fn zoh_vs_rk4_per_state<const N: usize, const M: usize>(
 }
 
 fn square_wave(k: usize, period_ticks: usize, amp: f64) -> f64 {
-    if (k / period_ticks) % 2 == 0 {
+    if (k / period_ticks).is_multiple_of(2) {
         amp
     } else {
         -amp
