@@ -39,6 +39,8 @@ pub enum Kind {
     F64,
     /// A fixed-size byte string (NUL-padded UTF-8).
     Bytes,
+    /// A fixed-size array of `f64` (its length: the field's size / 8).
+    F64Array,
 }
 
 impl Kind {
@@ -49,6 +51,7 @@ impl Kind {
             Kind::U64 => "u64",
             Kind::F64 => "f64",
             Kind::Bytes => "bytes",
+            Kind::F64Array => "f64[]",
         }
     }
 }
@@ -70,6 +73,9 @@ impl Scalar for f64 {
 }
 impl<const N: usize> Scalar for [u8; N] {
     const KIND: Kind = Kind::Bytes;
+}
+impl<const N: usize> Scalar for [f64; N] {
+    const KIND: Kind = Kind::F64Array;
 }
 
 /// One field of a layout.
@@ -460,6 +466,8 @@ impl StatusSample {
 }
 
 zeroed_default!(TorqueSample, AngleSample, StatusSample);
+
+pub mod tune;
 
 #[cfg(test)]
 mod tests {
