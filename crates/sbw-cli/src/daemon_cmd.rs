@@ -180,11 +180,15 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     let result = daemon::run(
         &cfg,
         run_for,
-        |e| {
-            eprintln!(
+        |e| match e.reason {
+            sbw_hil::engine::Reason::Retuned { generation, key } => eprintln!(
+                "sbw daemon: tick {}: tuned {key} (design generation {generation})",
+                e.tick
+            ),
+            _ => eprintln!(
                 "sbw daemon: tick {}: {:?} -> {:?} ({:?})",
                 e.tick, e.from, e.to, e.reason
-            )
+            ),
         },
         on_stats,
         move |st| {
@@ -356,6 +360,7 @@ fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
             "rt_problems": report.rt_problems,
             "events": report.events,
             "telemetry_received": report.telemetry_received,
+            "tuning": report.tuning,
         });
         crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"))?;
     }

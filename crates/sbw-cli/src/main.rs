@@ -32,6 +32,7 @@ mod gains_cmd;
 mod model_cmd;
 mod observer_cmd;
 mod sim_cmd;
+mod tune_cmd;
 
 /// Steer-by-wire force-feedback control daemon and tools.
 #[derive(Debug, Parser)]
@@ -65,6 +66,8 @@ enum Command {
     MotorSim(can_cmd::MotorSimArgs),
     /// CAN bring-up: decode live traffic, find nodes by heartbeat.
     Can(can_cmd::CanArgs),
+    /// Live tuning of a running daemon: `sbw tune KEY VALUE...`, `--list`.
+    Tune(tune_cmd::TuneArgs),
 }
 
 /// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
@@ -87,6 +90,9 @@ pub(crate) mod exit {
     /// a node that sends no heartbeat or encoder estimate, a drive another
     /// process drives.
     pub(crate) const NO_DRIVE: u8 = 6;
+    /// No daemon answers: `sbw tune` finds no tuning service under the
+    /// prefix (no daemon, or its tuning disabled), or no answer in time.
+    pub(crate) const NO_DAEMON: u8 = 7;
     /// Usage: unknown or missing arguments, arguments that do not go
     /// together (sysexits' EX_USAGE).
     pub(crate) const USAGE: u8 = 64;
@@ -135,7 +141,7 @@ pub(crate) fn daemon_error_code(e: &sbw_hil::daemon::DaemonError) -> u8 {
         E::Preset(_) | E::Param(_) => exit::BAD_INPUT,
         E::Engine(e) => engine_error_code(e),
         E::NoRealTime(_) => exit::NO_RT,
-        E::Thread(_) | E::Trace { .. } => exit::RUNTIME,
+        E::Thread(_) | E::Trace { .. } | E::Tuning(_) => exit::RUNTIME,
         E::CanOpen(_) | E::CanConnect(_) | E::Locked(_) => exit::NO_DRIVE,
     }
 }
@@ -210,6 +216,7 @@ fn main() -> std::process::ExitCode {
         Command::Config(a) => Some(daemon_cmd::config(a).context("sbw config")),
         Command::MotorSim(a) => Some(can_cmd::motor_sim(a).context("sbw motor-sim")),
         Command::Can(a) => Some(can_cmd::can(a).context("sbw can")),
+        Command::Tune(a) => Some(tune_cmd::run(a).context("sbw tune")),
         _ => None,
     };
     if let Some(r) = coded {
@@ -222,7 +229,11 @@ fn main() -> std::process::ExitCode {
         };
     }
     let result: Result<()> = match cli.command {
-        Command::Daemon(_) | Command::Config(_) | Command::MotorSim(_) | Command::Can(_) => Ok(()),
+        Command::Daemon(_)
+        | Command::Config(_)
+        | Command::MotorSim(_)
+        | Command::Can(_)
+        | Command::Tune(_) => Ok(()),
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
         Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),

@@ -314,6 +314,9 @@ pub enum DaemonError {
     /// Another process drives that drive.
     #[error("{0}")]
     Locked(#[from] crate::lock::LockError),
+    /// The live-tuning service did not start.
+    #[error("live tuning: {0}")]
+    Tuning(#[from] crate::tuning::server::ServeError),
     /// The trace file could not be created.
     #[error("--trace {path}: {error}")]
     Trace {
@@ -351,6 +354,8 @@ pub struct RunReport {
     pub axle_bus: Option<BusReport>,
     /// Trace rows that could not be written.
     pub trace_failed: u64,
+    /// Every applied live-tuning change, in order (docs/tuning.md).
+    pub tuning: Vec<crate::tuning::TuneChange>,
 }
 
 impl RunReport {
@@ -376,6 +381,7 @@ impl RunReport {
             wheel_bus: engine.wheel().bus_report(),
             axle_bus: engine.axle().bus_report(),
             trace_failed: 0,
+            tuning: Vec::new(),
         }
     }
 }
@@ -486,6 +492,36 @@ impl StopSource for UntilTick {
     }
 }
 
+/// Starts live tuning when the configuration asks for it (`[telemetry]
+/// enabled` and `tuning`): links the engine to a new `sbw-tune` thread
+/// serving `<prefix>/tune`, which runs until `done` is set and returns
+/// the applied changes. `None`: tuning is off.
+pub fn start_tuning<W: Drive, A: Drive>(
+    cfg: &DaemonConfig,
+    engine: &mut Engine<W, A>,
+    done: std::sync::Arc<core::sync::atomic::AtomicBool>,
+) -> Result<Option<std::thread::JoinHandle<Vec<crate::tuning::TuneChange>>>, DaemonError> {
+    use crate::tuning::{link, server, Tuner};
+    let t = &cfg.telemetry;
+    if !(t.enabled && t.tuning) {
+        return Ok(None);
+    }
+    let params = crate::load_preset(&cfg.preset)?;
+    let (outbox, inbox) = link::design_link();
+    let svc = server::Service {
+        tuner: Tuner::new(&params, engine.controller().config(), engine.dt()),
+        outbox,
+        done,
+        clock: crate::clock::Stopwatch::start(),
+        changes: Vec::new(),
+        // the engine's `Retuned` event is the log line (the consumer prints it)
+        on_change: Box::new(|_| {}),
+    };
+    let handle = server::spawn(&t.prefix, svc)?;
+    engine.attach_tuning(inbox);
+    Ok(Some(handle))
+}
+
 /// Called from the consumer thread with the loop's live timing figures.
 pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 
@@ -507,6 +543,16 @@ pub fn run(
     let rt_cfg = cfg.rt.clone();
     let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
     let done_rt = done.clone();
+    let tuning = start_tuning(cfg, &mut engine, done.clone())?;
+    // however `run` returns, the tuning thread ends
+    struct SetOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
+    impl Drop for SetOnDrop {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::SeqCst);
+        }
+    }
+    let _release_tuning = SetOnDrop(done.clone());
+    let done_tuning = done.clone();
     let Consumers {
         mut telemetry,
         mut events,
@@ -617,6 +663,10 @@ pub fn run(
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
     let (received, events, trace_failed) = logger.join().unwrap_or_default();
+    done_tuning.store(true, Ordering::SeqCst);
+    let changes = tuning
+        .map(|h| h.join().unwrap_or_default())
+        .unwrap_or_default();
     let (engine, stats, realtime, rt_problems) = match joined {
         Ok(r) => r?,
         Err(_) => {
@@ -627,5 +677,6 @@ pub fn run(
     };
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.trace_failed = trace_failed;
+    report.tuning = changes;
     Ok(report)
 }

@@ -132,6 +132,14 @@ pub enum Reason {
     RampComplete,
     /// A second signal: stop now, zero torque.
     ImmediateStop,
+    /// Not a transition (`from == to`): a live-tuning change was swapped
+    /// in before this tick's step (docs/tuning.md).
+    Retuned {
+        /// The design generation it made.
+        generation: u32,
+        /// The tuned key.
+        key: &'static str,
+    },
 }
 
 impl Reason {
@@ -351,6 +359,7 @@ pub struct Engine<W: Drive, A: Drive> {
     events: rtrb::Producer<Event>,
     counters: Counters,
     exit_reason: Option<Reason>,
+    tuning: Option<crate::tuning::link::DesignInbox>,
 }
 
 impl<W: Drive, A: Drive> Engine<W, A> {
@@ -464,6 +473,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 events: ep,
                 counters: Counters::default(),
                 exit_reason: None,
+                tuning: None,
             },
             Consumers {
                 telemetry: tc,
@@ -499,6 +509,51 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         self.position_gains = Self::position_gains(&self.controller, self.s.speed_kmh);
         self.design_generation = self.design_generation.wrapping_add(1);
         Ok(old)
+    }
+
+    /// Attaches the loop's end of a live-tuning link
+    /// ([`crate::tuning::link::design_link`]): from then on every tick
+    /// first takes a waiting design, if any, swaps it in and answers with
+    /// the tick and the old design.
+    pub fn attach_tuning(&mut self, inbox: crate::tuning::link::DesignInbox) {
+        self.tuning = Some(inbox);
+    }
+
+    /// Takes a waiting tuned design at the tick boundary: wait-free (one
+    /// failed pop when there is none), no allocation (the design moves
+    /// through preallocated slots, the old one moves back out).
+    fn take_tuned_design(&mut self) {
+        let Some(r) = self.tuning.as_mut().and_then(|l| l.rx.pop().ok()) else {
+            return;
+        };
+        let new = r.design;
+        let result = match self.swap_design(new) {
+            Ok(old) => {
+                let e = Event {
+                    tick: self.tick,
+                    from: self.state,
+                    to: self.state,
+                    reason: Reason::Retuned {
+                        generation: self.design_generation,
+                        key: r.key,
+                    },
+                };
+                if self.events.push(e).is_err() {
+                    self.counters.events_dropped += 1;
+                }
+                Ok(old)
+            }
+            Err(err) => Err((new, err)),
+        };
+        let applied = crate::tuning::link::Applied {
+            tick: self.tick,
+            generation: self.design_generation,
+            result,
+        };
+        if let Some(l) = self.tuning.as_mut() {
+            // one slot, emptied by the tuning thread before it sends again
+            let _ = l.tx.push(applied);
+        }
     }
 
     /// How many designs have been swapped in (0: the one built with).
@@ -722,6 +777,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         if self.state == State::Stopped {
             return Flow::Done;
         }
+        // the tick boundary: a tuned design, if one waits
+        self.take_tuned_design();
         if self.state == State::Init {
             // not started: nothing may move
             return Flow::Continue;

@@ -21,5 +21,6 @@ pub mod notify;
 pub mod preset;
 pub mod rt;
 pub mod telemetry;
+pub mod tuning;
 
 pub use preset::{load_preset, PresetError, BUILTIN_PRESETS};

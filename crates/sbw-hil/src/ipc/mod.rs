@@ -12,7 +12,8 @@
 
 use core::fmt::Debug;
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+use sbw_msg::tune::{settings as tune_settings, TuneRequest, TuneResponse};
 use sbw_msg::{service, Message};
 
 /// The iceoryx2 service flavour: inter-process, each port used by one
@@ -98,4 +99,50 @@ pub fn events(
         .event_id_max_value(service::EVENT_ID_MAX)
         .open_or_create()
         .map_err(|e| IpcError::new(format!("event service {name}"), e))
+}
+
+/// The request-response service of live tuning, `<prefix>/tune`
+/// (`sbw_msg::tune`), with the settings of `sbw_msg::tune::settings`.
+/// The daemon's tuning thread creates it (`create = true`: open or
+/// create); a client only opens it (`create = false`), so a daemon that
+/// does not serve tuning gives [`TuneOpenError::Absent`].
+pub fn tune(
+    node: &Node<Ipc>,
+    prefix: &str,
+    create: bool,
+) -> Result<request_response::PortFactory<Ipc, TuneRequest, (), TuneResponse, ()>, TuneOpenError> {
+    let name = service_name(prefix, sbw_msg::tune::SERVICE)?;
+    let b = node
+        .service_builder(&name)
+        .request_response::<TuneRequest, TuneResponse>()
+        .enable_safe_overflow_for_requests(false)
+        .enable_safe_overflow_for_responses(false)
+        .max_active_requests_per_client(tune_settings::MAX_ACTIVE_REQUESTS_PER_CLIENT)
+        .max_response_buffer_size(tune_settings::MAX_RESPONSE_BUFFER)
+        .max_servers(tune_settings::MAX_SERVERS)
+        .max_clients(tune_settings::MAX_CLIENTS)
+        .max_nodes(tune_settings::MAX_NODES);
+    if create {
+        b.open_or_create()
+            .map_err(|e| IpcError::new(format!("service {name}"), e).into())
+    } else {
+        b.open().map_err(|e| {
+            use iceoryx2::service::builder::request_response::RequestResponseOpenError as E;
+            match e {
+                E::DoesNotExist => TuneOpenError::Absent(name.to_string()),
+                e => IpcError::new(format!("service {name}"), e).into(),
+            }
+        })
+    }
+}
+
+/// Why the tuning service could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum TuneOpenError {
+    /// No daemon serves it.
+    #[error("no daemon serves {0}: none runs with this prefix, or its tuning is disabled ([telemetry] enabled = false or tuning = false)")]
+    Absent(String),
+    /// Anything else.
+    #[error("{0}")]
+    Ipc(#[from] IpcError),
 }
