@@ -18,7 +18,7 @@ pub(crate) struct TuneArgs {
     key: Option<String>,
     /// The new value(s): one, or six for `schedule` (the bands' k_feel,
     /// then their max_torque_error).
-    #[arg(allow_negative_numbers = true)]
+    #[arg(allow_hyphen_values = true)]
     values: Vec<f64>,
     /// List every key: current values, ranges, step rules.
     #[arg(long)]

@@ -462,35 +462,47 @@ impl Stability {
     }
 }
 
-/// The spectral radius of each designed torque loop, from the design's own
-/// model and gain (`Ad - Bd [K_i, -K_z]`); refused (named) at or above 1.
-/// The wheel-sync and observer designs are not tunable: no key changes
-/// them (their stability on the plant is tested in sbw-control).
-pub fn check_stable(key: Key, d: &Design) -> Result<Stability, TuneError> {
-    use nalgebra::RowVector2;
-    let rho = |g: &sbw_control::torque_loop::TorqueLoopGains| {
-        let cl = g.ad - g.bd * RowVector2::new(g.k_i, -g.k_z);
-        sbw_control::lqr::spectral_radius(&cl).unwrap_or(f64::NAN)
-    };
-    const STAGES: [&str; 3] = ["torque_loop[0]", "torque_loop[1]", "torque_loop[2]"];
-    let loops = d.torque_loop_designs();
-    let s = Stability {
-        torque_loops: [rho(&loops[0]), rho(&loops[1]), rho(&loops[2])],
-        fixed_loop: rho(d.fixed_torque_loop_design()),
-    };
-    for (stage, r) in STAGES
-        .iter()
-        .zip(s.torque_loops)
-        .chain(core::iter::once((&"torque_loop.fixed", s.fixed_loop)))
-    {
-        if r.is_nan() || r >= 1.0 {
-            return Err(TuneError::Unstable {
-                key,
-                stage,
-                rho: r,
-            });
+/// The closed-loop spectral radius of a designed torque loop, from its
+/// own model and gain: `Ad - Bd [K_i, -K_z]` (NaN: the eigenvalue
+/// iteration did not converge).
+pub fn torque_loop_rho(g: &sbw_control::torque_loop::TorqueLoopGains) -> f64 {
+    let cl = g.ad - g.bd * nalgebra::RowVector2::new(g.k_i, -g.k_z);
+    sbw_control::lqr::spectral_radius(&cl).unwrap_or(f64::NAN)
+}
+
+/// Refuses (naming the loop) any radius at or above 1, or NaN.
+pub fn judge(key: Key, radii: &[(&'static str, f64)]) -> Result<(), TuneError> {
+    for &(stage, rho) in radii {
+        if rho.is_nan() || rho >= 1.0 {
+            return Err(TuneError::Unstable { key, stage, rho });
         }
     }
+    Ok(())
+}
+
+/// The spectral radius of each designed torque loop
+/// ([`torque_loop_rho`]); refused (named) at or above 1. The wheel-sync
+/// and observer designs are not tunable: no key changes them (their
+/// stability on the plant is tested in sbw-control).
+pub fn check_stable(key: Key, d: &Design) -> Result<Stability, TuneError> {
+    let loops = d.torque_loop_designs();
+    let s = Stability {
+        torque_loops: [
+            torque_loop_rho(&loops[0]),
+            torque_loop_rho(&loops[1]),
+            torque_loop_rho(&loops[2]),
+        ],
+        fixed_loop: torque_loop_rho(d.fixed_torque_loop_design()),
+    };
+    judge(
+        key,
+        &[
+            ("torque_loop[0]", s.torque_loops[0]),
+            ("torque_loop[1]", s.torque_loops[1]),
+            ("torque_loop[2]", s.torque_loops[2]),
+            ("torque_loop.fixed", s.fixed_loop),
+        ],
+    )?;
     Ok(s)
 }
 
