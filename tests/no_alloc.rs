@@ -312,3 +312,52 @@ fn the_can_drive_allocates_nothing_per_tick() {
     assert_eq!(n, 0, "lost wheel");
     assert_eq!(e.exit_reason(), Some(Reason::SteeringWheelLost));
 }
+
+#[test]
+fn a_live_tuning_swap_allocates_nothing() {
+    use sbw_hil::tuning::{
+        link::{design_link, Retune},
+        Key, Tuner,
+    };
+    let cfg = DaemonConfig::builtin_default();
+    let params = sbw_tests::preset(&cfg.preset);
+    let dt = cfg.period_ms * 1e-3;
+    let (w, a) = drives(&cfg);
+    let (mut e, _c) = engine_over(&cfg, Some(3.0), w, a);
+    let (mut outbox, inbox) = design_link();
+    e.attach_tuning(inbox);
+    e.start().unwrap();
+    let mut clock = SimClock::new();
+    let pause = |n| sbw_hil::daemon::UntilTick(core::cell::Cell::new(0), n);
+    assert_eq!(counted(&mut e, &mut clock, &pause(1000)), 0, "running");
+    // designed off the loop, before counting: the schedule table (LQR
+    // re-run) and then the torque limit
+    let tuner = Tuner::new(&params, e.controller().config(), dt);
+    let mut v = Key::Schedule.get(tuner.current());
+    v[1] += 0.1;
+    v[4] -= 0.1;
+    let first = tuner.prepare(Key::Schedule, &v, 0.0).unwrap();
+    outbox
+        .send(Retune {
+            design: first.design,
+            key: "schedule",
+        })
+        .unwrap();
+    // the swap happens inside the counted ticks
+    assert_eq!(counted(&mut e, &mut clock, &pause(500)), 0, "a swap");
+    let applied = outbox.answer().expect("applied");
+    assert_eq!(applied.tick, 1000);
+    assert!(applied.result.is_ok());
+    let second = tuner.prepare(Key::MaxTorque, &[10.0], 0.0).unwrap();
+    outbox
+        .send(Retune {
+            design: second.design,
+            key: "envelope.max_torque",
+        })
+        .unwrap();
+    // a second swap, then the run to its end (stop, ramp)
+    assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "a second swap and the stop");
+    assert_eq!(outbox.answer().expect("applied").generation, 2);
+    assert_eq!(e.design_generation(), 2);
+    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+}
