@@ -356,7 +356,11 @@ fn a_live_tuning_swap_allocates_nothing() {
         })
         .unwrap();
     // a second swap, then the run to its end (stop, ramp)
-    assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "a second swap and the stop");
+    assert_eq!(
+        counted(&mut e, &mut clock, &NoStop),
+        0,
+        "a second swap and the stop"
+    );
     assert_eq!(outbox.answer().expect("applied").generation, 2);
     assert_eq!(e.design_generation(), 2);
     assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));

@@ -52,12 +52,29 @@ fn a_change_applied_at_tick_n_runs_the_new_design_from_n_bit_for_bit() {
             key: "schedule",
         })
         .expect("slot free");
-    let rest_a = run_recorded(&mut a, &mut ca, &mut clock_a, &UntilTick(Cell::new(0), u64::MAX));
-    let rest_b = run_recorded(&mut b, &mut cb, &mut clock_b, &UntilTick(Cell::new(0), u64::MAX));
+    let rest_a = run_recorded(
+        &mut a,
+        &mut ca,
+        &mut clock_a,
+        &UntilTick(Cell::new(0), u64::MAX),
+    );
+    let rest_b = run_recorded(
+        &mut b,
+        &mut cb,
+        &mut clock_b,
+        &UntilTick(Cell::new(0), u64::MAX),
+    );
     let applied = outbox.answer().expect("the loop answered");
-    assert_eq!(applied.tick, n, "applied at the first tick after the hand-off");
+    assert_eq!(
+        applied.tick, n,
+        "applied at the first tick after the hand-off"
+    );
     assert_eq!(applied.generation, 1);
-    assert_eq!(applied.result.expect("swapped"), old_design, "the old design came back");
+    assert_eq!(
+        applied.result.expect("swapped"),
+        old_design,
+        "the old design came back"
+    );
     let join = |x: Recorded, y: Recorded| -> (Vec<TickRecord>, Vec<_>) {
         let mut r = x.records;
         r.extend(y.records);
@@ -84,13 +101,19 @@ fn a_change_applied_at_tick_n_runs_the_new_design_from_n_bit_for_bit() {
         }
     );
     // before n: nothing differs from the untuned run
-    let split = ra.iter().position(|r| r.tick == n).expect("tick n recorded");
+    let split = ra
+        .iter()
+        .position(|r| r.tick == n)
+        .expect("tick n recorded");
     for (x, y) in ra[..split].iter().zip(&rb[..split]) {
         assert_eq!(x.design_generation, 0);
         assert_eq!(format!("{x:?}"), format!("{y:?}"), "tick {}", x.tick);
     }
     // the state carried over: tick n starts from the untuned run's state
-    assert_eq!(format!("{:?}", ra[split].before), format!("{:?}", rb[split].before));
+    assert_eq!(
+        format!("{:?}", ra[split].before),
+        format!("{:?}", rb[split].before)
+    );
     // from n on: a controller built with the new configuration, from the
     // recorded state at n, stepped with the recorded inputs, gives the
     // recorded outputs to the bit, tick after tick
@@ -104,7 +127,12 @@ fn a_change_applied_at_tick_n_runs_the_new_design_from_n_bit_for_bit() {
     let mut differs = 0;
     for (r, rb) in steps.iter().zip(rb[split..].iter().filter(|r| r.stepped)) {
         assert_eq!(r.design_generation, 1);
-        assert_eq!(format!("{:?}", c.state()), format!("{:?}", r.before), "tick {}", r.tick);
+        assert_eq!(
+            format!("{:?}", c.state()),
+            format!("{:?}", r.before),
+            "tick {}",
+            r.tick
+        );
         let out = c.step(&r.inputs);
         assert_eq!(bits(&out), bits(&r.outputs), "tick {}", r.tick);
         assert_eq!(out.motor_torque.to_bits(), r.outputs.motor_torque.to_bits());
@@ -113,7 +141,11 @@ fn a_change_applied_at_tick_n_runs_the_new_design_from_n_bit_for_bit() {
         }
     }
     // and the change is real: the untuned run's torque differs
-    assert!(differs > steps.len() / 2, "{differs} of {} ticks differ", steps.len());
+    assert!(
+        differs > steps.len() / 2,
+        "{differs} of {} ticks differ",
+        steps.len()
+    );
     // k_feel in force is the new band value once settled at 80 km/h
     let last = steps.last().expect("steps").outputs.terms.k_feel;
     assert!((last - v[1]).abs() < 1e-12, "k_feel {last} vs {}", v[1]);

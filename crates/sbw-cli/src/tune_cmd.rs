@@ -2,8 +2,8 @@
 //! (docs/tuning.md).
 
 use anyhow::Result;
-use sbw_hil::tuning::server::{self, ClientError};
 use sbw_hil::tuning::msg::{get_str, status, TuneResponse};
+use sbw_hil::tuning::server::{self, ClientError};
 use std::path::PathBuf;
 use std::process::ExitCode;
 

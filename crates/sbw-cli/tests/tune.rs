@@ -22,7 +22,10 @@ fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
             &format!("prefix = \"{prefix}\""),
         )
         .replace("tuning = true", &format!("tuning = {tuning}"));
-    assert!(text.contains(&prefix), "the default config names its prefix");
+    assert!(
+        text.contains(&prefix),
+        "the default config names its prefix"
+    );
     let dir = std::env::temp_dir().join(format!("sbw-tune-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("daemon.toml");
@@ -62,7 +65,7 @@ fn wait_for_service(prefix: &str, d: &mut Child) -> Output {
         }
         assert_eq!(o.status.code(), Some(7), "{}", text(&o.stderr));
         assert!(d.try_wait().unwrap().is_none(), "the daemon ended early");
-        std::thread::sleep(std::time::Duration::from_millis(50));
+        sbw_hil::clock::idle_ms(50);
     }
     panic!("the tuning service never answered");
 }
@@ -73,8 +76,14 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
     let mut d = daemon(&cfg, 6.0);
     let list = wait_for_service(&prefix, &mut d);
     let list = text(&list.stdout);
-    assert!(list.contains("compensation.k_damp = 0.08  range [0, 0.3]"), "{list}");
-    assert!(list.contains("envelope.max_torque = 15  range [0, 15]  step +2/-any"), "{list}");
+    assert!(
+        list.contains("compensation.k_damp = 0.08  range [0, 0.3]"),
+        "{list}"
+    );
+    assert!(
+        list.contains("envelope.max_torque = 15  range [0, 15]  step +2/-any"),
+        "{list}"
+    );
     assert_eq!(list.lines().count(), 11, "{list}");
 
     let o = tune(&prefix, &["compensation.k_damp", "0.1"]);
@@ -105,11 +114,18 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
     for (args, says) in [
         (&["k_dmap", "1"][..], "unknown key \"k_dmap\""),
         (&["schedule", "0.2", "0.6"][..], "takes 6 value(s), got 2"),
-        (&["torque_map.k_alpha", "NaN"][..], "expected a finite value"),
+        (
+            &["torque_map.k_alpha", "NaN"][..],
+            "expected a finite value",
+        ),
     ] {
         let o = tune(&prefix, args);
         assert_eq!(o.status.code(), Some(2), "{args:?}");
-        assert!(text(&o.stderr).contains(says), "{args:?}: {}", text(&o.stderr));
+        assert!(
+            text(&o.stderr).contains(says),
+            "{args:?}: {}",
+            text(&o.stderr)
+        );
     }
     let after = text(&tune(&prefix, &["--list"]).stdout);
     assert!(after.contains("compensation.k_damp = 0.1  "), "{after}");
@@ -119,7 +135,9 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
     let err = text(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(
-        err.contains(&format!("tick {tick}: tuned compensation.k_damp (design generation 1)")),
+        err.contains(&format!(
+            "tick {tick}: tuned compensation.k_damp (design generation 1)"
+        )),
         "{err}"
     );
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("JSON report");
@@ -146,7 +164,7 @@ fn a_daemon_with_tuning_disabled_refuses_every_client() {
     let (cfg, prefix) = config("off", false);
     let mut d = daemon(&cfg, 2.5);
     // the daemon is up once its loop reports Active
-    std::thread::sleep(std::time::Duration::from_millis(1000));
+    sbw_hil::clock::idle_ms(1000);
     assert!(d.try_wait().unwrap().is_none(), "the daemon runs");
     let o = tune(&prefix, &["compensation.k_damp", "0.1"]);
     assert_eq!(o.status.code(), Some(7));

@@ -30,6 +30,10 @@ pub struct Applied {
     pub result: Result<Design, (Design, DesignError)>,
 }
 
+/// The loop has not taken the previous design yet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SlotFull;
+
 /// The loop's end: owned by the engine.
 pub struct DesignInbox {
     pub(crate) rx: rtrb::Consumer<Retune>,
@@ -46,17 +50,15 @@ pub struct DesignOutbox {
 pub fn design_link() -> (DesignOutbox, DesignInbox) {
     let (tx, rx) = rtrb::RingBuffer::new(1);
     let (atx, arx) = rtrb::RingBuffer::new(1);
-    (
-        DesignOutbox { tx, rx: arx },
-        DesignInbox { rx, tx: atx },
-    )
+    (DesignOutbox { tx, rx: arx }, DesignInbox { rx, tx: atx })
 }
 
 impl DesignOutbox {
-    /// Hands `r` to the loop; `Err(r)` when the previous one has not been
-    /// taken yet.
-    pub fn send(&mut self, r: Retune) -> Result<(), Retune> {
-        self.tx.push(r).map_err(|rtrb::PushError::Full(r)| r)
+    /// Hands `r` to the loop; refused (`r` dropped: the caller keeps its
+    /// own copy of the design) when the previous one has not been taken
+    /// yet.
+    pub fn send(&mut self, r: Retune) -> Result<(), SlotFull> {
+        self.tx.push(r).map_err(|_| SlotFull)
     }
 
     /// The loop's answer, if it has answered.

@@ -456,9 +456,10 @@ pub struct Stability {
 impl Stability {
     /// The largest.
     pub fn worst(&self) -> f64 {
-        self.torque_loops
-            .iter()
-            .fold(self.fixed_loop, |m, &r| if r.is_nan() { r } else { m.max(r) })
+        self.torque_loops.iter().fold(
+            self.fixed_loop,
+            |m, &r| if r.is_nan() { r } else { m.max(r) },
+        )
     }
 }
 

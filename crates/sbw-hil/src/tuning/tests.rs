@@ -46,7 +46,11 @@ fn every_key_accepts_an_in_range_step_and_designs_a_stable_loop() {
                 && !(key == Key::Schedule && matches!(other, Key::KFeel(_)))
                 && !(matches!(key, Key::KFeel(_)) && other == Key::Schedule)
             {
-                assert_eq!(other.get(&p.cfg), other.get(t.current()), "{key} moved {other}");
+                assert_eq!(
+                    other.get(&p.cfg),
+                    other.get(t.current()),
+                    "{key} moved {other}"
+                );
             }
         }
         assert_eq!(p.design.config(), &p.cfg);
@@ -66,7 +70,10 @@ fn out_of_range_too_large_a_step_and_non_finite_are_refused_by_name() {
                 v
             };
             // out of range, above and below
-            for bad in [s.hi + 0.01 * (s.hi - s.lo) + 1e-9, s.lo - 0.01 * (s.hi - s.lo) - 1e-9] {
+            for bad in [
+                s.hi + 0.01 * (s.hi - s.lo) + 1e-9,
+                s.lo - 0.01 * (s.hi - s.lo) - 1e-9,
+            ] {
                 let e = t.prepare(key, &with(bad), 0.0).expect_err("out of range");
                 let m = e.to_string();
                 assert!(
@@ -96,7 +103,10 @@ fn out_of_range_too_large_a_step_and_non_finite_are_refused_by_name() {
                         if field == s.field && max_step == s.max_up),
                     "{key}: {m}"
                 );
-                assert!(m.contains(s.field) && m.contains(&format!("{}", s.max_up)), "{m}");
+                assert!(
+                    m.contains(s.field) && m.contains(&format!("{}", s.max_up)),
+                    "{m}"
+                );
             }
             if s.max_down.is_finite() && cur[i] - 1.5 * s.max_down >= s.lo {
                 let to = cur[i] - 1.5 * s.max_down;
@@ -118,7 +128,10 @@ fn a_multi_value_request_is_all_or_nothing() {
     v[0] += 0.05; // fine
     v[5] = 5.0; // out of range: the whole request is refused
     let e = t.prepare(Key::Schedule, &v, 0.0).expect_err("refused");
-    assert!(e.to_string().contains("schedule.cells[2].max_torque_error"), "{e}");
+    assert!(
+        e.to_string().contains("schedule.cells[2].max_torque_error"),
+        "{e}"
+    );
     assert_eq!(t.current(), &ControlConfig::default(), "nothing applied");
 }
 
@@ -145,9 +158,12 @@ fn changes_closer_than_the_least_interval_are_refused() {
     let mut t = tuner();
     let p = t.prepare(Key::KDamp, &[0.1], 1000.0).expect("first");
     t.commit(&p, 10, 1, 1000.0);
-    let e = t.prepare(Key::KDamp, &[0.12], 1000.0 + MIN_INTERVAL_MS - 1.0).expect_err("soon");
+    let e = t
+        .prepare(Key::KDamp, &[0.12], 1000.0 + MIN_INTERVAL_MS - 1.0)
+        .expect_err("soon");
     assert!(matches!(e, TuneError::TooSoon { .. }), "{e}");
-    t.prepare(Key::KDamp, &[0.12], 1000.0 + MIN_INTERVAL_MS).expect("after the interval");
+    t.prepare(Key::KDamp, &[0.12], 1000.0 + MIN_INTERVAL_MS)
+        .expect("after the interval");
     // the step is measured from the applied value
     assert!(t.prepare(Key::KDamp, &[0.16], 5000.0).is_err());
 }
@@ -170,8 +186,20 @@ fn a_failing_design_is_refused_by_key() {
     let p = crate::load_preset("passenger").expect("preset");
     let wide = validate_wide(&p, &v);
     let e = design(&p, &wide, 1e-3, Key::Schedule).expect_err("design fails");
-    assert!(matches!(e, TuneError::Design { key: Key::Schedule, .. }), "{e}");
-    assert!(e.to_string().contains("schedule.cells[0].max_torque_error"), "{e}");
+    assert!(
+        matches!(
+            e,
+            TuneError::Design {
+                key: Key::Schedule,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(
+        e.to_string().contains("schedule.cells[0].max_torque_error"),
+        "{e}"
+    );
 }
 
 fn validate_wide(_p: &Params, v: &[f64]) -> ControlConfig {
@@ -212,7 +240,13 @@ fn an_unstable_loop_is_refused_and_the_radius_matches_a_closed_form() {
     assert!(rho > 1.0, "{rho}");
     let e = judge(Key::Schedule, &[("torque_loop[1]", rho)]).expect_err("unstable");
     assert!(
-        matches!(e, TuneError::Unstable { stage: "torque_loop[1]", .. }),
+        matches!(
+            e,
+            TuneError::Unstable {
+                stage: "torque_loop[1]",
+                ..
+            }
+        ),
         "{e}"
     );
     assert!(e.to_string().contains("torque_loop[1]") && e.to_string().contains("schedule"));
@@ -227,7 +261,10 @@ fn malformed_requests_are_refused_with_a_reason() {
         decode(&set_request("compensation.k_damp", &[0.1])),
         Ok(Request::Set(Key::KDamp, vec![0.1]))
     );
-    assert_eq!(decode(&get_request("schedule")), Ok(Request::Get(Key::Schedule)));
+    assert_eq!(
+        decode(&get_request("schedule")),
+        Ok(Request::Get(Key::Schedule))
+    );
     assert_eq!(decode(&list_request()), Ok(Request::List));
     let e = decode(&set_request("k_dmap", &[0.1])).expect_err("unknown");
     assert!(e.to_string().contains("k_dmap") && e.to_string().contains("compensation.k_damp"));
@@ -237,16 +274,25 @@ fn malformed_requests_are_refused_with_a_reason() {
     assert!(matches!(e, TuneError::Arity { got: 9, .. }), "{e}");
     let mut r = set_request("compensation.k_damp", &[0.1]);
     r.version = 99;
-    assert!(matches!(decode(&r), Err(TuneError::Version { got: 99, .. })));
+    assert!(matches!(
+        decode(&r),
+        Err(TuneError::Version { got: 99, .. })
+    ));
     let mut r = TuneRequest::new(op::SET);
     r.key[..3].copy_from_slice(&[0xc3, 0x28, b'x']);
     r.count = 1;
     assert_eq!(decode(&r), Err(TuneError::BadUtf8));
-    assert!(matches!(decode(&TuneRequest::new(9)), Err(TuneError::UnknownOp(9))));
+    assert!(matches!(
+        decode(&TuneRequest::new(9)),
+        Err(TuneError::UnknownOp(9))
+    ));
     // a non-finite value decodes and is refused by validation
     let t = tuner();
     let Ok(Request::Set(k, v)) = decode(&set_request("torque_map.k_alpha", &[f64::NAN])) else {
         panic!("decodes");
     };
-    assert!(matches!(t.prepare(k, &v, 0.0), Err(TuneError::NonFinite { .. })));
+    assert!(matches!(
+        t.prepare(k, &v, 0.0),
+        Err(TuneError::NonFinite { .. })
+    ));
 }
