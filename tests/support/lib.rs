@@ -395,19 +395,21 @@ macro_rules! forward_drive {
 pub mod alloc_count {
     use core::alloc::{GlobalAlloc, Layout};
     use core::cell::Cell;
-    use core::sync::atomic::{AtomicU64, Ordering};
 
     /// The allocator: the system's, counting while the thread watches.
     pub struct Counting;
 
+    // Both per thread: a window counts its own thread's allocations only,
+    // so tests watching at the same time (the probe's deliberate
+    // allocation included) never see each other's.
     thread_local! {
         static WATCH: Cell<bool> = const { Cell::new(false) };
+        static ALLOCS: Cell<u64> = const { Cell::new(0) };
     }
-    static ALLOCS: AtomicU64 = AtomicU64::new(0);
 
     fn note() {
         if WATCH.with(|w| w.get()) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
+            ALLOCS.with(|n| n.set(n.get() + 1));
         }
     }
 
@@ -434,10 +436,10 @@ pub mod alloc_count {
     /// frees and reallocations it made (0 unless [`Counting`] is the
     /// binary's global allocator: see the probe in `tests/no_alloc.rs`).
     pub fn allocations<R>(f: impl FnOnce() -> R) -> (R, u64) {
-        ALLOCS.store(0, Ordering::SeqCst);
+        ALLOCS.with(|n| n.set(0));
         WATCH.with(|w| w.set(true));
         let r = f();
         WATCH.with(|w| w.set(false));
-        (r, ALLOCS.load(Ordering::SeqCst))
+        (r, ALLOCS.with(|n| n.get()))
     }
 }

@@ -33,6 +33,7 @@ mod model_cmd;
 mod observer_cmd;
 mod sim_cmd;
 mod telemetry_cmd;
+mod tune_cmd;
 
 /// Steer-by-wire force-feedback control daemon and tools.
 #[derive(Debug, Parser)]
@@ -69,6 +70,8 @@ enum Command {
     /// Subscribe to a daemon's live streams (iceoryx2): a live view, CSV
     /// rows, drops and receive latency (docs/telemetry.md).
     Telemetry(telemetry_cmd::TelemetryArgs),
+    /// Live tuning of a running daemon: `sbw tune KEY VALUE...`, `--list`.
+    Tune(tune_cmd::TuneArgs),
 }
 
 /// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
@@ -91,6 +94,9 @@ pub(crate) mod exit {
     /// a node that sends no heartbeat or encoder estimate, a drive another
     /// process drives.
     pub(crate) const NO_DRIVE: u8 = 6;
+    /// No daemon answers: `sbw tune` finds no tuning service under the
+    /// prefix (no daemon, or its tuning disabled), or no answer in time.
+    pub(crate) const NO_DAEMON: u8 = 7;
     /// Usage: unknown or missing arguments, arguments that do not go
     /// together (sysexits' EX_USAGE).
     pub(crate) const USAGE: u8 = 64;
@@ -139,7 +145,7 @@ pub(crate) fn daemon_error_code(e: &sbw_hil::daemon::DaemonError) -> u8 {
         E::Preset(_) | E::Param(_) => exit::BAD_INPUT,
         E::Engine(e) => engine_error_code(e),
         E::NoRealTime(_) => exit::NO_RT,
-        E::Thread(_) | E::Trace { .. } => exit::RUNTIME,
+        E::Thread(_) | E::Trace { .. } | E::Tuning(_) => exit::RUNTIME,
         E::CanOpen(_) | E::CanConnect(_) | E::Locked(_) => exit::NO_DRIVE,
     }
 }
@@ -215,6 +221,7 @@ fn main() -> std::process::ExitCode {
         Command::MotorSim(a) => Some(can_cmd::motor_sim(a).context("sbw motor-sim")),
         Command::Can(a) => Some(can_cmd::can(a).context("sbw can")),
         Command::Telemetry(a) => Some(telemetry_cmd::telemetry(a).context("sbw telemetry")),
+        Command::Tune(a) => Some(tune_cmd::run(a).context("sbw tune")),
         _ => None,
     };
     if let Some(r) = coded {
@@ -232,6 +239,7 @@ fn main() -> std::process::ExitCode {
         | Command::MotorSim(_)
         | Command::Can(_)
         | Command::Telemetry(_) => Ok(()),
+        Command::Tune(_) => Ok(()),
         Command::Model(a) => model_cmd::run(&a).context("sbw model"),
         Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),

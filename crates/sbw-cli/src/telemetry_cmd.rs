@@ -128,7 +128,7 @@ fn bytes_of<T: Message>(v: &T) -> &[u8] {
 fn csv_header<T: Message>() -> String {
     let mut h: Vec<&str> = T::FIELDS
         .iter()
-        .filter(|f| f.kind != Kind::Bytes)
+        .filter(|f| !matches!(f.kind, Kind::Bytes | Kind::F64Array))
         .map(|f| f.name)
         .collect();
     h.push("recv_ns");
@@ -158,7 +158,8 @@ fn csv_row<T: Message>(v: &T, recv_ns: u64, out: &mut String) {
                 "{},",
                 f64::from_ne_bytes(raw.try_into().unwrap_or([0; 8]))
             ),
-            Kind::Bytes => Ok(()),
+            // the streams have none (the tuning messages do)
+            Kind::Bytes | Kind::F64Array => Ok(()),
         };
     }
     let _ = writeln!(out, "{recv_ns}");

@@ -723,6 +723,15 @@ fn a_second_daemon_on_a_taken_prefix_runs_without_telemetry() {
         "{report}"
     );
     assert!(stderr.contains("WARNING: telemetry disabled"), "{stderr}");
+    // the tuning service is taken too: a warning, not a failed run
+    assert!(
+        report["telemetry"]["tuning_error"]
+            .as_str()
+            .unwrap()
+            .contains("ExceedsMaxSupportedServers"),
+        "{report}"
+    );
+    assert!(stderr.contains("WARNING: live tuning disabled"), "{stderr}");
     assert_eq!(
         report["counters"]["publish_dropped"], 0,
         "no queue, no drops"

@@ -328,6 +328,9 @@ pub enum DaemonError {
     /// Another process drives that drive.
     #[error("{0}")]
     Locked(#[from] crate::lock::LockError),
+    /// The live-tuning service did not start.
+    #[error("live tuning: {0}")]
+    Tuning(#[from] crate::tuning::server::ServeError),
     /// The trace file could not be created.
     #[error("--trace {path}: {error}")]
     Trace {
@@ -367,6 +370,8 @@ pub struct RunReport {
     pub trace_failed: u64,
     /// Live telemetry over iceoryx2.
     pub telemetry: TelemetryReport,
+    /// Every applied live-tuning change, in order (docs/tuning.md).
+    pub tuning: Vec<crate::tuning::TuneChange>,
 }
 
 /// What live telemetry did in a run (docs/telemetry.md).
@@ -381,11 +386,26 @@ pub struct TelemetryReport {
     pub error: Option<String>,
     /// What the publisher did.
     pub published: crate::ipc::publish::PublishCounters,
+    /// `[telemetry] tuning` (with `enabled`): live tuning was asked for.
+    pub tuning: bool,
+    /// Why the tuning service did not start (the run went on without it).
+    pub tuning_error: Option<String>,
 }
 
 impl TelemetryReport {
     /// The one-line notice of a run's telemetry (for stderr).
     pub fn notice(&self) -> String {
+        let tuning = match (&self.tuning_error, self.tuning) {
+            (_, false) => String::new(),
+            (Some(e), true) => {
+                format!("; WARNING: live tuning disabled for this run, control goes on: {e}")
+            }
+            (None, true) => format!("; live tuning on {}/tune", self.prefix),
+        };
+        self.stream_notice() + &tuning
+    }
+
+    fn stream_notice(&self) -> String {
         match (&self.error, self.enabled) {
             (_, false) => "telemetry off ([telemetry] enabled = false)".to_string(),
             (Some(e), true) => format!(
@@ -484,6 +504,7 @@ impl RunReport {
             axle_bus: engine.axle().bus_report(),
             trace_failed: 0,
             telemetry: TelemetryReport::default(),
+            tuning: Vec::new(),
         }
     }
 }
@@ -620,6 +641,47 @@ impl StopSource for UntilTick {
     }
 }
 
+/// Starts live tuning when the configuration asks for it (`[telemetry]
+/// enabled` and `tuning`): links the engine to a new `sbw-tune` thread
+/// serving `<prefix>/tune`, which runs until `done` is set and returns
+/// the applied changes. `None`: tuning is off.
+pub fn start_tuning<W: Drive, A: Drive>(
+    cfg: &DaemonConfig,
+    engine: &mut Engine<W, A>,
+    done: std::sync::Arc<core::sync::atomic::AtomicBool>,
+    report: &mut TelemetryReport,
+) -> Result<Option<std::thread::JoinHandle<Vec<crate::tuning::TuneChange>>>, DaemonError> {
+    use crate::tuning::{link, server, Tuner};
+    let t = &cfg.telemetry;
+    if !(t.enabled && t.tuning) {
+        return Ok(None);
+    }
+    let params = crate::load_preset(&cfg.preset)?;
+    let (outbox, inbox) = link::design_link();
+    let svc = server::Service {
+        tuner: Tuner::new(&params, engine.controller().config(), engine.dt()),
+        outbox,
+        done,
+        clock: crate::clock::Stopwatch::start(),
+        changes: Vec::new(),
+        // the engine's `Retuned` event is the log line (the consumer prints it)
+        on_change: Box::new(|_| {}),
+    };
+    report.tuning = true;
+    // a service that does not open (another daemon serves the prefix) is
+    // reported, and the run goes on without tuning, as without telemetry
+    let handle = match server::spawn(&t.prefix, svc) {
+        Ok(h) => h,
+        Err(server::ServeError::Ipc(e)) => {
+            report.tuning_error = Some(e.to_string());
+            return Ok(None);
+        }
+        Err(e) => return Err(e.into()),
+    };
+    engine.attach_tuning(inbox);
+    Ok(Some(handle))
+}
+
 /// Called from the consumer thread with the loop's live timing figures.
 pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 
@@ -697,7 +759,6 @@ pub fn run(
             }
         }
     }
-    on_telemetry(&telemetry_report);
     let built = build_engine(&with_telemetry(cfg, publisher.is_some()), run_for, false);
     let (mut engine, consumers) = match built {
         Ok(b) => b,
@@ -712,6 +773,17 @@ pub fn run(
     };
     let rt_cfg = cfg.rt.clone();
     let done_rt = done.clone();
+    let tuning = start_tuning(cfg, &mut engine, done.clone(), &mut telemetry_report)?;
+    on_telemetry(&telemetry_report);
+    // however `run` returns, the tuning thread ends
+    struct SetOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
+    impl Drop for SetOnDrop {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::SeqCst);
+        }
+    }
+    let _release_tuning = SetOnDrop(done.clone());
+    let done_tuning = done.clone();
     let Consumers {
         mut telemetry,
         mut events,
@@ -760,7 +832,8 @@ pub fn run(
                 }
                 while let Ok(e) = events.pop() {
                     on_event(&e);
-                    if let Some(n) = &notifier {
+                    // a live-tuning change (`from == to`) is no transition
+                    if let (Some(n), true) = (&notifier, e.from != e.to) {
                         match e.to {
                             State::Active => {
                                 count(n.ready());
@@ -837,6 +910,10 @@ pub fn run(
     if let Some(h) = publisher {
         telemetry_report.published = h.join().unwrap_or_default();
     }
+    done_tuning.store(true, Ordering::SeqCst);
+    let changes = tuning
+        .map(|h| h.join().unwrap_or_default())
+        .unwrap_or_default();
     let (engine, stats, realtime, rt_problems) = match joined {
         Ok(r) => r?,
         Err(_) => {
@@ -848,6 +925,7 @@ pub fn run(
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.trace_failed = trace_failed;
     report.telemetry = telemetry_report;
+    report.tuning = changes;
     Ok(report)
 }
 

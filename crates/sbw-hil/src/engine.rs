@@ -135,6 +135,14 @@ pub enum Reason {
     RampComplete,
     /// A second signal: stop now, zero torque.
     ImmediateStop,
+    /// Not a transition (`from == to`): a live-tuning change was swapped
+    /// in before this tick's step (docs/tuning.md).
+    Retuned {
+        /// The design generation it made.
+        generation: u32,
+        /// The tuned key.
+        key: &'static str,
+    },
 }
 
 impl Reason {
@@ -164,22 +172,25 @@ impl Reason {
             } => 12,
             Reason::RampComplete => 13,
             Reason::ImmediateStop => 14,
+            Reason::Retuned { .. } => 15,
         }
     }
 
     /// The detail that goes with [`Reason::code`]: the controller's fault
-    /// bits, a drive's error code, else 0.
+    /// bits, a drive's error code, the design generation of a live-tuning
+    /// change, else 0.
     pub fn detail(self) -> u32 {
         match self {
             Reason::ControllerFault(bits) => u32::from(bits),
             Reason::DriveFault { code, .. } => code,
+            Reason::Retuned { generation, .. } => generation,
             _ => 0,
         }
     }
 
     /// Every reason code with its name, for docs and subscribers
     /// (`REASON_NAMES[code]`; index 0 is "none").
-    pub const NAMES: [&'static str; 15] = [
+    pub const NAMES: [&'static str; 16] = [
         "none",
         "enable_requested",
         "started",
@@ -195,6 +206,7 @@ impl Reason {
         "front_axle_drive_fault",
         "ramp_complete",
         "immediate_stop",
+        "retuned",
     ];
 
     /// Whether this reason is a fault (as opposed to a requested stop).
@@ -445,6 +457,7 @@ pub struct Engine<W: Drive, A: Drive> {
     events: rtrb::Producer<Event>,
     counters: Counters,
     exit_reason: Option<Reason>,
+    tuning: Option<crate::tuning::link::DesignInbox>,
 }
 
 impl<W: Drive, A: Drive> Engine<W, A> {
@@ -577,6 +590,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 events: ep,
                 counters: Counters::default(),
                 exit_reason: None,
+                tuning: None,
             },
             Consumers {
                 telemetry: tc,
@@ -613,6 +627,51 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         self.position_gains = Self::position_gains(&self.controller, self.s.speed_kmh);
         self.design_generation = self.design_generation.wrapping_add(1);
         Ok(old)
+    }
+
+    /// Attaches the loop's end of a live-tuning link
+    /// ([`crate::tuning::link::design_link`]): from then on every tick
+    /// first takes a waiting design, if any, swaps it in and answers with
+    /// the tick and the old design.
+    pub fn attach_tuning(&mut self, inbox: crate::tuning::link::DesignInbox) {
+        self.tuning = Some(inbox);
+    }
+
+    /// Takes a waiting tuned design at the tick boundary: wait-free (one
+    /// failed pop when there is none), no allocation (the design moves
+    /// through preallocated slots, the old one moves back out).
+    fn take_tuned_design(&mut self) {
+        let Some(r) = self.tuning.as_mut().and_then(|l| l.rx.pop().ok()) else {
+            return;
+        };
+        let new = r.design;
+        let result = match self.swap_design(new) {
+            Ok(old) => {
+                let e = Event {
+                    tick: self.tick,
+                    from: self.state,
+                    to: self.state,
+                    reason: Reason::Retuned {
+                        generation: self.design_generation,
+                        key: r.key,
+                    },
+                };
+                if self.events.push(e).is_err() {
+                    self.counters.events_dropped += 1;
+                }
+                Ok(old)
+            }
+            Err(err) => Err((new, err)),
+        };
+        let applied = crate::tuning::link::Applied {
+            tick: self.tick,
+            generation: self.design_generation,
+            result,
+        };
+        if let Some(l) = self.tuning.as_mut() {
+            // one slot, emptied by the tuning thread before it sends again
+            let _ = l.tx.push(applied);
+        }
     }
 
     /// How many designs have been swapped in (0: the one built with).
@@ -847,6 +906,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         if self.state == State::Stopped {
             return Flow::Done;
         }
+        // the tick boundary: a tuned design, if one waits
+        self.take_tuned_design();
         if self.state == State::Init {
             // not started: nothing may move
             return Flow::Continue;

@@ -39,6 +39,8 @@ pub enum Kind {
     F64,
     /// A fixed-size byte string (NUL-padded UTF-8).
     Bytes,
+    /// A fixed-size array of `f64` (its length: the field's size / 8).
+    F64Array,
 }
 
 impl Kind {
@@ -49,6 +51,7 @@ impl Kind {
             Kind::U64 => "u64",
             Kind::F64 => "f64",
             Kind::Bytes => "bytes",
+            Kind::F64Array => "f64[]",
         }
     }
 }
@@ -70,6 +73,9 @@ impl Scalar for f64 {
 }
 impl<const N: usize> Scalar for [u8; N] {
     const KIND: Kind = Kind::Bytes;
+}
+impl<const N: usize> Scalar for [f64; N] {
+    const KIND: Kind = Kind::F64Array;
 }
 
 /// One field of a layout.
@@ -348,6 +354,9 @@ pub mod event {
     pub const FAULT_BASE: usize = 256;
     /// Published on the `samples` service after each batch.
     pub const NEW_SAMPLES: usize = 1;
+    /// On the `events` service: a live-tuning change was applied (the
+    /// status stream's `design_generation` says which).
+    pub const RETUNED: usize = 2;
 }
 
 /// Every stream message, for tests and documentation.
@@ -460,6 +469,8 @@ impl StatusSample {
 }
 
 zeroed_default!(TorqueSample, AngleSample, StatusSample);
+
+pub mod tune;
 
 #[cfg(test)]
 mod tests {

@@ -138,6 +138,11 @@ impl StreamPublisher {
 
     fn on_event(&mut self, e: &Event) {
         self.conv.note_event(e);
+        if e.from == e.to {
+            // not a transition: a live-tuning change was applied
+            self.notify(event::RETUNED);
+            return;
+        }
         self.notify(event::STATE_BASE + e.to as usize);
         if e.to == State::Fault {
             self.notify(event::FAULT_BASE + e.reason.code() as usize);

@@ -256,6 +256,10 @@ mod tests {
             },
             Reason::RampComplete,
             Reason::ImmediateStop,
+            Reason::Retuned {
+                generation: 1,
+                key: "schedule",
+            },
         ];
         let mut codes: Vec<u32> = all.iter().map(|r| r.code()).collect();
         codes.sort_unstable();
