@@ -23,6 +23,8 @@ use iceoryx2_bb_derive_macros::ZeroCopySend;
 #[cfg(feature = "iceoryx2")]
 use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
+pub mod schema;
+
 /// The layout version carried in every sample's `version` field. Bumped on
 /// any change to a layout below (and the type names carry it, so an old
 /// subscriber fails to open the service instead of misreading it).
