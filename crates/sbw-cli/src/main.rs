@@ -28,6 +28,7 @@ pub(crate) static STDERR_FAILURES: core::sync::atomic::AtomicU64 =
 mod bench_cmd;
 mod can_cmd;
 mod daemon_cmd;
+mod foxglove_bridge;
 mod gains_cmd;
 mod model_cmd;
 mod observer_cmd;
@@ -65,6 +66,9 @@ enum Command {
     MotorSim(can_cmd::MotorSimArgs),
     /// CAN bring-up: decode live traffic, find nodes by heartbeat.
     Can(can_cmd::CanArgs),
+    /// The Foxglove bridge alone, until `sbw telemetry --foxglove` has it.
+    #[command(hide = true)]
+    FoxgloveBridge(foxglove_bridge::BridgeArgs),
 }
 
 /// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
@@ -228,6 +232,7 @@ fn main() -> std::process::ExitCode {
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),
         Command::Observer(a) => observer_cmd::run(&a).context("sbw observer"),
         Command::Bench(a) => bench_cmd::run(&a).context("sbw bench"),
+        Command::FoxgloveBridge(a) => foxglove_bridge::run(&a).context("sbw foxglove-bridge"),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
