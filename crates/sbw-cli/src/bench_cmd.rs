@@ -13,6 +13,10 @@ pub(crate) struct BenchArgs {
 
 #[derive(Debug, clap::Subcommand)]
 enum BenchWhat {
+    /// iceoryx2 publishing: the cost of a publish and a notify, and the
+    /// publish-to-receive latency to a subscriber process (busy-poll and
+    /// event-driven).
+    Ipc(crate::bench_ipc::IpcArgs),
     /// The real-time loop: run the daemon (default configuration, overrun
     /// escalation off) for `--seconds`, report wake-up latency and compute
     /// time, then run cyclictest at the same priority and period for the
@@ -175,6 +179,7 @@ fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
 
 pub(crate) fn run(a: &BenchArgs) -> Result<()> {
     match &a.what {
+        BenchWhat::Ipc(a) => crate::bench_ipc::run(a),
         BenchWhat::Loop {
             seconds,
             priority,

@@ -26,6 +26,7 @@ pub(crate) static STDERR_FAILURES: core::sync::atomic::AtomicU64 =
     core::sync::atomic::AtomicU64::new(0);
 
 mod bench_cmd;
+mod bench_ipc;
 mod can_cmd;
 mod daemon_cmd;
 mod foxglove_bridge;

@@ -1,0 +1,314 @@
+//! `sbw bench ipc`: what publishing the streams over iceoryx2 costs, and
+//! how long a sample takes to reach a subscriber in another process
+//! (docs/benchmarks.md). Prints figures; nothing asserts them.
+//!
+//! The parent publishes `TorqueSample` and `AngleSample` under a private
+//! prefix with the daemon's service settings (`sbw_hil::ipc`), timing each
+//! `loan_uninit` + `write_payload` + `send` and each event notify on
+//! `CLOCK_MONOTONIC`, first with no subscriber, then with a subscriber in
+//! a child process (`sbw bench ipc --role subscriber`), once busy-polling
+//! and once waiting on a listener of the `samples` event service. Each
+//! torque sample carries its `published_ns` (read just before `send`); the
+//! child stamps the receive and reports the differences: publish to
+//! receive, p50/p99/max.
+
+use anyhow::{bail, Context as _, Result};
+use core::time::Duration;
+use iceoryx2::prelude::*;
+use sbw_hil::clock::{idle_ms, Clock, RealClock};
+use sbw_hil::ipc;
+use sbw_msg::{event, service, AngleSample, TorqueSample};
+use std::io::BufRead;
+use std::process::{Command, Stdio};
+
+/// `TorqueSample::flags` of a timed sample (warm-up samples and the one a
+/// late subscriber gets from the history carry other flags).
+const TIMED: u32 = 0x7113;
+/// The end marker in `TorqueSample::flags`.
+const END: u32 = 0xE0D;
+
+/// Arguments of `sbw bench ipc`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct IpcArgs {
+    /// Samples per measurement.
+    #[arg(long, default_value_t = 10_000)]
+    samples: usize,
+    /// Microseconds between publishes (1000: the loop's rate).
+    #[arg(long, default_value_t = 1000)]
+    gap_us: u64,
+    /// Internal: `subscriber` runs the child end.
+    #[arg(long, hide = true)]
+    role: Option<String>,
+    /// Internal: the child's service prefix.
+    #[arg(long, hide = true)]
+    prefix: Option<String>,
+    /// Internal: the child waits on the samples event (otherwise busy-polls).
+    #[arg(long, hide = true)]
+    event: bool,
+}
+
+fn now() -> u64 {
+    RealClock.now()
+}
+
+/// p50, p99 and max of nanosecond figures, in microseconds.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct Pct {
+    n: usize,
+    p50_us: f64,
+    p99_us: f64,
+    max_us: f64,
+}
+
+fn pct(v: &mut [u64]) -> Pct {
+    v.sort_unstable();
+    let at = |p: f64| {
+        if v.is_empty() {
+            return f64::NAN;
+        }
+        let i = ((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+        v[i] as f64 / 1000.0
+    };
+    Pct {
+        n: v.len(),
+        p50_us: at(0.50),
+        p99_us: at(0.99),
+        max_us: v.last().map_or(f64::NAN, |&x| x as f64 / 1000.0),
+    }
+}
+
+/// Waits until `t` on `CLOCK_MONOTONIC`: sleeps while more than 1.1 ms
+/// are left, then spins.
+fn pace_until(t: u64) {
+    loop {
+        let n = now();
+        if n >= t {
+            return;
+        }
+        if t - n > 1_100_000 {
+            idle_ms(1);
+        } else {
+            core::hint::spin_loop();
+        }
+    }
+}
+
+/// The publisher's ports.
+struct Ports<'a> {
+    torque: &'a iceoryx2::port::publisher::Publisher<ipc::Ipc, TorqueSample, ()>,
+    angle: &'a iceoryx2::port::publisher::Publisher<ipc::Ipc, AngleSample, ()>,
+    notifier: &'a iceoryx2::port::notifier::Notifier<ipc::Ipc>,
+}
+
+/// The publisher side: one measurement of `samples` publishes.
+struct Measured {
+    torque: Pct,
+    angle: Pct,
+    notify: Pct,
+}
+
+fn publish_round(ports: &Ports<'_>, samples: usize, gap_us: u64, timed: bool) -> Result<Measured> {
+    let (tp, ap, notifier) = (ports.torque, ports.angle, ports.notifier);
+    let mut t = Vec::with_capacity(samples);
+    let mut a = Vec::with_capacity(samples);
+    let mut nt = Vec::with_capacity(samples);
+    let id = EventId::new(event::NEW_SAMPLES);
+    let mut next = now();
+    for tick in 0..samples as u64 {
+        next += gap_us * 1000;
+        pace_until(next);
+        let t0 = now();
+        let s = tp.loan_uninit().context("loan torque")?;
+        let s = s.write_payload(TorqueSample {
+            flags: if timed { TIMED } else { 0 },
+            tick,
+            timestamp_ns: t0,
+            published_ns: now(),
+            tau_command: tick as f64 * 1e-3,
+            ..TorqueSample::default()
+        });
+        s.send().context("send torque")?;
+        let t1 = now();
+        let s = ap.loan_uninit().context("loan angle")?;
+        let s = s.write_payload(AngleSample {
+            tick,
+            timestamp_ns: t0,
+            published_ns: t1,
+            ..AngleSample::default()
+        });
+        s.send().context("send angle")?;
+        let t2 = now();
+        notifier.notify_with_custom_event_id(id).context("notify")?;
+        let t3 = now();
+        t.push(t1 - t0);
+        a.push(t2 - t1);
+        nt.push(t3 - t2);
+    }
+    if timed {
+        // the end marker
+        let s = tp.loan_uninit().context("loan end")?;
+        s.write_payload(TorqueSample {
+            flags: END,
+            ..TorqueSample::default()
+        })
+        .send()
+        .context("send end")?;
+        notifier.notify_with_custom_event_id(id).context("notify")?;
+    }
+    Ok(Measured {
+        torque: pct(&mut t),
+        angle: pct(&mut a),
+        notify: pct(&mut nt),
+    })
+}
+
+/// The child: receives torque samples until the end marker, prints the
+/// publish-to-receive percentiles as JSON.
+fn subscriber(prefix: &str, use_event: bool) -> Result<()> {
+    let node = ipc::node("sbw-bench-sub")?;
+    let ts = ipc::stream::<TorqueSample>(&node, prefix, service::TORQUE)?;
+    let sub = ts
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("subscriber", e))?;
+    let ev = ipc::events(&node, prefix, service::SAMPLES)?;
+    let listener = ev
+        .listener_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("listener", e))?;
+    crate::emit("ready\n")?;
+    let mut lat = Vec::with_capacity(100_000);
+    'outer: loop {
+        if use_event {
+            listener
+                .timed_wait(|_| {}, Duration::from_secs(10))
+                .map_err(|e| ipc::IpcError::new("wait", e))?;
+        }
+        while let Some(s) = sub
+            .receive()
+            .map_err(|e| ipc::IpcError::new("receive", e))?
+        {
+            let t = now();
+            let p = s.payload();
+            // an end marker from the history (the last round's) is not ours
+            if p.flags == END && !lat.is_empty() {
+                break 'outer;
+            }
+            if p.flags == TIMED {
+                lat.push(t.saturating_sub(p.published_ns));
+            }
+        }
+    }
+    let p = pct(&mut lat);
+    crate::emit(&format!("{}\n", serde_json::to_string(&p)?))
+}
+
+/// Runs one child subscriber over `samples` publishes.
+fn with_child(
+    prefix: &str,
+    use_event: bool,
+    ports: &Ports<'_>,
+    n_subs: impl Fn() -> usize,
+    a: &IpcArgs,
+) -> Result<(Measured, Pct)> {
+    let exe = std::env::current_exe()?;
+    let mut cmd = Command::new(exe);
+    cmd.args(["bench", "ipc", "--role", "subscriber", "--prefix", prefix]);
+    if use_event {
+        cmd.arg("--event");
+    }
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("spawn the subscriber")?;
+    let mut out = std::io::BufReader::new(child.stdout.take().context("child stdout")?);
+    let mut line = String::new();
+    out.read_line(&mut line)?;
+    if line.trim() != "ready" {
+        bail!("subscriber said {line:?}");
+    }
+    while n_subs() == 0 {
+        idle_ms(1);
+    }
+    // the first sends connect the new subscriber (map memory); not timed
+    publish_round(ports, 100, a.gap_us, false)?;
+    let m = publish_round(ports, a.samples, a.gap_us, true)?;
+    line.clear();
+    out.read_line(&mut line)?;
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("subscriber exited with {status}");
+    }
+    let p: serde_json::Value = serde_json::from_str(line.trim()).context("child report")?;
+    let get = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
+    Ok((
+        m,
+        Pct {
+            n: p["n"].as_u64().unwrap_or(0) as usize,
+            p50_us: get("p50_us"),
+            p99_us: get("p99_us"),
+            max_us: get("max_us"),
+        },
+    ))
+}
+
+fn row(what: &str, p: &Pct) -> String {
+    format!(
+        "{what:<46} n={:<6} p50 {:>7.2} us  p99 {:>7.2} us  max {:>8.2} us\n",
+        p.n, p.p50_us, p.p99_us, p.max_us
+    )
+}
+
+/// `sbw bench ipc`.
+pub(crate) fn run(a: &IpcArgs) -> Result<()> {
+    if a.role.as_deref() == Some("subscriber") {
+        let prefix = a.prefix.as_deref().context("--prefix")?;
+        return subscriber(prefix, a.event);
+    }
+    if let Some(r) = &a.role {
+        bail!("--role {r:?}: only \"subscriber\"");
+    }
+    let prefix = format!("sbw/bench-ipc-{}", std::process::id());
+    let node = ipc::node("sbw-bench-pub")?;
+    let ts = ipc::stream::<TorqueSample>(&node, &prefix, service::TORQUE)?;
+    let as_ = ipc::stream::<AngleSample>(&node, &prefix, service::ANGLE)?;
+    let ev = ipc::events(&node, &prefix, service::SAMPLES)?;
+    let tp = ts
+        .publisher_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("publisher", e))?;
+    let ap = as_
+        .publisher_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("publisher", e))?;
+    let notifier = ev
+        .notifier_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("notifier", e))?;
+    let mut s = format!(
+        "sbw bench ipc: {} samples per figure, one every {} us; CLOCK_MONOTONIC\n",
+        a.samples, a.gap_us
+    );
+    let ports = Ports {
+        torque: &tp,
+        angle: &ap,
+        notifier: &notifier,
+    };
+    publish_round(&ports, 100, a.gap_us, false)?;
+    let m0 = publish_round(&ports, a.samples, a.gap_us, false)?;
+    s += &row("publish TorqueSample, 0 subscribers", &m0.torque);
+    s += &row("publish AngleSample, 0 subscribers", &m0.angle);
+    s += &row("notify, 0 listeners", &m0.notify);
+    let n_subs = || ts.dynamic_config().number_of_subscribers();
+    let (m1, poll) = with_child(&prefix, false, &ports, n_subs, a)?;
+    s += &row("publish TorqueSample, 1 subscriber (polling)", &m1.torque);
+    s += &row("publish AngleSample, 1 subscriber (polling)", &m1.angle);
+    s += &row("notify, 1 listener not waiting", &m1.notify);
+    s += &row("publish -> receive, busy-poll", &poll);
+    let (m2, evd) = with_child(&prefix, true, &ports, n_subs, a)?;
+    s += &row("publish TorqueSample, 1 subscriber (waiting)", &m2.torque);
+    s += &row("publish AngleSample, 1 subscriber (waiting)", &m2.angle);
+    s += &row("notify, 1 listener waiting (wakes it)", &m2.notify);
+    s += &row("publish -> receive, event-driven", &evd);
+    crate::emit(&s)
+}
