@@ -36,7 +36,7 @@ pub(crate) struct IpcArgs {
     /// Microseconds between publishes (1000: the loop's rate).
     #[arg(long, default_value_t = 1000)]
     gap_us: u64,
-    /// Internal: `subscriber` runs the child end.
+    /// Internal: `subscriber` or `pong` runs the child end.
     #[arg(long, hide = true)]
     role: Option<String>,
     /// Internal: the child's service prefix.
@@ -203,6 +203,111 @@ fn subscriber(prefix: &str, use_event: bool) -> Result<()> {
     crate::emit(&format!("{}\n", serde_json::to_string(&p)?))
 }
 
+/// The service the `pong` child answers on.
+const PONG: &str = "bench-pong";
+
+/// The ping-pong child: echoes every torque sample back on [`PONG`],
+/// busy-polling, until the end marker.
+fn pong(prefix: &str) -> Result<()> {
+    let node = ipc::node("sbw-bench-pong")?;
+    let sub = ipc::stream::<TorqueSample>(&node, prefix, service::TORQUE)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("subscriber", e))?;
+    let back = ipc::stream::<TorqueSample>(&node, prefix, PONG)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("publisher", e))?;
+    crate::emit("ready\n")?;
+    let mut seen = false;
+    loop {
+        if let Some(s) = sub
+            .receive()
+            .map_err(|e| ipc::IpcError::new("receive", e))?
+        {
+            let p = *s.payload();
+            if p.flags == END && seen {
+                return Ok(());
+            }
+            if p.flags == TIMED {
+                seen = true;
+                back.send_copy(p)
+                    .map_err(|e| ipc::IpcError::new("send", e))?;
+            }
+        }
+    }
+}
+
+/// Ping-pong with the `pong` child, back to back as iceoryx2's own
+/// benchmark does: half of each round trip, per iteration.
+fn ping_pong(
+    prefix: &str,
+    tp: &iceoryx2::port::publisher::Publisher<ipc::Ipc, TorqueSample, ()>,
+    n: usize,
+) -> Result<(Pct, f64)> {
+    let node = ipc::node("sbw-bench-ping")?;
+    let back = ipc::stream::<TorqueSample>(&node, prefix, PONG)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc::IpcError::new("subscriber", e))?;
+    let mut child = Command::new(std::env::current_exe()?)
+        .args(["bench", "ipc", "--role", "pong", "--prefix", prefix])
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("spawn the pong child")?;
+    let mut out = std::io::BufReader::new(child.stdout.take().context("child stdout")?);
+    let mut line = String::new();
+    out.read_line(&mut line)?;
+    if line.trim() != "ready" {
+        bail!("pong child said {line:?}");
+    }
+    // drop what the history hands a new subscriber
+    while back
+        .receive()
+        .map_err(|e| ipc::IpcError::new("receive", e))?
+        .is_some()
+    {}
+    let mut half = Vec::with_capacity(n);
+    let warm = 1000;
+    let start = now();
+    let mut timed_start = start;
+    for i in 0..n + warm {
+        if i == warm {
+            timed_start = now();
+        }
+        let t0 = now();
+        tp.send_copy(TorqueSample {
+            flags: TIMED,
+            tick: i as u64,
+            ..TorqueSample::default()
+        })
+        .map_err(|e| ipc::IpcError::new("send", e))?;
+        loop {
+            match back
+                .receive()
+                .map_err(|e| ipc::IpcError::new("receive", e))?
+            {
+                Some(s) if s.payload().tick == i as u64 => break,
+                _ => core::hint::spin_loop(),
+            }
+        }
+        if i >= warm {
+            half.push((now() - t0) / 2);
+        }
+    }
+    let mean_ns = (now() - timed_start) as f64 / (2.0 * n as f64);
+    tp.send_copy(TorqueSample {
+        flags: END,
+        ..TorqueSample::default()
+    })
+    .map_err(|e| ipc::IpcError::new("send", e))?;
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("pong child exited with {status}");
+    }
+    Ok((pct(&mut half), mean_ns))
+}
+
 /// Runs one child subscriber over `samples` publishes.
 fn with_child(
     prefix: &str,
@@ -261,12 +366,14 @@ fn row(what: &str, p: &Pct) -> String {
 
 /// `sbw bench ipc`.
 pub(crate) fn run(a: &IpcArgs) -> Result<()> {
-    if a.role.as_deref() == Some("subscriber") {
-        let prefix = a.prefix.as_deref().context("--prefix")?;
-        return subscriber(prefix, a.event);
-    }
-    if let Some(r) = &a.role {
-        bail!("--role {r:?}: only \"subscriber\"");
+    match (a.role.as_deref(), a.prefix.as_deref()) {
+        (Some("subscriber"), Some(prefix)) => return subscriber(prefix, a.event),
+        (Some("pong"), Some(prefix)) => return pong(prefix),
+        (Some(r), _) => bail!(
+            "--role {r:?} --prefix {:?}: roles are subscriber and pong, with a prefix",
+            a.prefix
+        ),
+        (None, _) => {}
     }
     let prefix = format!("sbw/bench-ipc-{}", std::process::id());
     let node = ipc::node("sbw-bench-pub")?;
@@ -310,5 +417,11 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
     s += &row("publish AngleSample, 1 subscriber (waiting)", &m2.angle);
     s += &row("notify, 1 listener waiting (wakes it)", &m2.notify);
     s += &row("publish -> receive, event-driven", &evd);
+    let (pp, mean) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10)?;
+    s += &row("ping-pong one way (round trip / 2), busy-poll", &pp);
+    s += &format!(
+        "ping-pong one way, mean (iceoryx2's figure)     {:.0} ns\n",
+        mean
+    );
     crate::emit(&s)
 }
