@@ -72,6 +72,17 @@ pub(crate) struct TelemetryArgs {
     /// Print the exit summary as one JSON line on stderr too.
     #[arg(long)]
     json: bool,
+    /// Serve the streams to Foxglove on its WebSocket protocol at ADDR
+    /// (default 127.0.0.1:8765; port 0: any free port, printed on stderr)
+    /// instead of printing them (docs/telemetry.md, "Foxglove").
+    #[arg(
+        long,
+        value_name = "ADDR",
+        num_args = 0..=1,
+        default_missing_value = "127.0.0.1:8765",
+        conflicts_with_all = ["csv", "until_stopped", "wait"]
+    )]
+    foxglove: Option<core::net::SocketAddr>,
     /// Print the layout tables of `sbw_msg` as JSON and exit (tests, the
     /// Python mirror's check).
     #[arg(long, hide = true)]
@@ -258,6 +269,10 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
         Ok(p) => p,
         Err(code) => return Ok(ExitCode::from(code)),
     };
+    if let Some(addr) = a.foxglove {
+        crate::foxglove_bridge::run(&prefix, addr, a.run_for)?;
+        return Ok(ExitCode::SUCCESS);
+    }
     // SIGINT/SIGTERM end the run with its summary; SIGPIPE is ignored (a
     // closed stdout is a counted write failure)
     sbw_hil::daemon::install_signal_handlers();
