@@ -150,3 +150,39 @@ fn a_change_applied_at_tick_n_runs_the_new_design_from_n_bit_for_bit() {
     let last = steps.last().expect("steps").outputs.terms.k_feel;
     assert!((last - v[1]).abs() < 1e-12, "k_feel {last} vs {}", v[1]);
 }
+
+/// A stopping (or faulted) loop takes no new tuning: the design comes back
+/// refused with the state, and the design in force does not change.
+#[test]
+fn a_stopping_loop_refuses_a_change_and_keeps_its_design() {
+    use sbw_hil::engine::State;
+    use sbw_hil::tuning::link::Refusal;
+    let cfg = DaemonConfig::builtin_default();
+    let params = preset(&cfg.preset);
+    let dt = cfg.period_ms * 1e-3;
+    let (mut a, mut ca) = started(&cfg, Some(3.0));
+    let (mut outbox, inbox) = design_link();
+    a.attach_tuning(inbox);
+    let mut clock = SimClock::new();
+    run_recorded(&mut a, &mut ca, &mut clock, &UntilTick(Cell::new(0), 1500));
+    a.request_stop(Reason::StopRequested);
+    assert_eq!(a.state(), State::Stopping);
+    let before = *a.controller().design();
+    let tuner = Tuner::new(&params, a.controller().config(), dt);
+    let v = [Key::KDamp.get(tuner.current())[0] + 0.02];
+    let p = tuner.prepare(Key::KDamp, &v, 0.0).expect("valid change");
+    outbox
+        .send(Retune {
+            design: p.design,
+            key: "compensation.k_damp",
+        })
+        .expect("slot free");
+    run_recorded(&mut a, &mut ca, &mut clock, &UntilTick(Cell::new(0), 5));
+    let applied = outbox.answer().expect("the loop answered");
+    match applied.result {
+        Err((_, Refusal::NotRunning(s))) => assert_eq!(s, State::Stopping),
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    assert_eq!(*a.controller().design(), before, "nothing applied");
+    assert_eq!(a.design_generation(), 0);
+}

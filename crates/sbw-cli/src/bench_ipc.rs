@@ -357,6 +357,43 @@ fn with_child(
     ))
 }
 
+/// The loop's added cost of telemetry: two engines of the default
+/// configuration, one with `[telemetry] enabled` (its tick pushes a copy of
+/// the record and its events into the publisher's queues) and one without,
+/// ticked alternately on the same simulated time base, each tick timed; the
+/// queues are drained between timed ticks, as the publisher thread would.
+/// Only the telemetry flag differs between the two.
+fn loop_cost(ticks: usize) -> Result<(Pct, Pct)> {
+    use sbw_hil::config::DaemonConfig;
+    use sbw_hil::telemetry::Timing;
+    let mut engines = Vec::new();
+    for enabled in [false, true] {
+        let mut cfg = DaemonConfig::builtin_default();
+        cfg.telemetry.enabled = enabled;
+        let run_for = ticks as f64 * cfg.period_ms * 1e-3 + 1.0;
+        let (mut e, c) = sbw_hil::daemon::build_engine(&cfg, Some(run_for), false)?;
+        e.start()?;
+        engines.push((e, c));
+    }
+    let period = (engines[0].0.dt() * 1e9).round() as u64;
+    let mut times = [Vec::with_capacity(ticks), Vec::with_capacity(ticks)];
+    for k in 0..ticks as u64 {
+        for (i, (e, c)) in engines.iter_mut().enumerate() {
+            let t0 = now();
+            e.tick((k + 1) * period, Timing::default());
+            times[i].push(now() - t0);
+            while c.telemetry.pop().is_ok() {}
+            while c.events.pop().is_ok() {}
+            if let Some(q) = &mut c.publish {
+                while q.records.pop().is_ok() {}
+                while q.events.pop().is_ok() {}
+            }
+        }
+    }
+    let [mut off, mut on] = times;
+    Ok((pct(&mut off), pct(&mut on)))
+}
+
 fn row(what: &str, p: &Pct) -> String {
     format!(
         "{what:<46} n={:<6} p50 {:>7.2} us  p99 {:>7.2} us  max {:>8.2} us\n",
@@ -422,6 +459,14 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
     s += &format!(
         "ping-pong one way, mean (iceoryx2's figure)     {:.0} ns\n",
         mean
+    );
+    let (off, on) = loop_cost(a.samples.max(10_000) * 3)?;
+    s += &row("loop tick, telemetry off", &off);
+    s += &row("loop tick, telemetry on (record + events queued)", &on);
+    s += &format!(
+        "loop's added cost per tick: p50 {:+.2} us, p99 {:+.2} us\n",
+        on.p50_us - off.p50_us,
+        on.p99_us - off.p99_us
     );
     crate::emit(&s)
 }

@@ -202,6 +202,28 @@ impl Sequence {
 }
 
 /// Percentiles of a set of nanosecond figures, microseconds.
+/// Latency samples kept for the summary: the latest ten minutes at 1 kHz
+/// on two streams (about 10 MB at most).
+const LATENCY_WINDOW: usize = 1_200_000;
+
+/// The latest [`LATENCY_WINDOW`] samples (a ring once full).
+#[derive(Default)]
+struct Window {
+    v: Vec<u64>,
+    next: usize,
+}
+
+impl Window {
+    fn push(&mut self, x: u64) {
+        if self.v.len() < LATENCY_WINDOW {
+            self.v.push(x);
+        } else {
+            self.v[self.next] = x;
+            self.next = (self.next + 1) % LATENCY_WINDOW;
+        }
+    }
+}
+
 fn percentiles(v: &mut [u64]) -> serde_json::Value {
     if v.is_empty() {
         return serde_json::json!({"count": 0});
@@ -328,8 +350,10 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
         Sequence::default(),
         Sequence::default(),
     );
-    let mut lat_pub: Vec<u64> = Vec::new();
-    let mut lat_tick: Vec<u64> = Vec::new();
+    // the latest LATENCY_WINDOW samples of each (memory stays bounded on a
+    // long live view)
+    let mut lat_pub = Window::default();
+    let mut lat_tick = Window::default();
     let mut last_t: Option<sbw_msg::TorqueSample> = None;
     let mut last_a: Option<sbw_msg::AngleSample> = None;
     let mut last_s: Option<StatusSample> = None;
@@ -340,7 +364,7 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
     let mut next_view = 0.0;
     let mut view_t = 0.0;
     let mut row = String::new();
-    let lat = |recv: u64, published: u64, stamp: u64, lp: &mut Vec<u64>, lt: &mut Vec<u64>| {
+    let lat = |recv: u64, published: u64, stamp: u64, lp: &mut Window, lt: &mut Window| {
         lp.push(recv.saturating_sub(published));
         lt.push(recv.saturating_sub(stamp));
     };
@@ -396,6 +420,10 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
         }
         if !row.is_empty() {
             out.put(&row);
+            if out.failures > 0 {
+                // stdout closed (`| head`): nothing more can be delivered
+                break;
+            }
         }
         let before = events.len();
         sub.events(&mut events);
@@ -452,8 +480,8 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
         "daemon_appearances": appearances,
         "events": event_count,
         "last_events": events,
-        "latency_publish_to_receive": percentiles(&mut lat_pub),
-        "latency_tick_to_receive": percentiles(&mut lat_tick),
+        "latency_publish_to_receive": percentiles(&mut lat_pub.v),
+        "latency_tick_to_receive": percentiles(&mut lat_tick.v),
         "write_failures": out.failures,
         "stderr_failures": crate::STDERR_FAILURES.load(core::sync::atomic::Ordering::Relaxed),
     });

@@ -661,6 +661,19 @@ fn a_daemon_killed_with_sigkill_restarts_on_its_prefix_and_is_found_again() {
     first.kill().unwrap();
     first.wait().unwrap();
     let _: Vec<String> = first_err.try_iter().collect();
+    // the running subscriber sees the killed daemon go (its dead node is
+    // cleaned up, its publisher no longer counted): within 5 s, far more
+    // than its 0.25 s check
+    let mut seen = Vec::new();
+    let gone = (0..50).any(|_| {
+        tel_err
+            .recv_timeout(core::time::Duration::from_millis(100))
+            .is_ok_and(|l| {
+                seen.push(l.clone());
+                l.contains("is gone")
+            })
+    });
+    assert!(gone, "no 'gone' after SIGKILL: {seen:?}");
     let out = sbw()
         .args(["daemon", "--for", "1.5", "--json", "--config"])
         .arg(&cfg)
@@ -691,8 +704,9 @@ fn a_daemon_killed_with_sigkill_restarts_on_its_prefix_and_is_found_again() {
     );
     assert!(
         err.iter().any(|l| l.contains("a daemon publishes")),
-        "{err:?}"
+        "the restarted daemon was found again: {err:?}"
     );
+    assert_eq!(s["daemon_appearances"], 2, "{s}");
 }
 
 #[test]

@@ -85,6 +85,31 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
         "{list}"
     );
     assert_eq!(list.lines().count(), 11, "{list}");
+    // a subscriber on the events service sees the applied change
+    let mut sub = sbw()
+        .args([
+            "telemetry",
+            "--prefix",
+            &prefix,
+            "--until-stopped",
+            "--for",
+            "20",
+            "--json",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("sbw telemetry");
+    // its listener exists once it says it subscribed (a notification
+    // before that reaches no one)
+    let mut sub_err = std::io::BufReader::new(sub.stderr.take().expect("stderr"));
+    let mut seen = String::new();
+    while !seen.contains("subscribed to") {
+        let mut line = String::new();
+        let n = std::io::BufRead::read_line(&mut sub_err, &mut line).expect("read");
+        assert!(n > 0, "sbw telemetry ended: {seen}");
+        seen += &line;
+    }
 
     let o = tune(&prefix, &["compensation.k_damp", "0.1"]);
     let out = text(&o.stdout);
@@ -154,6 +179,24 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
         .find(|e| e["reason"]["reason"] == "retuned")
         .expect("the retuned event");
     assert_eq!(ev["tick"], tick);
+    let mut summary = String::new();
+    std::io::Read::read_to_string(&mut sub_err, &mut summary).expect("read");
+    sub.wait().expect("telemetry ends");
+    let json: serde_json::Value = summary
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| panic!("no JSON summary in {summary}"));
+    let ids: Vec<u64> = json["last_events"]
+        .as_array()
+        .expect("last_events")
+        .iter()
+        .filter_map(|v| v.as_u64())
+        .collect();
+    assert!(
+        ids.contains(&(sbw_msg::event::RETUNED as u64)),
+        "RETUNED on the events service: {ids:?}"
+    );
     // after the daemon: no service
     let o = tune(&prefix, &["--list"]);
     assert_eq!(o.status.code(), Some(7), "{}", text(&o.stderr));

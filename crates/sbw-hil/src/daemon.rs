@@ -666,6 +666,7 @@ pub fn start_tuning<W: Drive, A: Drive>(
         changes: Vec::new(),
         // the engine's `Retuned` event is the log line (the consumer prints it)
         on_change: Box::new(|_| {}),
+        pending: None,
     };
     report.tuning = true;
     // a service that does not open (another daemon serves the prefix) is

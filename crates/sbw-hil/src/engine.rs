@@ -645,23 +645,25 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             return;
         };
         let new = r.design;
-        let result = match self.swap_design(new) {
-            Ok(old) => {
-                let e = Event {
-                    tick: self.tick,
-                    from: self.state,
-                    to: self.state,
-                    reason: Reason::Retuned {
-                        generation: self.design_generation,
-                        key: r.key,
-                    },
-                };
-                if self.events.push(e).is_err() {
-                    self.counters.events_dropped += 1;
+        use crate::tuning::link::Refusal;
+        let result = if !matches!(self.state, State::Enabling | State::Active) {
+            Err((new, Refusal::NotRunning(self.state)))
+        } else {
+            match self.swap_design(new) {
+                Ok(old) => {
+                    self.emit(Event {
+                        tick: self.tick,
+                        from: self.state,
+                        to: self.state,
+                        reason: Reason::Retuned {
+                            generation: self.design_generation,
+                            key: r.key,
+                        },
+                    });
+                    Ok(old)
                 }
-                Ok(old)
+                Err(err) => Err((new, Refusal::Design(err))),
             }
-            Err(err) => Err((new, err)),
         };
         let applied = crate::tuning::link::Applied {
             tick: self.tick,
@@ -724,16 +726,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         self.tick
     }
 
-    fn transition(&mut self, to: State, reason: Reason) {
-        if self.state == to {
-            return;
-        }
-        let e = Event {
-            tick: self.tick,
-            from: self.state,
-            to,
-            reason,
-        };
+    /// Queues an event for the consumer and, with telemetry, the publisher.
+    fn emit(&mut self, e: Event) {
         if self.events.push(e).is_err() {
             self.counters.events_dropped += 1;
         }
@@ -742,6 +736,18 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 self.counters.events_dropped += 1;
             }
         }
+    }
+
+    fn transition(&mut self, to: State, reason: Reason) {
+        if self.state == to {
+            return;
+        }
+        self.emit(Event {
+            tick: self.tick,
+            from: self.state,
+            to,
+            reason,
+        });
         if matches!(to, State::Fault | State::Stopping) {
             self.exit_reason = Some(reason);
         }

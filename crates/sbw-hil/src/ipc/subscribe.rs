@@ -86,8 +86,12 @@ impl StreamSubscriber {
     }
 
     /// Whether a daemon publishes on the prefix now (the torque stream
-    /// has a publisher).
+    /// has a live publisher).
     pub fn daemon_present(&self) -> bool {
+        // a daemon killed with SIGKILL leaves its publisher registered
+        // until some node removes the dead ones: do it here (a scan of
+        // the node directory, so call it a few times a second at most)
+        let _ = self._node.try_cleanup_dead_nodes();
         self.torque_service.dynamic_config().number_of_publishers() > 0
     }
 

@@ -27,7 +27,17 @@ pub struct Applied {
     /// The design generation after the swap.
     pub generation: u32,
     /// `Ok(old design)`, or the refused new design and why.
-    pub result: Result<Design, (Design, DesignError)>,
+    pub result: Result<Design, (Design, Refusal)>,
+}
+
+/// Why the loop did not swap a design in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Refusal {
+    /// The controller refused it (a different period or plant).
+    Design(DesignError),
+    /// The engine is not enabling or active (init, fault, stopping): a
+    /// faulted or stopping loop takes no new tuning.
+    NotRunning(crate::engine::State),
 }
 
 /// The loop has not taken the previous design yet.

@@ -326,11 +326,17 @@ impl fmt::Display for TuneError {
                 "operation {op} is not set (1), get (2) or list (3)"
             ),
             TuneError::BadUtf8 => f.write_str("the key is not UTF-8"),
-            TuneError::UnknownKey(k) => write!(
-                f,
-                "unknown key {k:?}: expected one of {}",
-                KEYS.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
-            ),
+            TuneError::UnknownKey(k) => {
+                // the three band keys as one (the answer's text field is
+                // 256 bytes: the whole list must fit)
+                let mut names: Vec<&str> = KEYS
+                    .iter()
+                    .map(|k| k.name())
+                    .filter(|n| !n.starts_with("schedule.cells["))
+                    .collect();
+                names.insert(0, "schedule.cells[0|1|2].k_feel");
+                write!(f, "unknown key {k:?}: expected one of {}", names.join(", "))
+            }
             TuneError::Arity { key, expected, got } => {
                 write!(f, "`{key}` takes {expected} value(s), got {got}")
             }

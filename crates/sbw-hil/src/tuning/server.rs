@@ -8,8 +8,8 @@
 //! so at most one change is in flight. The service and its ports are
 //! opened by [`crate::ipc::tune`] only.
 
-use super::link::{DesignOutbox, Retune};
-use super::{Key, TuneChange, TuneError, Tuner, KEYS};
+use super::link::{DesignOutbox, Refusal, Retune};
+use super::{Key, Prepared, TuneChange, TuneError, Tuner, KEYS};
 use crate::clock::{idle_ms, Stopwatch};
 use crate::ipc::{self, IpcError, TuneOpenError};
 use core::sync::atomic::{AtomicBool, Ordering};
@@ -136,6 +136,11 @@ pub struct Service {
     pub changes: Vec<TuneChange>,
     /// Called for every applied change (the daemon's log line).
     pub on_change: Box<dyn Fn(&TuneChange) + Send>,
+    /// A change handed to the loop whose answer did not come within
+    /// [`APPLY_TIMEOUT_S`]: it stays in the loop's slot and lands at the
+    /// loop's next tick (or never, if the loop stopped). Settled before
+    /// anything else is served; nothing new is sent while it waits.
+    pub pending: Option<Prepared>,
 }
 
 /// The longest the tuning thread waits for the loop to take a change, s:
@@ -148,8 +153,43 @@ impl Service {
         self.clock.elapsed_s() * 1e3
     }
 
+    /// Takes the loop's late answer to a change that timed out, if it has
+    /// come: an applied change is committed and logged like any other (so
+    /// the values, the rate rule and the next answer's tick are right).
+    /// `Err` while it still waits.
+    fn settle_pending(&mut self) -> Result<(), TuneError> {
+        let Some(p) = self.pending.take() else {
+            return Ok(());
+        };
+        match self.outbox.answer() {
+            Some(a) => {
+                if a.result.is_ok() {
+                    self.record(&p, a.tick, a.generation);
+                }
+                Ok(())
+            }
+            None => {
+                self.pending = Some(p);
+                Err(TuneError::NotApplied(
+                    "an earlier change is still waiting for the loop's tick boundary; nothing \
+                     else is accepted until it lands"
+                        .into(),
+                ))
+            }
+        }
+    }
+
+    fn record(&mut self, p: &Prepared, tick: u64, generation: u32) -> TuneChange {
+        let c = self.tuner.commit(p, tick, generation, self.now_ms());
+        (self.on_change)(&c);
+        self.changes.push(c.clone());
+        c
+    }
+
     /// Answers one request: the responses to send.
     pub fn answer(&mut self, req: &TuneRequest) -> Vec<TuneResponse> {
+        // a late answer first, so a list or a get shows what the loop runs
+        let settled = self.settle_pending();
         let g = self.tuner.generation();
         match decode(req) {
             Err(e) => vec![refused(&e, g)],
@@ -161,7 +201,7 @@ impl Service {
                     .collect()
             }
             Ok(Request::Get(k)) => vec![entry(&self.tuner, k, 0, 1)],
-            Ok(Request::Set(k, v)) => match self.apply(k, &v) {
+            Ok(Request::Set(k, v)) => match settled.and_then(|()| self.apply(k, &v)) {
                 Ok(change) => {
                     let mut r = entry(&self.tuner, k, 0, 1);
                     r.status = status::ACCEPTED;
@@ -197,26 +237,33 @@ impl Service {
             if let Some(a) = self.outbox.answer() {
                 break a;
             }
-            if self.done.load(Ordering::SeqCst) || self.clock.elapsed_s() - t0 > APPLY_TIMEOUT_S {
-                // the loop ended (or stalled) before the tick boundary; it
-                // will never take the design now
+            if self.done.load(Ordering::SeqCst) {
+                // the loop ended before the tick boundary: it never takes
+                // the design now
                 return Err(TuneError::NotApplied(
-                    "the loop did not reach a tick boundary (stopped)".into(),
+                    "the loop stopped before its next tick boundary".into(),
                 ));
+            }
+            if self.clock.elapsed_s() - t0 > APPLY_TIMEOUT_S {
+                // stalled: the design stays in the loop's slot and lands at
+                // its next tick; settled before the next request
+                self.pending = Some(p);
+                return Err(TuneError::NotApplied(format!(
+                    "the loop did not reach a tick boundary within {APPLY_TIMEOUT_S} s: the \
+                     change is pending and lands at the loop's next tick (or never, if it \
+                     stops); `sbw tune --list` then shows it"
+                )));
             }
             idle_ms(1);
         };
         match applied.result {
             // the old design moved out of the real-time thread: dropped here
-            Ok(_old) => {
-                let c = self
-                    .tuner
-                    .commit(&p, applied.tick, applied.generation, self.now_ms());
-                (self.on_change)(&c);
-                self.changes.push(c.clone());
-                Ok(c)
-            }
-            Err((_, error)) => Err(TuneError::Design { key, error }),
+            Ok(_old) => Ok(self.record(&p, applied.tick, applied.generation)),
+            Err((_, Refusal::Design(error))) => Err(TuneError::Design { key, error }),
+            Err((_, Refusal::NotRunning(state))) => Err(TuneError::NotApplied(format!(
+                "the daemon is {}: changes are taken only while enabling or active",
+                state.name()
+            ))),
         }
     }
 }

@@ -296,3 +296,73 @@ fn malformed_requests_are_refused_with_a_reason() {
         Err(TuneError::NonFinite { .. })
     ));
 }
+
+/// A change whose answer does not come within the timeout (a stalled loop)
+/// is reported as pending, blocks every other change until the loop's late
+/// answer settles it, and is then committed and logged with the loop's
+/// tick, so the values, the log and the next answer stay true.
+#[test]
+fn a_change_that_times_out_stays_pending_and_is_settled_by_the_late_answer() {
+    use super::link::{design_link, Applied};
+    use super::server::Service;
+    let (outbox, mut inbox) = design_link();
+    let mut svc = Service {
+        tuner: tuner(),
+        outbox,
+        done: std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false)),
+        clock: crate::clock::Stopwatch::start(),
+        changes: Vec::new(),
+        on_change: Box::new(|_| {}),
+        pending: None,
+    };
+    let first = one_step(&svc.tuner, Key::KDamp);
+    let e = svc.apply(Key::KDamp, &first).unwrap_err().to_string();
+    assert!(e.contains("pending"), "{e}");
+    assert!(svc.pending.is_some());
+    assert!(svc.changes.is_empty(), "not applied yet");
+    // nothing new is sent while it waits
+    let other = one_step(&svc.tuner, Key::KInertia);
+    let req = super::server::set_request(Key::KInertia.name(), &other);
+    let r = svc.answer(&req);
+    assert_eq!(r[0].status, sbw_msg::tune::status::REFUSED);
+    assert!(
+        sbw_msg::tune::get_str(&r[0].text)
+            .unwrap()
+            .contains("still waiting"),
+        "{:?}",
+        sbw_msg::tune::get_str(&r[0].text)
+    );
+    // the stalled loop wakes: takes the design at tick 777 and answers
+    let taken = inbox.rx.pop().expect("the design waited in the slot");
+    assert_eq!(taken.key, Key::KDamp.name());
+    let old = taken.design;
+    inbox
+        .tx
+        .push(Applied {
+            tick: 777,
+            generation: 1,
+            result: Ok(old),
+        })
+        .unwrap();
+    // any request settles it first: a get shows the applied value
+    let r = svc.answer(&super::server::get_request(Key::KDamp.name()));
+    assert_eq!(r[0].values[0], first[0]);
+    assert_eq!(svc.changes.len(), 1);
+    assert_eq!(svc.changes[0].tick, 777);
+    assert!(svc.pending.is_none());
+}
+
+/// The unknown-key refusal names every key and fits the answer's text
+/// field whole (it is cut at the field's size otherwise).
+#[test]
+fn the_unknown_key_refusal_fits_the_answer() {
+    let m = TuneError::UnknownKey("k_dmap_with_a_long_typo".into()).to_string();
+    let room = sbw_msg::tune::TuneResponse::default().text.len();
+    assert!(m.len() < room, "{} bytes: {m}", m.len());
+    for k in KEYS {
+        let n = k.name();
+        let listed = m.contains(n)
+            || (n.starts_with("schedule.cells[") && m.contains("schedule.cells[0|1|2].k_feel"));
+        assert!(listed, "{n} missing from {m}");
+    }
+}
