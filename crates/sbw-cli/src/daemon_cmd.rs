@@ -45,6 +45,10 @@ pub(crate) struct DaemonArgs {
     /// thread; the loop never waits for it).
     #[arg(long)]
     trace: Option<PathBuf>,
+    /// Log the run to this MCAP file (docs/logging.md; turns `[log]` on
+    /// with this path; the loop never waits for it).
+    #[arg(long, value_name = "FILE.mcap")]
+    log: Option<PathBuf>,
 }
 
 /// Arguments of `sbw config`.
@@ -128,6 +132,14 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     if a.require_rt {
         cfg.rt.require_rt = true;
     }
+    if let Some(p) = &a.log {
+        cfg.log.enabled = true;
+        cfg.log.path = p.display().to_string();
+        if let Some((key, message)) = cfg.log.problem() {
+            eprintln!("error: --log: log.{key}: {message}");
+            return Ok(ExitCode::from(exit::BAD_INPUT));
+        }
+    }
     let require = cfg.rt.require_rt;
     let lock_memory = cfg.rt.lock_memory;
     if a.sim_clock {
@@ -137,7 +149,12 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         };
         // the same signals as on the real clock: a ramp, never a default death
         daemon::install_signal_handlers();
-        return match daemon::run_simulated(&cfg, secs, a.trace.as_deref()) {
+        return match daemon::run_simulated_logged(
+            &cfg,
+            secs,
+            a.trace.as_deref(),
+            a.config.as_deref(),
+        ) {
             Ok(r) => finish(a, r),
             Err(e) => {
                 eprintln!("error: {e}");
@@ -177,7 +194,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             });
             (every, f)
         });
-    let result = daemon::run(
+    let result = daemon::run_logged(
         &cfg,
         run_for,
         |e| match e.reason {
@@ -220,6 +237,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         },
         a.trace.as_deref(),
         |t| eprintln!("sbw daemon: {}", t.notice()),
+        a.config.as_deref(),
     );
     let report = match result {
         Ok(r) => r,
@@ -347,8 +365,21 @@ fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
             report.trace_failed
         );
     }
+    if let Some(l) = &report.log {
+        match &l.error {
+            Some(e) => eprintln!("sbw daemon: WARNING: log: {e}"),
+            None => eprintln!(
+                "sbw daemon: log: {} ({} records, {} messages, {} records dropped)",
+                l.files.join(", "),
+                l.records,
+                l.messages,
+                l.dropped
+            ),
+        }
+    }
     if a.json {
         let doc = serde_json::json!({
+            "log": report.log,
             "stderr_failures": crate::STDERR_FAILURES.load(core::sync::atomic::Ordering::Relaxed),
             "wheel_bus": report.wheel_bus,
             "axle_bus": report.axle_bus,

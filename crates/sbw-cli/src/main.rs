@@ -33,6 +33,7 @@ mod foxglove_bridge;
 mod gains_cmd;
 mod model_cmd;
 mod observer_cmd;
+mod replay_cmd;
 mod sim_cmd;
 mod telemetry_cmd;
 mod tune_cmd;
@@ -74,6 +75,9 @@ enum Command {
     Telemetry(telemetry_cmd::TelemetryArgs),
     /// Live tuning of a running daemon: `sbw tune KEY VALUE...`, `--list`.
     Tune(tune_cmd::TuneArgs),
+    /// Replay an MCAP log's controller inputs and compare every output bit
+    /// for bit (docs/logging.md).
+    Replay(replay_cmd::ReplayArgs),
 }
 
 /// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
@@ -99,6 +103,9 @@ pub(crate) mod exit {
     /// No daemon answers: `sbw tune` finds no tuning service under the
     /// prefix (no daemon, or its tuning disabled), or no answer in time.
     pub(crate) const NO_DAEMON: u8 = 7;
+    /// A replay differs from its log (`sbw replay`: the first differing
+    /// tick and signal are printed), or replayed nothing.
+    pub(crate) const REPLAY_DIFFERS: u8 = 8;
     /// Usage: unknown or missing arguments, arguments that do not go
     /// together (sysexits' EX_USAGE).
     pub(crate) const USAGE: u8 = 64;
@@ -247,6 +254,7 @@ fn main() -> std::process::ExitCode {
         Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),
         Command::Observer(a) => observer_cmd::run(&a).context("sbw observer"),
         Command::Bench(a) => bench_cmd::run(&a).context("sbw bench"),
+        Command::Replay(a) => replay_cmd::run(&a).context("sbw replay"),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -23,6 +23,10 @@ pub(crate) struct SimArgs {
     /// Run only this run of the file.
     #[arg(long)]
     run: Option<String>,
+    /// Log each run to MCAP (docs/logging.md), the daemon's format. With
+    /// several runs, one file per run: `NAME_<run>.mcap`.
+    #[arg(long, value_name = "FILE.mcap")]
+    log: Option<PathBuf>,
 }
 
 fn csv_path(out: &Path, run: &str, many: bool) -> PathBuf {
@@ -46,8 +50,23 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         study.expect.clear();
     }
     let mut outs = Vec::new();
+    let many = study.runs.len() > 1;
     for spec in &study.runs {
-        outs.push(runner::run(spec, &study.dir)?);
+        let log = a.log.as_ref().map(|p| {
+            let p = csv_path(p, &spec.name, many);
+            if many {
+                p.with_extension("mcap")
+            } else {
+                p
+            }
+        });
+        let o = runner::run_logged(spec, &study.dir, log.as_deref())?;
+        if let Some(l) = &o.log {
+            if let Some(e) = &l.error {
+                return Err(crate::coded(crate::exit::RUNTIME, format!("log: {e}")));
+            }
+        }
+        outs.push(o);
     }
     if let Some(out) = &a.out {
         let many = outs.len() > 1;

@@ -96,6 +96,7 @@ pub const MAX_GAP_TICKS: u32 = 20;
 
 /// What the engine knows of this tick's front-axle sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum AxleStatus {
     /// A new measurement.
     #[default]
@@ -112,6 +113,7 @@ pub enum AxleStatus {
 
 /// Front-axle measurements: what the road-wheel drive reports.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct AxleInputs {
     /// Motor encoder angle at the pinion, rad.
     pub motor_angle: f64,
@@ -123,6 +125,7 @@ pub struct AxleInputs {
 
 /// Measurements for one tick: only what sensors measure.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Inputs {
     /// Steering-wheel angle from the encoder, rad.
     pub steering_angle: f64,
@@ -158,6 +161,7 @@ impl Default for Inputs {
 
 /// Commands and diagnostics of one tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Outputs {
     /// Torque for the steering-wheel motor after the envelope, Nm, motor
     /// sign (positive turns the wheel positive). Sent as is in torque mode.
@@ -323,6 +327,7 @@ impl Design {
 /// The controller's state: what a step reads and writes besides its inputs
 /// (dynamic values only: every coefficient is the design's).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ControllerState {
     law: FeedbackState,
     torque_loop: TorqueLoop,

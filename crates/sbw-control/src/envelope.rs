@@ -120,6 +120,7 @@ impl EnvelopeParams {
 
 /// What the envelope did this tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct EnvelopeReport {
     /// The demand was clipped by a torque limit.
     pub saturated: bool,
@@ -133,6 +134,7 @@ pub struct EnvelopeReport {
 /// Stepped with an [`Envelope`] (its parameters); a controller's state
 /// holds this, its design the [`Envelope`].
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct EnvelopeState {
     out: f64,
     limit: f64,

@@ -78,7 +78,7 @@ impl CompensationParams {
 
 /// Every term of eq. (24) at one tick, in the reaction sense (Nm).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Terms {
     /// tau_map, eqs. (25)-(26).
     pub tau_map: f64,
@@ -153,6 +153,7 @@ impl FeedbackDesign {
 /// The feedback law's dynamic state: the two current filters, the
 /// differentiator and the signed mean. Stepped with a [`FeedbackDesign`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct FeedbackState {
     lp1: LowPass2State,
     lp2: LowPass2State,

@@ -48,6 +48,7 @@ impl LowPass2Coeffs {
 /// primed), stepped with the coefficients it is given: a controller's state
 /// holds this, its design the coefficients.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LowPass2State {
     z1: f64,
     z2: f64,
@@ -199,6 +200,7 @@ impl DifferentiatorCoeffs {
 /// The dynamic state of a [`Differentiator`], stepped with the
 /// coefficients it is given.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct DifferentiatorState {
     x: nalgebra::Vector3<f64>,
     primed: bool,

@@ -522,6 +522,7 @@ pub fn design(
 /// (with `delay_ticks = 1`, the filter's state predicted one period
 /// forward).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Estimate {
     /// Motor angle, rad.
     pub motor_angle: f64,
@@ -576,6 +577,7 @@ impl Estimate {
 /// design is passed to every call, so a new design (a parameter change)
 /// takes over at the next tick with the estimate intact.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Observer {
     x: SVector<f64, NO>,
     now: SVector<f64, NO>,

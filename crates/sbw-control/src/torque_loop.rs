@@ -72,6 +72,7 @@ pub fn design(
 
 /// Torque-loop state.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct TorqueLoop {
     z: f64,
 }

@@ -401,6 +401,7 @@ fn drop_current<const N: usize>(ad: &mut SMatrix<f64, N, N>, bd: &mut SMatrix<f6
 
 /// Wheel-sync state (the integral and the reference filter).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct WheelSync {
     z: f64,
     reference: f64,

@@ -332,6 +332,9 @@ pub struct DaemonConfig {
     /// Live telemetry and tuning.
     #[serde(default)]
     pub telemetry: TelemetryConfig,
+    /// The MCAP log (docs/logging.md).
+    #[serde(default)]
+    pub log: crate::log::LogConfig,
 }
 
 /// A configuration error: file, key, and what is wrong.
@@ -747,6 +750,13 @@ impl DaemonConfig {
             self.period_ms,
             10_000.0,
         )?;
+        if let Some((key, message)) = self.log.problem() {
+            return Err(ConfigError {
+                source_name: src.to_string(),
+                key: format!("log.{key}"),
+                message,
+            });
+        }
         if let Some(message) = TelemetryConfig::prefix_problem(&self.telemetry.prefix) {
             return Err(ConfigError {
                 source_name: src.to_string(),

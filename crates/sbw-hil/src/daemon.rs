@@ -372,6 +372,8 @@ pub struct RunReport {
     pub telemetry: TelemetryReport,
     /// Every applied live-tuning change, in order (docs/tuning.md).
     pub tuning: Vec<crate::tuning::TuneChange>,
+    /// The MCAP log (`[log]`, `--log`), when one was asked for.
+    pub log: Option<crate::log::LogReport>,
 }
 
 /// What live telemetry did in a run (docs/telemetry.md).
@@ -468,6 +470,56 @@ impl PublisherSetup {
     }
 }
 
+/// A design made by live tuning, for the log (the tuning thread sends it).
+pub type DesignChange = (crate::tuning::TuneChange, sbw_control::ControlConfig);
+
+/// The log's setup of a configuration (`None`: `[log] enabled` is off).
+/// `config_file`: the file the configuration came from (attached).
+pub fn log_setup(
+    cfg: &DaemonConfig,
+    source: &str,
+    config_file: Option<&std::path::Path>,
+) -> Result<Option<crate::log::LogSetup>, DaemonError> {
+    if !cfg.log.enabled {
+        return Ok(None);
+    }
+    let params = crate::load_preset(&cfg.preset)?;
+    Ok(Some(crate::log::LogSetup {
+        path: crate::log::LogSetup::resolve_path(&cfg.log.path),
+        log: cfg.log.clone(),
+        source: source.to_string(),
+        config_toml: toml::to_string(cfg).unwrap_or_else(|e| format!("# not serialised: {e}")),
+        config_file: config_file.map(std::path::Path::to_path_buf),
+        preset: cfg.preset.clone(),
+        params,
+        control: cfg.control,
+        dt: cfg.period_ms * 1e-3,
+        speed_kmh: cfg.speed_kmh,
+        status_every_ticks: ((cfg.telemetry.status_every_ms / cfg.period_ms).round() as u64).max(1),
+    }))
+}
+
+/// Opens the log of a setup: the logger, or the report of why not (the
+/// run goes on without it).
+fn open_log(
+    setup: Option<crate::log::LogSetup>,
+) -> (
+    Option<crate::log::McapLogger>,
+    Option<crate::log::LogReport>,
+) {
+    match setup.map(crate::log::McapLogger::create) {
+        None => (None, None),
+        Some(Ok(l)) => (Some(l), None),
+        Some(Err(e)) => (
+            None,
+            Some(crate::log::LogReport {
+                error: Some(format!("{e}; no log for this run, control goes on")),
+                ..Default::default()
+            }),
+        ),
+    }
+}
+
 /// `cfg` with telemetry off when the publisher did not open: the engine is
 /// then built without the publisher's queues.
 fn with_telemetry(cfg: &DaemonConfig, open: bool) -> std::borrow::Cow<'_, DaemonConfig> {
@@ -505,6 +557,7 @@ impl RunReport {
             trace_failed: 0,
             telemetry: TelemetryReport::default(),
             tuning: Vec::new(),
+            log: None,
         }
     }
 }
@@ -538,6 +591,18 @@ pub fn run_simulated(
     run_for: f64,
     trace: Option<&std::path::Path>,
 ) -> Result<RunReport, DaemonError> {
+    run_simulated_logged(cfg, run_for, trace, None)
+}
+
+/// [`run_simulated`] with the configuration file's path for the log's
+/// attachment (`[log] enabled`).
+pub fn run_simulated_logged(
+    cfg: &DaemonConfig,
+    run_for: f64,
+    trace: Option<&std::path::Path>,
+    config_file: Option<&std::path::Path>,
+) -> Result<RunReport, DaemonError> {
+    let (mut log, log_failed) = open_log(log_setup(cfg, "daemon --sim-clock", config_file)?);
     // a CAN side runs in lockstep with its emulator (`sbw motor-sim
     // --lockstep`): the simulated clock over the real bus
     let mut trace = open_trace(trace)?;
@@ -577,11 +642,20 @@ pub fn run_simulated(
             &stats,
             &mut |_| {},
         );
+        if let Some(l) = &mut log {
+            l.set_timing(stats.timing_figures());
+        }
         while let Ok(e) = consumers.events.pop() {
+            if let Some(l) = &mut log {
+                l.event(&e);
+            }
             events.push(e);
         }
         while let Ok(r) = consumers.telemetry.pop() {
             trace_row(&mut trace, &r);
+            if let Some(l) = &mut log {
+                l.record(&r);
+            }
             received += 1;
         }
         if let (Some(p), Some(q)) = (&mut publisher, &mut consumers.publish) {
@@ -607,6 +681,7 @@ pub fn run_simulated(
         telemetry.published = p.counters.clone();
     }
     report.telemetry = telemetry;
+    report.log = log.map(crate::log::McapLogger::finish).or(log_failed);
     Ok(report)
 }
 
@@ -650,6 +725,7 @@ pub fn start_tuning<W: Drive, A: Drive>(
     engine: &mut Engine<W, A>,
     done: std::sync::Arc<core::sync::atomic::AtomicBool>,
     report: &mut TelemetryReport,
+    to_log: Option<std::sync::mpsc::Sender<DesignChange>>,
 ) -> Result<Option<std::thread::JoinHandle<Vec<crate::tuning::TuneChange>>>, DaemonError> {
     use crate::tuning::{link, server, Tuner};
     let t = &cfg.telemetry;
@@ -664,8 +740,13 @@ pub fn start_tuning<W: Drive, A: Drive>(
         done,
         clock: crate::clock::Stopwatch::start(),
         changes: Vec::new(),
-        // the engine's `Retuned` event is the log line (the consumer prints it)
-        on_change: Box::new(|_| {}),
+        // the engine's `Retuned` event is the log line (the consumer prints
+        // it); the MCAP log gets the whole new configuration
+        on_change: Box::new(move |c, cfg| {
+            if let Some(tx) = &to_log {
+                let _ = tx.send((c.clone(), *cfg));
+            }
+        }),
     };
     report.tuning = true;
     // a service that does not open (another daemon serves the prefix) is
@@ -706,7 +787,35 @@ pub fn run(
     trace: Option<&std::path::Path>,
     on_telemetry: impl FnOnce(&TelemetryReport),
 ) -> Result<RunReport, DaemonError> {
+    run_logged(
+        cfg,
+        run_for,
+        on_event,
+        on_stats,
+        on_rt_status,
+        trace,
+        on_telemetry,
+        None,
+    )
+}
+
+/// [`run`] with the configuration file's path for the log's attachment
+/// (`[log] enabled`: the `sbw-log` thread writes the MCAP log).
+#[allow(clippy::too_many_arguments)] // as `run`
+pub fn run_logged(
+    cfg: &DaemonConfig,
+    run_for: Option<f64>,
+    on_event: impl Fn(&Event) + Send + 'static,
+    on_stats: Option<(f64, StatsCallback)>,
+    on_rt_status: impl FnOnce(&crate::rt::RtStatus) -> Result<(), String> + Send + 'static,
+    trace: Option<&std::path::Path>,
+    on_telemetry: impl FnOnce(&TelemetryReport),
+    config_file: Option<&std::path::Path>,
+) -> Result<RunReport, DaemonError> {
     let mut trace = open_trace(trace)?;
+    let (mut log, log_failed) = open_log(log_setup(cfg, "daemon", config_file)?);
+    let (design_tx, design_rx) = std::sync::mpsc::channel::<DesignChange>();
+    let design_tx = log.is_some().then_some(design_tx);
     let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
     let stats = std::sync::Arc::new(LoopStats::default());
     let mut telemetry_report = TelemetryReport {
@@ -773,7 +882,13 @@ pub fn run(
     };
     let rt_cfg = cfg.rt.clone();
     let done_rt = done.clone();
-    let tuning = start_tuning(cfg, &mut engine, done.clone(), &mut telemetry_report)?;
+    let tuning = start_tuning(
+        cfg,
+        &mut engine,
+        done.clone(),
+        &mut telemetry_report,
+        design_tx,
+    )?;
     on_telemetry(&telemetry_report);
     // however `run` returns, the tuning thread ends
     struct SetOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
@@ -830,8 +945,19 @@ pub fn run(
                         next_report = Some(t + every);
                     }
                 }
+                if let Some(l) = &mut log {
+                    l.set_timing(stats.timing_figures());
+                }
+                while let Ok((c, cfg)) = design_rx.try_recv() {
+                    if let Some(l) = &mut log {
+                        l.design(c.generation, c.tick, &cfg, c.key, &c.to);
+                    }
+                }
                 while let Ok(e) = events.pop() {
                     on_event(&e);
+                    if let Some(l) = &mut log {
+                        l.event(&e);
+                    }
                     // a live-tuning change (`from == to`) is no transition
                     if let (Some(n), true) = (&notifier, e.from != e.to) {
                         match e.to {
@@ -859,9 +985,18 @@ pub fn run(
                 }
                 while let Ok(r) = telemetry.pop() {
                     trace_row(&mut trace, &r);
+                    if let Some(l) = &mut log {
+                        l.record(&r);
+                    }
                     got += 1;
                 }
                 if finished {
+                    // a change the tuning thread sent as the loop ended
+                    while let Ok((c, cfg)) = design_rx.try_recv() {
+                        if let Some(l) = &mut log {
+                            l.design(c.generation, c.tick, &cfg, c.key, &c.to);
+                        }
+                    }
                     break;
                 }
                 crate::clock::idle_ms(20);
@@ -870,7 +1005,8 @@ pub fn run(
                 t.flush();
                 t.failed
             });
-            (got, evs, failed)
+            let log = log.map(crate::log::McapLogger::finish).or(log_failed);
+            (got, evs, failed, log)
         })
         .map_err(DaemonError::Thread)?;
     let rt = std::thread::Builder::new()
@@ -906,7 +1042,7 @@ pub fn run(
         })
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
-    let (received, events, trace_failed) = logger.join().unwrap_or_default();
+    let (received, events, trace_failed, log) = logger.join().unwrap_or_default();
     if let Some(h) = publisher {
         telemetry_report.published = h.join().unwrap_or_default();
     }
@@ -926,6 +1062,7 @@ pub fn run(
     report.trace_failed = trace_failed;
     report.telemetry = telemetry_report;
     report.tuning = changes;
+    report.log = log;
     Ok(report)
 }
 

@@ -17,6 +17,7 @@ pub mod engine;
 pub mod histogram;
 pub mod ipc;
 pub mod lock;
+pub mod log;
 pub mod notify;
 pub mod preset;
 pub mod rt;

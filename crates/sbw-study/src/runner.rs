@@ -19,6 +19,8 @@ pub struct RunOutput {
     pub records: Vec<TickRecord>,
     /// The metrics.
     pub metrics: Metrics,
+    /// The MCAP log ([`run_logged`]), when one was asked for.
+    pub log: Option<sbw_hil::log::LogReport>,
 }
 
 /// Why a run failed.
@@ -45,6 +47,18 @@ pub enum RunError {
 /// Runs one scenario. Presets named by a relative path are looked up next
 /// to the study file.
 pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError> {
+    run_logged(spec, dir, None)
+}
+
+/// [`run`], logging the engine's records to the MCAP file `log` through
+/// the daemon's writer ([`sbw_hil::log::McapLogger`], docs/logging.md). A
+/// log that cannot be written is reported in [`RunOutput::log`]; the run
+/// goes on.
+pub fn run_logged(
+    spec: &RunSpec,
+    dir: &std::path::Path,
+    log: Option<&std::path::Path>,
+) -> Result<RunOutput, RunError> {
     let preset = if sbw_hil::preset::BUILTIN_PRESETS
         .iter()
         .any(|(n, _)| *n == spec.preset)
@@ -66,7 +80,46 @@ pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError>
     };
     let mut sim = Simulation::new(&params, &spec.control_config(), spec.input.clone(), opts)
         .map_err(sim_err)?;
-    let records = sim.run(spec.ticks()).map_err(sim_err)?;
+    let mut logger = None;
+    let mut log_report = None;
+    if let Some(path) = log {
+        let setup = sbw_hil::log::LogSetup {
+            path: path.to_path_buf(),
+            log: sbw_hil::log::LogConfig::default(),
+            source: "sim".to_string(),
+            config_toml: toml::to_string(spec).unwrap_or_else(|e| format!("# not serialised: {e}")),
+            config_file: None,
+            preset: spec.preset.clone(),
+            params,
+            control: spec.control_config(),
+            dt: spec.period_ms * 1e-3,
+            speed_kmh: spec.speed_kmh,
+            status_every_ticks: ((100.0 / spec.period_ms).round() as u64).max(1),
+        };
+        match sbw_hil::log::McapLogger::create(setup) {
+            Ok(l) => logger = Some(l),
+            Err(e) => {
+                log_report = Some(sbw_hil::log::LogReport {
+                    error: Some(e.to_string()),
+                    ..Default::default()
+                })
+            }
+        }
+    }
+    let mut records = Vec::with_capacity(spec.ticks() as usize);
+    let result = sim.run_with(spec.ticks(), |r, rec| {
+        records.push(*r);
+        if let Some(l) = &mut logger {
+            l.record(rec);
+        }
+    });
+    if let Some(mut l) = logger {
+        for e in sim.take_events() {
+            l.event(&e);
+        }
+        log_report = Some(l.finish());
+    }
+    result.map_err(sim_err)?;
     let mut metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
     if let sbw_hil::backend::sim::driver::Profile::Step { start_s, .. } = spec.input {
         // wheel synchronization: road wheels against their final target
@@ -107,6 +160,7 @@ pub fn run(spec: &RunSpec, dir: &std::path::Path) -> Result<RunOutput, RunError>
         spec: spec.clone(),
         records,
         metrics,
+        log: log_report,
     })
 }
 

@@ -140,6 +140,7 @@ pub struct Simulation {
     stats: Box<LoopStats>,
     eps: Option<EpsReference>,
     dt: f64,
+    events: Vec<sbw_hil::telemetry::Event>,
 }
 
 impl Simulation {
@@ -223,6 +224,7 @@ impl Simulation {
             stats: Box::default(),
             eps,
             dt: opts.dt,
+            events: Vec::new(),
         })
     }
 
@@ -282,7 +284,9 @@ impl Simulation {
         );
         // the transitions are the engine's business here (a fault ends
         // the run below); drain them so the queue never fills
-        while self.consumers.events.pop().is_ok() {}
+        while let Ok(e) = self.consumers.events.pop() {
+            self.events.push(e);
+        }
         if let Some(e) = eps_err {
             return Err(e);
         }
@@ -294,6 +298,12 @@ impl Simulation {
             });
         }
         Ok(())
+    }
+
+    /// The transitions so far (taken: each is returned once). The engine's
+    /// queue holds the last 256 of each `run_with`.
+    pub fn take_events(&mut self) -> Vec<sbw_hil::telemetry::Event> {
+        core::mem::take(&mut self.events)
     }
 
     /// Runs `ticks` ticks and returns their records.

@@ -134,8 +134,9 @@ pub struct Service {
     pub clock: Stopwatch,
     /// Every applied change, in order.
     pub changes: Vec<TuneChange>,
-    /// Called for every applied change (the daemon's log line).
-    pub on_change: Box<dyn Fn(&TuneChange) + Send>,
+    /// Called for every applied change with the configuration now in
+    /// force (the daemon's MCAP log).
+    pub on_change: Box<dyn Fn(&TuneChange, &sbw_control::ControlConfig) + Send>,
 }
 
 /// The longest the tuning thread waits for the loop to take a change, s:
@@ -212,7 +213,7 @@ impl Service {
                 let c = self
                     .tuner
                     .commit(&p, applied.tick, applied.generation, self.now_ms());
-                (self.on_change)(&c);
+                (self.on_change)(&c, self.tuner.current());
                 self.changes.push(c.clone());
                 Ok(c)
             }

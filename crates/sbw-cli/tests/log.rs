@@ -1,0 +1,300 @@
+//! The MCAP log end to end (docs/logging.md): `sbw daemon --log` (the
+//! simulated and the real clock) and `sbw sim --log` write logs that
+//! `sbw replay` replays bit for bit; a changed gain is found with its tick
+//! and signal; a live-tuning change replays exactly; rotation gives files
+//! that each replay alone; an unwritable log stops logging, not control;
+//! a bad `[log]` value is refused with its key, value and range.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+
+fn sbw() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sbw"));
+    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
+    c
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+fn dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sbw-log-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The default configuration with its own telemetry prefix, `extra`
+/// appended (a `[log]` section).
+fn config(d: &Path, tag: &str, telemetry: bool, extra: &str) -> (PathBuf, String) {
+    let prefix = format!("sbw/test-log-{}-{tag}", std::process::id());
+    let text = sbw_hil::config::DEFAULT_CONFIG
+        .replace(
+            "prefix = \"sbw/default\"",
+            &format!("prefix = \"{prefix}\""),
+        )
+        .replace(
+            "enabled = true            # publish",
+            &format!("enabled = {telemetry}            # publish"),
+        );
+    assert!(text.contains(&prefix));
+    let path = d.join("daemon.toml");
+    std::fs::write(&path, format!("{text}\n{extra}\n")).unwrap();
+    (path, prefix)
+}
+
+fn run(c: &mut Command) -> Output {
+    c.output().expect("sbw runs")
+}
+
+fn replay(file: &Path, extra: &[&str]) -> (Output, serde_json::Value) {
+    let o = run(sbw().args(["replay", "--json"]).arg(file).args(extra));
+    let v = serde_json::from_slice(&o.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {} {}", text(&o.stdout), text(&o.stderr)));
+    (o, v)
+}
+
+/// Every message of a log: (topic, schema name, encoding) counts.
+fn channels(file: &Path) -> std::collections::BTreeMap<String, (String, String, u64)> {
+    let bytes = std::fs::read(file).unwrap();
+    let mut m = std::collections::BTreeMap::new();
+    for msg in mcap::MessageStream::new(&bytes).unwrap() {
+        let msg = msg.unwrap();
+        let c = &msg.channel;
+        let e = m.entry(c.topic.clone()).or_insert((
+            c.schema
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default(),
+            c.message_encoding.clone(),
+            0,
+        ));
+        e.2 += 1;
+    }
+    m
+}
+
+fn assert_exact(file: &Path, min_steps: u64) -> serde_json::Value {
+    let (o, v) = replay(file, &[]);
+    assert!(
+        o.status.success(),
+        "{} {}",
+        text(&o.stdout),
+        text(&o.stderr)
+    );
+    assert!(v["first_difference"].is_null(), "{v}");
+    assert!(v["truncated"].is_null(), "{v}");
+    assert!(v["compared"].as_u64().unwrap() >= min_steps, "{v}");
+    v
+}
+
+#[test]
+fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
+    let d = dir("simclock");
+    let (cfg, _) = config(&d, "simclock", false, "");
+    let log = d.join("run.mcap");
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", "3", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--log")
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let ticks = report["counters"]["ticks"].as_u64().unwrap();
+    let steps = report["counters"]["steps"].as_u64().unwrap();
+    assert!(report["log"]["error"].is_null(), "{report}");
+    assert_eq!(report["log"]["records"].as_u64().unwrap(), ticks);
+    // the channels, their schemas and encodings, one torque and angle
+    // message per tick, one step message per controller step
+    let ch = channels(&log);
+    assert_eq!(
+        ch["/sbw/torque"],
+        ("sbw_msgs/msg/TorqueSample".into(), "cdr".into(), ticks)
+    );
+    assert_eq!(
+        ch["/sbw/angle"],
+        ("sbw_msgs/msg/AngleSample".into(), "cdr".into(), ticks)
+    );
+    assert_eq!(ch["/sbw/status"].0, "sbw_msgs/msg/StatusSample");
+    assert_eq!(ch["/sbw/replay/step"].2, steps);
+    assert_eq!(ch["/sbw/replay/design"].2, 1);
+    assert!(ch["/sbw/replay/keyframe"].2 >= 3, "one a second: {ch:?}");
+    assert!(
+        ch["/sbw/events"].2 >= 3,
+        "init -> enabling -> active -> ...: {ch:?}"
+    );
+    let v = assert_exact(&log, steps);
+    assert_eq!(
+        v["compared"].as_u64().unwrap(),
+        steps,
+        "every step replayed"
+    );
+    assert!(v["keyframes_checked"].as_u64().unwrap() >= 2, "{v}");
+    // the same log with another damping gain: found, with tick and signal
+    let (o, v) = replay(&log, &["--set", "control.compensation.k_damp=0.2"]);
+    assert_eq!(o.status.code(), Some(8), "{v}");
+    let diff = &v["first_difference"];
+    let signal = diff["signal"].as_str().unwrap();
+    assert!(signal.starts_with("outputs."), "{v}");
+    assert!(diff["tick"].as_u64().unwrap() > 0, "{v}");
+    // the text form names them too
+    let o = run(sbw()
+        .args(["replay"])
+        .arg(&log)
+        .args(["--set", "control.compensation.k_damp=0.2"]));
+    assert_eq!(o.status.code(), Some(8));
+    let out = text(&o.stdout);
+    assert!(
+        out.contains(&format!("DIFFERS at tick {}: {signal}", diff["tick"])),
+        "{out}"
+    );
+    // a key that is not a control value is refused
+    let (o, _) = (
+        run(sbw()
+            .args(["replay"])
+            .arg(&log)
+            .args(["--set", "control.nope=1"])),
+        (),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("control.nope"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+#[test]
+fn a_sim_log_replays_bit_exactly() {
+    let d = dir("sim");
+    let log = d.join("step.mcap");
+    let o = run(sbw()
+        .args([
+            "sim",
+            "tests/scenarios/step_15.toml",
+            "--run",
+            "passenger",
+            "--log",
+        ])
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let ch = channels(&log);
+    let ticks = ch["/sbw/torque"].2;
+    assert!(ticks >= 2900, "3 s at 1 kHz: {ch:?}");
+    assert_exact(&log, ticks - 50);
+}
+
+#[test]
+fn rotated_files_each_replay_alone() {
+    let d = dir("rotate");
+    let (cfg, _) = config(&d, "rotate", false, "[log]\nrotate_s = 1.0\n");
+    let log = d.join("rot.mcap");
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", "3.5", "--config"])
+        .arg(&cfg)
+        .arg("--log")
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let files: Vec<PathBuf> = (0..4)
+        .map(|i| {
+            if i == 0 {
+                log.clone()
+            } else {
+                d.join(format!("rot.{i}.mcap"))
+            }
+        })
+        .collect();
+    for f in &files {
+        assert!(f.exists(), "{} missing", f.display());
+        // each starts with the design and a keyframe: replayable alone
+        assert_exact(f, 400);
+    }
+}
+
+#[test]
+fn an_unwritable_log_stops_logging_not_control() {
+    let d = dir("unwritable");
+    let (cfg, _) = config(&d, "unwritable", false, "");
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", "1", "--json", "--config"])
+        .arg(&cfg)
+        .args(["--log", "/proc/sbw-no-such-dir/x.mcap"]));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let err = text(&o.stderr);
+    assert!(
+        err.contains("WARNING: log") && err.contains("control goes on"),
+        "{err}"
+    );
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["state"], "stopped");
+    assert!(report["counters"]["steps"].as_u64().unwrap() > 900);
+}
+
+#[test]
+fn a_bad_log_value_is_refused_with_key_value_and_range() {
+    let d = dir("bad");
+    let (cfg, _) = config(&d, "bad", false, "[log]\nchunk_kib = 1\n");
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", "1", "--config"])
+        .arg(&cfg));
+    assert_eq!(o.status.code(), Some(2));
+    let err = text(&o.stderr);
+    assert!(
+        err.contains("log.chunk_kib") && err.contains("value 1") && err.contains("[4, 16384]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
+    let d = dir("tuned");
+    let (cfg, prefix) = config(&d, "tuned", true, "");
+    let log = d.join("tuned.mcap");
+    let mut daemon = sbw()
+        .args(["daemon", "--json", "--for", "3", "--config"])
+        .arg(&cfg)
+        .arg("--log")
+        .arg(&log)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut tuned = false;
+    for _ in 0..100 {
+        let o = run(sbw().args(["tune", "--prefix", &prefix, "compensation.k_damp", "0.1"]));
+        if o.status.success() {
+            tuned = true;
+            break;
+        }
+        assert!(
+            daemon.try_wait().unwrap().is_none(),
+            "the daemon ended early"
+        );
+        sbw_hil::clock::idle_ms(50);
+    }
+    assert!(tuned, "the tuning service never answered");
+    let out = daemon.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["tuning"].as_array().unwrap().len(), 1, "{report}");
+    assert!(report["log"]["error"].is_null(), "{report}");
+    let ch = channels(&log);
+    assert_eq!(ch["/sbw/replay/design"].2, 2, "{ch:?}");
+    let v = assert_exact(&log, 1000);
+    assert_eq!(v["designs"], 2);
+    assert_eq!(
+        v["compared"].as_u64().unwrap(),
+        ch["/sbw/replay/step"].2,
+        "every step of both designs replayed"
+    );
+    // the tuned design is the one that ran: replaying every design with
+    // the old gain differs after the change
+    let (o, v) = replay(&log, &["--set", "control.compensation.k_damp=0.08"]);
+    assert_eq!(o.status.code(), Some(8), "{v}");
+    let change_tick = report["tuning"][0]["tick"].as_u64().unwrap();
+    assert!(
+        v["first_difference"]["tick"].as_u64().unwrap() >= change_tick,
+        "{v}"
+    );
+}

@@ -1,0 +1,779 @@
+//! The MCAP log of a run (docs/logging.md): the published streams with
+//! the same schemas and CDR encoding as the Foxglove bridge
+//! (`sbw_msg::schema`), and what a replay needs, the controller's exact
+//! inputs, its state (keyframes) and its outputs, with the designs that
+//! ran. Written off the real-time thread: the daemon's consumer thread
+//! (`sbw-log`) drains the engine's record queue into a [`McapLogger`];
+//! `sbw sim --log` hands it the engine's record after every tick.
+//!
+//! Any write error (a full disk, an unwritable directory) stops logging:
+//! the logger keeps the message ([`McapLogger::error`]) and ignores the
+//! rest of the run; control never depends on it.
+
+pub mod replay;
+
+use crate::engine::{Counters, Reason, State};
+use crate::telemetry::samples::{Converter, TimingFigures};
+use crate::telemetry::{Event, TickRecord};
+use sbw_control::{ControlConfig, ControllerState, Inputs, Outputs};
+use sbw_model::Params;
+use sbw_msg::schema::{cdr_len, encode_cdr, SchemaName, SchemaText, MESSAGE_ENCODING};
+use sbw_msg::{AngleSample, Message, StatusSample, TorqueSample};
+use std::collections::BTreeMap;
+use std::io::{Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+/// Topics.
+pub mod topic {
+    /// The torque stream (CDR, `sbw_msgs/msg/TorqueSample`).
+    pub const TORQUE: &str = "/sbw/torque";
+    /// The angle stream (CDR, `sbw_msgs/msg/AngleSample`).
+    pub const ANGLE: &str = "/sbw/angle";
+    /// The status stream (CDR, `sbw_msgs/msg/StatusSample`).
+    pub const STATUS: &str = "/sbw/status";
+    /// Events (JSON): transitions, faults, tuning, overruns, drops.
+    pub const EVENTS: &str = "/sbw/events";
+    /// Every controller step (JSON [`super::StepMessage`]).
+    pub const STEP: &str = "/sbw/replay/step";
+    /// Controller-state keyframes (JSON [`super::KeyframeMessage`]).
+    pub const KEYFRAME: &str = "/sbw/replay/keyframe";
+    /// The designs that ran (JSON [`super::DesignMessage`]).
+    pub const DESIGN: &str = "/sbw/replay/design";
+}
+
+/// Metadata record names.
+pub mod metadata {
+    /// Software, start time, machine, source.
+    pub const RUN: &str = "sbw.run";
+    /// The full resolved configuration (`config`: TOML).
+    pub const CONFIG: &str = "sbw.config";
+    /// The preset's parameters (`params`: JSON, `preset`: its name).
+    pub const PRESET: &str = "sbw.preset";
+}
+
+/// The format's version (in `sbw.run`, `log_format`).
+pub const LOG_FORMAT: u32 = 1;
+
+/// One controller step: `Controller::from_parts(design(generation),
+/// state).step(&inputs) == outputs`, to the bit.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepMessage {
+    /// Tick.
+    pub tick: u64,
+    /// The design generation the step ran.
+    pub generation: u32,
+    /// The controller's exact inputs.
+    pub inputs: Inputs,
+    /// Its outputs.
+    pub outputs: Outputs,
+}
+
+/// The controller's state before a tick's step.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct KeyframeMessage {
+    /// Tick.
+    pub tick: u64,
+    /// The design generation of that tick.
+    pub generation: u32,
+    /// The state the step started from.
+    pub state: ControllerState,
+}
+
+/// A design: what `Design::new(params, control, dt)` rebuilds.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DesignMessage {
+    /// Design generation (0: the run's first).
+    pub generation: u32,
+    /// The first tick that ran it (0 for generation 0).
+    pub tick: u64,
+    /// The plant parameters.
+    pub params: Params,
+    /// The control configuration.
+    pub control: ControlConfig,
+    /// The period, s.
+    pub dt: f64,
+    /// The live-tuning key that made it (None for generation 0).
+    pub key: Option<String>,
+    /// The key's values after the change.
+    pub values: Vec<f64>,
+}
+
+/// The `[log]` section (docs/logging.md).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Log every daemon run (`sbw daemon --log FILE` also turns it on).
+    pub enabled: bool,
+    /// The file, or a directory (a file `sbw-<start>.mcap` in it).
+    pub path: String,
+    /// Start a new file after this many MB (0: never).
+    pub rotate_mb: f64,
+    /// Start a new file after this many seconds of loop time (0: never).
+    pub rotate_s: f64,
+    /// Chunk size, KiB (a chunk is closed, compressed and written when it
+    /// holds this much).
+    pub chunk_kib: u32,
+    /// A chunk is closed at least this often, s of loop time.
+    pub chunk_close_s: f64,
+    /// A controller-state keyframe at least this often, s.
+    pub keyframe_s: f64,
+    /// zstd level (1 to 19).
+    pub zstd_level: u32,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        LogConfig {
+            enabled: false,
+            path: "sbw-logs".to_string(),
+            rotate_mb: 0.0,
+            rotate_s: 0.0,
+            chunk_kib: 64,
+            chunk_close_s: 1.0,
+            keyframe_s: 1.0,
+            zstd_level: 3,
+        }
+    }
+}
+
+impl LogConfig {
+    /// The first problem: `(key under [log], message)`.
+    pub fn problem(&self) -> Option<(&'static str, String)> {
+        use crate::config::out_of_range;
+        let zero_or = |v: f64, lo: f64, hi: f64| {
+            if v == 0.0 {
+                None
+            } else {
+                out_of_range(v, lo, hi).map(|m| m + " (or 0: off)")
+            }
+        };
+        if let Some(m) = zero_or(self.rotate_mb, 1.0, 1e6) {
+            return Some(("rotate_mb", m));
+        }
+        if let Some(m) = zero_or(self.rotate_s, 1.0, 1e7) {
+            return Some(("rotate_s", m));
+        }
+        if let Some(m) = out_of_range(f64::from(self.chunk_kib), 4.0, 16384.0) {
+            return Some(("chunk_kib", m));
+        }
+        if let Some(m) = out_of_range(self.chunk_close_s, 0.01, 60.0) {
+            return Some(("chunk_close_s", m));
+        }
+        if let Some(m) = out_of_range(self.keyframe_s, 0.01, 3600.0) {
+            return Some(("keyframe_s", m));
+        }
+        if let Some(m) = out_of_range(f64::from(self.zstd_level), 1.0, 19.0) {
+            return Some(("zstd_level", m));
+        }
+        if self.enabled && self.path.is_empty() {
+            return Some((
+                "path",
+                "value \"\": expected a file or directory".to_string(),
+            ));
+        }
+        None
+    }
+}
+
+/// What a log is written from.
+#[derive(Debug, Clone)]
+pub struct LogSetup {
+    /// The file (the first one; rotation adds `.1`, `.2`, ... before
+    /// `.mcap`).
+    pub path: PathBuf,
+    /// Chunking, rotation, keyframes.
+    pub log: LogConfig,
+    /// `daemon`, `daemon --sim-clock` or `sim`.
+    pub source: String,
+    /// The full resolved configuration, TOML.
+    pub config_toml: String,
+    /// The configuration file, attached as it is (if there is one).
+    pub config_file: Option<PathBuf>,
+    /// The preset's name.
+    pub preset: String,
+    /// The plant parameters.
+    pub params: Params,
+    /// The control configuration of the first design.
+    pub control: ControlConfig,
+    /// The period, s.
+    pub dt: f64,
+    /// The vehicle speed, km/h.
+    pub speed_kmh: f64,
+    /// A status message every this many ticks (and at every transition).
+    pub status_every_ticks: u64,
+}
+
+impl LogSetup {
+    /// The log file of a `[log] path`: the path when it ends in `.mcap`,
+    /// else a file `sbw-<unix seconds>.mcap` in that directory.
+    pub fn resolve_path(path: &str) -> PathBuf {
+        let p = PathBuf::from(path);
+        if p.extension().is_some_and(|e| e == "mcap") {
+            p
+        } else {
+            p.join(format!("sbw-{}.mcap", unix_now().0))
+        }
+    }
+}
+
+/// Why a log could not be started.
+#[derive(Debug, thiserror::Error)]
+#[error("log {path}: {message}")]
+pub struct LogError {
+    /// The file.
+    pub path: String,
+    /// Why.
+    pub message: String,
+}
+
+/// What a logger did.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct LogReport {
+    /// The files written, in order.
+    pub files: Vec<String>,
+    /// Records received.
+    pub records: u64,
+    /// Messages written, all channels.
+    pub messages: u64,
+    /// Records the engine dropped because the queue was full (the last
+    /// record's counter; the log's status messages carry it too).
+    pub dropped: u64,
+    /// Why logging stopped early (the run went on).
+    pub error: Option<String>,
+}
+
+fn unix_now() -> (u64, u32) {
+    match std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH) {
+        Ok(d) => (d.as_secs(), d.subsec_nanos()),
+        Err(_) => (0, 0),
+    }
+}
+
+fn read_trim(path: &str) -> String {
+    std::fs::read_to_string(path)
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+/// A `Write + Seek` that counts the file's length (for rotation by size).
+struct Counted<W> {
+    inner: W,
+    pos: u64,
+    len: std::sync::Arc<core::sync::atomic::AtomicU64>,
+}
+
+impl<W: Write> Write for Counted<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.pos += n as u64;
+        self.len
+            .fetch_max(self.pos, core::sync::atomic::Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl<W: Seek> Seek for Counted<W> {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.inner.seek(to)?;
+        Ok(self.pos)
+    }
+}
+
+type Out = Counted<std::io::BufWriter<std::fs::File>>;
+
+struct Channels {
+    torque: u16,
+    angle: u16,
+    status: u16,
+    events: u16,
+    step: u16,
+    keyframe: u16,
+    design: u16,
+}
+
+struct File {
+    w: mcap::Writer<Out>,
+    ch: Channels,
+    seq: u32,
+    len: std::sync::Arc<core::sync::atomic::AtomicU64>,
+    first_ns: Option<u64>,
+    last_chunk_ns: u64,
+}
+
+/// Writes a run's records into MCAP files (see the module doc).
+pub struct McapLogger {
+    setup: LogSetup,
+    file: Option<File>,
+    index: u32,
+    conv: Converter,
+    buf: Vec<u8>,
+    /// The design in force (rewritten into each rotated file).
+    designs: BTreeMap<u32, DesignMessage>,
+    generation: Option<u32>,
+    last_keyframe_ns: Option<u64>,
+    last_counters: Counters,
+    last_state: Option<u8>,
+    since_status: u64,
+    report: LogReport,
+    timing: TimingFigures,
+    last_ns: u64,
+}
+
+fn mcap_err(path: &Path, e: impl core::fmt::Display) -> LogError {
+    LogError {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+impl McapLogger {
+    /// Creates the first file and writes its header, metadata, attachment
+    /// and the first design. An error here is the caller's to report (the
+    /// daemon goes on without a log).
+    pub fn create(setup: LogSetup) -> Result<McapLogger, LogError> {
+        let conv = Converter::new(setup.params.steering_wheel.motor_constant, setup.speed_kmh);
+        let d0 = DesignMessage {
+            generation: 0,
+            tick: 0,
+            params: setup.params,
+            control: setup.control,
+            dt: setup.dt,
+            key: None,
+            values: Vec::new(),
+        };
+        let mut designs = BTreeMap::new();
+        designs.insert(0, d0);
+        let mut l = McapLogger {
+            report: LogReport::default(),
+            setup,
+            file: None,
+            index: 0,
+            conv,
+            buf: vec![0u8; 512],
+            designs,
+            generation: None,
+            last_keyframe_ns: None,
+            last_counters: Counters::default(),
+            last_state: None,
+            since_status: 0,
+            timing: TimingFigures::default(),
+            last_ns: 0,
+        };
+        l.open_file()?;
+        Ok(l)
+    }
+
+    /// Why logging stopped, if it did.
+    pub fn error(&self) -> Option<&str> {
+        self.report.error.as_deref()
+    }
+
+    /// The path of file number `index` (0: the given path).
+    pub fn file_path(first: &Path, index: u32) -> PathBuf {
+        if index == 0 {
+            return first.to_path_buf();
+        }
+        let stem = first.file_stem().and_then(|s| s.to_str()).unwrap_or("sbw");
+        first.with_file_name(format!("{stem}.{index}.mcap"))
+    }
+
+    fn open_file(&mut self) -> Result<(), LogError> {
+        let path = Self::file_path(&self.setup.path, self.index);
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| mcap_err(dir, e))?;
+        }
+        let f = std::fs::File::create(&path).map_err(|e| mcap_err(&path, e))?;
+        let len = std::sync::Arc::new(core::sync::atomic::AtomicU64::new(0));
+        let out = Counted {
+            inner: std::io::BufWriter::with_capacity(256 * 1024, f),
+            pos: 0,
+            len: len.clone(),
+        };
+        let lc = &self.setup.log;
+        let opts = mcap::WriteOptions::new()
+            .profile("sbw")
+            .library(format!("sbw {} (mcap 0.26)", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(lc.zstd_level)
+            // no zstd worker threads: their hand-off gave 5-10 ms writes
+            .compression_threads(0)
+            .chunk_size(Some(u64::from(lc.chunk_kib) * 1024));
+        let e = |e: mcap::McapError| mcap_err(&path, e);
+        let mut w = opts.create(out).map_err(e)?;
+        let cdr = |w: &mut mcap::Writer<Out>, name: String, text: String, topic: &str| {
+            let s = w.add_schema(&name, sbw_msg::schema::SCHEMA_ENCODING, text.as_bytes())?;
+            w.add_channel(s, topic, MESSAGE_ENCODING, &BTreeMap::new())
+        };
+        let json = |w: &mut mcap::Writer<Out>, name: &str, topic: &str| {
+            let schema = format!(r#"{{"title":"{name}","type":"object"}}"#);
+            let s = w.add_schema(name, "jsonschema", schema.as_bytes())?;
+            w.add_channel(s, topic, "json", &BTreeMap::new())
+        };
+        let ch = Channels {
+            torque: cdr(
+                &mut w,
+                SchemaName::<TorqueSample>::new().to_string(),
+                SchemaText::<TorqueSample>::new().to_string(),
+                topic::TORQUE,
+            )
+            .map_err(e)?,
+            angle: cdr(
+                &mut w,
+                SchemaName::<AngleSample>::new().to_string(),
+                SchemaText::<AngleSample>::new().to_string(),
+                topic::ANGLE,
+            )
+            .map_err(e)?,
+            status: cdr(
+                &mut w,
+                SchemaName::<StatusSample>::new().to_string(),
+                SchemaText::<StatusSample>::new().to_string(),
+                topic::STATUS,
+            )
+            .map_err(e)?,
+            events: json(&mut w, "sbw.Event", topic::EVENTS).map_err(e)?,
+            step: json(&mut w, "sbw.ControllerStep", topic::STEP).map_err(e)?,
+            keyframe: json(&mut w, "sbw.ControllerKeyframe", topic::KEYFRAME).map_err(e)?,
+            design: json(&mut w, "sbw.Design", topic::DESIGN).map_err(e)?,
+        };
+        let (secs, nanos) = unix_now();
+        let mut run = BTreeMap::new();
+        let s = &self.setup;
+        run.insert(
+            "software".into(),
+            format!("sbw {}", env!("CARGO_PKG_VERSION")),
+        );
+        run.insert("log_format".into(), LOG_FORMAT.to_string());
+        run.insert("source".into(), s.source.clone());
+        run.insert("start_unix_ns".into(), format!("{secs}{nanos:09}"));
+        run.insert("file_index".into(), self.index.to_string());
+        run.insert("hostname".into(), read_trim("/proc/sys/kernel/hostname"));
+        run.insert(
+            "kernel".into(),
+            format!(
+                "{} {}",
+                read_trim("/proc/sys/kernel/ostype"),
+                read_trim("/proc/sys/kernel/osrelease")
+            ),
+        );
+        run.insert("period_s".into(), format!("{}", s.dt));
+        w.write_metadata(&mcap::records::Metadata {
+            name: metadata::RUN.into(),
+            metadata: run,
+        })
+        .map_err(e)?;
+        let mut config = BTreeMap::new();
+        config.insert("config".into(), s.config_toml.clone());
+        w.write_metadata(&mcap::records::Metadata {
+            name: metadata::CONFIG.into(),
+            metadata: config,
+        })
+        .map_err(e)?;
+        let mut preset = BTreeMap::new();
+        preset.insert("preset".into(), s.preset.clone());
+        preset.insert(
+            "params".into(),
+            serde_json::to_string(&s.params).map_err(|x| mcap_err(&path, x))?,
+        );
+        w.write_metadata(&mcap::records::Metadata {
+            name: metadata::PRESET.into(),
+            metadata: preset,
+        })
+        .map_err(e)?;
+        if let Some(cf) = &s.config_file {
+            if let Ok(data) = std::fs::read(cf) {
+                w.attach(&mcap::Attachment {
+                    log_time: 0,
+                    create_time: 0,
+                    name: cf.display().to_string(),
+                    media_type: "application/toml".into(),
+                    data: data.into(),
+                })
+                .map_err(e)?;
+            }
+        }
+        self.report.files.push(path.display().to_string());
+        self.file = Some(File {
+            w,
+            ch,
+            seq: 0,
+            len,
+            first_ns: None,
+            last_chunk_ns: 0,
+        });
+        // every file replays alone: the designs so far, then a keyframe
+        // on its first step
+        let designs: Vec<DesignMessage> = self.designs.values().cloned().collect();
+        for d in designs {
+            let ns = self.last_ns;
+            self.write_json(Which::Design, d.tick, ns, &d);
+        }
+        self.last_keyframe_ns = None;
+        Ok(())
+    }
+
+    fn stop(&mut self, why: String) {
+        if self.report.error.is_none() {
+            self.report.error = Some(why);
+        }
+        // best effort: a file whose disk is full may still take its summary
+        if let Some(mut f) = self.file.take() {
+            let _ = f.w.finish();
+        }
+    }
+
+    fn write_raw(&mut self, ch: u16, log_ns: u64, data: &[u8]) {
+        let Some(f) = self.file.as_mut() else {
+            return;
+        };
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: f.seq,
+            log_time: log_ns,
+            publish_time: log_ns,
+        };
+        f.seq = f.seq.wrapping_add(1);
+        if let Err(e) = f.w.write_to_known_channel(&header, data) {
+            let path = self.report.files.last().cloned().unwrap_or_default();
+            self.stop(format!("{path}: {e}; logging stopped, control goes on"));
+        } else {
+            self.report.messages += 1;
+        }
+    }
+
+    fn write_json<T: serde::Serialize>(&mut self, which: Which, _tick: u64, log_ns: u64, v: &T) {
+        let Some(f) = self.file.as_ref() else {
+            return;
+        };
+        let ch = match which {
+            Which::Events => f.ch.events,
+            Which::Step => f.ch.step,
+            Which::Keyframe => f.ch.keyframe,
+            Which::Design => f.ch.design,
+        };
+        match serde_json::to_vec(v) {
+            Ok(bytes) => self.write_raw(ch, log_ns, &bytes),
+            Err(e) => self.stop(format!("encoding a {which:?} message: {e}")),
+        }
+    }
+
+    fn write_cdr<M: Message>(&mut self, ch: u16, log_ns: u64, m: &M) {
+        let n = cdr_len::<M>();
+        if self.buf.len() < n {
+            self.buf.resize(n, 0);
+        }
+        match encode_cdr(m, &mut self.buf) {
+            Ok(len) => {
+                let bytes = core::mem::take(&mut self.buf);
+                self.write_raw(ch, log_ns, &bytes[..len]);
+                self.buf = bytes;
+            }
+            Err(e) => self.stop(format!("CDR: {e}")),
+        }
+    }
+
+    /// The loop's timing figures for the next status messages.
+    pub fn set_timing(&mut self, t: TimingFigures) {
+        self.timing = t;
+    }
+
+    /// A live-tuning change: the design of `generation`, first run at
+    /// `tick` (call before the records of that generation arrive, or at
+    /// least before the run ends: replay reads every design first).
+    pub fn design(
+        &mut self,
+        generation: u32,
+        tick: u64,
+        control: &ControlConfig,
+        key: &str,
+        values: &[f64],
+    ) {
+        let d = DesignMessage {
+            generation,
+            tick,
+            params: self.setup.params,
+            control: *control,
+            dt: self.setup.dt,
+            key: Some(key.to_string()),
+            values: values.to_vec(),
+        };
+        let ns = self.last_ns;
+        self.write_json(Which::Design, tick, ns, &d);
+        self.designs.insert(generation, d);
+    }
+
+    /// A transition, a fault or an applied tuning change.
+    pub fn event(&mut self, e: &Event) {
+        self.conv.note_event(e);
+        let kind = match e.reason {
+            Reason::Retuned { .. } => "retuned",
+            r if r.is_fault() => "fault",
+            _ => "transition",
+        };
+        let v = serde_json::json!({
+            "kind": kind,
+            "tick": e.tick,
+            "from": e.from.name(),
+            "to": e.to.name(),
+            "reason": e.reason,
+            "code": e.reason.code(),
+            "detail": e.reason.detail(),
+        });
+        // log time: the last record's (events are drained beside records)
+        let ns = self.last_ns;
+        self.write_json(Which::Events, e.tick, ns, &v);
+    }
+
+    /// One record: the three streams (status every `status_every_ticks`
+    /// and at a state change), the step, a keyframe when due, overrun and
+    /// drop events; closes a chunk by time and rotates when due.
+    pub fn record(&mut self, r: &TickRecord) {
+        if self.file.is_none() {
+            return;
+        }
+        self.report.records += 1;
+        self.rotate_if_due(r);
+        let Some(f) = self.file.as_mut() else {
+            return;
+        };
+        let ns = r.wake_ns;
+        self.last_ns = ns;
+        f.first_ns.get_or_insert(ns);
+        if f.last_chunk_ns == 0 {
+            f.last_chunk_ns = ns.max(1);
+        }
+        let (tch, ach, sch) = (f.ch.torque, f.ch.angle, f.ch.status);
+        self.conv.note(r);
+        let t = self.conv.torque(r, ns);
+        self.write_cdr(tch, ns, &t);
+        let a = self.conv.angle(r, ns);
+        self.write_cdr(ach, ns, &a);
+        self.since_status += 1;
+        let changed = self.last_state != Some(r.state_after);
+        if changed || self.since_status >= self.setup.status_every_ticks {
+            let mut s = self.conv.status(r, &self.timing, ns);
+            // in the log: the records the log's own queue lost
+            s.records_dropped = r.counters.telemetry_dropped;
+            self.write_cdr(sch, ns, &s);
+            self.since_status = 0;
+        }
+        self.last_state = Some(r.state_after);
+        let c = r.counters;
+        if c.overruns > self.last_counters.overruns {
+            let v = serde_json::json!({"kind": "overrun", "tick": r.tick,
+                "overruns": c.overruns, "latency_ns": r.timing.latency_ns,
+                "compute_ns": r.timing.compute_ns, "skipped": r.timing.skipped});
+            self.write_json(Which::Events, r.tick, ns, &v);
+        }
+        if c.telemetry_dropped > self.last_counters.telemetry_dropped {
+            let v = serde_json::json!({"kind": "records_dropped", "tick": r.tick,
+                "dropped": c.telemetry_dropped,
+                "new": c.telemetry_dropped - self.last_counters.telemetry_dropped});
+            self.write_json(Which::Events, r.tick, ns, &v);
+        }
+        self.last_counters = c;
+        self.report.dropped = c.telemetry_dropped;
+        if r.stepped {
+            let keyframe_ns = (self.setup.log.keyframe_s * 1e9) as u64;
+            let due = match self.last_keyframe_ns {
+                None => true,
+                Some(k) => ns.saturating_sub(k) >= keyframe_ns,
+            } || self.generation != Some(r.design_generation);
+            if due {
+                let k = KeyframeMessage {
+                    tick: r.tick,
+                    generation: r.design_generation,
+                    state: r.before,
+                };
+                self.write_json(Which::Keyframe, r.tick, ns, &k);
+                self.last_keyframe_ns = Some(ns);
+                self.generation = Some(r.design_generation);
+            }
+            let s = StepMessage {
+                tick: r.tick,
+                generation: r.design_generation,
+                inputs: r.inputs,
+                outputs: r.outputs,
+            };
+            self.write_json(Which::Step, r.tick, ns, &s);
+        }
+        // a chunk closed by time: a crash loses at most chunk_close_s
+        let close_ns = (self.setup.log.chunk_close_s * 1e9) as u64;
+        if let Some(f) = self.file.as_mut() {
+            if ns.saturating_sub(f.last_chunk_ns) >= close_ns {
+                f.last_chunk_ns = ns;
+                if let Err(e) = f.w.flush() {
+                    self.stop(format!(
+                        "closing a chunk: {e}; logging stopped, control goes on"
+                    ));
+                }
+            }
+        }
+    }
+
+    fn rotate_if_due(&mut self, r: &TickRecord) {
+        let lc = &self.setup.log;
+        let Some(f) = self.file.as_mut() else {
+            return;
+        };
+        let Some(first) = f.first_ns else {
+            return;
+        };
+        let by_size = lc.rotate_mb > 0.0 && f.w_len() as f64 >= lc.rotate_mb * 1e6;
+        let by_time =
+            lc.rotate_s > 0.0 && r.wake_ns.saturating_sub(first) as f64 >= lc.rotate_s * 1e9;
+        if !(by_size || by_time) {
+            return;
+        }
+        if let Some(mut f) = self.file.take() {
+            if let Err(e) = f.w.finish() {
+                self.stop(format!("finishing a rotated file: {e}"));
+                return;
+            }
+        }
+        self.index += 1;
+        if let Err(e) = self.open_file() {
+            self.stop(format!("{e}; logging stopped, control goes on"));
+        }
+        self.last_state = None;
+    }
+
+    /// Writes the summary and index and closes the file.
+    pub fn finish(mut self) -> LogReport {
+        if let Some(mut f) = self.file.take() {
+            if let Err(e) = f.w.finish() {
+                self.report
+                    .error
+                    .get_or_insert(format!("finishing the log: {e}"));
+            } else if let Err(e) = f.w.into_inner().inner.flush() {
+                self.report
+                    .error
+                    .get_or_insert(format!("flushing the log: {e}"));
+            }
+        }
+        self.report
+    }
+}
+
+impl File {
+    /// The bytes written so far (the chunk in progress is in memory).
+    fn w_len(&self) -> u64 {
+        self.len.load(core::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Which {
+    Events,
+    Step,
+    Keyframe,
+    Design,
+}
+
+/// The state names in events (`State::name`).
+pub fn state_name(s: State) -> &'static str {
+    s.name()
+}
