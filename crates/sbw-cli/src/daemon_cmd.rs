@@ -238,6 +238,9 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
         a.trace.as_deref(),
         |t| eprintln!("sbw daemon: {}", t.notice()),
         a.config.as_deref(),
+        Some(Box::new(|e: &str| {
+            eprintln!("sbw daemon: WARNING: log: {e}")
+        })),
     );
     let report = match result {
         Ok(r) => r,

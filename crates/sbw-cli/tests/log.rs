@@ -39,8 +39,11 @@ fn config(d: &Path, tag: &str, telemetry: bool, extra: &str) -> (PathBuf, String
             &format!("enabled = {telemetry}            # publish"),
         );
     assert!(text.contains(&prefix));
+    // the default's [log] section (the last one) replaced by `extra`'s
+    let (head, tail) = text.split_once("\n[log]").expect("the default has [log]");
+    assert!(!tail.contains("\n["), "[log] is the default's last section");
     let path = d.join("daemon.toml");
-    std::fs::write(&path, format!("{text}\n{extra}\n")).unwrap();
+    std::fs::write(&path, format!("{head}\n[log]\n{extra}\n")).unwrap();
     (path, prefix)
 }
 
@@ -188,7 +191,7 @@ fn a_sim_log_replays_bit_exactly() {
 #[test]
 fn rotated_files_each_replay_alone() {
     let d = dir("rotate");
-    let (cfg, _) = config(&d, "rotate", false, "[log]\nrotate_s = 1.0\n");
+    let (cfg, _) = config(&d, "rotate", false, "rotate_s = 1.0\n");
     let log = d.join("rot.mcap");
     let o = run(sbw()
         .args(["daemon", "--sim-clock", "--for", "3.5", "--config"])
@@ -234,7 +237,7 @@ fn an_unwritable_log_stops_logging_not_control() {
 #[test]
 fn a_bad_log_value_is_refused_with_key_value_and_range() {
     let d = dir("bad");
-    let (cfg, _) = config(&d, "bad", false, "[log]\nchunk_kib = 1\n");
+    let (cfg, _) = config(&d, "bad", false, "chunk_kib = 1\n");
     let o = run(sbw()
         .args(["daemon", "--sim-clock", "--for", "1", "--config"])
         .arg(&cfg));
@@ -297,4 +300,30 @@ fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
         v["first_difference"]["tick"].as_u64().unwrap() >= change_tick,
         "{v}"
     );
+}
+
+#[test]
+fn a_full_disk_stops_logging_mid_run_not_control() {
+    // /dev/full takes the file's creation and fails every write with
+    // ENOSPC: the first buffer flush, well into the run
+    let d = dir("full");
+    let (cfg, _) = config(&d, "full", false, "");
+    let log = d.join("full.mcap");
+    std::os::unix::fs::symlink("/dev/full", &log).unwrap();
+    let args = ["daemon", "--sim-clock", "--for", "3", "--json", "--config"];
+    let o = run(sbw().args(args).arg(&cfg).arg("--log").arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let err = text(&o.stderr);
+    assert!(
+        err.contains("WARNING: log") && err.contains("No space left on device"),
+        "{err}"
+    );
+    let logged: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(logged["log"]["error"].is_string(), "{logged}");
+    // control did exactly what it does without a log
+    let o = run(sbw().args(args).arg(&cfg));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let plain: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(logged["counters"], plain["counters"]);
+    assert_eq!(logged["events"], plain["events"]);
 }

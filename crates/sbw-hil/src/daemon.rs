@@ -796,6 +796,7 @@ pub fn run(
         trace,
         on_telemetry,
         None,
+        None,
     )
 }
 
@@ -811,9 +812,13 @@ pub fn run_logged(
     trace: Option<&std::path::Path>,
     on_telemetry: impl FnOnce(&TelemetryReport),
     config_file: Option<&std::path::Path>,
+    on_log_error: Option<crate::log::OnError>,
 ) -> Result<RunReport, DaemonError> {
     let mut trace = open_trace(trace)?;
     let (mut log, log_failed) = open_log(log_setup(cfg, "daemon", config_file)?);
+    if let (Some(l), Some(f)) = (log.as_mut(), on_log_error) {
+        l.set_on_error(f);
+    }
     let (design_tx, design_rx) = std::sync::mpsc::channel::<DesignChange>();
     let design_tx = log.is_some().then_some(design_tx);
     let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));

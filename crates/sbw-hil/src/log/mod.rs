@@ -320,7 +320,11 @@ pub struct McapLogger {
     report: LogReport,
     timing: TimingFigures,
     last_ns: u64,
+    on_error: Option<OnError>,
 }
+
+/// Called once with the message when logging stops on an error.
+pub type OnError = Box<dyn FnMut(&str) + Send>;
 
 fn mcap_err(path: &Path, e: impl core::fmt::Display) -> LogError {
     LogError {
@@ -361,6 +365,7 @@ impl McapLogger {
             since_status: 0,
             timing: TimingFigures::default(),
             last_ns: 0,
+            on_error: None,
         };
         l.open_file()?;
         Ok(l)
@@ -515,8 +520,17 @@ impl McapLogger {
         Ok(())
     }
 
+    /// Calls `f` once, with the message, when logging stops on an error
+    /// (the daemon prints it at once, from the logging thread).
+    pub fn set_on_error(&mut self, f: OnError) {
+        self.on_error = Some(f);
+    }
+
     fn stop(&mut self, why: String) {
         if self.report.error.is_none() {
+            if let Some(f) = self.on_error.as_mut() {
+                f(&why);
+            }
             self.report.error = Some(why);
         }
         // best effort: a file whose disk is full may still take its summary

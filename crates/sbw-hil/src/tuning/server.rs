@@ -136,8 +136,12 @@ pub struct Service {
     pub changes: Vec<TuneChange>,
     /// Called for every applied change with the configuration now in
     /// force (the daemon's MCAP log).
-    pub on_change: Box<dyn Fn(&TuneChange, &sbw_control::ControlConfig) + Send>,
+    pub on_change: OnChange,
 }
+
+/// The hook of every applied change: the change and the configuration now
+/// in force.
+pub type OnChange = Box<dyn Fn(&TuneChange, &sbw_control::ControlConfig) + Send>;
 
 /// The longest the tuning thread waits for the loop to take a change, s:
 /// the loop takes it at its next tick (1 ms), so only a stopped loop is
