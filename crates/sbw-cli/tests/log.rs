@@ -303,9 +303,10 @@ fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
 }
 
 #[test]
-fn a_full_disk_stops_logging_mid_run_not_control() {
-    // /dev/full takes the file's creation and fails every write with
-    // ENOSPC: the first buffer flush, well into the run
+fn a_full_disk_stops_logging_not_control() {
+    // /dev/full opens and fails every write with ENOSPC (here at the
+    // header, which mcap writes and seeks past at creation: the daemon
+    // then runs without a log)
     let d = dir("full");
     let (cfg, _) = config(&d, "full", false, "");
     let log = d.join("full.mcap");

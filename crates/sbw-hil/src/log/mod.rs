@@ -326,10 +326,22 @@ pub struct McapLogger {
 /// Called once with the message when logging stops on an error.
 pub type OnError = Box<dyn FnMut(&str) + Send>;
 
-fn mcap_err(path: &Path, e: impl core::fmt::Display) -> LogError {
+/// An error with its causes (mcap's I/O error hides the OS's message in
+/// its source).
+fn chain(e: &dyn core::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut at = e.source();
+    while let Some(c) = at {
+        s += &format!(": {c}");
+        at = c.source();
+    }
+    s
+}
+
+fn mcap_err(path: &Path, e: impl core::error::Error) -> LogError {
     LogError {
         path: path.display().to_string(),
-        message: e.to_string(),
+        message: chain(&e),
     }
 }
 
@@ -552,7 +564,10 @@ impl McapLogger {
         f.seq = f.seq.wrapping_add(1);
         if let Err(e) = f.w.write_to_known_channel(&header, data) {
             let path = self.report.files.last().cloned().unwrap_or_default();
-            self.stop(format!("{path}: {e}; logging stopped, control goes on"));
+            self.stop(format!(
+                "{path}: {}; logging stopped, control goes on",
+                chain(&e)
+            ));
         } else {
             self.report.messages += 1;
         }
