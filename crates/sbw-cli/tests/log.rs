@@ -134,6 +134,16 @@ fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
         "every step replayed"
     );
     assert!(v["keyframes_checked"].as_u64().unwrap() >= 2, "{v}");
+    // cut short (a crash): readable and replayable up to the cut
+    let bytes = std::fs::read(&log).unwrap();
+    let cut = d.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let (o, v) = replay(&cut, &[]);
+    assert!(o.status.success(), "{v}");
+    assert!(v["truncated"].is_string(), "{v}");
+    assert!(v["first_difference"].is_null(), "{v}");
+    let n = v["compared"].as_u64().unwrap();
+    assert!(n > steps / 4 && n < steps, "{n} of {steps}: {v}");
     // the same log with another damping gain: found, with tick and signal
     let (o, v) = replay(&log, &["--set", "control.compensation.k_damp=0.2"]);
     assert_eq!(o.status.code(), Some(8), "{v}");
@@ -255,7 +265,7 @@ fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
     let (cfg, prefix) = config(&d, "tuned", true, "");
     let log = d.join("tuned.mcap");
     let mut daemon = sbw()
-        .args(["daemon", "--json", "--for", "3", "--config"])
+        .args(["daemon", "--json", "--for", "5", "--config"])
         .arg(&cfg)
         .arg("--log")
         .arg(&log)
@@ -278,7 +288,14 @@ fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
     }
     assert!(tuned, "the tuning service never answered");
     let out = daemon.wait_with_output().unwrap();
-    assert!(out.status.success(), "{}", text(&out.stderr));
+    // (a real-clock run: on a loaded machine an overrun escalation may
+    // fault it, exit 3; the stderr says so)
+    assert!(
+        out.status.success(),
+        "{:?}: {}",
+        out.status,
+        text(&out.stderr)
+    );
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["tuning"].as_array().unwrap().len(), 1, "{report}");
     assert!(report["log"]["error"].is_null(), "{report}");
