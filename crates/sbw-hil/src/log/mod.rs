@@ -12,7 +12,7 @@
 
 pub mod replay;
 
-use crate::engine::{Counters, Reason, State};
+use crate::engine::{Counters, Reason};
 use crate::telemetry::samples::{Converter, TimingFigures};
 use crate::telemetry::{Event, TickRecord};
 use sbw_control::{ControlConfig, ControllerState, Inputs, Outputs};
@@ -800,9 +800,4 @@ enum Which {
     Step,
     Keyframe,
     Design,
-}
-
-/// The state names in events (`State::name`).
-pub fn state_name(s: State) -> &'static str {
-    s.name()
 }
