@@ -134,14 +134,19 @@ pub struct Service {
     pub clock: Stopwatch,
     /// Every applied change, in order.
     pub changes: Vec<TuneChange>,
-    /// Called for every applied change (the daemon's log line).
-    pub on_change: Box<dyn Fn(&TuneChange) + Send>,
+    /// Called for every applied change with the configuration now in
+    /// force (the daemon's MCAP log).
+    pub on_change: OnChange,
     /// A change handed to the loop whose answer did not come within
     /// [`APPLY_TIMEOUT_S`]: it stays in the loop's slot and lands at the
     /// loop's next tick (or never, if the loop stopped). Settled before
     /// anything else is served; nothing new is sent while it waits.
     pub pending: Option<Prepared>,
 }
+
+/// The hook of every applied change: the change and the configuration now
+/// in force.
+pub type OnChange = Box<dyn Fn(&TuneChange, &sbw_control::ControlConfig) + Send>;
 
 /// The longest the tuning thread waits for the loop to take a change, s:
 /// the loop takes it at its next tick (1 ms), so only a stopped loop is
@@ -181,7 +186,7 @@ impl Service {
 
     fn record(&mut self, p: &Prepared, tick: u64, generation: u32) -> TuneChange {
         let c = self.tuner.commit(p, tick, generation, self.now_ms());
-        (self.on_change)(&c);
+        (self.on_change)(&c, self.tuner.current());
         self.changes.push(c.clone());
         c
     }

@@ -312,7 +312,7 @@ fn a_change_that_times_out_stays_pending_and_is_settled_by_the_late_answer() {
         done: std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false)),
         clock: crate::clock::Stopwatch::start(),
         changes: Vec::new(),
-        on_change: Box::new(|_| {}),
+        on_change: Box::new(|_, _| {}),
         pending: None,
     };
     let first = one_step(&svc.tuner, Key::KDamp);
