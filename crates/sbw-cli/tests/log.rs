@@ -263,6 +263,15 @@ fn a_bad_log_value_is_refused_with_key_value_and_range() {
 fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
     let d = dir("tuned");
     let (cfg, prefix) = config(&d, "tuned", true, "");
+    // a test of logging and replay, not of timing: a loaded machine's
+    // overruns must not escalate to a fault here (the escalation has its
+    // own tests in tests/daemon.rs)
+    let original = std::fs::read_to_string(&cfg).unwrap();
+    let relaxed = original
+        .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
+        .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
+    assert_ne!(relaxed, original, "the default's [overrun] keys");
+    std::fs::write(&cfg, relaxed).unwrap();
     let log = d.join("tuned.mcap");
     let mut daemon = sbw()
         .args(["daemon", "--json", "--for", "5", "--config"])
@@ -288,8 +297,6 @@ fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
     }
     assert!(tuned, "the tuning service never answered");
     let out = daemon.wait_with_output().unwrap();
-    // (a real-clock run: on a loaded machine an overrun escalation may
-    // fault it, exit 3; the stderr says so)
     assert!(
         out.status.success(),
         "{:?}: {}",

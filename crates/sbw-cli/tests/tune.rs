@@ -21,7 +21,12 @@ fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
             "prefix = \"sbw/default\"",
             &format!("prefix = \"{prefix}\""),
         )
-        .replace("tuning = true", &format!("tuning = {tuning}"));
+        .replace("tuning = true", &format!("tuning = {tuning}"))
+        // a test of tuning, not of timing: a loaded machine's overruns must
+        // not escalate to a fault (tests/daemon.rs tests the escalation)
+        .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
+        .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
+    assert!(text.contains("consecutive = 1000000 "), "[overrun] relaxed");
     assert!(
         text.contains(&prefix),
         "the default config names its prefix"
