@@ -432,7 +432,16 @@ fn sim_clock_runs_are_deterministic() {
     };
     let (a, b) = (run(), run());
     assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
-    assert_eq!(a.stdout, b.stdout);
+    // the whole report but its telemetry section: whether the default
+    // prefix was free depends on the other tests running at the same time
+    // (a taken prefix only disables publishing), not on the run
+    let report = |o: &std::process::Output| {
+        let mut v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let t = v.as_object_mut().unwrap().remove("telemetry");
+        assert!(t.is_some(), "the report has a telemetry section");
+        v
+    };
+    assert_eq!(report(&a), report(&b));
 }
 
 #[test]
