@@ -31,6 +31,7 @@ mod can_cmd;
 mod daemon_cmd;
 mod foxglove_bridge;
 mod gains_cmd;
+mod log_cmd;
 mod model_cmd;
 mod observer_cmd;
 mod replay_cmd;
@@ -78,6 +79,8 @@ enum Command {
     /// Replay an MCAP log's controller inputs and compare every output bit
     /// for bit (docs/logging.md).
     Replay(replay_cmd::ReplayArgs),
+    /// MCAP log tools: `recover` a file cut short, `info` (docs/logging.md).
+    Log(log_cmd::LogArgs),
 }
 
 /// Exit codes of every `sbw` subcommand, one table (README, docs/daemon.md).
@@ -255,6 +258,7 @@ fn main() -> std::process::ExitCode {
         Command::Observer(a) => observer_cmd::run(&a).context("sbw observer"),
         Command::Bench(a) => bench_cmd::run(&a).context("sbw bench"),
         Command::Replay(a) => replay_cmd::run(&a).context("sbw replay"),
+        Command::Log(a) => log_cmd::run(&a).context("sbw log"),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -345,3 +345,190 @@ fn a_full_disk_stops_logging_not_control() {
     assert_eq!(logged["counters"], plain["counters"]);
     assert_eq!(logged["events"], plain["events"]);
 }
+
+#[test]
+fn log_info_agrees_with_the_runs_report() {
+    let d = dir("info");
+    let (cfg, _) = config(&d, "info", false, "");
+    let log = d.join("run.mcap");
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", "2", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--log")
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let ticks = report["counters"]["ticks"].as_u64().unwrap();
+    let steps = report["counters"]["steps"].as_u64().unwrap();
+    let o = run(sbw().args(["log", "info", "--json"]).arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let i: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(i["messages"], report["log"]["messages"], "{i} {report}");
+    assert_eq!(
+        i["channels"]["/sbw/torque"]["messages"].as_u64(),
+        Some(ticks)
+    );
+    assert_eq!(
+        i["channels"]["/sbw/angle"]["messages"].as_u64(),
+        Some(ticks)
+    );
+    assert_eq!(
+        i["channels"]["/sbw/replay/step"]["messages"].as_u64(),
+        Some(steps)
+    );
+    assert_eq!(i["records_dropped"], report["log"]["dropped"], "{i}");
+    assert!(i["has_summary"].as_bool().unwrap());
+    assert!(i["truncated"].is_null(), "{i}");
+    // the duration is the span of the messages' log times (read here
+    // with the mcap crate), about a millisecond a tick
+    let bytes = std::fs::read(&log).unwrap();
+    let (mut lo, mut hi) = (u64::MAX, 0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let t = m.unwrap().log_time;
+        (lo, hi) = (lo.min(t), hi.max(t));
+    }
+    assert_eq!(i["start_ns"].as_u64(), Some(lo), "{i}");
+    assert_eq!(i["end_ns"].as_u64(), Some(hi), "{i}");
+    let dur = i["duration_s"].as_f64().unwrap();
+    assert_eq!(dur, (hi - lo) as f64 * 1e-9);
+    assert!(
+        (ticks - 1) * 1_000_000 <= hi - lo && hi - lo <= ticks * 1_000_000,
+        "{dur} s for {ticks} ticks"
+    );
+    let rate = i["channels"]["/sbw/torque"]["rate_hz"].as_f64().unwrap();
+    assert!((rate - ticks as f64 / dur).abs() < 1e-9, "{rate}");
+    // the state changes are the run's transitions
+    let changes = i["state_changes"].as_array().unwrap();
+    assert!(changes.len() >= 2, "init -> enabling -> active: {i}");
+    assert_eq!(
+        changes.last().unwrap()["to"],
+        report["state"],
+        "{i} {report}"
+    );
+    assert_eq!(i["faults"].as_array().unwrap().len(), 0, "{i}");
+    assert_eq!(i["metadata"]["sbw.run"]["source"], "daemon --sim-clock");
+    assert!(i["metadata"]["sbw.config"].is_object());
+    assert!(!i["metadata"]["sbw.preset"]["preset"]
+        .as_str()
+        .unwrap()
+        .is_empty());
+    // the text form says the same
+    let o = run(sbw().args(["log", "info"]).arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let t = text(&o.stdout);
+    assert!(t.contains(&format!(" {ticks} msgs")), "{t}");
+    assert!(t.contains("drops: 0 records"), "{t}");
+}
+
+#[test]
+fn log_export_csv_equals_the_trace() {
+    let d = dir("export");
+    let (cfg, _) = config(&d, "export", false, "");
+    let log = d.join("run.mcap");
+    let trace = d.join("run.csv");
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", "1", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--log")
+        .arg(&log)
+        .arg("--trace")
+        .arg(&trace));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let ticks = report["counters"]["ticks"].as_u64().unwrap();
+    // one topic to stdout
+    let o = run(sbw()
+        .args(["log", "export", "--csv", "--topics", "/sbw/angle"])
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let angle = text(&o.stdout);
+    // all three to a directory
+    let out = d.join("csv");
+    std::fs::create_dir_all(&out).unwrap();
+    let o = run(sbw()
+        .args(["log", "export", "--csv", "-o"])
+        .arg(&out)
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert_eq!(
+        std::fs::read_to_string(out.join("angle.csv")).unwrap(),
+        angle
+    );
+    let torque = std::fs::read_to_string(out.join("torque.csv")).unwrap();
+    assert!(out.join("status.csv").is_file());
+    // two topics without a directory, and a topic that is no stream, are refused
+    let o = run(sbw()
+        .args([
+            "log",
+            "export",
+            "--csv",
+            "--topics",
+            "/sbw/angle,/sbw/torque",
+        ])
+        .arg(&log));
+    assert_eq!(o.status.code(), Some(64), "{}", text(&o.stderr));
+    let o = run(sbw()
+        .args(["log", "export", "--csv", "--topics", "/sbw/events"])
+        .arg(&log));
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        text(&o.stderr).contains("\"/sbw/events\""),
+        "{}",
+        text(&o.stderr)
+    );
+
+    let table = |s: &str| -> (Vec<String>, Vec<Vec<String>>) {
+        let mut l = s.lines();
+        let h = l.next().unwrap().split(',').map(String::from).collect();
+        (
+            h,
+            l.map(|r| r.split(',').map(String::from).collect())
+                .collect(),
+        )
+    };
+    let (th, trows) = table(&std::fs::read_to_string(&trace).unwrap());
+    let (ah, arows) = table(&angle);
+    let (qh, qrows) = table(&torque);
+    // the header is the layout, in order
+    let names = |f: &[sbw_msg::Field]| {
+        core::iter::once("log_time_ns".to_string())
+            .chain(f.iter().map(|f| f.name.to_string()))
+            .collect::<Vec<_>>()
+    };
+    use sbw_msg::Message;
+    assert_eq!(ah, names(sbw_msg::AngleSample::FIELDS));
+    assert_eq!(qh, names(sbw_msg::TorqueSample::FIELDS));
+    assert_eq!(arows.len() as u64, ticks);
+    assert_eq!(qrows.len() as u64, ticks);
+    assert_eq!(trows.len() as u64, ticks);
+    let c = |h: &[String], n: &str| h.iter().position(|x| x == n).unwrap();
+    let bits = |s: &str| s.parse::<f64>().unwrap().to_bits();
+    for ((t, a), q) in trows.iter().zip(&arows).zip(&qrows) {
+        assert_eq!(t[c(&th, "tick")], a[c(&ah, "tick")]);
+        assert_eq!(t[c(&th, "tick")], q[c(&qh, "tick")]);
+        assert_eq!(a[0], a[c(&ah, "timestamp_ns")], "log time is the wake time");
+        for (tc, h, r, f) in [
+            ("wheel_angle_rad", &ah, a, "steering_angle"),
+            ("wheel_velocity_rad_s", &ah, a, "steering_rate"),
+            ("axle_position_rad", &ah, a, "axle_motor_angle"),
+            ("wheel_current_a", &qh, q, "wheel_current"),
+        ] {
+            assert_eq!(
+                bits(&t[c(&th, tc)]),
+                bits(&r[c(h, f)]),
+                "tick {}: {tc} {} {f} {}",
+                t[0],
+                t[c(&th, tc)],
+                r[c(h, f)]
+            );
+        }
+        if t[c(&th, "stepped")] == "1" {
+            assert_eq!(
+                bits(&t[c(&th, "motor_torque_nm")]),
+                bits(&q[c(&qh, "tau_command")]),
+                "tick {}",
+                t[0]
+            );
+        }
+    }
+}

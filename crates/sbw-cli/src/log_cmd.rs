@@ -1,0 +1,638 @@
+//! `sbw log ...`: tools for the MCAP logs of `sbw daemon --log` and
+//! `sbw sim --log` (docs/logging.md): `recover` rewrites a file cut short
+//! (SIGKILL, power loss) into a complete one, `info` summarises a log.
+
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `sbw log`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct LogArgs {
+    #[command(subcommand)]
+    what: LogWhat,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum LogWhat {
+    /// Rewrite every message of the readable chunks of a log cut short
+    /// (SIGKILL, power loss), with its schemas, channels, metadata and
+    /// attachments, into a complete file with summary and indexes (as
+    /// `mcap recover` does).
+    Recover {
+        /// The damaged (or whole) log.
+        input: PathBuf,
+        /// The file to write.
+        output: PathBuf,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Duration, channels with message counts and rates, drops, faults and
+    /// state changes, and the configuration of a log.
+    Info {
+        /// The log.
+        file: PathBuf,
+        /// Print it as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The CDR streams (`/sbw/torque`, `/sbw/angle`, `/sbw/status`) as CSV:
+    /// `log_time_ns` then every field in layout order (f64 in the shortest
+    /// form that reads back to the same bits).
+    Export {
+        /// The log.
+        file: PathBuf,
+        /// CSV (the only format).
+        #[arg(long)]
+        csv: bool,
+        /// The topics (default: the three streams); more than one needs
+        /// `--out-dir`.
+        #[arg(long, value_delimiter = ',')]
+        topics: Vec<String>,
+        /// Write `<dir>/<topic's last part>.csv` per topic instead of
+        /// stdout.
+        #[arg(long, short = 'o')]
+        out_dir: Option<PathBuf>,
+    },
+}
+
+pub(crate) fn run(a: &LogArgs) -> Result<()> {
+    match &a.what {
+        LogWhat::Recover {
+            input,
+            output,
+            json,
+        } => recover_cmd(input, output, *json),
+        LogWhat::Info { file, json } => info_cmd(file, *json),
+        LogWhat::Export {
+            file,
+            csv,
+            topics,
+            out_dir,
+        } => export_cmd(file, *csv, topics, out_dir.as_deref()),
+    }
+}
+
+fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| {
+        crate::coded(
+            crate::exit::RUNTIME,
+            format!("cannot read {}: {e}", path.display()),
+        )
+    })
+}
+
+/// What `recover` found and wrote.
+#[derive(Debug, Default, serde::Serialize)]
+pub(crate) struct Recovered {
+    messages: u64,
+    chunks: u64,
+    schemas: u64,
+    channels: u64,
+    metadata: u64,
+    attachments: u64,
+    /// Per topic.
+    counts: BTreeMap<String, u64>,
+    /// Why reading stopped before the end of a whole file (`None`: the
+    /// input ended with its footer).
+    stopped: Option<String>,
+}
+
+struct Rewriter<W: std::io::Write + std::io::Seek> {
+    w: mcap::Writer<W>,
+    /// old schema id -> new id
+    schemas: BTreeMap<u16, u16>,
+    /// old channel id -> (new id, topic)
+    channels: BTreeMap<u16, (u16, String)>,
+    out: Recovered,
+}
+
+impl<W: std::io::Write + std::io::Seek> Rewriter<W> {
+    fn record(&mut self, r: mcap::records::Record<'_>) -> Result<()> {
+        use mcap::records::Record;
+        match r {
+            Record::Schema { header, data } => {
+                if let std::collections::btree_map::Entry::Vacant(e) = self.schemas.entry(header.id)
+                {
+                    e.insert(self.w.add_schema(&header.name, &header.encoding, &data)?);
+                    self.out.schemas += 1;
+                }
+            }
+            Record::Channel(c) => {
+                if let std::collections::btree_map::Entry::Vacant(e) = self.channels.entry(c.id) {
+                    // schema id 0: no schema
+                    let schema = if c.schema_id == 0 {
+                        0
+                    } else {
+                        *self.schemas.get(&c.schema_id).with_context(|| {
+                            format!("channel {} names unknown schema {}", c.topic, c.schema_id)
+                        })?
+                    };
+                    let id =
+                        self.w
+                            .add_channel(schema, &c.topic, &c.message_encoding, &c.metadata)?;
+                    e.insert((id, c.topic.clone()));
+                    self.out.channels += 1;
+                }
+            }
+            Record::Message { header, data } => {
+                let (id, topic) = self.channels.get(&header.channel_id).with_context(|| {
+                    format!("a message on unknown channel {}", header.channel_id)
+                })?;
+                let h = mcap::records::MessageHeader {
+                    channel_id: *id,
+                    ..header
+                };
+                self.w.write_to_known_channel(&h, &data)?;
+                *self.out.counts.entry(topic.clone()).or_default() += 1;
+                self.out.messages += 1;
+            }
+            Record::Metadata(m) => {
+                self.w.write_metadata(&m)?;
+                self.out.metadata += 1;
+            }
+            Record::Attachment { header, data, .. } => {
+                self.w.attach(&mcap::Attachment {
+                    log_time: header.log_time,
+                    create_time: header.create_time,
+                    name: header.name.clone(),
+                    media_type: header.media_type.clone(),
+                    data,
+                })?;
+                self.out.attachments += 1;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// Rewrites the readable part of `bytes` into `out`: every top-level
+/// schema, channel, metadata and attachment record, and every chunk that
+/// decodes whole (a chunk that fails part-way is dropped whole and
+/// reading stops there).
+pub(crate) fn recover<W: std::io::Write + std::io::Seek>(
+    bytes: &[u8],
+    out: W,
+) -> Result<Recovered> {
+    let w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_threads(0)
+        .library(format!("sbw {} log recover", env!("CARGO_PKG_VERSION")))
+        .create(out)?;
+    let mut rw = Rewriter {
+        w,
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        out: Recovered::default(),
+    };
+    let reader = mcap::read::LinearReader::new_with_options(
+        bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    )?;
+    let mut footer = false;
+    for rec in reader {
+        let rec = match rec {
+            Ok(r) => r,
+            Err(e) => {
+                rw.out.stopped = Some(e.to_string());
+                break;
+            }
+        };
+        match rec {
+            mcap::records::Record::Chunk { header, data } => {
+                // the chunk's records, all or none
+                let inner: Result<Vec<_>, _> = match mcap::read::ChunkReader::new(header, &data) {
+                    Ok(r) => r.collect(),
+                    Err(e) => Err(e),
+                };
+                match inner {
+                    Ok(records) => {
+                        for r in records {
+                            rw.record(r)?;
+                        }
+                        rw.out.chunks += 1;
+                    }
+                    Err(e) => {
+                        rw.out.stopped = Some(format!("a chunk does not decode: {e}"));
+                        break;
+                    }
+                }
+            }
+            mcap::records::Record::Footer(_) => footer = true,
+            // the summary section repeats schemas and channels
+            r => rw.record(r)?,
+        }
+    }
+    if !footer && rw.out.stopped.is_none() {
+        rw.out.stopped = Some("the file ends without a footer".into());
+    }
+    rw.w.finish()?;
+    Ok(rw.out)
+}
+
+fn recover_cmd(input: &Path, output: &Path, json: bool) -> Result<()> {
+    let bytes = read(input)?;
+    let f = std::fs::File::create(output).map_err(|e| {
+        crate::coded(
+            crate::exit::RUNTIME,
+            format!("cannot create {}: {e}", output.display()),
+        )
+    })?;
+    let r = recover(&bytes, std::io::BufWriter::new(f)).map_err(|e| {
+        crate::coded(
+            crate::exit::BAD_INPUT,
+            format!("{}: {e:#}", input.display()),
+        )
+    })?;
+    if json {
+        crate::emit(&(serde_json::to_string_pretty(&r)? + "\n"))?;
+    } else {
+        let mut s = format!(
+            "{} -> {}: {} messages in {} chunks, {} channels, {} schemas, {} metadata, {} attachments",
+            input.display(),
+            output.display(),
+            r.messages,
+            r.chunks,
+            r.channels,
+            r.schemas,
+            r.metadata,
+            r.attachments
+        );
+        if let Some(why) = &r.stopped {
+            s += &format!("; the input ends early ({why})");
+        }
+        s.push('\n');
+        for (t, n) in &r.counts {
+            s += &format!("  {t}: {n}\n");
+        }
+        crate::emit(&s)?;
+    }
+    Ok(())
+}
+
+/// One channel of `sbw log info`.
+#[derive(Debug, Default, serde::Serialize)]
+struct ChannelInfo {
+    schema: String,
+    encoding: String,
+    messages: u64,
+    /// Messages per second of the log's duration.
+    rate_hz: f64,
+}
+
+/// `sbw log info`'s figures.
+#[derive(Debug, Default, serde::Serialize)]
+struct Info {
+    /// First and last log time, ns.
+    start_ns: u64,
+    end_ns: u64,
+    duration_s: f64,
+    messages: u64,
+    channels: BTreeMap<String, ChannelInfo>,
+    /// The last `records_dropped` event's total (0: none).
+    records_dropped: u64,
+    drop_events: u64,
+    /// `transition` events (`from -> to: reason`).
+    state_changes: Vec<serde_json::Value>,
+    /// `fault` events.
+    faults: Vec<serde_json::Value>,
+    retuned: u64,
+    overrun_events: u64,
+    /// Metadata records (name -> key -> value), the config's TOML left out.
+    metadata: BTreeMap<String, BTreeMap<String, String>>,
+    attachments: Vec<String>,
+    /// Whether the file has its summary section (a clean stop).
+    has_summary: bool,
+    /// Why reading stopped early, if it did.
+    truncated: Option<String>,
+}
+
+fn info(bytes: &[u8]) -> Result<Info> {
+    let mut i = Info {
+        has_summary: matches!(mcap::Summary::read(bytes), Ok(Some(_))),
+        start_ns: u64::MAX,
+        ..Info::default()
+    };
+    let reader = mcap::read::LinearReader::new_with_options(
+        bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    )?;
+    for rec in reader {
+        match rec {
+            Ok(mcap::records::Record::Metadata(m)) => {
+                let mut kv = m.metadata.clone();
+                kv.remove("config");
+                i.metadata.insert(m.name.clone(), kv);
+            }
+            Ok(mcap::records::Record::Attachment { header, .. }) => {
+                i.attachments
+                    .push(format!("{} ({})", header.name, header.media_type));
+            }
+            Ok(_) => {}
+            Err(e) => {
+                i.truncated = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                i.truncated.get_or_insert(e.to_string());
+                break;
+            }
+        };
+        i.messages += 1;
+        i.start_ns = i.start_ns.min(m.log_time);
+        i.end_ns = i.end_ns.max(m.log_time);
+        let c = i
+            .channels
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| ChannelInfo {
+                schema: m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
+                encoding: m.channel.message_encoding.clone(),
+                ..ChannelInfo::default()
+            });
+        c.messages += 1;
+        if m.channel.topic == sbw_hil::log::topic::EVENTS {
+            let v: serde_json::Value = serde_json::from_slice(&m.data)
+                .with_context(|| format!("an event at {} ns is not JSON", m.log_time))?;
+            match v["kind"].as_str().unwrap_or("") {
+                "transition" => i.state_changes.push(v),
+                "fault" => {
+                    i.state_changes.push(v.clone());
+                    i.faults.push(v);
+                }
+                "retuned" => i.retuned += 1,
+                "overrun" => i.overrun_events += 1,
+                "records_dropped" => {
+                    i.drop_events += 1;
+                    i.records_dropped = i.records_dropped.max(v["dropped"].as_u64().unwrap_or(0));
+                }
+                _ => {}
+            }
+        }
+    }
+    if i.messages == 0 {
+        i.start_ns = 0;
+    }
+    i.duration_s = i.end_ns.saturating_sub(i.start_ns) as f64 * 1e-9;
+    for c in i.channels.values_mut() {
+        c.rate_hz = if i.duration_s > 0.0 {
+            c.messages as f64 / i.duration_s
+        } else {
+            0.0
+        };
+    }
+    Ok(i)
+}
+
+fn info_cmd(file: &Path, json: bool) -> Result<()> {
+    let bytes = read(file)?;
+    let i = info(&bytes)
+        .map_err(|e| crate::coded(crate::exit::BAD_INPUT, format!("{}: {e:#}", file.display())))?;
+    if json {
+        return crate::emit(&(serde_json::to_string_pretty(&i)? + "\n"));
+    }
+    let mut s = format!(
+        "{}: {:.3} s, {} messages{}\n",
+        file.display(),
+        i.duration_s,
+        i.messages,
+        if i.has_summary {
+            ""
+        } else {
+            " (no summary: not stopped cleanly; `sbw log recover` rewrites it)"
+        }
+    );
+    if let Some(t) = &i.truncated {
+        s += &format!("ends early: {t}\n");
+    }
+    s += "channels:\n";
+    for (t, c) in &i.channels {
+        s += &format!(
+            "  {t:<22} {:>8} msgs {:>9.2} Hz  {} ({})\n",
+            c.messages, c.rate_hz, c.schema, c.encoding
+        );
+    }
+    s += &format!(
+        "drops: {} records ({} events); overrun events: {}; tuning changes: {}\n",
+        i.records_dropped, i.drop_events, i.overrun_events, i.retuned
+    );
+    s += &format!("state changes ({}):\n", i.state_changes.len());
+    for v in &i.state_changes {
+        s += &format!(
+            "  tick {}: {} -> {} ({}){}\n",
+            v["tick"],
+            v["from"].as_str().unwrap_or("?"),
+            v["to"].as_str().unwrap_or("?"),
+            v["reason"].as_str().unwrap_or(""),
+            if v["kind"] == "fault" { " FAULT" } else { "" }
+        );
+    }
+    s += &format!("faults: {}\n", i.faults.len());
+    for (name, kv) in &i.metadata {
+        s += &format!("{name}:\n");
+        for (k, v) in kv {
+            let v = if v.len() > 100 {
+                format!(
+                    "{}... ({} bytes)",
+                    v.chars().take(100).collect::<String>(),
+                    v.len()
+                )
+            } else {
+                v.clone()
+            };
+            s += &format!("  {k} = {v}\n");
+        }
+    }
+    for a in &i.attachments {
+        s += &format!("attachment: {a}\n");
+    }
+    crate::emit(&s)
+}
+
+/// The layout of a stream topic's CDR.
+fn stream_fields(topic: &str) -> Option<&'static [sbw_msg::Field]> {
+    use sbw_hil::log::topic;
+    use sbw_msg::Message;
+    match topic {
+        topic::TORQUE => Some(sbw_msg::TorqueSample::FIELDS),
+        topic::ANGLE => Some(sbw_msg::AngleSample::FIELDS),
+        topic::STATUS => Some(sbw_msg::StatusSample::FIELDS),
+        _ => None,
+    }
+}
+
+/// One CDR message (XCDR1 little-endian, the layout of `sbw_msg::schema`)
+/// as CSV cells, in layout order; an `F64Array` is one cell per element
+/// (`name[i]` in the header), a byte string one cell (NUL padding cut).
+fn cdr_cells(fields: &[sbw_msg::Field], data: &[u8], out: &mut String) -> Result<()> {
+    use core::fmt::Write;
+    use sbw_msg::Kind;
+    anyhow::ensure!(
+        data.len() >= 4 && data[..4] == sbw_msg::schema::CDR_HEADER,
+        "not a little-endian CDR message ({} bytes)",
+        data.len()
+    );
+    let body = &data[4..];
+    let mut at = 0usize;
+    for f in fields {
+        let align = match f.kind {
+            Kind::U32 => 4,
+            Kind::U64 | Kind::F64 | Kind::F64Array => 8,
+            Kind::Bytes => 1,
+        };
+        let start = at.div_ceil(align) * align;
+        let b = body
+            .get(start..start + f.size)
+            .with_context(|| format!("the message ends before field {}", f.name))?;
+        at = start + f.size;
+        let f64_at = |i: usize| {
+            let mut x = [0u8; 8];
+            x.copy_from_slice(&b[i..i + 8]);
+            f64::from_le_bytes(x)
+        };
+        match f.kind {
+            Kind::U32 => {
+                let mut x = [0u8; 4];
+                x.copy_from_slice(b);
+                write!(out, ",{}", u32::from_le_bytes(x))?;
+            }
+            Kind::U64 => {
+                let mut x = [0u8; 8];
+                x.copy_from_slice(b);
+                write!(out, ",{}", u64::from_le_bytes(x))?;
+            }
+            // Display of f64 is the shortest form that reads back exactly
+            Kind::F64 => write!(out, ",{}", f64_at(0))?,
+            Kind::F64Array => {
+                for i in (0..f.size).step_by(8) {
+                    write!(out, ",{}", f64_at(i))?;
+                }
+            }
+            Kind::Bytes => {
+                let end = b.iter().position(|c| *c == 0).unwrap_or(b.len());
+                let s = String::from_utf8_lossy(&b[..end]);
+                if s.contains([',', '"', '\n']) {
+                    write!(out, ",\"{}\"", s.replace('"', "\"\""))?;
+                } else {
+                    write!(out, ",{s}")?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn csv_header(fields: &[sbw_msg::Field]) -> String {
+    let mut h = String::from("log_time_ns");
+    for f in fields {
+        if matches!(f.kind, sbw_msg::Kind::F64Array) {
+            for i in 0..f.size / 8 {
+                h += &format!(",{}[{i}]", f.name);
+            }
+        } else {
+            h += &format!(",{}", f.name);
+        }
+    }
+    h
+}
+
+fn export_cmd(file: &Path, csv: bool, topics: &[String], out_dir: Option<&Path>) -> Result<()> {
+    use std::io::Write;
+    if !csv {
+        return Err(crate::coded(
+            crate::exit::USAGE,
+            "sbw log export: give the format: --csv (the only one)",
+        ));
+    }
+    let topics: Vec<String> = if topics.is_empty() {
+        use sbw_hil::log::topic;
+        [topic::TORQUE, topic::ANGLE, topic::STATUS]
+            .map(String::from)
+            .to_vec()
+    } else {
+        topics.to_vec()
+    };
+    for t in &topics {
+        if stream_fields(t).is_none() {
+            return Err(crate::coded(
+                crate::exit::BAD_INPUT,
+                format!(
+                    "--topics: {t:?} is not a CDR stream topic: expected {}, {} or {}",
+                    sbw_hil::log::topic::TORQUE,
+                    sbw_hil::log::topic::ANGLE,
+                    sbw_hil::log::topic::STATUS
+                ),
+            ));
+        }
+    }
+    if out_dir.is_none() && topics.len() != 1 {
+        return Err(crate::coded(
+            crate::exit::USAGE,
+            format!(
+                "--topics: {} topics need --out-dir DIR (one CSV each); stdout takes one",
+                topics.len()
+            ),
+        ));
+    }
+    let bytes = read(file)?;
+    let mut outs: BTreeMap<String, (Box<dyn Write>, &'static [sbw_msg::Field])> = BTreeMap::new();
+    for t in &topics {
+        let fields = stream_fields(t).unwrap_or_default();
+        let mut w: Box<dyn Write> = match out_dir {
+            None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
+            Some(d) => {
+                let name = t.rsplit('/').next().unwrap_or(t);
+                let p = d.join(format!("{name}.csv"));
+                let f = std::fs::File::create(&p).map_err(|e| {
+                    crate::coded(
+                        crate::exit::RUNTIME,
+                        format!("cannot create {}: {e}", p.display()),
+                    )
+                })?;
+                Box::new(std::io::BufWriter::new(f))
+            }
+        };
+        writeln!(w, "{}", csv_header(fields))?;
+        outs.insert(t.clone(), (w, fields));
+    }
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())?;
+    let mut line = String::new();
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                eprintln!(
+                    "sbw log export: {}: the file ends early ({e}): exported up to there",
+                    file.display()
+                );
+                break;
+            }
+        };
+        if let Some((w, fields)) = outs.get_mut(&m.channel.topic) {
+            line.clear();
+            line += &m.log_time.to_string();
+            cdr_cells(fields, &m.data, &mut line)
+                .with_context(|| format!("{} at {} ns", m.channel.topic, m.log_time))?;
+            line.push('\n');
+            w.write_all(line.as_bytes())?;
+        }
+    }
+    for (_, (mut w, _)) in outs {
+        w.flush()?;
+    }
+    Ok(())
+}
