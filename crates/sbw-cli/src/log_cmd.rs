@@ -285,7 +285,9 @@ struct ChannelInfo {
 /// `sbw log info`'s figures.
 #[derive(Debug, Default, serde::Serialize)]
 struct Info {
-    /// First and last log time, ns.
+    /// First and last log time, ns, of every channel but the events and
+    /// designs (the first design and an event before the first record
+    /// have log time 0).
     start_ns: u64,
     end_ns: u64,
     duration_s: f64,
@@ -348,8 +350,14 @@ fn info(bytes: &[u8]) -> Result<Info> {
             }
         };
         i.messages += 1;
-        i.start_ns = i.start_ns.min(m.log_time);
-        i.end_ns = i.end_ns.max(m.log_time);
+        // the first design and events before the first record carry log
+        // time 0: the duration is the span of the per-tick channels
+        if m.channel.topic != sbw_hil::log::topic::EVENTS
+            && m.channel.topic != sbw_hil::log::topic::DESIGN
+        {
+            i.start_ns = i.start_ns.min(m.log_time);
+            i.end_ns = i.end_ns.max(m.log_time);
+        }
         let c = i
             .channels
             .entry(m.channel.topic.clone())
@@ -383,8 +391,8 @@ fn info(bytes: &[u8]) -> Result<Info> {
             }
         }
     }
-    if i.messages == 0 {
-        i.start_ns = 0;
+    if i.start_ns > i.end_ns {
+        i.start_ns = i.end_ns;
     }
     i.duration_s = i.end_ns.saturating_sub(i.start_ns) as f64 * 1e-9;
     for c in i.channels.values_mut() {

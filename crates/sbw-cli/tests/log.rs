@@ -379,13 +379,15 @@ fn log_info_agrees_with_the_runs_report() {
     assert_eq!(i["records_dropped"], report["log"]["dropped"], "{i}");
     assert!(i["has_summary"].as_bool().unwrap());
     assert!(i["truncated"].is_null(), "{i}");
-    // the duration is the span of the messages' log times (read here
-    // with the mcap crate), about a millisecond a tick
+    // the duration is the span of the messages' log times but the
+    // events' and designs' (read here with the mcap crate), about a millisecond a tick
     let bytes = std::fs::read(&log).unwrap();
     let (mut lo, mut hi) = (u64::MAX, 0);
     for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let t = m.unwrap().log_time;
-        (lo, hi) = (lo.min(t), hi.max(t));
+        let m = m.unwrap();
+        if m.channel.topic != "/sbw/events" && m.channel.topic != "/sbw/replay/design" {
+            (lo, hi) = (lo.min(m.log_time), hi.max(m.log_time));
+        }
     }
     assert_eq!(i["start_ns"].as_u64(), Some(lo), "{i}");
     assert_eq!(i["end_ns"].as_u64(), Some(hi), "{i}");

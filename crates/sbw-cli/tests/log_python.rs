@@ -383,6 +383,23 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     let qc: BTreeMap<String, u64> = serde_json::from_value(q["counts"].clone()).unwrap();
     assert_eq!(qc, rust, "{q}");
 
+    // `sbw log info` of a real-clock log: the duration is the ticks'
+    // span (CLOCK_MONOTONIC log times; the first design's is 0): no
+    // faster than 1 ms a tick, no longer than the 2.5 s the daemon lived
+    let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
+        .args(["log", "info", "--json"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let i: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let dur = i["duration_s"].as_f64().unwrap();
+    assert!(
+        dur >= (torque - 1) as f64 * 1e-3 - 1e-6 && dur <= 2.5,
+        "{dur} s for {torque} ticks"
+    );
+    assert_eq!(i["messages"].as_u64(), Some(total), "{i}");
+
     // and it replays bit-exactly what it holds
     let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
         .args(["replay", "--json"])
