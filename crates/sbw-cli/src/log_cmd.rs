@@ -558,6 +558,21 @@ fn csv_header(fields: &[sbw_msg::Field]) -> String {
 }
 
 fn export_cmd(file: &Path, csv: bool, topics: &[String], out_dir: Option<&Path>) -> Result<()> {
+    let r = export_rows(file, csv, topics, out_dir);
+    // stdout closed by its reader (`| head`): the rows it wanted went out
+    let closed_pipe = |e: &anyhow::Error| {
+        e.chain().any(|c| {
+            c.downcast_ref::<std::io::Error>()
+                .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+        })
+    };
+    match r {
+        Err(e) if out_dir.is_none() && closed_pipe(&e) => Ok(()),
+        r => r,
+    }
+}
+
+fn export_rows(file: &Path, csv: bool, topics: &[String], out_dir: Option<&Path>) -> Result<()> {
     use std::io::Write;
     if !csv {
         return Err(crate::coded(

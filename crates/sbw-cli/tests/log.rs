@@ -451,6 +451,24 @@ fn log_export_csv_equals_the_trace() {
         .arg(&log));
     assert!(o.status.success(), "{}", text(&o.stderr));
     let angle = text(&o.stdout);
+    // a reader that stops after the header (`| head -1`): a quiet end
+    let mut c = sbw()
+        .args(["log", "export", "--csv", "--topics", "/sbw/angle"])
+        .arg(&log)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(c.stdout.take().unwrap()),
+        &mut first,
+    )
+    .unwrap();
+    assert!(first.starts_with("log_time_ns,"), "{first}");
+    let o = c.wait_with_output().unwrap();
+    assert!(o.status.success(), "a closed stdout: {}", text(&o.stderr));
+    assert!(text(&o.stderr).is_empty(), "{}", text(&o.stderr));
     // all three to a directory
     let out = d.join("csv");
     std::fs::create_dir_all(&out).unwrap();
