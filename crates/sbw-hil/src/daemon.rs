@@ -392,6 +392,8 @@ pub struct TelemetryReport {
     pub tuning: bool,
     /// Why the tuning service did not start (the run went on without it).
     pub tuning_error: Option<String>,
+    /// Tuning answers that could not be sent (the client went away first).
+    pub tuning_answers_failed: u64,
 }
 
 impl TelemetryReport {
@@ -725,8 +727,11 @@ pub fn start_tuning<W: Drive, A: Drive>(
     engine: &mut Engine<W, A>,
     done: std::sync::Arc<core::sync::atomic::AtomicBool>,
     report: &mut TelemetryReport,
-    to_log: Option<std::sync::mpsc::Sender<DesignChange>>,
-) -> Result<Option<std::thread::JoinHandle<Vec<crate::tuning::TuneChange>>>, DaemonError> {
+    to_log: Option<(
+        std::sync::mpsc::Sender<DesignChange>,
+        std::sync::Arc<core::sync::atomic::AtomicU64>,
+    )>,
+) -> Result<Option<std::thread::JoinHandle<crate::tuning::server::ServeReport>>, DaemonError> {
     use crate::tuning::{link, server, Tuner};
     let t = &cfg.telemetry;
     if !(t.enabled && t.tuning) {
@@ -743,11 +748,16 @@ pub fn start_tuning<W: Drive, A: Drive>(
         // the engine's `Retuned` event is the log line (the consumer prints
         // it); the MCAP log gets the whole new configuration
         on_change: Box::new(move |c, cfg| {
-            if let Some(tx) = &to_log {
-                let _ = tx.send((c.clone(), *cfg));
+            if let Some((tx, lost)) = &to_log {
+                // the logger thread has ended (it takes these until the
+                // loop is done): the change is not in the log, counted
+                if tx.send((c.clone(), *cfg)).is_err() {
+                    lost.fetch_add(1, Ordering::Relaxed);
+                }
             }
         }),
         pending: None,
+        answers_failed: 0,
     };
     report.tuning = true;
     // a service that does not open (another daemon serves the prefix) is
@@ -821,7 +831,8 @@ pub fn run_logged(
         l.set_on_error(f);
     }
     let (design_tx, design_rx) = std::sync::mpsc::channel::<DesignChange>();
-    let design_tx = log.is_some().then_some(design_tx);
+    let designs_unlogged = std::sync::Arc::new(core::sync::atomic::AtomicU64::new(0));
+    let design_tx = log.is_some().then(|| (design_tx, designs_unlogged.clone()));
     let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
     let stats = std::sync::Arc::new(LoopStats::default());
     let mut telemetry_report = TelemetryReport {
@@ -845,15 +856,15 @@ pub fn run_logged(
         let handle = std::thread::Builder::new()
             .name("sbw-pub".into())
             .spawn(move || {
-                let mut p = match setup.open() {
-                    Ok(p) => {
-                        let _ = opened_tx.send(Ok(()));
-                        p
-                    }
-                    Err(e) => {
-                        let _ = opened_tx.send(Err(e));
-                        return Default::default();
-                    }
+                let opened = setup.open();
+                // the spawner waits for this answer; one it cannot take (it
+                // is gone) ends the thread too
+                let announced = opened_tx
+                    .send(opened.as_ref().map(|_| ()).map_err(Clone::clone))
+                    .is_ok();
+                let mut p = match opened {
+                    Ok(p) if announced => p,
+                    _ => return Default::default(),
                 };
                 let Ok(mut q) = queues_rx.recv() else {
                     return p.counters.clone();
@@ -912,8 +923,14 @@ pub fn run_logged(
     } = consumers;
     let publisher = match (publisher, publish) {
         (Some((tx, h)), Some(q)) => {
-            let _ = tx.send(q);
-            Some(h)
+            if tx.send(q).is_ok() {
+                Some(h)
+            } else {
+                // the publisher thread ended before the loop started
+                telemetry_report.error = Some("the publisher thread ended before the loop".into());
+                telemetry_report.published = h.join().unwrap_or_default();
+                None
+            }
         }
         (Some((tx, h)), None) => {
             drop(tx);
@@ -1053,9 +1070,10 @@ pub fn run_logged(
         telemetry_report.published = h.join().unwrap_or_default();
     }
     done_tuning.store(true, Ordering::SeqCst);
-    let changes = tuning
+    let served = tuning
         .map(|h| h.join().unwrap_or_default())
         .unwrap_or_default();
+    telemetry_report.tuning_answers_failed = served.answers_failed;
     let (engine, stats, realtime, rt_problems) = match joined {
         Ok(r) => r?,
         Err(_) => {
@@ -1067,8 +1085,11 @@ pub fn run_logged(
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.trace_failed = trace_failed;
     report.telemetry = telemetry_report;
-    report.tuning = changes;
+    report.tuning = served.changes;
     report.log = log;
+    if let Some(l) = report.log.as_mut() {
+        l.designs_unlogged = designs_unlogged.load(Ordering::Relaxed);
+    }
     Ok(report)
 }
 

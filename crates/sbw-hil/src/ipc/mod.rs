@@ -24,7 +24,7 @@ use sbw_msg::{service, Message};
 pub type Ipc = ipc::Service;
 
 /// Why a shared-memory resource could not be opened.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 #[error("iceoryx2: {what}: {detail}")]
 pub struct IpcError {
     /// What was being opened (`node`, `service sbw/default/torque`, ...).

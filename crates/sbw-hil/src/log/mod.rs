@@ -240,6 +240,9 @@ pub struct LogReport {
     pub dropped: u64,
     /// Why logging stopped early (the run went on).
     pub error: Option<String>,
+    /// Applied tuning changes that did not reach the logger (its thread
+    /// had ended); the log's `/sbw/replay/design` lacks them.
+    pub designs_unlogged: u64,
 }
 
 fn unix_now() -> (u64, u32) {

@@ -142,6 +142,17 @@ pub struct Service {
     /// loop's next tick (or never, if the loop stopped). Settled before
     /// anything else is served; nothing new is sent while it waits.
     pub pending: Option<Prepared>,
+    /// Answers that could not be sent (the client went away first).
+    pub answers_failed: u64,
+}
+
+/// What the tuning thread did, when it ends.
+#[derive(Debug, Default)]
+pub struct ServeReport {
+    /// Every applied change, in order.
+    pub changes: Vec<TuneChange>,
+    /// Answers that could not be sent.
+    pub answers_failed: u64,
 }
 
 /// The hook of every applied change: the change and the configuration now
@@ -290,7 +301,7 @@ pub enum ServeError {
 pub fn spawn(
     prefix: &str,
     mut svc: Service,
-) -> Result<std::thread::JoinHandle<Vec<TuneChange>>, ServeError> {
+) -> Result<std::thread::JoinHandle<ServeReport>, ServeError> {
     let prefix = prefix.to_string();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), IpcError>>();
     let handle = std::thread::Builder::new()
@@ -308,27 +319,31 @@ pub fn spawn(
                     .map_err(|e| IpcError::new(format!("server of {prefix}/tune"), e))?;
                 Ok((node, service, server))
             })();
+            // the spawner waits for this answer; one it cannot take (it is
+            // gone) ends the thread too
+            let announced = ready_tx
+                .send(opened.as_ref().map(|_| ()).map_err(Clone::clone))
+                .is_ok();
             let (_node, _service, server) = match opened {
-                Ok(o) => {
-                    let _ = ready_tx.send(Ok(()));
-                    o
-                }
-                Err(e) => {
-                    let _ = ready_tx.send(Err(e));
-                    return Vec::new();
-                }
+                Ok(o) if announced => o,
+                _ => return ServeReport::default(),
             };
             while !svc.done.load(Ordering::SeqCst) {
                 while let Ok(Some(req)) = server.receive() {
                     let answers = svc.answer(req.payload());
                     for a in answers {
-                        // a client that went away: nothing to answer
-                        let _ = req.send_copy(a);
+                        // a client that went away first: counted
+                        if req.send_copy(a).is_err() {
+                            svc.answers_failed += 1;
+                        }
                     }
                 }
                 idle_ms(5);
             }
-            svc.changes
+            ServeReport {
+                changes: svc.changes,
+                answers_failed: svc.answers_failed,
+            }
         })
         .map_err(ServeError::Thread)?;
     match ready_rx.recv() {

@@ -314,6 +314,7 @@ fn a_change_that_times_out_stays_pending_and_is_settled_by_the_late_answer() {
         changes: Vec::new(),
         on_change: Box::new(|_, _| {}),
         pending: None,
+        answers_failed: 0,
     };
     let first = one_step(&svc.tuner, Key::KDamp);
     let e = svc.apply(Key::KDamp, &first).unwrap_err().to_string();
