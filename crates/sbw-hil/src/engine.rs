@@ -246,6 +246,9 @@ pub struct Counters {
     pub telemetry_dropped: u64,
     /// Events dropped because the queue was full.
     pub events_dropped: u64,
+    /// Live-tuning answers (the tick a change was applied at) the loop
+    /// could not hand back because the answer slot was still full.
+    pub tuning_answers_dropped: u64,
     /// Records the publisher's queue could not take (telemetry on, the
     /// publisher thread behind).
     pub publish_dropped: u64,
@@ -671,8 +674,11 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             result,
         };
         if let Some(l) = self.tuning.as_mut() {
-            // one slot, emptied by the tuning thread before it sends again
-            let _ = l.tx.push(applied);
+            // one slot, emptied by the tuning thread before it sends again;
+            // a full one (it did not) loses this answer: counted
+            if l.tx.push(applied).is_err() {
+                self.counters.tuning_answers_dropped += 1;
+            }
         }
     }
 

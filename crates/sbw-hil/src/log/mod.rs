@@ -550,7 +550,11 @@ impl McapLogger {
         }
         // best effort: a file whose disk is full may still take its summary
         if let Some(mut f) = self.file.take() {
-            let _ = f.w.finish();
+            if let Err(e) = f.w.finish() {
+                if let Some(first) = self.report.error.as_mut() {
+                    *first += &format!("; its summary could not be written either: {e}");
+                }
+            }
         }
     }
 
