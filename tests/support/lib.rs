@@ -443,3 +443,30 @@ pub mod alloc_count {
         (r, ALLOCS.with(|n| n.get()))
     }
 }
+
+/// The project's Python: `scripts/python-env` creates (or reuses) the venv
+/// in `target/py-venv` with the pinned packages of the independent checks
+/// (cantools, iceoryx2, mcap, mcap-ros2-support, websockets) and prints its
+/// interpreter. A failure fails the calling test, never skips it.
+pub fn python() -> std::path::PathBuf {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/python-env");
+    let out = std::process::Command::new("bash")
+        .arg(&script)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", script.display()));
+    assert!(
+        out.status.success(),
+        "{} failed ({}); it needs python3 with venv and the PyPI registry on first run.\n{}",
+        script.display(),
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let path = stdout.lines().last().unwrap_or_default().trim().to_owned();
+    assert!(
+        std::path::Path::new(&path).is_file(),
+        "{} printed no python path (stdout {stdout:?})",
+        script.display()
+    );
+    std::path::PathBuf::from(path)
+}

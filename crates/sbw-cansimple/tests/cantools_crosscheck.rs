@@ -254,30 +254,6 @@ fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// The venv's python from `scripts/python-env`; a failure fails the test.
-fn python() -> PathBuf {
-    let script = workspace_root().join("scripts/python-env");
-    let out = Command::new("bash")
-        .arg(&script)
-        .output()
-        .unwrap_or_else(|e| panic!("cantools cross-check: cannot run {}: {e}", script.display()));
-    assert!(
-        out.status.success(),
-        "cantools cross-check: {} failed ({}); it needs python3 with venv and the PyPI \
-         registry on first run.\nstderr:\n{}",
-        script.display(),
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let path = stdout.lines().last().unwrap_or_default().trim().to_owned();
-    assert!(
-        Path::new(&path).is_file(),
-        "cantools cross-check: scripts/python-env printed no python path (stdout {stdout:?})"
-    );
-    PathBuf::from(path)
-}
-
 fn hex(bytes: &[u8]) -> String {
     if bytes.is_empty() {
         return "-".into();
@@ -362,7 +338,7 @@ fn v05_frames_agree_with_the_official_dbc_through_cantools() {
     let estop = encode(fw, 1, &Message::Estop).unwrap();
     requests += &format!("X estop {:03x}\n", estop.id);
 
-    let mut child = Command::new(python())
+    let mut child = Command::new(sbw_tests::python())
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cantools_check.py"))
         .arg(&dbc)
         .stdin(Stdio::piped())

@@ -18,28 +18,9 @@ use sbw_msg::schema::{SchemaName, SchemaText};
 use sbw_msg::{service, AngleSample, StatusSample, TorqueSample};
 use serde_json::Value;
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
-
-fn python() -> PathBuf {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/python-env");
-    let out = Command::new("bash")
-        .arg(&script)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {}: {e}", script.display()));
-    assert!(
-        out.status.success(),
-        "{} failed ({}); it needs python3 with venv and the PyPI registry on first run.\n{}",
-        script.display(),
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let path = stdout.lines().last().unwrap_or_default().trim().to_owned();
-    assert!(Path::new(&path).is_file(), "python-env printed {stdout:?}");
-    PathBuf::from(path)
-}
 
 /// A distinct, exactly representable value for field `i` at `tick`.
 fn v(tick: u64, i: u32) -> f64 {
@@ -153,7 +134,7 @@ fn check_fields(got: &Value, want: &[(&str, Value)], what: &str) {
 
 #[test]
 fn a_websocket_client_decodes_the_published_values_across_a_publisher_restart() {
-    let py = python();
+    let py = sbw_tests::python();
     let prefix = format!("sbw/test-fox-{}", std::process::id());
     let mut bridge = Command::new(env!("CARGO_BIN_EXE_sbw"))
         .args([

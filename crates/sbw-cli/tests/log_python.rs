@@ -11,27 +11,8 @@
 //! with the pinned packages); a missing Python fails the test, never skips.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-
-fn python() -> PathBuf {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/python-env");
-    let out = Command::new("bash")
-        .arg(&script)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {}: {e}", script.display()));
-    assert!(
-        out.status.success(),
-        "{} failed ({}); it needs python3 with venv and the PyPI registry on first run.\n{}",
-        script.display(),
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let path = stdout.lines().last().unwrap_or_default().trim().to_owned();
-    assert!(Path::new(&path).is_file(), "python-env printed {stdout:?}");
-    PathBuf::from(path)
-}
 
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
@@ -84,7 +65,7 @@ print(json.dumps({'channels': channels, 'iterated': iterated,
 
 #[test]
 fn python_mcap_reads_our_log_and_its_values_equal_the_trace() {
-    let py = python();
+    let py = sbw_tests::python();
     let d = std::env::temp_dir().join(format!("sbw-logpy-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
@@ -300,7 +281,7 @@ fn rust_counts(file: &Path) -> (BTreeMap<String, u64>, Option<String>) {
 
 #[test]
 fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_file() {
-    let py = python();
+    let py = sbw_tests::python();
     let d = std::env::temp_dir().join(format!("sbw-logkill-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();

@@ -24,21 +24,6 @@ fn sbw() -> Command {
     Command::new(env!("CARGO_BIN_EXE_sbw"))
 }
 
-/// The venv's python (created by scripts/python-env when missing).
-fn python() -> PathBuf {
-    let out = Command::new("bash")
-        .arg(root().join("scripts/python-env"))
-        .output()
-        .expect("running scripts/python-env");
-    assert!(
-        out.status.success(),
-        "scripts/python-env failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8_lossy(&out.stdout);
-    PathBuf::from(text.lines().last().expect("python path").trim())
-}
-
 fn prefix(name: &str) -> String {
     format!("sbw/test-{}-{name}", std::process::id())
 }
@@ -161,7 +146,7 @@ fn summary(lines: &[String]) -> serde_json::Value {
 
 #[test]
 fn the_python_mirror_matches_sbw_msg_field_by_field() {
-    let py = python();
+    let py = sbw_tests::python();
     let script = r#"
 import ctypes, json, sys
 sys.path.insert(0, sys.argv[1])
@@ -375,7 +360,7 @@ fn check_against_trace(
 
 #[test]
 fn the_python_subscriber_and_sbw_telemetry_receive_the_daemons_values() {
-    let py = python();
+    let py = sbw_tests::python();
     let p = prefix("values");
     let cfg = config("values", &p, "");
     let trace_path = tmp("values.csv");
@@ -537,7 +522,7 @@ time.sleep(600)
 
 #[test]
 fn a_stalled_or_killed_subscriber_changes_nothing_in_the_loop() {
-    let py = python();
+    let py = sbw_tests::python();
     // simulated clock: the trace is bit-identical with and without a
     // subscriber that never reads
     let p = prefix("stall-sim");

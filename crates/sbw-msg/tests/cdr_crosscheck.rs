@@ -11,27 +11,8 @@
 use sbw_msg::schema::{cdr_len, encode_cdr, SchemaName, SchemaText};
 use sbw_msg::{AngleSample, Field, Kind, Message, StatusSample, TorqueSample};
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
-
-fn python() -> PathBuf {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/python-env");
-    let out = Command::new("bash")
-        .arg(&script)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {}: {e}", script.display()));
-    assert!(
-        out.status.success(),
-        "{} failed ({}); it needs python3 with venv and the PyPI registry on first run.\n{}",
-        script.display(),
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let path = stdout.lines().last().unwrap_or_default().trim().to_owned();
-    assert!(Path::new(&path).is_file(), "python-env printed {stdout:?}");
-    PathBuf::from(path)
-}
 
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
@@ -153,7 +134,7 @@ fn mcap_ros2_support_decodes_our_cdr_from_our_schema() {
     input += &line(&AngleSample::default());
 
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cdr_decode.py");
-    let mut child = Command::new(python())
+    let mut child = Command::new(sbw_tests::python())
         .arg(&script)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
