@@ -365,8 +365,11 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     assert_eq!(qc, rust, "{q}");
 
     // `sbw log info` of a real-clock log: the duration is the ticks'
-    // span (CLOCK_MONOTONIC log times; the first design's is 0): no
-    // faster than 1 ms a tick, no longer than the 2.5 s the daemon lived
+    // span (CLOCK_MONOTONIC log times; the first design's is 0), no longer
+    // than the 2.5 s the daemon lived. The span is the torque messages'
+    // first to last log time, read here with the mcap crate. (Not "at
+    // least 1 ms a tick": a first tick that woke late is less than one
+    // period before the next; that bound failed once on a loaded machine.)
     let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
         .args(["log", "info", "--json"])
         .arg(&out)
@@ -375,10 +378,21 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     assert!(o.status.success(), "{}", text(&o.stderr));
     let i: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let dur = i["duration_s"].as_f64().unwrap();
+    let bytes = std::fs::read(&out).unwrap();
+    let times: Vec<u64> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == "/sbw/torque")
+        .map(|m| m.log_time)
+        .collect();
+    let (first, last) = (times.iter().min().unwrap(), times.iter().max().unwrap());
+    let span = (last - first) as f64 * 1e-9;
+    // info prints seconds as f64 from the same nanoseconds
     assert!(
-        dur >= (torque - 1) as f64 * 1e-3 - 1e-6 && dur <= 2.5,
-        "{dur} s for {torque} ticks"
+        (dur - span).abs() <= 1e-9,
+        "{dur} s against the span {span} s"
     );
+    assert!(dur <= 2.5, "{dur} s for {torque} ticks");
     assert_eq!(i["messages"].as_u64(), Some(total), "{i}");
 
     // and it replays bit-exactly what it holds
