@@ -371,7 +371,9 @@ fn loop_cost(ticks: usize) -> Result<(Pct, Pct)> {
         let mut cfg = DaemonConfig::builtin_default();
         cfg.telemetry.enabled = enabled;
         let run_for = ticks as f64 * cfg.period_ms * 1e-3 + 1.0;
-        let (mut e, c) = sbw_hil::daemon::build_engine(&cfg, Some(run_for), false)?;
+        let params = sbw_hil::load_preset(&cfg.preset)?;
+        let (mut e, c) =
+            sbw_hil::daemon::build_engine(&cfg, &params, Some(run_for), false, enabled)?;
         e.start()?;
         engines.push((e, c));
     }

@@ -368,6 +368,12 @@ fn range(src: &str, key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigErr
 }
 
 impl DaemonConfig {
+    /// The status stream's period in loop periods (at least 1): the
+    /// publisher's and the log's.
+    pub fn status_every_ticks(&self) -> u64 {
+        ((self.telemetry.status_every_ms / self.period_ms).round() as u64).max(1)
+    }
+
     /// The sides on CAN: `(section name, drive config, command kind is
     /// position)`.
     pub fn can_sides(&self) -> Vec<(&'static str, &CanDriveConfig, bool)> {

@@ -267,17 +267,21 @@ pub fn can_drive_lockstep(
     Ok(d)
 }
 
-/// Builds the engine with the configured backends (`lockstep`: the CAN
-/// sides in lockstep with their emulators, for the simulated clock).
+/// Builds the engine with the configured backends, for plant `params`
+/// (the configuration's preset, loaded once by the caller; `lockstep`: the
+/// CAN sides in lockstep with their emulators, for the simulated clock;
+/// `publish`: with the publisher's queues, `[telemetry] enabled` and a
+/// publisher that opened).
 pub fn build_engine(
     cfg: &DaemonConfig,
+    params: &sbw_model::Params,
     run_for: Option<f64>,
     lockstep: bool,
+    publish: bool,
 ) -> Result<(DaemonEngine, Consumers), DaemonError> {
-    let params = crate::load_preset(&cfg.preset)?;
-    let design = sbw_control::Design::new(&params, &cfg.control, cfg.period_ms * 1e-3)
+    let design = sbw_control::Design::new(params, &cfg.control, cfg.period_ms * 1e-3)
         .map_err(EngineError::from)?;
-    let (sim_wheel, sim_axle) = sim_drives(cfg, &params)?;
+    let (sim_wheel, sim_axle) = sim_drives(cfg, params)?;
     let can = |c: &CanDriveConfig, name| -> Result<Box<dyn Drive>, DaemonError> {
         Ok(if lockstep {
             Box::new(can_drive_lockstep(c, name)?)
@@ -293,12 +297,11 @@ pub fn build_engine(
         (BackendKind::Can, Some(c)) => can(c, "can front axle")?,
         _ => Box::new(sim_axle),
     };
-    Ok(Engine::new(
-        design,
-        EngineSettings::of(cfg, run_for),
-        wheel,
-        axle,
-    )?)
+    let mut settings = EngineSettings::of(cfg, run_for);
+    if !publish {
+        settings.publish_capacity = 0;
+    }
+    Ok(Engine::new(design, settings, wheel, axle)?)
 }
 
 /// Why the daemon could not run.
@@ -437,15 +440,13 @@ struct PublisherSetup {
 }
 
 impl PublisherSetup {
-    fn of(cfg: &DaemonConfig) -> Result<PublisherSetup, DaemonError> {
-        let params = crate::load_preset(&cfg.preset)?;
-        Ok(PublisherSetup {
+    fn of(cfg: &DaemonConfig, params: &sbw_model::Params) -> PublisherSetup {
+        PublisherSetup {
             prefix: cfg.telemetry.prefix.clone(),
             motor_constant: params.steering_wheel.motor_constant,
             speed_kmh: cfg.speed_kmh,
-            status_every_ticks: ((cfg.telemetry.status_every_ms / cfg.period_ms).round() as u64)
-                .max(1),
-        })
+            status_every_ticks: cfg.status_every_ticks(),
+        }
     }
 
     /// Opens the publisher (a few tries: a subscriber may be creating the
@@ -479,26 +480,26 @@ pub type DesignChange = (crate::tuning::TuneChange, sbw_control::ControlConfig);
 /// `config_file`: the file the configuration came from (attached).
 pub fn log_setup(
     cfg: &DaemonConfig,
+    params: &sbw_model::Params,
     source: &str,
     config_file: Option<&std::path::Path>,
-) -> Result<Option<crate::log::LogSetup>, DaemonError> {
+) -> Option<crate::log::LogSetup> {
     if !cfg.log.enabled {
-        return Ok(None);
+        return None;
     }
-    let params = crate::load_preset(&cfg.preset)?;
-    Ok(Some(crate::log::LogSetup {
+    Some(crate::log::LogSetup {
         path: crate::log::LogSetup::resolve_path(&cfg.log.path),
         log: cfg.log.clone(),
         source: source.to_string(),
         config_toml: toml::to_string(cfg).unwrap_or_else(|e| format!("# not serialised: {e}")),
         config_file: config_file.map(std::path::Path::to_path_buf),
         preset: cfg.preset.clone(),
-        params,
+        params: *params,
         control: cfg.control,
         dt: cfg.period_ms * 1e-3,
         speed_kmh: cfg.speed_kmh,
-        status_every_ticks: ((cfg.telemetry.status_every_ms / cfg.period_ms).round() as u64).max(1),
-    }))
+        status_every_ticks: cfg.status_every_ticks(),
+    })
 }
 
 /// Opens the log of a setup: the logger, or the report of why not (the
@@ -519,18 +520,6 @@ fn open_log(
                 ..Default::default()
             }),
         ),
-    }
-}
-
-/// `cfg` with telemetry off when the publisher did not open: the engine is
-/// then built without the publisher's queues.
-fn with_telemetry(cfg: &DaemonConfig, open: bool) -> std::borrow::Cow<'_, DaemonConfig> {
-    if open || !cfg.telemetry.enabled {
-        std::borrow::Cow::Borrowed(cfg)
-    } else {
-        let mut off = cfg.clone();
-        off.telemetry.enabled = false;
-        std::borrow::Cow::Owned(off)
     }
 }
 
@@ -604,7 +593,9 @@ pub fn run_simulated_logged(
     trace: Option<&std::path::Path>,
     config_file: Option<&std::path::Path>,
 ) -> Result<RunReport, DaemonError> {
-    let (mut log, log_failed) = open_log(log_setup(cfg, "daemon --sim-clock", config_file)?);
+    let params = crate::load_preset(&cfg.preset)?;
+    let (mut log, log_failed) =
+        open_log(log_setup(cfg, &params, "daemon --sim-clock", config_file));
     // a CAN side runs in lockstep with its emulator (`sbw motor-sim
     // --lockstep`): the simulated clock over the real bus
     let mut trace = open_trace(trace)?;
@@ -617,13 +608,13 @@ pub fn run_simulated_logged(
     };
     let mut publisher = None;
     if cfg.telemetry.enabled {
-        match PublisherSetup::of(cfg)?.open() {
+        match PublisherSetup::of(cfg, &params).open() {
             Ok(p) => publisher = Some(p),
             Err(e) => telemetry.error = Some(e),
         }
     }
-    let cfg = with_telemetry(cfg, publisher.is_some());
-    let (mut engine, mut consumers) = build_engine(&cfg, Some(run_for), true)?;
+    let (mut engine, mut consumers) =
+        build_engine(cfg, &params, Some(run_for), true, publisher.is_some())?;
     engine.start()?;
     let stats = Box::new(LoopStats::default());
     let mut clock = crate::clock::SimClock::new();
@@ -724,6 +715,7 @@ impl StopSource for UntilTick {
 /// the applied changes. `None`: tuning is off.
 pub fn start_tuning<W: Drive, A: Drive>(
     cfg: &DaemonConfig,
+    params: &sbw_model::Params,
     engine: &mut Engine<W, A>,
     done: std::sync::Arc<core::sync::atomic::AtomicBool>,
     report: &mut TelemetryReport,
@@ -737,10 +729,9 @@ pub fn start_tuning<W: Drive, A: Drive>(
     if !(t.enabled && t.tuning) {
         return Ok(None);
     }
-    let params = crate::load_preset(&cfg.preset)?;
     let (outbox, inbox) = link::design_link();
     let svc = server::Service {
-        tuner: Tuner::new(&params, engine.controller().config(), engine.dt()),
+        tuner: Tuner::new(params, engine.controller().config(), engine.dt()),
         outbox,
         done,
         clock: crate::clock::Stopwatch::start(),
@@ -826,7 +817,8 @@ pub fn run_logged(
     on_log_error: Option<crate::log::OnError>,
 ) -> Result<RunReport, DaemonError> {
     let mut trace = open_trace(trace)?;
-    let (mut log, log_failed) = open_log(log_setup(cfg, "daemon", config_file)?);
+    let params = crate::load_preset(&cfg.preset)?;
+    let (mut log, log_failed) = open_log(log_setup(cfg, &params, "daemon", config_file));
     if let (Some(l), Some(f)) = (log.as_mut(), on_log_error) {
         l.set_on_error(f);
     }
@@ -848,7 +840,7 @@ pub fn run_logged(
         std::thread::JoinHandle<crate::ipc::publish::PublishCounters>,
     )> = None;
     if cfg.telemetry.enabled {
-        let setup = PublisherSetup::of(cfg)?;
+        let setup = PublisherSetup::of(cfg, &params);
         let period = (cfg.period_ms * 1e6).round() as Nanos;
         let (opened_tx, opened_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let (queues_tx, queues_rx) = std::sync::mpsc::channel::<PubQueues>();
@@ -885,7 +877,7 @@ pub fn run_logged(
             }
         }
     }
-    let built = build_engine(&with_telemetry(cfg, publisher.is_some()), run_for, false);
+    let built = build_engine(cfg, &params, run_for, false, publisher.is_some());
     let (mut engine, consumers) = match built {
         Ok(b) => b,
         Err(e) => {
@@ -901,6 +893,7 @@ pub fn run_logged(
     let done_rt = done.clone();
     let tuning = start_tuning(
         cfg,
+        &params,
         &mut engine,
         done.clone(),
         &mut telemetry_report,

@@ -94,7 +94,11 @@ pub fn run_logged(
             control: spec.control_config(),
             dt: spec.period_ms * 1e-3,
             speed_kmh: spec.speed_kmh,
-            status_every_ticks: ((100.0 / spec.period_ms).round() as u64).max(1),
+            // the daemon's default status period (`[telemetry]`)
+            status_every_ticks: ((sbw_hil::config::TelemetryConfig::default().status_every_ms
+                / spec.period_ms)
+                .round() as u64)
+                .max(1),
         };
         match sbw_hil::log::McapLogger::create(setup) {
             Ok(l) => logger = Some(l),
