@@ -470,3 +470,93 @@ pub fn python() -> std::path::PathBuf {
     );
     std::path::PathBuf::from(path)
 }
+
+/// Helpers for the tests of the `sbw` binary (`crates/sbw-cli/tests`).
+/// `env!("CARGO_BIN_EXE_sbw")` exists only there: callers pass it in.
+pub mod cli {
+    use std::io::{BufRead, BufReader, Read};
+    use std::path::{Path, PathBuf};
+    use std::process::Command;
+    use std::sync::mpsc::{Receiver, RecvTimeoutError};
+
+    /// The workspace root.
+    pub fn root() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+    }
+
+    /// The `sbw` binary at `bin` (`env!("CARGO_BIN_EXE_sbw")`), run in the
+    /// workspace root (relative paths such as `configs/can.toml` resolve).
+    pub fn sbw(bin: &str) -> Command {
+        let mut c = Command::new(bin);
+        c.current_dir(root());
+        c
+    }
+
+    /// Bytes as text, lossily (a child's stdout or stderr).
+    pub fn text(b: &[u8]) -> String {
+        String::from_utf8_lossy(b).into_owned()
+    }
+
+    /// A fresh, empty directory for one test's files:
+    /// `<tmp>/sbw-<tag>-<pid>` (anything a previous process of the same
+    /// pid left there is removed).
+    pub fn scratch(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("sbw-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display()));
+        d
+    }
+
+    /// The built-in default configuration's text with its telemetry (and
+    /// tuning) service prefix `prefix`, so that tests run in parallel with
+    /// each other and with other daemons.
+    pub fn config_text(prefix: &str) -> String {
+        let text = sbw_hil::config::DEFAULT_CONFIG.replace(
+            "prefix = \"sbw/default\"",
+            &format!("prefix = \"{prefix}\""),
+        );
+        assert!(
+            text.contains(&format!("prefix = \"{prefix}\"")),
+            "the default config names the prefix"
+        );
+        text
+    }
+
+    /// The lines of a child's pipe (`child.stdout.take().unwrap()`), read
+    /// on a thread of their own until the pipe ends: a full pipe never
+    /// stalls the child.
+    pub fn lines(r: impl Read + Send + 'static) -> Receiver<String> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in BufReader::new(r).lines().map_while(Result::ok) {
+                if tx.send(l).is_err() {
+                    break;
+                }
+            }
+        });
+        rx
+    }
+
+    /// Waits for the first line of `rx` for which `pred` holds and returns
+    /// it; panics, naming `what` and the lines before it, when the pipe
+    /// ends first or no line comes for 60 s.
+    pub fn wait_for(
+        rx: &Receiver<String>,
+        mut pred: impl FnMut(&str) -> bool,
+        what: &str,
+    ) -> String {
+        let mut seen = Vec::new();
+        loop {
+            match rx.recv_timeout(core::time::Duration::from_secs(60)) {
+                Ok(l) if pred(&l) => return l,
+                Ok(l) => seen.push(l),
+                Err(RecvTimeoutError::Timeout) => {
+                    panic!("waiting for {what}: no line for 60 s after {seen:#?}")
+                }
+                Err(RecvTimeoutError::Disconnected) => {
+                    panic!("waiting for {what}: the pipe ended after {seen:#?}")
+                }
+            }
+        }
+    }
+}

@@ -12,9 +12,7 @@ use std::process::{Command, Output, Stdio};
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn sbw() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sbw"));
-    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
-    c
+    sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
 /// A fresh directory for one test's files.

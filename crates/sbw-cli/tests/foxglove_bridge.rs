@@ -136,7 +136,7 @@ fn check_fields(got: &Value, want: &[(&str, Value)], what: &str) {
 fn a_websocket_client_decodes_the_published_values_across_a_publisher_restart() {
     let py = sbw_tests::python();
     let prefix = format!("sbw/test-fox-{}", std::process::id());
-    let mut bridge = Command::new(env!("CARGO_BIN_EXE_sbw"))
+    let mut bridge = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
         .args([
             "telemetry",
             "--prefix",

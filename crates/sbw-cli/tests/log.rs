@@ -9,9 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
 fn sbw() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sbw"));
-    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
-    c
+    sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
 fn text(b: &[u8]) -> String {

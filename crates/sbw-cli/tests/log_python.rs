@@ -14,6 +14,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
+fn sbw() -> Command {
+    sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
+}
+
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
@@ -79,7 +83,7 @@ fn python_mcap_reads_our_log_and_its_values_equal_the_trace() {
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("run.mcap");
     let trace = d.join("run.csv");
-    let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
+    let o = sbw()
         .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
         .args(["daemon", "--sim-clock", "--for", "2", "--json", "--config"])
         .arg(&cfg)
@@ -294,7 +298,7 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     let cfg = d.join("daemon.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("killed.mcap");
-    let mut daemon = Command::new(env!("CARGO_BIN_EXE_sbw"))
+    let mut daemon = sbw()
         .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
         .args(["daemon", "--config"])
         .arg(&cfg)
@@ -338,7 +342,7 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
 
     // recover: every readable message into a complete file
     let out = d.join("recovered.mcap");
-    let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
+    let o = sbw()
         .args(["log", "recover", "--json"])
         .arg(&log)
         .arg(&out)
@@ -370,7 +374,7 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     // first to last log time, read here with the mcap crate. (Not "at
     // least 1 ms a tick": a first tick that woke late is less than one
     // period before the next; that bound failed once on a loaded machine.)
-    let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
+    let o = sbw()
         .args(["log", "info", "--json"])
         .arg(&out)
         .output()
@@ -396,11 +400,7 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     assert_eq!(i["messages"].as_u64(), Some(total), "{i}");
 
     // and it replays bit-exactly what it holds
-    let o = Command::new(env!("CARGO_BIN_EXE_sbw"))
-        .args(["replay", "--json"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = sbw().args(["replay", "--json"]).arg(&out).output().unwrap();
     let v: serde_json::Value =
         serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", text(&o.stderr)));
     assert!(o.status.success(), "{v} {}", text(&o.stderr));

@@ -16,10 +16,10 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+use sbw_tests::cli::root;
 
+/// The binary in the test's own working directory (every path it is
+/// given is absolute).
 fn sbw() -> Command {
     Command::new(env!("CARGO_BIN_EXE_sbw"))
 }

@@ -8,9 +8,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};
 
 fn sbw() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sbw"));
-    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
-    c
+    sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
 /// The default configuration with its own prefix and tuning setting.

@@ -14,14 +14,10 @@ use std::process::{Child, Command, Stdio};
 #[global_allocator]
 static A: sbw_tests::alloc_count::Counting = sbw_tests::alloc_count::Counting;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+use sbw_tests::cli::root;
 
 fn sbw() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sbw"));
-    c.current_dir(root());
-    c
+    sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
 fn tmp(name: &str) -> PathBuf {
