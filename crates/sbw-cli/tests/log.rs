@@ -27,16 +27,10 @@ fn dir(tag: &str) -> PathBuf {
 /// appended (a `[log]` section).
 fn config(d: &Path, tag: &str, telemetry: bool, extra: &str) -> (PathBuf, String) {
     let prefix = format!("sbw/test-log-{}-{tag}", std::process::id());
-    let text = sbw_hil::config::DEFAULT_CONFIG
-        .replace(
-            "prefix = \"sbw/default\"",
-            &format!("prefix = \"{prefix}\""),
-        )
-        .replace(
-            "enabled = true            # publish",
-            &format!("enabled = {telemetry}            # publish"),
-        );
-    assert!(text.contains(&prefix));
+    let text = sbw_tests::cli::config_text(&prefix).replace(
+        "enabled = true            # publish",
+        &format!("enabled = {telemetry}            # publish"),
+    );
     // the default's [log] section (the last one) replaced by `extra`'s
     let (head, tail) = text.split_once("\n[log]").expect("the default has [log]");
     assert!(!tail.contains("\n["), "[log] is the default's last section");

@@ -74,11 +74,7 @@ fn python_mcap_reads_our_log_and_its_values_equal_the_trace() {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     let prefix = format!("sbw/test-logpy-{}", std::process::id());
-    let cfg_text = sbw_hil::config::DEFAULT_CONFIG.replace(
-        "prefix = \"sbw/default\"",
-        &format!("prefix = \"{prefix}\""),
-    );
-    assert!(cfg_text.contains(&prefix));
+    let cfg_text = sbw_tests::cli::config_text(&prefix);
     let cfg = d.join("daemon.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("run.mcap");
@@ -290,11 +286,7 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     let prefix = format!("sbw/test-logkill-{}", std::process::id());
-    let cfg_text = sbw_hil::config::DEFAULT_CONFIG.replace(
-        "prefix = \"sbw/default\"",
-        &format!("prefix = \"{prefix}\""),
-    );
-    assert!(cfg_text.contains(&prefix));
+    let cfg_text = sbw_tests::cli::config_text(&prefix);
     let cfg = d.join("daemon.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("killed.mcap");

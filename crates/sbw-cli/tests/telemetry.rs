@@ -36,11 +36,7 @@ fn tmp(name: &str) -> PathBuf {
 
 /// The default configuration on `prefix`, written to a file.
 fn config(name: &str, prefix: &str, extra: &str) -> PathBuf {
-    let text = sbw_hil::config::DEFAULT_CONFIG.replace(
-        "prefix = \"sbw/default\"",
-        &format!("prefix = \"{prefix}\""),
-    );
-    assert!(text.contains(prefix), "the default config names the prefix");
+    let text = sbw_tests::cli::config_text(prefix);
     let p = tmp(&format!("{name}.toml"));
     std::fs::write(&p, text + extra).unwrap();
     p

@@ -14,21 +14,13 @@ fn sbw() -> Command {
 /// The default configuration with its own prefix and tuning setting.
 fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
     let prefix = format!("sbw/test-tune-{}-{tag}", std::process::id());
-    let text = sbw_hil::config::DEFAULT_CONFIG
-        .replace(
-            "prefix = \"sbw/default\"",
-            &format!("prefix = \"{prefix}\""),
-        )
+    let text = sbw_tests::cli::config_text(&prefix)
         .replace("tuning = true", &format!("tuning = {tuning}"))
         // a test of tuning, not of timing: a loaded machine's overruns must
         // not escalate to a fault (tests/daemon.rs tests the escalation)
         .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
         .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
     assert!(text.contains("consecutive = 1000000 "), "[overrun] relaxed");
-    assert!(
-        text.contains(&prefix),
-        "the default config names its prefix"
-    );
     let dir = std::env::temp_dir().join(format!("sbw-tune-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("daemon.toml");
