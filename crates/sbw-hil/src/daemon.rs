@@ -83,7 +83,7 @@ pub struct LoopStats {
 }
 
 /// Summaries of [`LoopStats`].
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct StatsSummary {
     /// Wake-up latency, us.
     pub wake_latency: Summary,
@@ -92,15 +92,7 @@ pub struct StatsSummary {
 }
 
 impl LoopStats {
-    /// The figures of the status stream.
-    pub fn timing_figures(&self) -> crate::telemetry::samples::TimingFigures {
-        crate::telemetry::samples::TimingFigures {
-            latency: self.latency.summary(),
-            compute: self.compute.summary(),
-        }
-    }
-
-    /// The summaries.
+    /// The summaries (the run report's, the status stream's).
     pub fn summary(&self) -> StatsSummary {
         StatsSummary {
             wake_latency: self.latency.summary(),
@@ -636,7 +628,7 @@ pub fn run_simulated_logged(
             &mut |_| {},
         );
         if let Some(l) = &mut log {
-            l.set_timing(stats.timing_figures());
+            l.set_timing(stats.summary());
         }
         while let Ok(e) = consumers.events.pop() {
             if let Some(l) = &mut log {
@@ -652,7 +644,7 @@ pub fn run_simulated_logged(
             received += 1;
         }
         if let (Some(p), Some(q)) = (&mut publisher, &mut consumers.publish) {
-            p.publish_batch(q, || stats.timing_figures());
+            p.publish_batch(q, || stats.summary());
         }
         if engine.state() == State::Stopped {
             break;
@@ -962,7 +954,7 @@ pub fn run_logged(
                     }
                 }
                 if let Some(l) = &mut log {
-                    l.set_timing(stats.timing_figures());
+                    l.set_timing(stats.summary());
                 }
                 while let Ok((c, cfg)) = design_rx.try_recv() {
                     if let Some(l) = &mut log {
@@ -1101,7 +1093,7 @@ fn publish_until_done(
     let period = period.max(1);
     loop {
         let finished = done.load(Ordering::SeqCst);
-        p.publish_batch(q, || stats.timing_figures());
+        p.publish_batch(q, || stats.summary());
         if finished {
             break;
         }

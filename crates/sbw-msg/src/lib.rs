@@ -295,7 +295,9 @@ message! {
         pub wheel_stale: u64,
         /// Ticks with a stale front-axle sample.
         pub axle_stale: u64,
-        /// Records the loop could not queue for the publisher (queue full).
+        /// Records the loop could not queue for this stream's reader (queue
+        /// full): the publisher's on the live stream, the log's in an MCAP
+        /// log.
         pub records_dropped: u64,
         /// Samples the publisher could not send (loan or send failed).
         pub publish_failed: u64,

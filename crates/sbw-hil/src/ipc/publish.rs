@@ -14,8 +14,9 @@
 
 use super::{events, node, stream, Ipc, IpcError};
 use crate::clock::{Clock, RealClock};
+use crate::daemon::StatsSummary;
 use crate::engine::{Event, PublishConsumers, State, TickRecord};
-use crate::telemetry::samples::{Converter, TimingFigures};
+use crate::telemetry::samples::Converter;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::prelude::*;
@@ -121,11 +122,6 @@ impl StreamPublisher {
         })
     }
 
-    /// The converter (its `publish_failed` is this publisher's count).
-    pub fn converter(&self) -> &Converter {
-        &self.conv
-    }
-
     fn notify(&mut self, id: usize) {
         if self
             .events
@@ -149,15 +145,20 @@ impl StreamPublisher {
         }
     }
 
-    fn publish_status(&mut self, r: &TickRecord, timing: &TimingFigures) {
+    fn publish_status(&mut self, r: &TickRecord, timing: &StatsSummary) {
         let now = self.clock.now();
-        let s = self.conv.status(r, timing, now);
+        let s = self.conv.status(
+            r,
+            timing,
+            now,
+            r.counters.publish_dropped,
+            self.counters.failed,
+        );
         let mut failed = 0;
         if send(&self.status, s, &mut failed) {
             self.counters.status += 1;
         }
         self.counters.failed += failed;
-        self.conv.publish_failed = self.counters.failed;
     }
 
     /// Drains both queues and publishes; `timing` reads the loop's
@@ -166,7 +167,7 @@ impl StreamPublisher {
     pub fn publish_batch(
         &mut self,
         q: &mut PublishConsumers,
-        timing: impl Fn() -> TimingFigures,
+        timing: impl Fn() -> StatsSummary,
     ) -> u64 {
         let mut n = 0;
         while let Ok(r) = q.records.pop() {
@@ -181,7 +182,6 @@ impl StreamPublisher {
             send(&self.torque, self.conv.torque(&r, now), &mut failed);
             send(&self.angle, self.conv.angle(&r, now), &mut failed);
             self.counters.failed += failed;
-            self.conv.publish_failed = self.counters.failed;
             self.counters.records += 1;
             n += 1;
             let changed = self.last_state != Some(r.state_after);

@@ -12,8 +12,9 @@
 
 pub mod replay;
 
+use crate::daemon::StatsSummary;
 use crate::engine::{Counters, Reason};
-use crate::telemetry::samples::{Converter, TimingFigures};
+use crate::telemetry::samples::Converter;
 use crate::telemetry::{Event, TickRecord};
 use sbw_control::{ControlConfig, ControllerState, Inputs, Outputs};
 use sbw_model::Params;
@@ -321,7 +322,7 @@ pub struct McapLogger {
     last_state: Option<u8>,
     since_status: u64,
     report: LogReport,
-    timing: TimingFigures,
+    timing: StatsSummary,
     last_ns: u64,
     on_error: Option<OnError>,
 }
@@ -378,7 +379,7 @@ impl McapLogger {
             last_counters: Counters::default(),
             last_state: None,
             since_status: 0,
-            timing: TimingFigures::default(),
+            timing: StatsSummary::default(),
             last_ns: 0,
             on_error: None,
         };
@@ -612,7 +613,7 @@ impl McapLogger {
     }
 
     /// The loop's timing figures for the next status messages.
-    pub fn set_timing(&mut self, t: TimingFigures) {
+    pub fn set_timing(&mut self, t: StatsSummary) {
         self.timing = t;
     }
 
@@ -690,9 +691,10 @@ impl McapLogger {
         self.since_status += 1;
         let changed = self.last_state != Some(r.state_after);
         if changed || self.since_status >= self.setup.status_every_ticks {
-            let mut s = self.conv.status(r, &self.timing, ns);
             // in the log: the records the log's own queue lost
-            s.records_dropped = r.counters.telemetry_dropped;
+            let s = self
+                .conv
+                .status(r, &self.timing, ns, r.counters.telemetry_dropped, 0);
             self.write_cdr(sch, ns, &s);
             self.since_status = 0;
         }

@@ -8,8 +8,8 @@
 
 use super::{Event, TickRecord};
 use crate::backend::Health;
+use crate::daemon::StatsSummary;
 use crate::engine::{Reason, State};
-use crate::histogram::Summary;
 use sbw_control::Outputs;
 use sbw_msg::{angle_flags, torque_flags, AngleSample, StatusSample, TorqueSample};
 
@@ -21,15 +21,6 @@ pub fn health_code(h: Health) -> u32 {
         Health::Lost => 2,
         Health::DriveFault(_) => 3,
     }
-}
-
-/// The loop's timing figures, for the status stream.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct TimingFigures {
-    /// Wake-up latency.
-    pub latency: Summary,
-    /// Tick compute time.
-    pub compute: Summary,
 }
 
 fn us_to_ns(us: f64) -> u64 {
@@ -48,8 +39,6 @@ pub struct Converter {
     pub speed_kmh: f64,
     last: Outputs,
     reason: Option<Reason>,
-    /// Samples the publisher could not send (the status stream reports it).
-    pub publish_failed: u64,
 }
 
 impl Converter {
@@ -61,7 +50,6 @@ impl Converter {
             speed_kmh,
             last: Outputs::default(),
             reason: None,
-            publish_failed: 0,
         }
     }
 
@@ -172,12 +160,16 @@ impl Converter {
     }
 
     /// The status sample after a record: its end state, the last reason,
-    /// the record's counters and the loop's timing figures.
+    /// the record's counters and the loop's timing figures, with the
+    /// records its reader's queue lost (`records_dropped`: the publisher's
+    /// or the log's) and the samples the publisher could not send.
     pub fn status(
         &self,
         r: &TickRecord,
-        timing: &TimingFigures,
+        timing: &StatsSummary,
         published_ns: u64,
+        records_dropped: u64,
+        publish_failed: u64,
     ) -> StatusSample {
         let c = &r.counters;
         StatusSample {
@@ -198,11 +190,11 @@ impl Converter {
             overruns: c.overruns,
             wheel_stale: c.wheel_stale,
             axle_stale: c.axle_stale,
-            records_dropped: c.publish_dropped,
-            publish_failed: self.publish_failed,
-            latency_p50_ns: us_to_ns(timing.latency.p50_us),
-            latency_p99_ns: us_to_ns(timing.latency.p99_us),
-            latency_max_ns: us_to_ns(timing.latency.max_us),
+            records_dropped,
+            publish_failed,
+            latency_p50_ns: us_to_ns(timing.wake_latency.p50_us),
+            latency_p99_ns: us_to_ns(timing.wake_latency.p99_us),
+            latency_max_ns: us_to_ns(timing.wake_latency.max_us),
             compute_p50_ns: us_to_ns(timing.compute.p50_us),
             compute_p99_ns: us_to_ns(timing.compute.p99_us),
             compute_max_ns: us_to_ns(timing.compute.max_us),
