@@ -8,18 +8,13 @@ use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
+use sbw_tests::cli::scratch;
+
 /// Real-clock daemon runs compete for the two CPUs; run them one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-}
-
-/// A fresh directory for one test's files.
-fn scratch(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sbw-cli-{}-{tag}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
@@ -86,7 +81,7 @@ fn diverging_preset(dir: &Path) -> PathBuf {
 
 #[test]
 fn every_exit_code_of_the_table() {
-    let dir = scratch("codes");
+    let dir = scratch("cli-codes");
     let ok = scenario(&dir, "ok.toml", "");
     // 0: a clean stop, a passing study, a valid file
     let out = sbw()
@@ -234,7 +229,7 @@ fn without_rt_privileges(cfg: &Path, extra: &[&str]) -> Output {
 #[test]
 fn without_rt_privileges_it_warns_and_runs() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("nort");
+    let dir = scratch("cli-nort");
     let out = without_rt_privileges(&lenient_config(&dir), &[]);
     let err = stderr(&out);
     assert_eq!(out.status.code(), Some(0), "{err}");
@@ -243,7 +238,7 @@ fn without_rt_privileges_it_warns_and_runs() {
 
 #[test]
 fn configuration_errors_name_the_file_and_the_key() {
-    let dir = scratch("cfg");
+    let dir = scratch("cli-cfg");
     let bad = write(
         &dir,
         "bad.toml",
@@ -302,7 +297,7 @@ fn configuration_errors_name_the_file_and_the_key() {
 
 #[test]
 fn a_scenario_says_which_settings_it_overrides() {
-    let dir = scratch("overrides");
+    let dir = scratch("cli-overrides");
     let sc = scenario(&dir, "ok.toml", "");
     let cfg = write(&dir, "plain.toml", sbw_hil::config::DEFAULT_CONFIG);
     let fields = "preset, speed_kmh, mu, period_ms, sim.steering_wheel.encoder_counts, \
@@ -338,7 +333,7 @@ fn a_scenario_says_which_settings_it_overrides() {
 #[test]
 fn the_daemon_runs_on_the_real_clock_and_stops_cleanly() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("run");
+    let dir = scratch("cli-run");
     let cfg = lenient_config(&dir);
     let out = sbw()
         .args(["daemon", "--config", s(&cfg), "--for", "0.5", "--json"])
@@ -380,7 +375,7 @@ fn sigint_and_sigterm_stop_cleanly() {
     // a second request during the ramp does is tested on the simulated
     // clock (tests/daemon.rs): here its timing would be luck.
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("sig");
+    let dir = scratch("cli-sig");
     let cfg = lenient_config(&dir);
     for sig in ["-INT", "-TERM"] {
         let mut child = sbw()
@@ -499,7 +494,7 @@ fn under_systemd_the_daemon_notifies_ready_watchdog_and_stopping() {
     // when the stop ramp begins, in that order.
     use std::os::unix::net::UnixDatagram;
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("notify");
+    let dir = scratch("cli-notify");
     let cfg = lenient_config(&dir);
     let sock_path = dir.join("notify.sock");
     let _ = std::fs::remove_file(&sock_path);
@@ -552,7 +547,7 @@ fn under_systemd_the_daemon_notifies_ready_watchdog_and_stopping() {
 /// 0.5 ms ticks need the CAN drives' encoder estimates at 2 kHz.
 #[test]
 fn a_scenario_is_checked_against_the_can_configuration() {
-    let dir = scratch("can-scenario");
+    let dir = scratch("cli-can-scenario");
     let sc = write(
         &dir,
         "fast.toml",
@@ -584,7 +579,7 @@ fn a_scenario_is_checked_against_the_can_configuration() {
 #[test]
 fn an_unwritable_stderr_does_not_stop_the_daemon() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("full");
+    let dir = scratch("cli-full");
     let cfg = lenient_config(&dir);
     let full = std::fs::OpenOptions::new()
         .write(true)
@@ -608,7 +603,7 @@ fn an_unwritable_stderr_does_not_stop_the_daemon() {
 #[test]
 fn every_signal_stops_the_daemon_with_its_ramp_or_is_ignored() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("signals");
+    let dir = scratch("cli-signals");
     let cfg = lenient_config(&dir);
     for (sim_clock, stop) in [
         (false, "-HUP"),

@@ -8,19 +8,14 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
+use sbw_tests::cli::scratch;
+
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
-}
-
-fn dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sbw-log-{}-{tag}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 /// The default configuration with its own telemetry prefix, `extra`
@@ -86,7 +81,7 @@ fn assert_exact(file: &Path, min_steps: u64) -> serde_json::Value {
 
 #[test]
 fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
-    let d = dir("simclock");
+    let d = scratch("log-simclock");
     let (cfg, _) = config(&d, "simclock", false, "");
     let log = d.join("run.mcap");
     let o = run(sbw()
@@ -172,7 +167,7 @@ fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
 
 #[test]
 fn a_sim_log_replays_bit_exactly() {
-    let d = dir("sim");
+    let d = scratch("log-sim");
     let log = d.join("step.mcap");
     let o = run(sbw()
         .args([
@@ -192,7 +187,7 @@ fn a_sim_log_replays_bit_exactly() {
 
 #[test]
 fn rotated_files_each_replay_alone() {
-    let d = dir("rotate");
+    let d = scratch("log-rotate");
     let (cfg, _) = config(&d, "rotate", false, "rotate_s = 1.0\n");
     let log = d.join("rot.mcap");
     let o = run(sbw()
@@ -219,7 +214,7 @@ fn rotated_files_each_replay_alone() {
 
 #[test]
 fn an_unwritable_log_stops_logging_not_control() {
-    let d = dir("unwritable");
+    let d = scratch("log-unwritable");
     let (cfg, _) = config(&d, "unwritable", false, "");
     let o = run(sbw()
         .args(["daemon", "--sim-clock", "--for", "1", "--json", "--config"])
@@ -238,7 +233,7 @@ fn an_unwritable_log_stops_logging_not_control() {
 
 #[test]
 fn a_bad_log_value_is_refused_with_key_value_and_range() {
-    let d = dir("bad");
+    let d = scratch("log-bad");
     let (cfg, _) = config(&d, "bad", false, "chunk_kib = 1\n");
     let o = run(sbw()
         .args(["daemon", "--sim-clock", "--for", "1", "--config"])
@@ -253,7 +248,7 @@ fn a_bad_log_value_is_refused_with_key_value_and_range() {
 
 #[test]
 fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
-    let d = dir("tuned");
+    let d = scratch("log-tuned");
     let (cfg, prefix) = config(&d, "tuned", true, "");
     // a test of logging and replay, not of timing: a loaded machine's
     // overruns must not escalate to a fault here (the escalation has its
@@ -323,7 +318,7 @@ fn a_full_disk_stops_logging_not_control() {
     // /dev/full opens and fails every write with ENOSPC (here at the
     // header, which mcap writes and seeks past at creation: the daemon
     // then runs without a log)
-    let d = dir("full");
+    let d = scratch("log-full");
     let (cfg, _) = config(&d, "full", false, "");
     let log = d.join("full.mcap");
     std::os::unix::fs::symlink("/dev/full", &log).unwrap();
@@ -347,7 +342,7 @@ fn a_full_disk_stops_logging_not_control() {
 
 #[test]
 fn log_info_agrees_with_the_runs_report() {
-    let d = dir("info");
+    let d = scratch("log-info");
     let (cfg, _) = config(&d, "info", false, "");
     let log = d.join("run.mcap");
     let o = run(sbw()
@@ -423,7 +418,7 @@ fn log_info_agrees_with_the_runs_report() {
 
 #[test]
 fn log_export_csv_equals_the_trace() {
-    let d = dir("export");
+    let d = scratch("log-export");
     let (cfg, _) = config(&d, "export", false, "");
     let log = d.join("run.mcap");
     let trace = d.join("run.csv");

@@ -70,9 +70,7 @@ print(json.dumps({'channels': channels, 'iterated': iterated,
 #[test]
 fn python_mcap_reads_our_log_and_its_values_equal_the_trace() {
     let py = sbw_tests::python();
-    let d = std::env::temp_dir().join(format!("sbw-logpy-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
+    let d = sbw_tests::cli::scratch("logpy");
     let prefix = format!("sbw/test-logpy-{}", std::process::id());
     let cfg_text = sbw_tests::cli::config_text(&prefix);
     let cfg = d.join("daemon.toml");
@@ -282,9 +280,7 @@ fn rust_counts(file: &Path) -> (BTreeMap<String, u64>, Option<String>) {
 #[test]
 fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_file() {
     let py = sbw_tests::python();
-    let d = std::env::temp_dir().join(format!("sbw-logkill-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
+    let d = sbw_tests::cli::scratch("logkill");
     let prefix = format!("sbw/test-logkill-{}", std::process::id());
     let cfg_text = sbw_tests::cli::config_text(&prefix);
     let cfg = d.join("daemon.toml");

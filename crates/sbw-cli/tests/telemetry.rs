@@ -28,10 +28,11 @@ fn prefix(name: &str) -> String {
     format!("sbw/test-{}-{name}", std::process::id())
 }
 
+/// A file in this binary's scratch directory (one for all its tests).
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sbw-telemetry-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| sbw_tests::cli::scratch("telemetry"))
+        .join(name)
 }
 
 /// The default configuration on `prefix`, written to a file.

@@ -21,8 +21,7 @@ fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
         .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
         .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
     assert!(text.contains("consecutive = 1000000 "), "[overrun] relaxed");
-    let dir = std::env::temp_dir().join(format!("sbw-tune-{}-{tag}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = sbw_tests::cli::scratch(&format!("tune-{tag}"));
     let path = dir.join("daemon.toml");
     std::fs::write(&path, text).unwrap();
     (path, prefix)

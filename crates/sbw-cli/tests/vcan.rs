@@ -20,10 +20,11 @@ fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
+/// A file in this binary's scratch directory (one for all its tests).
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sbw-vcan-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| sbw_tests::cli::scratch("vcan"))
+        .join(name)
 }
 
 /// Whether vcan0 opens; `false` (after a loud notice) when the kernel has
