@@ -757,6 +757,16 @@ pub fn start_tuning<W: Drive, A: Drive>(
     Ok(Some(handle))
 }
 
+/// Sets its flag when dropped, however the scope ends (an unwinding panic
+/// included): releases the threads that wait for it.
+struct SetOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
+
+impl Drop for SetOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+}
+
 /// Called from the consumer thread with the loop's live timing figures.
 pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 
@@ -893,12 +903,6 @@ pub fn run_logged(
     )?;
     on_telemetry(&telemetry_report);
     // however `run` returns, the tuning thread ends
-    struct SetOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
-    impl Drop for SetOnDrop {
-        fn drop(&mut self) {
-            self.0.store(true, Ordering::SeqCst);
-        }
-    }
     let _release_tuning = SetOnDrop(done.clone());
     let done_tuning = done.clone();
     let Consumers {
@@ -966,8 +970,8 @@ pub fn run_logged(
                     if let Some(l) = &mut log {
                         l.event(&e);
                     }
-                    // a live-tuning change (`from == to`) is no transition
-                    if let (Some(n), true) = (&notifier, e.from != e.to) {
+                    // a live-tuning change is no transition
+                    if let (Some(n), false) = (&notifier, e.is_retune()) {
                         match e.to {
                             State::Active => {
                                 count(n.ready());
@@ -1023,13 +1027,7 @@ pub fn run_logged(
         .spawn(move || -> Result<_, DaemonError> {
             // releases the consumer thread however this thread ends (an
             // unwinding panic included)
-            struct DoneOnDrop(std::sync::Arc<core::sync::atomic::AtomicBool>);
-            impl Drop for DoneOnDrop {
-                fn drop(&mut self) {
-                    self.0.store(true, Ordering::SeqCst);
-                }
-            }
-            let _done = DoneOnDrop(done_rt.clone());
+            let _done = SetOnDrop(done_rt.clone());
             let status = crate::rt::setup_current_thread(&rt_cfg);
             if let Err(msg) = on_rt_status(&status) {
                 done_rt.store(true, Ordering::SeqCst);

@@ -134,7 +134,7 @@ impl StreamPublisher {
 
     fn on_event(&mut self, e: &Event) {
         self.conv.note_event(e);
-        if e.from == e.to {
+        if e.is_retune() {
             // not a transition: a live-tuning change was applied
             self.notify(event::RETUNED);
             return;

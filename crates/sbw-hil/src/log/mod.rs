@@ -530,7 +530,7 @@ impl McapLogger {
         let designs: Vec<DesignMessage> = self.designs.values().cloned().collect();
         for d in designs {
             let ns = self.last_ns;
-            self.write_json(Which::Design, d.tick, ns, &d);
+            self.write_json(Which::Design, ns, &d);
         }
         self.last_keyframe_ns = None;
         Ok(())
@@ -581,7 +581,7 @@ impl McapLogger {
         }
     }
 
-    fn write_json<T: serde::Serialize>(&mut self, which: Which, _tick: u64, log_ns: u64, v: &T) {
+    fn write_json<T: serde::Serialize>(&mut self, which: Which, log_ns: u64, v: &T) {
         let Some(f) = self.file.as_ref() else {
             return;
         };
@@ -638,7 +638,7 @@ impl McapLogger {
             values: values.to_vec(),
         };
         let ns = self.last_ns;
-        self.write_json(Which::Design, tick, ns, &d);
+        self.write_json(Which::Design, ns, &d);
         self.designs.insert(generation, d);
     }
 
@@ -661,7 +661,7 @@ impl McapLogger {
         });
         // log time: the last record's (events are drained beside records)
         let ns = self.last_ns;
-        self.write_json(Which::Events, e.tick, ns, &v);
+        self.write_json(Which::Events, ns, &v);
     }
 
     /// One record: the three streams (status every `status_every_ticks`
@@ -704,13 +704,13 @@ impl McapLogger {
             let v = serde_json::json!({"kind": "overrun", "tick": r.tick,
                 "overruns": c.overruns, "latency_ns": r.timing.latency_ns,
                 "compute_ns": r.timing.compute_ns, "skipped": r.timing.skipped});
-            self.write_json(Which::Events, r.tick, ns, &v);
+            self.write_json(Which::Events, ns, &v);
         }
         if c.telemetry_dropped > self.last_counters.telemetry_dropped {
             let v = serde_json::json!({"kind": "records_dropped", "tick": r.tick,
                 "dropped": c.telemetry_dropped,
                 "new": c.telemetry_dropped - self.last_counters.telemetry_dropped});
-            self.write_json(Which::Events, r.tick, ns, &v);
+            self.write_json(Which::Events, ns, &v);
         }
         self.last_counters = c;
         self.report.dropped = c.telemetry_dropped;
@@ -726,7 +726,7 @@ impl McapLogger {
                     generation: r.design_generation,
                     state: r.before,
                 };
-                self.write_json(Which::Keyframe, r.tick, ns, &k);
+                self.write_json(Which::Keyframe, ns, &k);
                 self.last_keyframe_ns = Some(ns);
                 self.generation = Some(r.design_generation);
             }
@@ -736,7 +736,7 @@ impl McapLogger {
                 inputs: r.inputs,
                 outputs: r.outputs,
             };
-            self.write_json(Which::Step, r.tick, ns, &s);
+            self.write_json(Which::Step, ns, &s);
         }
         // a chunk closed by time: a crash loses at most chunk_close_s
         let close_ns = (self.setup.log.chunk_close_s * 1e9) as u64;

@@ -77,7 +77,8 @@ pub struct TickRecord {
 /// Engine states, as numbers in [`TickRecord::state`].
 pub use crate::engine::State;
 
-/// A state transition.
+/// A state transition, or an applied live-tuning change
+/// ([`Event::is_retune`]: `from == to`, [`crate::engine::Reason::Retuned`]).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Event {
     /// Tick at which it happened.
@@ -88,6 +89,14 @@ pub struct Event {
     pub to: State,
     /// Why.
     pub reason: crate::engine::Reason,
+}
+
+impl Event {
+    /// Whether this is an applied live-tuning change, not a transition
+    /// (every consumer asks this one question).
+    pub fn is_retune(&self) -> bool {
+        matches!(self.reason, crate::engine::Reason::Retuned { .. })
+    }
 }
 
 /// Writes per-tick records as CSV (`sbw daemon --trace FILE`), on a

@@ -76,11 +76,6 @@ impl DesignOutbox {
         self.rx.pop().ok()
     }
 
-    /// Whether a sent design is still waiting for the loop.
-    pub fn pending(&self) -> bool {
-        self.tx.slots() == 0
-    }
-
     /// Whether the loop's end is gone (the engine was dropped).
     pub fn loop_gone(&self) -> bool {
         self.tx.is_abandoned()

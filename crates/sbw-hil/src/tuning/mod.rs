@@ -106,11 +106,6 @@ impl Key {
         }
     }
 
-    /// Whether a change re-runs an LQR design (the torque loops).
-    pub fn redesigns_lqr(self) -> bool {
-        self == Key::Schedule
-    }
-
     /// Its current values in `cfg`.
     pub fn get(self, cfg: &ControlConfig) -> Vec<f64> {
         let c = &cfg.schedule.cells;
@@ -202,20 +197,15 @@ impl Limits {
         let mte = |i: usize| spec(MTE[i], "Nm", 0.05, 2.0, 0.2);
         match key {
             Key::KFeel(i) => vec![kfeel(i.min(2))],
-            Key::FixedKFeel => vec![spec("fixed.k_feel", "", 0.1, 1.0, 0.1)],
-            Key::KDamp => vec![spec("compensation.k_damp", "Nm s/rad", 0.0, 0.3, 0.05)],
-            Key::KInertia => vec![spec(
-                "compensation.k_inertia",
-                "Nm s^2/rad",
-                0.0,
-                0.02,
-                0.004,
-            )],
-            Key::KAlpha => vec![spec("torque_map.k_alpha", "Nm/sqrt(rad)", 0.0, 4.0, 0.5)],
-            Key::TIn => vec![spec("torque_map.t_in", "", 0.0, 2.0, 0.2)],
-            Key::KBeta => vec![spec("torque_map.k_beta", "1/(km/h)^3", -1e-5, 0.0, 2e-6)],
+            // the single-value keys: the field is the key's name
+            Key::FixedKFeel => vec![spec(key.name(), "", 0.1, 1.0, 0.1)],
+            Key::KDamp => vec![spec(key.name(), "Nm s/rad", 0.0, 0.3, 0.05)],
+            Key::KInertia => vec![spec(key.name(), "Nm s^2/rad", 0.0, 0.02, 0.004)],
+            Key::KAlpha => vec![spec(key.name(), "Nm/sqrt(rad)", 0.0, 4.0, 0.5)],
+            Key::TIn => vec![spec(key.name(), "", 0.0, 2.0, 0.2)],
+            Key::KBeta => vec![spec(key.name(), "1/(km/h)^3", -1e-5, 0.0, 2e-6)],
             Key::MaxTorque => vec![ValueSpec {
-                field: "envelope.max_torque",
+                field: key.name(),
                 unit: "Nm",
                 lo: 0.0,
                 hi: self.max_torque_ceiling,
