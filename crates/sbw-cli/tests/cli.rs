@@ -4,7 +4,7 @@
 //! a fault or a stall is tested on the simulated clock in
 //! `tests/daemon.rs`; here only what needs the process.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
@@ -384,18 +384,14 @@ fn sigint_and_sigterm_stop_cleanly() {
             .stdout(Stdio::piped())
             .spawn()
             .unwrap();
-        let mut r = BufReader::new(child.stderr.take().unwrap());
-        let mut seen = String::new();
-        loop {
-            let mut line = String::new();
-            assert!(r.read_line(&mut line).unwrap() > 0, "exited early: {seen}");
-            seen.push_str(&line);
-            if line.contains("Enabling -> Active") {
-                break;
-            }
-        }
+        let r = sbw_tests::cli::lines(child.stderr.take().unwrap());
+        sbw_tests::cli::wait_for(
+            &r,
+            |l| l.contains("Enabling -> Active"),
+            "Enabling -> Active",
+        );
         signal(child.id(), sig);
-        r.read_to_string(&mut seen).unwrap();
+        let seen: String = r.iter().map(|l| l + "\n").collect();
         let mut stdout = Vec::new();
         child
             .stdout

@@ -150,26 +150,11 @@ fn a_websocket_client_decodes_the_published_values_across_a_publisher_restart() 
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn sbw telemetry --foxglove");
-    let mut err = BufReader::new(bridge.stderr.take().unwrap());
-    let mut line = String::new();
-    let url = loop {
-        line.clear();
-        assert!(
-            err.read_line(&mut line).unwrap() > 0,
-            "bridge exited before serving"
-        );
-        if let Some(at) = line.find("ws://") {
-            break line[at..].trim().to_owned();
-        }
-    };
-    // keep draining the bridge's stderr so it never blocks
-    let err_lines = std::thread::spawn(move || {
-        let mut all = String::new();
-        for l in err.lines() {
-            all += &(l.unwrap_or_default() + "\n");
-        }
-        all
-    });
+    // its stderr, drained on a thread so that it never blocks
+    let err = sbw_tests::cli::lines(bridge.stderr.take().unwrap());
+    let line =
+        sbw_tests::cli::wait_for(&err, |l| l.contains("ws://"), "the bridge's ws:// address");
+    let url = line[line.find("ws://").unwrap()..].trim().to_owned();
 
     let mut client = Command::new(&py)
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/foxglove_client.py"))
@@ -323,7 +308,7 @@ fn a_websocket_client_decodes_the_published_values_across_a_publisher_restart() 
     let killed = Command::new("kill").args(["-INT", &pid]).status().unwrap();
     assert!(killed.success());
     let out = bridge.wait_with_output().unwrap();
-    let errs = err_lines.join().unwrap();
+    let errs: String = err.iter().map(|l| l + "\n").collect();
     assert!(out.status.success(), "bridge: {}\n{errs}", out.status);
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("bridge report: {report}\nbridge stderr:\n{errs}\nseen {seen:?}");

@@ -12,9 +12,12 @@
 //! run in parallel with each other and with other daemons.
 
 use std::collections::HashMap;
-use std::io::{BufRead, BufReader};
+use std::io::BufReader;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::Receiver;
+
+use sbw_tests::cli::{lines, wait_for};
 
 use sbw_tests::cli::root;
 
@@ -80,46 +83,21 @@ fn wheel_motor_constant() -> f64 {
 
 /// A child's stdout lines, read on a thread; waits for a line starting
 /// with `ready` first.
-fn lines_after(child: &mut Child, ready: &str) -> std::sync::mpsc::Receiver<String> {
-    let out = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for l in BufReader::new(out).lines().map_while(Result::ok) {
-            if tx.send(l).is_err() {
-                break;
-            }
-        }
-    });
-    let deadline = core::time::Duration::from_secs(60);
-    loop {
-        let l = rx
-            .recv_timeout(deadline)
-            .unwrap_or_else(|e| panic!("waiting for {ready:?}: {e}"));
-        if l.starts_with(ready) {
-            return rx;
-        }
-    }
+fn lines_after(child: &mut Child, ready: &str) -> Receiver<String> {
+    let rx = lines(child.stdout.take().unwrap());
+    wait_for(
+        &rx,
+        |l| l.starts_with(ready),
+        &format!("{ready:?} on stdout"),
+    );
+    rx
 }
 
 /// Waits for a stderr line containing `what`, returning the reader.
-fn stderr_until(child: &mut Child, what: &str) -> std::sync::mpsc::Receiver<String> {
-    let err = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for l in BufReader::new(err).lines().map_while(Result::ok) {
-            if tx.send(l).is_err() {
-                break;
-            }
-        }
-    });
-    loop {
-        let l = rx
-            .recv_timeout(core::time::Duration::from_secs(60))
-            .unwrap_or_else(|e| panic!("waiting for {what:?} on stderr: {e}"));
-        if l.contains(what) {
-            return rx;
-        }
-    }
+fn stderr_until(child: &mut Child, what: &str) -> Receiver<String> {
+    let rx = lines(child.stderr.take().unwrap());
+    wait_for(&rx, |l| l.contains(what), &format!("{what:?} on stderr"));
+    rx
 }
 
 fn json_report(out: &std::process::Output) -> serde_json::Value {

@@ -96,14 +96,12 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
         .expect("sbw telemetry");
     // its listener exists once it says it subscribed (a notification
     // before that reaches no one)
-    let mut sub_err = std::io::BufReader::new(sub.stderr.take().expect("stderr"));
-    let mut seen = String::new();
-    while !seen.contains("subscribed to") {
-        let mut line = String::new();
-        let n = std::io::BufRead::read_line(&mut sub_err, &mut line).expect("read");
-        assert!(n > 0, "sbw telemetry ended: {seen}");
-        seen += &line;
-    }
+    let sub_err = sbw_tests::cli::lines(sub.stderr.take().expect("stderr"));
+    sbw_tests::cli::wait_for(
+        &sub_err,
+        |l| l.contains("subscribed to"),
+        "sbw telemetry's \"subscribed to\"",
+    );
 
     let o = tune(&prefix, &["compensation.k_damp", "0.1"]);
     let out = text(&o.stdout);
@@ -173,14 +171,13 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
         .find(|e| e["reason"]["reason"] == "retuned")
         .expect("the retuned event");
     assert_eq!(ev["tick"], tick);
-    let mut summary = String::new();
-    std::io::Read::read_to_string(&mut sub_err, &mut summary).expect("read");
+    let summary: Vec<String> = sub_err.iter().collect();
     sub.wait().expect("telemetry ends");
     let json: serde_json::Value = summary
-        .lines()
+        .iter()
         .rev()
         .find_map(|l| serde_json::from_str(l).ok())
-        .unwrap_or_else(|| panic!("no JSON summary in {summary}"));
+        .unwrap_or_else(|| panic!("no JSON summary in {summary:?}"));
     let ids: Vec<u64> = json["last_events"]
         .as_array()
         .expect("last_events")
