@@ -1016,10 +1016,10 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                     _ => Reason::SteeringWheelLost,
                 });
                 self.stop_now();
-                self.rec.state_after = self.state as u8;
-                self.push_record();
                 self.tick += 1;
                 self.counters.ticks += 1;
+                self.rec.state_after = self.state as u8;
+                self.push_record();
                 return Flow::Done;
             }
             Health::Stale(_) => self.counters.wheel_stale += 1,
@@ -1157,10 +1157,10 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         if self.wheel.write(now, self.wheel_command).is_err() {
             self.fault(Reason::SteeringWheelLost);
             self.stop_now();
-            self.rec.state_after = self.state as u8;
-            self.push_record();
             self.tick += 1;
             self.counters.ticks += 1;
+            self.rec.state_after = self.state as u8;
+            self.push_record();
             return Flow::Done;
         }
         if let Some(cmd) = self.rec.axle_command {
