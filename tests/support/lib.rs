@@ -522,6 +522,31 @@ pub mod cli {
         text
     }
 
+    /// A `sbw daemon --sim-clock --for <secs> --json --config <cfg> --log
+    /// <log> [--trace <trace>]` run by `sbw` (the [`sbw`] command), which
+    /// must succeed: its JSON report and counted ticks and steps.
+    pub fn logged_sim_run(
+        mut sbw: Command,
+        cfg: &Path,
+        secs: &str,
+        log: &Path,
+        trace: Option<&Path>,
+    ) -> (serde_json::Value, u64, u64) {
+        sbw.args(["daemon", "--sim-clock", "--for", secs, "--json", "--config"])
+            .arg(cfg)
+            .arg("--log")
+            .arg(log);
+        if let Some(t) = trace {
+            sbw.arg("--trace").arg(t);
+        }
+        let o = sbw.output().expect("sbw runs");
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let ticks = report["counters"]["ticks"].as_u64().unwrap();
+        let steps = report["counters"]["steps"].as_u64().unwrap();
+        (report, ticks, steps)
+    }
+
     /// The lines of a child's pipe (`child.stdout.take().unwrap()`), read
     /// on a thread of their own until the pipe ends: a full pipe never
     /// stalls the child.

@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-use sbw_tests::cli::scratch;
+use sbw_tests::cli::{logged_sim_run, scratch};
 
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
@@ -84,15 +84,7 @@ fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
     let d = scratch("log-simclock");
     let (cfg, _) = config(&d, "simclock", false, "");
     let log = d.join("run.mcap");
-    let o = run(sbw()
-        .args(["daemon", "--sim-clock", "--for", "3", "--json", "--config"])
-        .arg(&cfg)
-        .arg("--log")
-        .arg(&log));
-    assert!(o.status.success(), "{}", text(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let ticks = report["counters"]["ticks"].as_u64().unwrap();
-    let steps = report["counters"]["steps"].as_u64().unwrap();
+    let (report, ticks, steps) = logged_sim_run(sbw(), &cfg, "3", &log, None);
     assert!(report["log"]["error"].is_null(), "{report}");
     assert_eq!(report["log"]["records"].as_u64().unwrap(), ticks);
     // the channels, their schemas and encodings, one torque and angle
@@ -345,15 +337,7 @@ fn log_info_agrees_with_the_runs_report() {
     let d = scratch("log-info");
     let (cfg, _) = config(&d, "info", false, "");
     let log = d.join("run.mcap");
-    let o = run(sbw()
-        .args(["daemon", "--sim-clock", "--for", "2", "--json", "--config"])
-        .arg(&cfg)
-        .arg("--log")
-        .arg(&log));
-    assert!(o.status.success(), "{}", text(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let ticks = report["counters"]["ticks"].as_u64().unwrap();
-    let steps = report["counters"]["steps"].as_u64().unwrap();
+    let (report, ticks, steps) = logged_sim_run(sbw(), &cfg, "2", &log, None);
     let o = run(sbw().args(["log", "info", "--json"]).arg(&log));
     assert!(o.status.success(), "{}", text(&o.stderr));
     let i: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -422,16 +406,7 @@ fn log_export_csv_equals_the_trace() {
     let (cfg, _) = config(&d, "export", false, "");
     let log = d.join("run.mcap");
     let trace = d.join("run.csv");
-    let o = run(sbw()
-        .args(["daemon", "--sim-clock", "--for", "1", "--json", "--config"])
-        .arg(&cfg)
-        .arg("--log")
-        .arg(&log)
-        .arg("--trace")
-        .arg(&trace));
-    assert!(o.status.success(), "{}", text(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let ticks = report["counters"]["ticks"].as_u64().unwrap();
+    let (_, ticks, _) = logged_sim_run(sbw(), &cfg, "1", &log, Some(&trace));
     // one topic to stdout
     let o = run(sbw()
         .args(["log", "export", "--csv", "--topics", "/sbw/angle"])

@@ -77,20 +77,8 @@ fn python_mcap_reads_our_log_and_its_values_equal_the_trace() {
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("run.mcap");
     let trace = d.join("run.csv");
-    let o = sbw()
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-        .args(["daemon", "--sim-clock", "--for", "2", "--json", "--config"])
-        .arg(&cfg)
-        .arg("--log")
-        .arg(&log)
-        .arg("--trace")
-        .arg(&trace)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", text(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let ticks = report["counters"]["ticks"].as_u64().unwrap();
-    let steps = report["counters"]["steps"].as_u64().unwrap();
+    let (report, ticks, steps) =
+        sbw_tests::cli::logged_sim_run(sbw(), &cfg, "2", &log, Some(&trace));
     assert!(ticks >= 1900, "{report}");
     assert!(report["log"]["error"].is_null(), "{report}");
 
@@ -287,7 +275,6 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("killed.mcap");
     let mut daemon = sbw()
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
         .args(["daemon", "--config"])
         .arg(&cfg)
         .arg("--log")

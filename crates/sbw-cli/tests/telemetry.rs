@@ -100,6 +100,43 @@ fn stderr_until(child: &mut Child, what: &str) -> Receiver<String> {
     rx
 }
 
+/// `sbw telemetry --prefix <p> --for 120 --until-stopped --json` (stdout
+/// discarded), once it says it subscribed; its stderr lines.
+fn telemetry_until_stopped(p: &str) -> (Child, Receiver<String>) {
+    let mut tel = sbw()
+        .args([
+            "telemetry",
+            "--prefix",
+            p,
+            "--for",
+            "120",
+            "--until-stopped",
+            "--json",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = stderr_until(&mut tel, "subscribed");
+    (tel, err)
+}
+
+/// `sbw daemon <args> --config <cfg>`, once a stderr line contains
+/// `what`; its stderr lines.
+fn daemon_until(args: &[&str], cfg: &Path, stdout: Stdio, what: &str) -> (Child, Receiver<String>) {
+    let mut d = sbw()
+        .arg("daemon")
+        .args(args)
+        .arg("--config")
+        .arg(cfg)
+        .stdout(stdout)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = stderr_until(&mut d, what);
+    (d, err)
+}
+
 fn json_report(out: &std::process::Output) -> serde_json::Value {
     assert!(
         out.status.success(),
@@ -540,29 +577,9 @@ fn a_stalled_or_killed_subscriber_changes_nothing_in_the_loop() {
     let cfg = config("stall-real", &p, "");
     let mut stalled = stalled_subscriber(&py, &p);
     let mut killed = stalled_subscriber(&py, &p);
-    let mut tel = sbw()
-        .args([
-            "telemetry",
-            "--prefix",
-            &p,
-            "--for",
-            "120",
-            "--until-stopped",
-            "--json",
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let tel_err = stderr_until(&mut tel, "subscribed");
-    let mut daemon = sbw()
-        .args(["daemon", "--for", "3", "--json", "--config"])
-        .arg(&cfg)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let daemon_err = stderr_until(&mut daemon, "-> Active");
+    let (mut tel, tel_err) = telemetry_until_stopped(&p);
+    let (daemon, daemon_err) =
+        daemon_until(&["--for", "3", "--json"], &cfg, Stdio::piped(), "-> Active");
     killed.kill().unwrap(); // SIGKILL
     killed.wait().unwrap();
     let out = daemon.wait_with_output().unwrap();
@@ -593,29 +610,8 @@ fn a_stalled_or_killed_subscriber_changes_nothing_in_the_loop() {
 fn a_daemon_killed_with_sigkill_restarts_on_its_prefix_and_is_found_again() {
     let p = prefix("restart");
     let cfg = config("restart", &p, "");
-    let mut tel = sbw()
-        .args([
-            "telemetry",
-            "--prefix",
-            &p,
-            "--for",
-            "120",
-            "--until-stopped",
-            "--json",
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let tel_err = stderr_until(&mut tel, "subscribed");
-    let mut first = sbw()
-        .args(["daemon", "--for", "60", "--config"])
-        .arg(&cfg)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let first_err = stderr_until(&mut first, "-> Active");
+    let (mut tel, tel_err) = telemetry_until_stopped(&p);
+    let (mut first, first_err) = daemon_until(&["--for", "60"], &cfg, Stdio::null(), "-> Active");
     // let it publish a while, then kill it without a chance to clean up
     sbw_hil::clock::idle_ms(500);
     first.kill().unwrap();
@@ -673,14 +669,12 @@ fn a_daemon_killed_with_sigkill_restarts_on_its_prefix_and_is_found_again() {
 fn a_second_daemon_on_a_taken_prefix_runs_without_telemetry() {
     let p = prefix("taken");
     let cfg = config("taken", &p, "");
-    let mut first = sbw()
-        .args(["daemon", "--for", "60", "--config"])
-        .arg(&cfg)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let first_err = stderr_until(&mut first, "telemetry: publishing");
+    let (mut first, first_err) = daemon_until(
+        &["--for", "60"],
+        &cfg,
+        Stdio::null(),
+        "telemetry: publishing",
+    );
     let out = sbw()
         .args(["daemon", "--for", "1", "--json", "--config"])
         .arg(&cfg)
