@@ -79,7 +79,8 @@ enum Command {
     /// Replay an MCAP log's controller inputs and compare every output bit
     /// for bit (docs/logging.md).
     Replay(replay_cmd::ReplayArgs),
-    /// MCAP log tools: `recover` a file cut short, `info` (docs/logging.md).
+    /// MCAP log tools: `info`, `export --csv`, `recover` a file cut short
+    /// (docs/logging.md).
     Log(log_cmd::LogArgs),
 }
 

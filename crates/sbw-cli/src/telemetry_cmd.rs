@@ -201,7 +201,6 @@ impl Sequence {
     }
 }
 
-/// Percentiles of a set of nanosecond figures, microseconds.
 /// Latency samples kept for the summary: the latest ten minutes at 1 kHz
 /// on two streams (about 10 MB at most).
 const LATENCY_WINDOW: usize = 1_200_000;
@@ -224,6 +223,7 @@ impl Window {
     }
 }
 
+/// Percentiles of a set of nanosecond figures, microseconds.
 fn percentiles(v: &mut [u64]) -> serde_json::Value {
     if v.is_empty() {
         return serde_json::json!({"count": 0});

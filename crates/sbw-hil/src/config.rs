@@ -130,7 +130,7 @@ pub struct TelemetryConfig {
     /// Period of the status stream, ms (it is also published at every
     /// state change).
     pub status_every_ms: f64,
-    /// Accept live tuning requests on `<prefix>/tune` (docs/telemetry.md).
+    /// Accept live tuning requests on `<prefix>/tune` (docs/tuning.md).
     pub tuning: bool,
 }
 

@@ -588,8 +588,6 @@ pub fn run_simulated_logged(
     let params = crate::load_preset(&cfg.preset)?;
     let (mut log, log_failed) =
         open_log(log_setup(cfg, &params, "daemon --sim-clock", config_file));
-    // a CAN side runs in lockstep with its emulator (`sbw motor-sim
-    // --lockstep`): the simulated clock over the real bus
     let mut trace = open_trace(trace)?;
     // publishing on the simulated clock too (between loop slices, on this
     // thread): the values are the deterministic run's
@@ -605,6 +603,8 @@ pub fn run_simulated_logged(
             Err(e) => telemetry.error = Some(e),
         }
     }
+    // a CAN side runs in lockstep with its emulator (`sbw motor-sim
+    // --lockstep`): the simulated clock over the real bus
     let (mut engine, mut consumers) =
         build_engine(cfg, &params, Some(run_for), true, publisher.is_some())?;
     engine.start()?;

@@ -189,7 +189,7 @@ impl Reason {
     }
 
     /// Every reason code with its name, for docs and subscribers
-    /// (`REASON_NAMES[code]`; index 0 is "none").
+    /// (`Reason::NAMES[code]`; index 0 is "none").
     pub const NAMES: [&'static str; 16] = [
         "none",
         "enable_requested",
@@ -244,7 +244,8 @@ pub struct Counters {
     pub disable_failures: u64,
     /// Records dropped because the queue was full.
     pub telemetry_dropped: u64,
-    /// Events dropped because the queue was full.
+    /// Events dropped because a queue was full (the consumer's or, with
+    /// telemetry, the publisher's: one event lost from both counts twice).
     pub events_dropped: u64,
     /// Live-tuning answers (the tick a change was applied at) the loop
     /// could not hand back because the answer slot was still full.
@@ -642,7 +643,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
 
     /// Takes a waiting tuned design at the tick boundary: wait-free (one
     /// failed pop when there is none), no allocation (the design moves
-    /// through preallocated slots, the old one moves back out).
+    /// through preallocated slots; the old one goes back with the answer,
+    /// for the tuning thread's check of what was replaced).
     fn take_tuned_design(&mut self) {
         let Some(r) = self.tuning.as_mut().and_then(|l| l.rx.pop().ok()) else {
             return;

@@ -7,7 +7,7 @@
 //!
 //! Every payload is `#[repr(C)]`, made of fixed-size numbers only, with no
 //! implicit padding (a test checks that the fields tile the struct), and
-//! starts with the same [`Header`] fields: the layout [`VERSION`], stream
+//! starts with the same five fields: the layout [`VERSION`], stream
 //! flags, the tick number, the tick's wake time on the loop's clock and the
 //! time it was published. With the `iceoryx2` feature each derives
 //! `ZeroCopySend` with an explicit type name (`TYPE_NAME`), which a
@@ -103,8 +103,9 @@ pub trait Message: Copy + Default + 'static {
     const SIZE: usize;
 }
 
-/// Defines a `#[repr(C)]` message, its `Default` (every number zero, the
-/// version set) and its [`Message`] layout from one field list.
+/// Defines a `#[repr(C)]` message and its [`Message`] layout from one
+/// field list (its `Default`, every number zero and the version set, is
+/// `zeroed_default!`'s).
 macro_rules! message {
     (
         $(#[$m:meta])*

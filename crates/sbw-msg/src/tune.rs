@@ -133,7 +133,8 @@ impl Default for TuneRequest {
 }
 
 impl TuneResponse {
-    /// A response with the version set and everything else zero.
+    /// A response with the version set, one entry in all (`total`) and
+    /// everything else zero.
     pub const fn new(status: u32) -> TuneResponse {
         TuneResponse {
             version: VERSION,

@@ -10,7 +10,8 @@
 //! never waits). A [`sbw_msg::StatusSample`] every `status_every_ticks`
 //! ticks and after every state change. After each batch one
 //! `event::NEW_SAMPLES` on `samples`; on every state change `STATE_BASE +
-//! state` on `events`, and on a fault `FAULT_BASE + reason code` too.
+//! state` on `events`, on a fault `FAULT_BASE + reason code` too, and
+//! `event::RETUNED` for an applied live-tuning change.
 
 use super::{events, node, stream, Ipc, IpcError};
 use crate::clock::{Clock, RealClock};

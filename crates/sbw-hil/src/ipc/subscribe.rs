@@ -1,5 +1,6 @@
-//! The subscribing end of a daemon's streams (`sbw telemetry`, the
-//! Foxglove bridge): subscribers on the torque, angle and status streams
+//! The subscribing end of a daemon's streams (`sbw telemetry`; the
+//! Foxglove bridge opens its own, through the same [`super::stream`]):
+//! subscribers on the torque, angle and status streams
 //! and listeners on `samples` and `events`, opened with the same settings
 //! as the publisher ([`super::stream`]). Opening creates the services when
 //! no daemon runs yet: a subscriber started first simply waits, and one
@@ -104,7 +105,8 @@ impl StreamSubscriber {
     }
 
     /// The `events` ids that arrived since the last call (state changes:
-    /// `STATE_BASE + state`; faults: `FAULT_BASE + reason code`).
+    /// `STATE_BASE + state`; faults: `FAULT_BASE + reason code`; applied
+    /// tuning changes: `RETUNED`).
     pub fn events(&self, out: &mut Vec<usize>) {
         let _ = self.events.try_wait(|a| out.push(a.id.as_value()));
     }

@@ -1,5 +1,5 @@
 //! Tick records to stream samples (`sbw_msg`): one conversion, used by the
-//! iceoryx2 publisher and (in its issue) the MCAP logger, always off the
+//! iceoryx2 publisher and the MCAP logger, always off the
 //! real-time thread.
 //!
 //! A record that did not step (enabling, a stale steering-wheel sample)

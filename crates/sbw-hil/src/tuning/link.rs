@@ -3,9 +3,10 @@
 //! [`Retune`] into the first; the engine, at the start of a tick
 //! ([`crate::engine::Engine::tick`]), pops it, swaps the design in
 //! (`Engine::swap_design`) and pushes an [`Applied`] with the tick and the
-//! *old* design into the second, so the old design leaves the real-time
-//! thread by a move and the loop never waits: an empty queue is one
-//! failed pop per tick.
+//! *old* design into the second (a `Design` owns no memory, so nothing is
+//! freed either way; the old one lets the tuning side see what was
+//! replaced), and the loop never waits: an empty queue is one failed pop
+//! per tick.
 
 use sbw_control::{Design, DesignError};
 
