@@ -354,14 +354,12 @@ fn the_loop_allocates_nothing_with_a_live_publisher_and_subscriber() {
     e.start().unwrap();
     // the loop on the simulated clock in slices of 200 ticks, so that the
     // publisher keeps up; the subscriber reads between slices
-    let stats = Box::new(LoopStats::default());
     let mut clock = SimClock::new();
     let mut total = 0;
     let mut got = 0;
     while e.state() != State::Stopped {
         let until = sbw_hil::daemon::UntilTick(core::cell::Cell::new(0), 200);
-        let ((), n) = allocations(|| run_loop(&mut e, &mut clock, &until, &stats, &mut |_| {}));
-        total += n;
+        total += counted(&mut e, &mut clock, &until);
         // let the publisher drain (this thread is not watched here)
         sbw_hil::clock::idle_ms(20);
         while sub.torque().is_some() {

@@ -8,7 +8,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-use sbw_tests::cli::scratch;
+use sbw_tests::cli::{scratch, text};
 
 /// Real-clock daemon runs compete for the two CPUs; run them one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -25,10 +25,6 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 /// The default configuration for runs on the real clock of a shared,
@@ -88,12 +84,12 @@ fn every_exit_code_of_the_table() {
         .args(["daemon", "--sim-clock", "--for", "0.5", "--json"])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["faulted"], false);
     assert_eq!(v["reason"]["reason"], "duration_elapsed");
     let out = sbw().args(["sim", s(&ok)]).output().unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let out = sbw()
         .args(["config", "check", "configs/default.toml"])
         .output()
@@ -105,8 +101,8 @@ fn every_exit_code_of_the_table() {
         .args(["sim", s(&ok), "--out", s(&missing)])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
-    assert!(stderr(&out).contains("x.csv"), "{}", stderr(&out));
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("x.csv"), "{}", text(&out.stderr));
     // 2: bad input: a value out of range in a config, a scenario, an
     // argument; an unknown preset
     let bad_cfg = write(
@@ -131,7 +127,12 @@ fn every_exit_code_of_the_table() {
         vec!["model", "--preset", "nonesuch"],
     ] {
         let out = sbw().args(&args).output().unwrap();
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
+        assert_eq!(
+            out.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            text(&out.stderr)
+        );
     }
     // 3: a fault stop, the daemon's and a study's
     let preset = diverging_preset(&dir);
@@ -153,7 +154,7 @@ fn every_exit_code_of_the_table() {
         ])
         .output()
         .unwrap();
-    let err = stderr(&out);
+    let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "{err}");
     assert!(
         err.contains("Active -> Fault (ControllerFault(2))") && err.contains("RampComplete"),
@@ -172,12 +173,12 @@ fn every_exit_code_of_the_table() {
             .replace("duration_s = 0.3", "duration_s = 20.0"),
     );
     let out = sbw().args(["sim", s(&diverging)]).output().unwrap();
-    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
-    assert!(stderr(&out).contains("fault"), "{}", stderr(&out));
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("fault"), "{}", text(&out.stderr));
     // 4: real-time required and not available
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = without_rt_privileges(&lenient_config(&dir), &["--require-rt"]);
-    let err = stderr(&out);
+    let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(4), "{err}");
     assert!(err.contains("require-rt"), "{err}");
     // 5: a study's expectation failed (an RMS cannot be negative)
@@ -187,8 +188,8 @@ fn every_exit_code_of_the_table() {
         "[[expect]]\nkind = \"bound\"\nrun = \"a\"\nmetric = \"rms_feedback_torque_nm\"\nmax = -1.0\n",
     );
     let out = sbw().args(["sim", s(&fails)]).output().unwrap();
-    assert_eq!(out.status.code(), Some(5), "{}", stderr(&out));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("[FAIL]"));
+    assert_eq!(out.status.code(), Some(5), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).contains("[FAIL]"));
     // 64: usage: an unknown flag, arguments that do not go together
     for args in [
         vec!["daemon", "--no-such-flag"],
@@ -198,7 +199,12 @@ fn every_exit_code_of_the_table() {
         vec!["sim"],
     ] {
         let out = sbw().args(&args).output().unwrap();
-        assert_eq!(out.status.code(), Some(64), "{args:?}: {}", stderr(&out));
+        assert_eq!(
+            out.status.code(),
+            Some(64),
+            "{args:?}: {}",
+            text(&out.stderr)
+        );
     }
 }
 
@@ -231,7 +237,7 @@ fn without_rt_privileges_it_warns_and_runs() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("cli-nort");
     let out = without_rt_privileges(&lenient_config(&dir), &[]);
-    let err = stderr(&out);
+    let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{err}");
     assert!(err.contains("no real-time privileges"), "{err}");
 }
@@ -249,7 +255,7 @@ fn configuration_errors_name_the_file_and_the_key() {
         vec!["config", "check", s(&bad)],
     ] {
         let out = sbw().args(&args).output().unwrap();
-        let err = stderr(&out);
+        let err = text(&out.stderr);
         assert!(
             err.contains("bad.toml") && err.contains("mu") && err.contains("value 9"),
             "{err}"
@@ -267,7 +273,7 @@ fn configuration_errors_name_the_file_and_the_key() {
         .args(["config", "check", s(&health)])
         .output()
         .unwrap();
-    let err = stderr(&out);
+    let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(
         err.contains("health.lost_after_ticks") && err.contains("[2, 10000]"),
@@ -278,11 +284,12 @@ fn configuration_errors_name_the_file_and_the_key() {
         .output()
         .unwrap();
     // the CAN example checks, and says each bus' worst-case load
-    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let checked = String::from_utf8(out.stdout).unwrap();
     assert!(
-        text.contains("can0: worst-case bus load") && text.contains("can1: worst-case bus load"),
-        "{text}"
+        checked.contains("can0: worst-case bus load")
+            && checked.contains("can1: worst-case bus load"),
+        "{checked}"
     );
     // `config default` prints a file that checks
     let out = sbw().args(["config", "default"]).output().unwrap();
@@ -292,7 +299,7 @@ fn configuration_errors_name_the_file_and_the_key() {
         &String::from_utf8(out.stdout).unwrap(),
     );
     let out = sbw().args(["config", "check", s(&p)]).output().unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
 }
 
 #[test]
@@ -310,7 +317,7 @@ fn a_scenario_says_which_settings_it_overrides() {
             c.args(["--config", s(&cfg)]);
         }
         let out = c.output().unwrap();
-        let err = stderr(&out);
+        let err = text(&out.stderr);
         assert_eq!(out.status.code(), Some(0), "{err}");
         let line = err
             .lines()
@@ -339,7 +346,7 @@ fn the_daemon_runs_on_the_real_clock_and_stops_cleanly() {
         .args(["daemon", "--config", s(&cfg), "--for", "0.5", "--json"])
         .output()
         .unwrap();
-    let err = stderr(&out);
+    let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{err}");
     assert!(
         err.contains("Init -> Enabling")
@@ -420,7 +427,7 @@ fn sim_clock_runs_are_deterministic() {
             .unwrap()
     };
     let (a, b) = (run(), run());
-    assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
+    assert_eq!(a.status.code(), Some(0), "{}", text(&a.stderr));
     // the whole report but its telemetry section: whether the default
     // prefix was free depends on the other tests running at the same time
     // (a taken prefix only disables publishing), not on the run
@@ -560,7 +567,7 @@ fn a_scenario_is_checked_against_the_can_configuration() {
         ])
         .output()
         .unwrap();
-    let err = stderr(&out);
+    let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(
         err.contains("encoder_rate_hz") && err.contains("[2000"),
@@ -626,7 +633,7 @@ fn every_signal_stops_the_daemon_with_its_ramp_or_is_ignored() {
         sbw_hil::clock::idle_ms(200);
         signal(child.id(), stop);
         let out = child.wait_with_output().unwrap();
-        let what = format!("sim clock {sim_clock}, {stop}: {}", stderr(&out));
+        let what = format!("sim clock {sim_clock}, {stop}: {}", text(&out.stderr));
         assert_eq!(out.status.code(), Some(0), "{what}");
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["reason"]["reason"], "stop_requested", "{what}");

@@ -8,14 +8,10 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-use sbw_tests::cli::{logged_sim_run, scratch};
+use sbw_tests::cli::{logged_sim_run, scratch, text};
 
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 /// The default configuration with its own telemetry prefix, `extra`

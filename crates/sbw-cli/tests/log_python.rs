@@ -14,12 +14,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
+use sbw_tests::cli::text;
+
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 /// Reads the file given as argv[1] with the `mcap` package; prints one

@@ -17,9 +17,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::Receiver;
 
-use sbw_tests::cli::{lines, wait_for};
-
-use sbw_tests::cli::root;
+use sbw_msg::Message;
+use sbw_tests::cli::{lines, root, text, wait_for};
 
 /// The binary in the test's own working directory (every path it is
 /// given is absolute).
@@ -138,11 +137,7 @@ fn daemon_until(args: &[&str], cfg: &Path, stdout: Stdio, what: &str) -> (Child,
 }
 
 fn json_report(out: &std::process::Output) -> serde_json::Value {
-    assert!(
-        out.status.success(),
-        "daemon failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "daemon failed: {}", text(&out.stderr));
     serde_json::from_slice(&out.stdout).expect("--json report")
 }
 
@@ -185,11 +180,7 @@ print(json.dumps(out))
         .arg(root().join("examples/python"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for (suffix, type_name, fields, size) in sbw_msg::STREAMS {
         let s = &v["streams"][suffix];
@@ -503,8 +494,6 @@ fn the_python_subscriber_and_sbw_telemetry_receive_the_daemons_values() {
     );
 }
 
-use sbw_msg::Message;
-
 /// A Python process that opens subscribers on every stream and never
 /// reads; prints "ready" once connected.
 fn stalled_subscriber(py: &Path, prefix: &str) -> Child {
@@ -635,7 +624,7 @@ fn a_daemon_killed_with_sigkill_restarts_on_its_prefix_and_is_found_again() {
         .arg(&cfg)
         .output()
         .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    let stderr = text(&out.stderr);
     let report = json_report(&out);
     assert_eq!(
         report["telemetry"]["error"],
@@ -680,7 +669,7 @@ fn a_second_daemon_on_a_taken_prefix_runs_without_telemetry() {
         .arg(&cfg)
         .output()
         .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    let stderr = text(&out.stderr);
     let report = json_report(&out);
     assert_eq!(report["faulted"], false);
     assert!(

@@ -7,6 +7,8 @@
 use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};
 
+use sbw_tests::cli::text;
+
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
@@ -43,10 +45,6 @@ fn tune(prefix: &str, args: &[&str]) -> Output {
         .args(args)
         .output()
         .expect("sbw tune runs")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 /// Waits until the daemon's tuning service answers (it opens before the

@@ -153,12 +153,7 @@ fn the_daemon_and_the_motor_emulator_close_the_loop_over_vcan() {
         .unwrap();
     let mut on_vcan = shipped.clone();
     for (side, iface) in [("steering_wheel", "vcan0"), ("front_axle", "vcan1")] {
-        let t = on_vcan[side]["can"].as_table().cloned().unwrap();
-        let mut t = t;
-        t.insert("interface".into(), toml::Value::String(iface.into()));
-        let mut sec = on_vcan[side].as_table().cloned().unwrap();
-        sec.insert("can".into(), toml::Value::Table(t));
-        on_vcan.insert(side.into(), toml::Value::Table(sec));
+        on_vcan[side]["can"]["interface"] = iface.into();
     }
     let can_cfg = tmp("can-on-vcan.toml");
     std::fs::write(&can_cfg, toml::to_string(&on_vcan).unwrap()).unwrap();
