@@ -53,14 +53,14 @@ fn now() -> u64 {
 
 /// p50, p99 and max of nanosecond figures, in microseconds.
 #[derive(Debug, Clone, Copy, serde::Serialize)]
-struct Pct {
-    n: usize,
-    p50_us: f64,
-    p99_us: f64,
-    max_us: f64,
+pub(crate) struct Pct {
+    pub(crate) n: usize,
+    pub(crate) p50_us: f64,
+    pub(crate) p99_us: f64,
+    pub(crate) max_us: f64,
 }
 
-fn pct(v: &mut [u64]) -> Pct {
+pub(crate) fn pct(v: &mut [u64]) -> Pct {
     v.sort_unstable();
     let at = |p: f64| {
         if v.is_empty() {

@@ -12,7 +12,6 @@ use sbw_hil::backend::can::{
 };
 use sbw_hil::backend::Drive;
 use sbw_hil::clock::{Clock, Nanos, RealClock};
-use sbw_hil::config::DaemonConfig;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -132,15 +131,9 @@ fn open(iface: &str, nodes: Option<&[u8]>) -> Result<SocketBus, u8> {
 /// `sbw motor-sim`.
 pub(crate) fn motor_sim(a: &MotorSimArgs) -> Result<ExitCode> {
     let code = |c: u8| Ok(ExitCode::from(c));
-    let mut cfg = match &a.config {
-        Some(p) => match DaemonConfig::load(p) {
-            Ok(c) => c,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return code(exit::BAD_INPUT);
-            }
-        },
-        None => DaemonConfig::builtin_default(),
+    let mut cfg = match crate::load_config(a.config.as_deref()) {
+        Ok(c) => c,
+        Err(c) => return code(c),
     };
     let source = a
         .config

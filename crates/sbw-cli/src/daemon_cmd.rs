@@ -96,15 +96,9 @@ pub(crate) fn config(a: &ConfigArgs) -> Result<ExitCode> {
 }
 
 pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
-    let mut cfg = match &a.config {
-        Some(p) => match DaemonConfig::load(p) {
-            Ok(c) => c,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return Ok(ExitCode::from(exit::BAD_INPUT));
-            }
-        },
-        None => DaemonConfig::builtin_default(),
+    let mut cfg = match crate::load_config(a.config.as_deref()) {
+        Ok(c) => c,
+        Err(code) => return Ok(ExitCode::from(code)),
     };
     let mut run_for = a.run_for;
     if a.run.is_some() && a.scenario.is_none() {
@@ -123,11 +117,8 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             Err(code) => return Ok(ExitCode::from(code)),
         }
     }
-    if let Some(s) = run_for {
-        if !(s.is_finite() && s > 0.0) {
-            eprintln!("error: --for: value {s} is out of range: expected a finite value > 0");
-            return Ok(ExitCode::from(exit::BAD_INPUT));
-        }
+    if let Some(Err(code)) = run_for.map(|s| crate::positive("for", s)) {
+        return Ok(ExitCode::from(code));
     }
     if a.require_rt {
         cfg.rt.require_rt = true;

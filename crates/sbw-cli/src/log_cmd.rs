@@ -83,6 +83,15 @@ fn read(path: &Path) -> Result<Vec<u8>> {
     })
 }
 
+fn create(path: &Path) -> Result<std::fs::File> {
+    std::fs::File::create(path).map_err(|e| {
+        crate::coded(
+            crate::exit::RUNTIME,
+            format!("cannot create {}: {e}", path.display()),
+        )
+    })
+}
+
 /// What `recover` found and wrote.
 #[derive(Debug, Default, serde::Serialize)]
 pub(crate) struct Recovered {
@@ -234,12 +243,7 @@ pub(crate) fn recover<W: std::io::Write + std::io::Seek>(
 
 fn recover_cmd(input: &Path, output: &Path, json: bool) -> Result<()> {
     let bytes = read(input)?;
-    let f = std::fs::File::create(output).map_err(|e| {
-        crate::coded(
-            crate::exit::RUNTIME,
-            format!("cannot create {}: {e}", output.display()),
-        )
-    })?;
+    let f = create(output)?;
     let r = recover(&bytes, std::io::BufWriter::new(f)).map_err(|e| {
         crate::coded(
             crate::exit::BAD_INPUT,
@@ -496,11 +500,7 @@ fn cdr_cells(fields: &[sbw_msg::Field], data: &[u8], out: &mut String) -> Result
     let body = &data[4..];
     let mut at = 0usize;
     for f in fields {
-        let align = match f.kind {
-            Kind::U32 => 4,
-            Kind::U64 | Kind::F64 | Kind::F64Array => 8,
-            Kind::Bytes => 1,
-        };
+        let align = sbw_msg::schema::cdr_align(f);
         let start = at.div_ceil(align) * align;
         let b = body
             .get(start..start + f.size)
@@ -619,12 +619,7 @@ fn export_rows(file: &Path, csv: bool, topics: &[String], out_dir: Option<&Path>
             Some(d) => {
                 let name = t.rsplit('/').next().unwrap_or(t);
                 let p = d.join(format!("{name}.csv"));
-                let f = std::fs::File::create(&p).map_err(|e| {
-                    crate::coded(
-                        crate::exit::RUNTIME,
-                        format!("cannot create {}: {e}", p.display()),
-                    )
-                })?;
+                let f = create(&p)?;
                 Box::new(std::io::BufWriter::new(f))
             }
         };

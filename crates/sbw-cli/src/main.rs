@@ -202,6 +202,51 @@ fn code_of(e: &anyhow::Error) -> u8 {
 }
 
 /// Writes text to stdout; a closed pipe (`sbw model | head`) is not an error.
+/// The daemon configuration of `--config FILE`, else the built-in default;
+/// a file that does not load is printed (file, key, value, range) and is
+/// `Err(exit::BAD_INPUT)`.
+pub(crate) fn load_config(
+    path: Option<&std::path::Path>,
+) -> core::result::Result<sbw_hil::config::DaemonConfig, u8> {
+    match path {
+        Some(p) => sbw_hil::config::DaemonConfig::load(p).map_err(|e| {
+            eprintln!("error: {e}");
+            exit::BAD_INPUT
+        }),
+        None => Ok(sbw_hil::config::DaemonConfig::builtin_default()),
+    }
+}
+
+/// The telemetry prefix of a client (`sbw telemetry`, `sbw tune`):
+/// `--prefix`, else the `[telemetry] prefix` of `--config FILE`, else the
+/// default; a bad one is printed and is `Err(exit::BAD_INPUT)`.
+pub(crate) fn telemetry_prefix(
+    prefix: Option<&str>,
+    config: Option<&std::path::Path>,
+) -> core::result::Result<String, u8> {
+    let prefix = match (prefix, config) {
+        (Some(p), _) => p.to_string(),
+        (None, Some(_)) => load_config(config)?.telemetry.prefix,
+        (None, None) => sbw_hil::config::TelemetryConfig::default().prefix,
+    };
+    if let Some(problem) = sbw_hil::config::TelemetryConfig::prefix_problem(&prefix) {
+        eprintln!("error: --prefix: {problem}");
+        return Err(exit::BAD_INPUT);
+    }
+    Ok(prefix)
+}
+
+/// `--FLAG`'s value must be finite and positive; otherwise it is printed
+/// with the allowed range and is `Err(exit::BAD_INPUT)`.
+pub(crate) fn positive(flag: &str, v: f64) -> core::result::Result<(), u8> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        eprintln!("error: --{flag}: value {v} is out of range: expected a finite value > 0");
+        Err(exit::BAD_INPUT)
+    }
+}
+
 pub(crate) fn emit(text: &str) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
@@ -228,41 +273,26 @@ fn main() -> std::process::ExitCode {
             return std::process::ExitCode::from(code);
         }
     };
-    let coded = match &cli.command {
-        Command::Daemon(a) => Some(daemon_cmd::daemon(a).context("sbw daemon")),
-        Command::Config(a) => Some(daemon_cmd::config(a).context("sbw config")),
-        Command::MotorSim(a) => Some(can_cmd::motor_sim(a).context("sbw motor-sim")),
-        Command::Can(a) => Some(can_cmd::can(a).context("sbw can")),
-        Command::Telemetry(a) => Some(telemetry_cmd::telemetry(a).context("sbw telemetry")),
-        Command::Tune(a) => Some(tune_cmd::run(a).context("sbw tune")),
-        _ => None,
-    };
-    if let Some(r) = coded {
-        return match r {
-            Ok(code) => code,
-            Err(e) => {
-                eprintln!("error: {e:#}");
-                std::process::ExitCode::from(code_of(&e))
-            }
-        };
-    }
-    let result: Result<()> = match cli.command {
-        Command::Daemon(_)
-        | Command::Config(_)
-        | Command::MotorSim(_)
-        | Command::Can(_)
-        | Command::Telemetry(_) => Ok(()),
-        Command::Tune(_) => Ok(()),
-        Command::Model(a) => model_cmd::run(&a).context("sbw model"),
-        Command::Gains(a) => gains_cmd::run(&a).context("sbw gains"),
-        Command::Sim(a) => sim_cmd::run(&a).context("sbw sim"),
-        Command::Observer(a) => observer_cmd::run(&a).context("sbw observer"),
-        Command::Bench(a) => bench_cmd::run(&a).context("sbw bench"),
-        Command::Replay(a) => replay_cmd::run(&a).context("sbw replay"),
-        Command::Log(a) => log_cmd::run(&a).context("sbw log"),
+    // every subcommand ends with its exit code or an error, whose code
+    // `code_of` finds
+    let ok = |r: Result<()>| r.map(|()| std::process::ExitCode::SUCCESS);
+    let result = match &cli.command {
+        Command::Daemon(a) => daemon_cmd::daemon(a).context("sbw daemon"),
+        Command::Config(a) => daemon_cmd::config(a).context("sbw config"),
+        Command::MotorSim(a) => can_cmd::motor_sim(a).context("sbw motor-sim"),
+        Command::Can(a) => can_cmd::can(a).context("sbw can"),
+        Command::Telemetry(a) => telemetry_cmd::telemetry(a).context("sbw telemetry"),
+        Command::Tune(a) => tune_cmd::run(a).context("sbw tune"),
+        Command::Model(a) => ok(model_cmd::run(a).context("sbw model")),
+        Command::Gains(a) => ok(gains_cmd::run(a).context("sbw gains")),
+        Command::Sim(a) => ok(sim_cmd::run(a).context("sbw sim")),
+        Command::Observer(a) => ok(observer_cmd::run(a).context("sbw observer")),
+        Command::Bench(a) => ok(bench_cmd::run(a).context("sbw bench")),
+        Command::Replay(a) => ok(replay_cmd::run(a).context("sbw replay")),
+        Command::Log(a) => ok(log_cmd::run(a).context("sbw log")),
     };
     match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::from(code_of(&e))

@@ -69,7 +69,6 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         outs.push(o);
     }
     if let Some(out) = &a.out {
-        let many = outs.len() > 1;
         for o in &outs {
             let p = csv_path(out, &o.spec.name, many);
             let f = std::fs::File::create(&p).with_context(|| format!("create {}", p.display()))?;

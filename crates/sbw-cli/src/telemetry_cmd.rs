@@ -14,7 +14,6 @@
 
 use anyhow::{Context, Result};
 use sbw_hil::clock::{Clock, RealClock, Stopwatch};
-use sbw_hil::config::{DaemonConfig, TelemetryConfig};
 use sbw_hil::ipc::subscribe::StreamSubscriber;
 use sbw_msg::{Kind, Message, StatusSample, STATE_NAMES};
 use std::io::Write;
@@ -228,13 +227,9 @@ fn percentiles(v: &mut [u64]) -> serde_json::Value {
     if v.is_empty() {
         return serde_json::json!({"count": 0});
     }
-    v.sort_unstable();
-    let at = |q: f64| {
-        let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-        v[i] as f64 / 1e3
-    };
+    let p = crate::bench_ipc::pct(v);
     serde_json::json!({
-        "count": v.len(), "p50_us": at(0.5), "p99_us": at(0.99), "max_us": v[v.len() - 1] as f64 / 1e3,
+        "count": p.n, "p50_us": p.p50_us, "p99_us": p.p99_us, "max_us": p.max_us,
     })
 }
 
@@ -257,37 +252,15 @@ fn fmt_f(v: f64) -> String {
     format!("{v:>10.4}")
 }
 
-fn prefix_of(a: &TelemetryArgs) -> Result<String, u8> {
-    let prefix = match (&a.prefix, &a.config) {
-        (Some(p), _) => p.clone(),
-        (None, Some(path)) => match DaemonConfig::load(path) {
-            Ok(c) => c.telemetry.prefix,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return Err(exit::BAD_INPUT);
-            }
-        },
-        (None, None) => TelemetryConfig::default().prefix,
-    };
-    if let Some(problem) = TelemetryConfig::prefix_problem(&prefix) {
-        eprintln!("error: --prefix: {problem}");
-        return Err(exit::BAD_INPUT);
-    }
-    Ok(prefix)
-}
-
 pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
     if a.layout_json {
         crate::emit(&(serde_json::to_string_pretty(&layout_json())? + "\n"))?;
         return Ok(ExitCode::SUCCESS);
     }
-    if let Some(s) = a.run_for {
-        if !(s.is_finite() && s > 0.0) {
-            eprintln!("error: --for: value {s} is out of range: expected a finite value > 0");
-            return Ok(ExitCode::from(exit::BAD_INPUT));
-        }
+    if let Some(Err(code)) = a.run_for.map(|s| crate::positive("for", s)) {
+        return Ok(ExitCode::from(code));
     }
-    let prefix = match prefix_of(a) {
+    let prefix = match crate::telemetry_prefix(a.prefix.as_deref(), a.config.as_deref()) {
         Ok(p) => p,
         Err(code) => return Ok(ExitCode::from(code)),
     };

@@ -77,28 +77,13 @@ fn entry_line(r: &TuneResponse) -> String {
 }
 
 pub(crate) fn run(a: &TuneArgs) -> Result<ExitCode> {
-    if !(a.timeout.is_finite() && a.timeout > 0.0) {
-        eprintln!(
-            "error: --timeout: value {} is out of range: expected a finite value > 0",
-            a.timeout
-        );
-        return Ok(ExitCode::from(exit::BAD_INPUT));
+    if let Err(code) = crate::positive("timeout", a.timeout) {
+        return Ok(ExitCode::from(code));
     }
-    let prefix = match (&a.prefix, &a.config) {
-        (Some(p), _) => p.clone(),
-        (None, Some(path)) => match sbw_hil::config::DaemonConfig::load(path) {
-            Ok(c) => c.telemetry.prefix,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return Ok(ExitCode::from(exit::BAD_INPUT));
-            }
-        },
-        (None, None) => sbw_hil::config::TelemetryConfig::default().prefix,
+    let prefix = match crate::telemetry_prefix(a.prefix.as_deref(), a.config.as_deref()) {
+        Ok(p) => p,
+        Err(code) => return Ok(ExitCode::from(code)),
     };
-    if let Some(why) = sbw_hil::config::TelemetryConfig::prefix_problem(&prefix) {
-        eprintln!("error: --prefix: {why}");
-        return Ok(ExitCode::from(exit::BAD_INPUT));
-    }
     let req = match (&a.key, a.list) {
         (_, true) => server::list_request(),
         (Some(k), false) if a.values.is_empty() => server::get_request(k),

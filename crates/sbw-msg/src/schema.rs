@@ -139,7 +139,7 @@ impl fmt::Write for SliceWriter<'_> {
 
 /// The alignment of a field in CDR (XCDR1: a primitive's own size, up to
 /// 8; a byte array: 1).
-const fn cdr_align(field: &Field) -> usize {
+pub const fn cdr_align(field: &Field) -> usize {
     match field.kind {
         Kind::U32 => 4,
         Kind::U64 | Kind::F64 | Kind::F64Array => 8,
