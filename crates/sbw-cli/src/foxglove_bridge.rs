@@ -26,7 +26,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use sbw_hil::clock::{idle_ms, Stopwatch};
 use sbw_hil::ipc::{self, Ipc};
 use sbw_msg::schema::{self, SchemaName, SchemaText};
-use sbw_msg::{service, AngleSample, Message, StatusSample, TorqueSample};
+use sbw_msg::{service, AngleSample, Message, Stamped, StatusSample, TorqueSample};
 use std::sync::Arc;
 
 /// The bridge's topics, in stream order (torque, angle, status).
@@ -64,7 +64,7 @@ pub(crate) struct BridgeReport {
 }
 
 /// One stream: its iceoryx2 service and subscriber, its Foxglove channel.
-struct Stream<T: Message + Header + Debug + ZeroCopySend> {
+struct Stream<T: Message + Stamped + Debug + ZeroCopySend> {
     service: PortFactory<Ipc, T, ()>,
     subscriber: Subscriber<Ipc, T, ()>,
     channel: Arc<RawChannel>,
@@ -72,7 +72,7 @@ struct Stream<T: Message + Header + Debug + ZeroCopySend> {
     every_tick: bool,
 }
 
-impl<T: Message + Header + Debug + ZeroCopySend> Stream<T> {
+impl<T: Message + Stamped + Debug + ZeroCopySend> Stream<T> {
     fn open(
         node: &iceoryx2::node::Node<Ipc>,
         prefix: &str,
@@ -105,7 +105,7 @@ impl<T: Message + Header + Debug + ZeroCopySend> Stream<T> {
             let s: &T = sample.payload();
             n += 1;
             r.received += 1;
-            let (tick, ts) = s.tick_and_time();
+            let (tick, ts) = (s.tick(), s.timestamp_ns());
             if let Some(last) = self.last_tick {
                 if tick <= last {
                     r.restarts += u64::from(tick < last);
@@ -124,23 +124,6 @@ impl<T: Message + Header + Debug + ZeroCopySend> Stream<T> {
         Ok(n)
     }
 }
-
-/// The header every stream sample starts with.
-trait Header {
-    /// Tick number and the tick's timestamp, ns.
-    fn tick_and_time(&self) -> (u64, u64);
-}
-
-macro_rules! header {
-    ($($t:ty),*) => {$(
-        impl Header for $t {
-            fn tick_and_time(&self) -> (u64, u64) {
-                (self.tick, self.timestamp_ns)
-            }
-        }
-    )*};
-}
-header!(TorqueSample, AngleSample, StatusSample);
 
 /// The Foxglove channel of a message type.
 fn channel<T: Message>(ctx: &Arc<Context>, topic: &str) -> Result<Arc<RawChannel>> {

@@ -15,7 +15,7 @@
 use anyhow::{Context, Result};
 use sbw_hil::clock::{Clock, RealClock, Stopwatch};
 use sbw_hil::ipc::subscribe::StreamSubscriber;
-use sbw_msg::{Kind, Message, StatusSample, STATE_NAMES};
+use sbw_msg::{Kind, Message, Stamped, StatusSample, STATE_NAMES};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -200,6 +200,44 @@ impl Sequence {
     }
 }
 
+/// What receiving needs besides the stream: the clock, the CSV row
+/// buffer and the stream `--csv` prints (if any).
+struct Take<'a> {
+    clock: &'a mut RealClock,
+    row: &'a mut String,
+    csv: Option<StreamKind>,
+}
+
+impl Take<'_> {
+    /// Receives every waiting sample of one stream (`next`): its sequence,
+    /// with `lat` its receive latencies (from publish and from the tick),
+    /// its CSV row when `--csv` prints `kind`, the last one. The count.
+    fn all<T: Message + Stamped>(
+        &mut self,
+        mut next: impl FnMut() -> Option<T>,
+        kind: StreamKind,
+        seq: &mut Sequence,
+        last: &mut Option<T>,
+        mut lat: Option<&mut (&mut Window, &mut Window)>,
+    ) -> u64 {
+        let mut n = 0;
+        while let Some(t) = next() {
+            let now = self.clock.now();
+            if let Some((lp, lt)) = lat.as_mut() {
+                lp.push(now.saturating_sub(t.published_ns()));
+                lt.push(now.saturating_sub(t.timestamp_ns()));
+            }
+            seq.see(t.tick(), lat.is_some());
+            if self.csv == Some(kind) {
+                csv_row(&t, now, self.row);
+            }
+            *last = Some(t);
+            n += 1;
+        }
+        n
+    }
+}
+
 /// Latency samples kept for the summary: the latest ten minutes at 1 kHz
 /// on two streams (about 10 MB at most).
 const LATENCY_WINDOW: usize = 1_200_000;
@@ -337,10 +375,6 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
     let mut next_view = 0.0;
     let mut view_t = 0.0;
     let mut row = String::new();
-    let lat = |recv: u64, published: u64, stamp: u64, lp: &mut Window, lt: &mut Window| {
-        lp.push(recv.saturating_sub(published));
-        lt.push(recv.saturating_sub(stamp));
-    };
     let stopped = |s: &Option<StatusSample>| {
         s.is_some_and(|s| STATE_NAMES.get(s.state as usize) == Some(&"stopped"))
     };
@@ -350,47 +384,34 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
         }
         let mut got = 0u64;
         row.clear();
-        while let Some(t) = sub.torque() {
-            let now = clock.now();
-            lat(
-                now,
-                t.published_ns,
-                t.timestamp_ns,
-                &mut lat_pub,
-                &mut lat_tick,
-            );
-            torque.see(t.tick, true);
-            if a.csv && a.stream == StreamKind::Torque {
-                csv_row(&t, now, &mut row);
-            }
-            last_t = Some(t);
-            got += 1;
-        }
-        while let Some(s) = sub.angle() {
-            let now = clock.now();
-            lat(
-                now,
-                s.published_ns,
-                s.timestamp_ns,
-                &mut lat_pub,
-                &mut lat_tick,
-            );
-            angle.see(s.tick, true);
-            if a.csv && a.stream == StreamKind::Angle {
-                csv_row(&s, now, &mut row);
-            }
-            last_a = Some(s);
-            got += 1;
-        }
-        while let Some(s) = sub.status() {
-            let now = clock.now();
-            status.see(s.tick, false);
-            if a.csv && a.stream == StreamKind::Status {
-                csv_row(&s, now, &mut row);
-            }
-            last_s = Some(s);
-            got += 1;
-        }
+        let mut lat = Some((&mut lat_pub, &mut lat_tick));
+        let mut take = Take {
+            clock: &mut clock,
+            row: &mut row,
+            csv: if a.csv { Some(a.stream) } else { None },
+        };
+        got += take.all(
+            || sub.torque(),
+            StreamKind::Torque,
+            &mut torque,
+            &mut last_t,
+            lat.as_mut(),
+        );
+        got += take.all(
+            || sub.angle(),
+            StreamKind::Angle,
+            &mut angle,
+            &mut last_a,
+            lat.as_mut(),
+        );
+        // status samples come at a lower rate: their tick gaps are no drops
+        got += take.all(
+            || sub.status(),
+            StreamKind::Status,
+            &mut status,
+            &mut last_s,
+            None,
+        );
         if !row.is_empty() {
             out.put(&row);
             if out.failures > 0 {

@@ -364,6 +364,35 @@ pub mod event {
     pub const RETUNED: usize = 2;
 }
 
+/// The header every stream sample starts with (the tuning messages have
+/// none): its tick, the tick's wake time and when it was published.
+pub trait Stamped {
+    /// Tick number.
+    fn tick(&self) -> u64;
+    /// The tick's wake time on the loop's clock, ns.
+    fn timestamp_ns(&self) -> u64;
+    /// `CLOCK_MONOTONIC` when it was published, ns.
+    fn published_ns(&self) -> u64;
+}
+
+macro_rules! stamped {
+    ($($t:ty),*) => {$(
+        impl Stamped for $t {
+            fn tick(&self) -> u64 {
+                self.tick
+            }
+            fn timestamp_ns(&self) -> u64 {
+                self.timestamp_ns
+            }
+            fn published_ns(&self) -> u64 {
+                self.published_ns
+            }
+        }
+    )*};
+}
+
+stamped!(TorqueSample, AngleSample, StatusSample);
+
 /// Every stream message, for tests and documentation.
 pub const STREAMS: [(&str, &str, &[Field], usize); 3] = [
     (
