@@ -8,7 +8,7 @@ together, and bump VERSION (and the type names' .vN) with any change.
 
 import ctypes
 
-VERSION = 1
+VERSION = 2
 
 # <prefix>/<suffix>
 TORQUE = "torque"
@@ -45,6 +45,9 @@ RAMPING = 1 << 4
 PLANT_TRUTH = 1 << 0
 ROAD_WHEEL_SENSOR = 1 << 1
 AXLE_FRESH = 1 << 2
+# bits of StatusSample.flags
+LOGGING = 1 << 0
+LOG_STOPPED = 1 << 1
 
 
 class TorqueSample(ctypes.Structure):
@@ -73,7 +76,7 @@ class TorqueSample(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """The Rust type name iceoryx2 matches (`TYPE_NAME`)."""
-        return "sbw::TorqueSample.v1"
+        return "sbw::TorqueSample.v2"
 
 
 class AngleSample(ctypes.Structure):
@@ -102,11 +105,11 @@ class AngleSample(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """The Rust type name iceoryx2 matches (`TYPE_NAME`)."""
-        return "sbw::AngleSample.v1"
+        return "sbw::AngleSample.v2"
 
 
 class StatusSample(ctypes.Structure):
-    """`sbw_msg::StatusSample` on `<prefix>/status` (168 bytes)."""
+    """`sbw_msg::StatusSample` on `<prefix>/status` (184 bytes)."""
 
     _fields_ = [
         ("version", ctypes.c_uint32),
@@ -120,6 +123,8 @@ class StatusSample(ctypes.Structure):
         ("axle_health", ctypes.c_uint32),
         ("design_generation", ctypes.c_uint32),
         ("faults", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("log_files", ctypes.c_uint32),
         ("ticks", ctypes.c_uint64),
         ("steps", ctypes.c_uint64),
         ("skipped", ctypes.c_uint64),
@@ -128,6 +133,7 @@ class StatusSample(ctypes.Structure):
         ("axle_stale", ctypes.c_uint64),
         ("records_dropped", ctypes.c_uint64),
         ("publish_failed", ctypes.c_uint64),
+        ("log_dropped", ctypes.c_uint64),
         ("latency_p50_ns", ctypes.c_uint64),
         ("latency_p99_ns", ctypes.c_uint64),
         ("latency_max_ns", ctypes.c_uint64),
@@ -139,7 +145,7 @@ class StatusSample(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """The Rust type name iceoryx2 matches (`TYPE_NAME`)."""
-        return "sbw::StatusSample.v1"
+        return "sbw::StatusSample.v2"
 
 
 STREAMS = {TORQUE: TorqueSample, ANGLE: AngleSample, STATUS: StatusSample}

@@ -238,6 +238,18 @@ impl Take<'_> {
     }
 }
 
+/// The MCAP log's state in a status sample, for the live view.
+fn log_state(s: &StatusSample) -> String {
+    use sbw_msg::status_flags as f;
+    if s.flags & f::LOG_STOPPED != 0 {
+        "STOPPED on an error (the daemon's stderr says why)".to_string()
+    } else if s.flags & f::LOGGING != 0 {
+        format!("on, {} file(s)", s.log_files)
+    } else {
+        "off".to_string()
+    }
+}
+
 /// Latency samples kept for the summary: the latest ten minutes at 1 kHz
 /// on two streams (about 10 MB at most).
 const LATENCY_WINDOW: usize = 1_200_000;
@@ -543,7 +555,7 @@ fn live_view(
         v += &format!(
             "\nstate {state}  reason {reason} ({})  tick {}  design {}  faults {:#x}\n\
              ticks {}  steps {}  skipped {}  overruns {}  stale wheel/axle {}/{}\n\
-             records dropped {}  publish failed {}\n\
+             records dropped {}  publish failed {}  log {} (dropped {})\n\
              loop wake-up p50/p99/max {:.0}/{:.0}/{:.0} us  compute p50/p99/max {:.0}/{:.0}/{:.0} us\n",
             s.reason_detail,
             s.tick,
@@ -557,6 +569,8 @@ fn live_view(
             s.axle_stale,
             s.records_dropped,
             s.publish_failed,
+            log_state(s),
+            s.log_dropped,
             s.latency_p50_ns as f64 / 1e3,
             s.latency_p99_ns as f64 / 1e3,
             s.latency_max_ns as f64 / 1e3,

@@ -205,7 +205,7 @@ fn a_websocket_client_decodes_the_published_values_across_a_publisher_restart() 
                 check_fields(
                     f,
                     &[
-                        ("version", Value::from(1)),
+                        ("version", Value::from(sbw_msg::VERSION)),
                         ("published_ns", Value::from(s.published_ns)),
                         ("tau_map", fx(s.tau_map)),
                         ("tau_sm", fx(s.tau_sm)),

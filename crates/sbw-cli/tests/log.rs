@@ -2,7 +2,9 @@
 //! simulated and the real clock) and `sbw sim --log` write logs that
 //! `sbw replay` replays bit for bit; a changed gain is found with its tick
 //! and signal; a live-tuning change replays exactly; rotation gives files
-//! that each replay alone; an unwritable log stops logging, not control;
+//! that each replay alone; an unwritable log, a full disk at the start and
+//! a disk that fills mid-run stop logging, not control (and the live
+//! status stream says so);
 //! a bad `[log]` value is refused with its key, value and range.
 
 use std::path::{Path, PathBuf};
@@ -326,6 +328,124 @@ fn a_full_disk_stops_logging_not_control() {
     let plain: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(logged["counters"], plain["counters"]);
     assert_eq!(logged["events"], plain["events"]);
+}
+
+/// Status rows of `sbw telemetry --csv --stream status`: (tick, state,
+/// flags, log_files).
+fn status_rows(lines: &[String]) -> Vec<(u64, u32, u32, u32)> {
+    let head: Vec<&str> = lines[0].split(',').collect();
+    let col = |name: &str| {
+        head.iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("column {name} in {head:?}"))
+    };
+    let (tick, state, flags, files) = (col("tick"), col("state"), col("flags"), col("log_files"));
+    lines[1..]
+        .iter()
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (
+                c[tick].parse().unwrap(),
+                c[state].parse().unwrap(),
+                c[flags].parse().unwrap(),
+                c[files].parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_disk_that_fills_mid_run_stops_logging_not_control_and_the_status_stream_says_so() {
+    // A real full disk: a 640 KiB tmpfs, mounted in a user and mount
+    // namespace of the daemon's own (`unshare -rm`, util-linux; no mount
+    // outlives it). At about 0.5 MB/s of log (docs/logging.md) it fills
+    // after some 1.3 s, and the writes that reach it then (a 256 KiB
+    // buffer, a chunk closed every second) fail with ENOSPC by about
+    // 2.5 s of the 6 s run.
+    let d = scratch("log-fills");
+    let (cfg, prefix) = config(&d, "fills", true, "");
+    let mnt = d.join("small");
+    std::fs::create_dir_all(&mnt).unwrap();
+    let kept = d.join("kept.mcap");
+    let mut tel = sbw()
+        .args([
+            "telemetry",
+            "--prefix",
+            &prefix,
+            "--csv",
+            "--stream",
+            "status",
+        ])
+        .args(["--for", "60", "--until-stopped"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let tel_err = sbw_tests::cli::lines(tel.stderr.take().unwrap());
+    let tel_out = sbw_tests::cli::lines(tel.stdout.take().unwrap());
+    sbw_tests::cli::wait_for(&tel_err, |l| l.contains("subscribed"), "the subscriber");
+    // the file is copied out before the namespace (and its mount) ends
+    let script = r#"mount -t tmpfs -o size=640k tmpfs "$1" || exit 90
+"$2" daemon --for 6 --json --config "$3" --log "$1/run.mcap"; rc=$?
+cp "$1/run.mcap" "$4" || exit 91
+exit $rc"#;
+    let o = run(Command::new("unshare")
+        .args(["-rm", "sh", "-c", script, "sh"])
+        .arg(&mnt)
+        .arg(env!("CARGO_BIN_EXE_sbw"))
+        .arg(&cfg)
+        .arg(&kept)
+        .current_dir(sbw_tests::cli::root()));
+    let err = text(&o.stderr);
+    assert!(o.status.success(), "{:?}: {err}", o.status);
+    assert!(
+        err.contains("WARNING: log") && err.contains("No space left on device"),
+        "{err}"
+    );
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["state"], "stopped", "{report}");
+    assert_eq!(report["faulted"], false, "{report}");
+    assert!(report["log"]["error"]
+        .as_str()
+        .is_some_and(|e| e.contains("No space left on device")));
+    let status = tel.wait().unwrap();
+    assert!(status.success(), "sbw telemetry: {status:?}");
+    let rows = status_rows(&tel_out.try_iter().collect::<Vec<_>>());
+    use sbw_msg::status_flags::{LOGGING, LOG_STOPPED};
+    let active = sbw_msg::STATE_NAMES
+        .iter()
+        .position(|s| *s == "active")
+        .unwrap() as u32;
+    let logging: Vec<_> = rows.iter().filter(|r| r.2 == LOGGING).collect();
+    let stopped: Vec<_> = rows.iter().filter(|r| r.2 == LOG_STOPPED).collect();
+    assert!(!logging.is_empty() && !stopped.is_empty(), "{rows:?}");
+    assert!(
+        rows.iter().all(|r| r.2 == LOGGING || r.2 == LOG_STOPPED),
+        "{rows:?}"
+    );
+    assert!(rows.iter().all(|r| r.3 == 1), "one file: {rows:?}");
+    // the flag turns once, and the loop steers on: active for at least
+    // another second after the log stopped (about 3.5 s by the estimate)
+    let (first_stop, last_logging) = (stopped[0].0, logging.last().unwrap().0);
+    assert!(last_logging < first_stop, "{rows:?}");
+    let active_after = stopped
+        .iter()
+        .filter(|r| r.1 == active)
+        .map(|r| r.0)
+        .max()
+        .unwrap();
+    assert!(active_after >= first_stop + 1000, "{rows:?}");
+    // what reached the disk reads up to its last whole chunk
+    let bytes = std::fs::read(&kept).unwrap();
+    let torque = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map_while(Result::ok)
+        .filter(|m| m.channel.topic == "/sbw/torque")
+        .count();
+    assert!(
+        torque >= 500,
+        "{torque} torque messages before the disk filled"
+    );
 }
 
 #[test]

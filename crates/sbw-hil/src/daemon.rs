@@ -357,6 +357,10 @@ pub struct RunReport {
     pub events: Vec<Event>,
     /// Telemetry records received by the consumer.
     pub telemetry_received: u64,
+    /// The most records the consumer found waiting in its queue (the
+    /// log's and `--trace`'s; capacity ``engine::TELEMETRY_CAPACITY``) when it woke to
+    /// drain it: how close the log came to dropping.
+    pub telemetry_high_water: u64,
     /// The steering wheel's bus figures (a CAN drive).
     pub wheel_bus: Option<BusReport>,
     /// The front axle's bus figures (a CAN drive).
@@ -429,15 +433,22 @@ struct PublisherSetup {
     motor_constant: f64,
     speed_kmh: f64,
     status_every_ticks: u64,
+    /// The log's state, for the status stream (None: no log asked for).
+    log: Option<std::sync::Arc<crate::log::LogHealth>>,
 }
 
 impl PublisherSetup {
-    fn of(cfg: &DaemonConfig, params: &sbw_model::Params) -> PublisherSetup {
+    fn of(
+        cfg: &DaemonConfig,
+        params: &sbw_model::Params,
+        log: Option<std::sync::Arc<crate::log::LogHealth>>,
+    ) -> PublisherSetup {
         PublisherSetup {
             prefix: cfg.telemetry.prefix.clone(),
             motor_constant: params.steering_wheel.motor_constant,
             speed_kmh: cfg.speed_kmh,
             status_every_ticks: cfg.status_every_ticks(),
+            log,
         }
     }
 
@@ -457,7 +468,12 @@ impl PublisherSetup {
                 conv,
                 self.status_every_ticks,
             ) {
-                Ok(p) => return Ok(p),
+                Ok(mut p) => {
+                    if let Some(h) = &self.log {
+                        p.set_log_health(h.clone());
+                    }
+                    return Ok(p);
+                }
                 Err(e) => last = e.to_string(),
             }
         }
@@ -491,29 +507,37 @@ pub fn log_setup(
         dt: cfg.period_ms * 1e-3,
         speed_kmh: cfg.speed_kmh,
         status_every_ticks: cfg.status_every_ticks(),
+        health: Default::default(),
     })
 }
 
 /// Opens the log of a setup: the logger, or the report of why not (the
-/// run goes on without it).
-fn open_log(
-    setup: Option<crate::log::LogSetup>,
-) -> (
-    Option<crate::log::McapLogger>,
-    Option<crate::log::LogReport>,
-) {
-    match setup.map(crate::log::McapLogger::create) {
-        None => (None, None),
-        Some(Ok(l)) => (Some(l), None),
-        Some(Err(e)) => (
+/// run goes on without it), and the log's state for the status stream
+/// (None: no log asked for).
+fn open_log(setup: Option<crate::log::LogSetup>) -> OpenedLog {
+    let Some(setup) = setup else {
+        return (None, None, None);
+    };
+    let health = setup.health.clone();
+    match crate::log::McapLogger::create(setup) {
+        Ok(l) => (Some(l), None, Some(health)),
+        Err(e) => (
             None,
             Some(crate::log::LogReport {
                 error: Some(format!("{e}; no log for this run, control goes on")),
                 ..Default::default()
             }),
+            Some(health),
         ),
     }
 }
+
+/// [`open_log`]'s answer.
+type OpenedLog = (
+    Option<crate::log::McapLogger>,
+    Option<crate::log::LogReport>,
+    Option<std::sync::Arc<crate::log::LogHealth>>,
+);
 
 impl RunReport {
     /// The report of an engine after its run.
@@ -535,6 +559,7 @@ impl RunReport {
             rt_problems,
             events,
             telemetry_received,
+            telemetry_high_water: 0,
             wheel_bus: engine.wheel().bus_report(),
             axle_bus: engine.axle().bus_report(),
             trace_failed: 0,
@@ -586,7 +611,7 @@ pub fn run_simulated_logged(
     config_file: Option<&std::path::Path>,
 ) -> Result<RunReport, DaemonError> {
     let params = crate::load_preset(&cfg.preset)?;
-    let (mut log, log_failed) =
+    let (mut log, log_failed, log_health) =
         open_log(log_setup(cfg, &params, "daemon --sim-clock", config_file));
     let mut trace = open_trace(trace)?;
     // publishing on the simulated clock too (between loop slices, on this
@@ -598,7 +623,7 @@ pub fn run_simulated_logged(
     };
     let mut publisher = None;
     if cfg.telemetry.enabled {
-        match PublisherSetup::of(cfg, &params).open() {
+        match PublisherSetup::of(cfg, &params, log_health).open() {
             Ok(p) => publisher = Some(p),
             Err(e) => telemetry.error = Some(e),
         }
@@ -612,6 +637,7 @@ pub fn run_simulated_logged(
     let mut clock = crate::clock::SimClock::new();
     let mut events = Vec::new();
     let mut received = 0u64;
+    let mut high_water = 0u64;
     // the loop in slices of one second of loop time (at most the
     // publisher queue's length), draining the queues in between as the
     // consumer and publisher threads would
@@ -636,6 +662,7 @@ pub fn run_simulated_logged(
             }
             events.push(e);
         }
+        high_water = high_water.max(consumers.telemetry.slots() as u64);
         while let Ok(r) = consumers.telemetry.pop() {
             trace_row(&mut trace, &r);
             if let Some(l) = &mut log {
@@ -666,6 +693,7 @@ pub fn run_simulated_logged(
         telemetry.published = p.counters.clone();
     }
     report.telemetry = telemetry;
+    report.telemetry_high_water = high_water;
     report.log = log.map(crate::log::McapLogger::finish).or(log_failed);
     Ok(report)
 }
@@ -820,7 +848,8 @@ pub fn run_logged(
 ) -> Result<RunReport, DaemonError> {
     let mut trace = open_trace(trace)?;
     let params = crate::load_preset(&cfg.preset)?;
-    let (mut log, log_failed) = open_log(log_setup(cfg, &params, "daemon", config_file));
+    let (mut log, log_failed, log_health) =
+        open_log(log_setup(cfg, &params, "daemon", config_file));
     if let (Some(l), Some(f)) = (log.as_mut(), on_log_error) {
         l.set_on_error(f);
     }
@@ -842,7 +871,7 @@ pub fn run_logged(
         std::thread::JoinHandle<crate::ipc::publish::PublishCounters>,
     )> = None;
     if cfg.telemetry.enabled {
-        let setup = PublisherSetup::of(cfg, &params);
+        let setup = PublisherSetup::of(cfg, &params, log_health);
         let period = (cfg.period_ms * 1e6).round() as Nanos;
         let (opened_tx, opened_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let (queues_tx, queues_rx) = std::sync::mpsc::channel::<PubQueues>();
@@ -933,6 +962,7 @@ pub fn run_logged(
         .name("sbw-log".into())
         .spawn(move || {
             let mut got = 0u64;
+            let mut high_water = 0u64;
             let mut evs = Vec::new();
             let watch = crate::clock::Stopwatch::start();
             let mut next_report = on_stats.as_ref().map(|(every, _)| *every);
@@ -995,6 +1025,7 @@ pub fn run_logged(
                         next_ping = watch.elapsed_s() + every;
                     }
                 }
+                high_water = high_water.max(telemetry.slots() as u64);
                 while let Ok(r) = telemetry.pop() {
                     trace_row(&mut trace, &r);
                     if let Some(l) = &mut log {
@@ -1018,7 +1049,7 @@ pub fn run_logged(
                 t.failed
             });
             let log = log.map(crate::log::McapLogger::finish).or(log_failed);
-            (got, evs, failed, log)
+            (got, evs, failed, log, high_water)
         })
         .map_err(DaemonError::Thread)?;
     let rt = std::thread::Builder::new()
@@ -1048,7 +1079,7 @@ pub fn run_logged(
         })
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
-    let (received, events, trace_failed, log) = logger.join().unwrap_or_default();
+    let (received, events, trace_failed, log, high_water) = logger.join().unwrap_or_default();
     if let Some(h) = publisher {
         telemetry_report.published = h.join().unwrap_or_default();
     }
@@ -1067,6 +1098,7 @@ pub fn run_logged(
     };
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.trace_failed = trace_failed;
+    report.telemetry_high_water = high_water;
     report.telemetry = telemetry_report;
     report.tuning = served.changes;
     report.log = log;

@@ -28,7 +28,7 @@ pub mod schema;
 /// The layout version carried in every sample's `version` field. Bumped on
 /// any change to a layout below (and the type names carry it, so an old
 /// subscriber fails to open the service instead of misreading it).
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 
 /// A scalar field's type, for the layout tables.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -167,7 +167,7 @@ pub mod angle_flags {
 message! {
     /// The torque stream, every tick: every term of eq. (24), the envelope's
     /// output, what was sent and what the motor measured.
-    pub struct TorqueSample : "sbw::TorqueSample.v1" {
+    pub struct TorqueSample : "sbw::TorqueSample.v2" {
         /// [`VERSION`].
         pub version: u32,
         /// [`torque_flags`].
@@ -208,7 +208,7 @@ message! {
 
 message! {
     /// The angle stream, every tick.
-    pub struct AngleSample : "sbw::AngleSample.v1" {
+    pub struct AngleSample : "sbw::AngleSample.v2" {
         /// [`VERSION`].
         pub version: u32,
         /// [`angle_flags`].
@@ -248,6 +248,15 @@ message! {
     }
 }
 
+/// Bits of [`StatusSample::flags`].
+pub mod status_flags {
+    /// The run is being logged to MCAP (`[log] enabled` or `--log`).
+    pub const LOGGING: u32 = 1 << 0;
+    /// Logging was asked for and stopped on an error (an unwritable
+    /// directory, a full disk): control goes on without a log.
+    pub const LOG_STOPPED: u32 = 1 << 1;
+}
+
 /// Engine states, as numbers in [`StatusSample::state`] (the names are
 /// `sbw_hil::engine::State::name`'s; a test in sbw-hil checks they agree).
 pub const STATE_NAMES: [&str; 6] = ["init", "enabling", "active", "fault", "stopping", "stopped"];
@@ -258,7 +267,7 @@ pub const HEALTH_NAMES: [&str; 4] = ["fresh", "stale", "lost", "drive_fault"];
 message! {
     /// The status stream: at a lower rate (`[telemetry] status_every_ms`)
     /// and at every state change.
-    pub struct StatusSample : "sbw::StatusSample.v1" {
+    pub struct StatusSample : "sbw::StatusSample.v2" {
         /// [`VERSION`].
         pub version: u32,
         /// Engine state ([`STATE_NAMES`]).
@@ -284,6 +293,11 @@ message! {
         pub design_generation: u32,
         /// The controller's latched fault bits.
         pub faults: u32,
+        /// [`status_flags`]: the MCAP log's state.
+        pub flags: u32,
+        /// Log files opened so far (1 at start, +1 per rotation; 0 without
+        /// a log).
+        pub log_files: u32,
         /// Ticks run.
         pub ticks: u64,
         /// Controller steps.
@@ -296,12 +310,15 @@ message! {
         pub wheel_stale: u64,
         /// Ticks with a stale front-axle sample.
         pub axle_stale: u64,
-        /// Records the loop could not queue for this stream's reader (queue
-        /// full): the publisher's on the live stream, the log's in an MCAP
-        /// log.
+        /// Records the loop could not queue for the publisher (its queue
+        /// full: the publisher thread behind).
         pub records_dropped: u64,
-        /// Samples the publisher could not send (loan or send failed).
+        /// Samples the publisher could not send (loan or send failed; 0 in
+        /// an MCAP log).
         pub publish_failed: u64,
+        /// Records the loop could not queue for the log's thread (its
+        /// queue full: the writer behind); the log lacks them.
+        pub log_dropped: u64,
         /// Wake-up latency past the deadline, p50, ns.
         pub latency_p50_ns: u64,
         /// Latency p99, ns.
@@ -485,6 +502,8 @@ impl StatusSample {
         axle_health: 0,
         design_generation: 0,
         faults: 0,
+        flags: 0,
+        log_files: 0,
         ticks: 0,
         steps: 0,
         skipped: 0,
@@ -493,6 +512,7 @@ impl StatusSample {
         axle_stale: 0,
         records_dropped: 0,
         publish_failed: 0,
+        log_dropped: 0,
         latency_p50_ns: 0,
         latency_p99_ns: 0,
         latency_max_ns: 0,
@@ -535,9 +555,18 @@ mod tests {
         assert_eq!(TorqueSample::default().version, VERSION);
         assert_eq!(AngleSample::default().version, VERSION);
         assert_eq!(StatusSample::default().version, VERSION);
-        assert_eq!(VERSION, 1, "bump the type names' .vN with VERSION");
         for (_, name, _, _) in STREAMS {
-            assert!(name.ends_with(".v1"), "{name}");
+            let v = name.rsplit_once(".v").map(|(_, v)| v);
+            assert_eq!(
+                v,
+                Some("2"),
+                "{name}: bump the type names' .vN with VERSION"
+            );
+            assert_eq!(
+                v.and_then(|v| v.parse::<u32>().ok()),
+                Some(VERSION),
+                "{name}"
+            );
         }
         assert!(AngleSample::default().yaw_rate.is_nan());
     }

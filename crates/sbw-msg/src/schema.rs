@@ -295,7 +295,7 @@ mod tests {
         let mut buf = [0u8; 4096];
         let t = text::<TorqueSample>(&mut buf);
         let mut lines = t.lines();
-        assert!(lines.next().unwrap().starts_with("# sbw::TorqueSample.v1"));
+        assert!(lines.next().unwrap().starts_with("# sbw::TorqueSample.v2"));
         let body: [&str; 4] = core::array::from_fn(|_| lines.next().unwrap());
         assert_eq!(
             body,
@@ -324,7 +324,7 @@ mod tests {
         let n = encode_cdr(&s, &mut out).unwrap();
         assert_eq!(n, 4 + TorqueSample::SIZE);
         assert_eq!(out[..4], CDR_HEADER);
-        assert_eq!(out[4..8], 1u32.to_le_bytes());
+        assert_eq!(out[4..8], crate::VERSION.to_le_bytes());
         assert_eq!(out[8..12], 0x0102_0304u32.to_le_bytes());
         assert_eq!(out[12..20], 7u64.to_le_bytes());
         let f = TorqueSample::FIELDS

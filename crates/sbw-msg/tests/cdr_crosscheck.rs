@@ -168,7 +168,7 @@ fn mcap_ros2_support_decodes_our_cdr_from_our_schema() {
         }
     }
     let d = &blocks[3];
-    assert_eq!(d[0], "version 1");
+    assert_eq!(d[0], format!("version {}", sbw_msg::VERSION));
     assert!(d.contains(&"yaw_rate nan"), "{d:?}");
     assert!(d.contains(&"steering_angle 0x0.0p+0"), "{d:?}");
     assert_eq!(*d.last().unwrap(), "reencoded same");

@@ -99,6 +99,7 @@ pub fn run_logged(
                 / spec.period_ms)
                 .round() as u64)
                 .max(1),
+            health: Default::default(),
         };
         match sbw_hil::log::McapLogger::create(setup) {
             Ok(l) => logger = Some(l),

@@ -53,6 +53,7 @@ pub struct StreamPublisher {
     last_state: Option<u8>,
     last: Option<TickRecord>,
     clock: RealClock,
+    log: Option<std::sync::Arc<crate::log::LogHealth>>,
     /// What was published.
     pub counters: PublishCounters,
 }
@@ -117,6 +118,7 @@ impl StreamPublisher {
             status_every_ticks: status_every_ticks.max(1),
             next_status: 0,
             last_state: None,
+            log: None,
             last: None,
             clock: RealClock,
             counters: PublishCounters::default(),
@@ -148,18 +150,18 @@ impl StreamPublisher {
 
     fn publish_status(&mut self, r: &TickRecord, timing: &StatsSummary) {
         let now = self.clock.now();
-        let s = self.conv.status(
-            r,
-            timing,
-            now,
-            r.counters.publish_dropped,
-            self.counters.failed,
-        );
+        let log = self.log.as_ref().map_or((0, 0), |h| h.get());
+        let s = self.conv.status(r, timing, now, self.counters.failed, log);
         let mut failed = 0;
         if send(&self.status, s, &mut failed) {
             self.counters.status += 1;
         }
         self.counters.failed += failed;
+    }
+
+    /// The status samples carry this log's state (flags and files).
+    pub fn set_log_health(&mut self, h: std::sync::Arc<crate::log::LogHealth>) {
+        self.log = Some(h);
     }
 
     /// Drains both queues and publishes; `timing` reads the loop's

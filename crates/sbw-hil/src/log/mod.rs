@@ -176,6 +176,36 @@ impl LogConfig {
     }
 }
 
+/// The log's state for the live status stream (`StatusSample::flags`,
+/// `log_files`): the logger sets it, the publisher thread reads it.
+#[derive(Debug, Default)]
+pub struct LogHealth {
+    flags: core::sync::atomic::AtomicU32,
+    files: core::sync::atomic::AtomicU32,
+}
+
+impl LogHealth {
+    /// `sbw_msg::status_flags` bits and the files opened so far.
+    pub fn get(&self) -> (u32, u32) {
+        use core::sync::atomic::Ordering::Relaxed;
+        (self.flags.load(Relaxed), self.files.load(Relaxed))
+    }
+
+    fn opened(&self) {
+        use core::sync::atomic::Ordering::Relaxed;
+        self.files.fetch_add(1, Relaxed);
+        self.flags.store(sbw_msg::status_flags::LOGGING, Relaxed);
+    }
+
+    /// Logging stopped on an error (or never started).
+    pub fn stopped(&self) {
+        self.flags.store(
+            sbw_msg::status_flags::LOG_STOPPED,
+            core::sync::atomic::Ordering::Relaxed,
+        );
+    }
+}
+
 /// What a log is written from.
 #[derive(Debug, Clone)]
 pub struct LogSetup {
@@ -202,6 +232,8 @@ pub struct LogSetup {
     pub speed_kmh: f64,
     /// A status message every this many ticks (and at every transition).
     pub status_every_ticks: u64,
+    /// Where the logger says how it is doing (the status stream's flags).
+    pub health: std::sync::Arc<LogHealth>,
 }
 
 impl LogSetup {
@@ -383,7 +415,10 @@ impl McapLogger {
             last_ns: 0,
             on_error: None,
         };
-        l.open_file()?;
+        if let Err(e) = l.open_file() {
+            l.setup.health.stopped();
+            return Err(e);
+        }
         Ok(l)
     }
 
@@ -517,6 +552,7 @@ impl McapLogger {
             }
         }
         self.report.files.push(path.display().to_string());
+        self.setup.health.opened();
         self.file = Some(File {
             w,
             ch,
@@ -543,6 +579,7 @@ impl McapLogger {
     }
 
     fn stop(&mut self, why: String) {
+        self.setup.health.stopped();
         if self.report.error.is_none() {
             if let Some(f) = self.on_error.as_mut() {
                 f(&why);
@@ -691,10 +728,9 @@ impl McapLogger {
         self.since_status += 1;
         let changed = self.last_state != Some(r.state_after);
         if changed || self.since_status >= self.setup.status_every_ticks {
-            // in the log: the records the log's own queue lost
             let s = self
                 .conv
-                .status(r, &self.timing, ns, r.counters.telemetry_dropped, 0);
+                .status(r, &self.timing, ns, 0, self.setup.health.get());
             self.write_cdr(sch, ns, &s);
             self.since_status = 0;
         }

@@ -160,16 +160,17 @@ impl Converter {
     }
 
     /// The status sample after a record: its end state, the last reason,
-    /// the record's counters and the loop's timing figures, with the
-    /// records its reader's queue lost (`records_dropped`: the publisher's
-    /// or the log's) and the samples the publisher could not send.
+    /// the record's counters (the publisher's and the log's queue drops
+    /// among them) and the loop's timing figures, with the samples the
+    /// publisher could not send and the log's state (`LogHealth::get`:
+    /// flags and files; `(0, 0)` without a log).
     pub fn status(
         &self,
         r: &TickRecord,
         timing: &StatsSummary,
         published_ns: u64,
-        records_dropped: u64,
         publish_failed: u64,
+        (log_flags, log_files): (u32, u32),
     ) -> StatusSample {
         let c = &r.counters;
         StatusSample {
@@ -184,14 +185,17 @@ impl Converter {
             axle_health: health_code(r.axle_health),
             design_generation: r.design_generation,
             faults: u32::from(self.last.faults.0),
+            flags: log_flags,
+            log_files,
             ticks: c.ticks,
             steps: c.steps,
             skipped: c.skipped,
             overruns: c.overruns,
             wheel_stale: c.wheel_stale,
             axle_stale: c.axle_stale,
-            records_dropped,
+            records_dropped: c.publish_dropped,
             publish_failed,
+            log_dropped: c.telemetry_dropped,
             latency_p50_ns: us_to_ns(timing.wake_latency.p50_us),
             latency_p99_ns: us_to_ns(timing.wake_latency.p99_us),
             latency_max_ns: us_to_ns(timing.wake_latency.max_us),
