@@ -1,6 +1,6 @@
 //! `sbw bench`: benchmarks that print figures (never asserted in tests).
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use sbw_study::{runner, scenario::Study};
 use std::path::PathBuf;
 
@@ -43,6 +43,30 @@ enum BenchWhat {
         /// Ticks to time.
         #[arg(long, default_value_t = 10_000)]
         ticks: u64,
+    },
+    /// The MCAP logger: writer throughput (a `--sim-clock` run of
+    /// `--throughput-s` with and without the log, best of `--repeat`),
+    /// then a real-clock daemon run of `--seconds` with the log: the
+    /// record queue's high-water mark, the drops and the file size.
+    Log {
+        /// Seconds of the real-clock run.
+        #[arg(long, default_value_t = 600.0)]
+        seconds: f64,
+        /// Seconds of loop time of each throughput run.
+        #[arg(long, default_value_t = 60.0)]
+        throughput_s: f64,
+        /// Throughput repetitions (the best of each arm).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Directory for the logs (removed afterwards unless `--keep`).
+        #[arg(long, default_value = "target/bench-log")]
+        dir: PathBuf,
+        /// Keep the log files.
+        #[arg(long)]
+        keep: bool,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
     },
     /// Simulation speed: run each scenario of a file `--repeat` times on one
     /// thread and report simulated seconds per wall-clock second.
@@ -186,6 +210,14 @@ pub(crate) fn run(a: &BenchArgs) -> Result<()> {
             json,
         } => bench_loop(*seconds, *priority, *json),
         BenchWhat::Can { config, ticks } => bench_can(config, *ticks),
+        BenchWhat::Log {
+            seconds,
+            throughput_s,
+            repeat,
+            dir,
+            keep,
+            json,
+        } => bench_log(*seconds, *throughput_s, *repeat, dir, *keep, *json),
         BenchWhat::Sim {
             scenario,
             repeat,
@@ -238,6 +270,134 @@ pub(crate) fn run(a: &BenchArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// The size of the files a log report names, bytes.
+fn log_bytes(r: &sbw_hil::log::LogReport) -> u64 {
+    r.files
+        .iter()
+        .filter_map(|f| std::fs::metadata(f).ok())
+        .map(|m| m.len())
+        .sum()
+}
+
+/// `sbw bench log`.
+fn bench_log(
+    seconds: f64,
+    throughput_s: f64,
+    repeat: usize,
+    dir: &std::path::Path,
+    keep: bool,
+    json: bool,
+) -> Result<()> {
+    use sbw_hil::clock::Stopwatch;
+    use sbw_hil::config::DaemonConfig;
+    for (name, v) in [("--seconds", seconds), ("--throughput-s", throughput_s)] {
+        if !(1.0..=86_400.0).contains(&v) {
+            anyhow::bail!("{name}: value {v} is out of range: expected a finite value in [1, 86400]");
+        }
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    let mut cfg = DaemonConfig::builtin_default();
+    // measure, do not stop: overruns are reported instead
+    cfg.overrun.consecutive = u32::MAX;
+    cfg.overrun.max_in_window = cfg.overrun.window_ticks;
+    cfg.telemetry.prefix = format!("sbw/bench-log-{}", std::process::id());
+    // writer throughput: the same simulated-clock run with and without
+    // the log (telemetry off in both): the difference is the writer's
+    // encoding, compression and writes
+    let mut sim = cfg.clone();
+    sim.telemetry.enabled = false;
+    let (mut best_off, mut best_on) = (f64::MAX, f64::MAX);
+    let mut logged = None;
+    for i in 0..repeat.max(1) {
+        sim.log.enabled = false;
+        let t = Stopwatch::start();
+        let off = sbw_hil::daemon::run_simulated(&sim, throughput_s, None)?;
+        best_off = best_off.min(t.elapsed_s());
+        core::hint::black_box(&off);
+        sim.log.enabled = true;
+        sim.log.path = dir.join(format!("throughput-{i}.mcap")).display().to_string();
+        let t = Stopwatch::start();
+        let on = sbw_hil::daemon::run_simulated(&sim, throughput_s, None)?;
+        best_on = best_on.min(t.elapsed_s());
+        let l = on.log.clone().unwrap_or_default();
+        if let Some(e) = &l.error {
+            anyhow::bail!("the throughput log failed: {e}");
+        }
+        logged = Some((on.counters.ticks, l));
+    }
+    let (ticks, l) = logged.unwrap_or_default();
+    let bytes = log_bytes(&l);
+    let writer_s = (best_on - best_off).max(1e-9);
+    let rate_records = 1e3 / cfg.period_ms;
+    let loop_s = ticks as f64 / rate_records;
+    let throughput = serde_json::json!({
+        "loop_s": loop_s, "records": l.records, "messages": l.messages, "bytes": bytes,
+        "best_wall_without_log_s": best_off, "best_wall_with_log_s": best_on,
+        "writer_s": writer_s,
+        "writer_us_per_record": writer_s / l.records.max(1) as f64 * 1e6,
+        "writer_records_per_s": l.records as f64 / writer_s,
+        "writer_messages_per_s": l.messages as f64 / writer_s,
+        "writer_mb_per_s": bytes as f64 / 1e6 / writer_s,
+        "daemon_records_per_s": rate_records,
+        "daemon_messages_per_s": l.messages as f64 / loop_s,
+        "daemon_mb_per_s": bytes as f64 / 1e6 / loop_s,
+        "headroom": (l.records as f64 / writer_s) / rate_records,
+    });
+    // the real-clock run: the log queue's high-water mark and drops
+    let mut live = cfg.clone();
+    live.log.enabled = true;
+    live.log.path = dir.join("live.mcap").display().to_string();
+    let r = sbw_hil::daemon::run_logged(
+        &live,
+        Some(seconds),
+        |_| {},
+        None,
+        |_| Ok(()),
+        None,
+        |_| {},
+        None,
+        None,
+    )?;
+    let lr = r.log.clone().unwrap_or_default();
+    let live_bytes = log_bytes(&lr);
+    let live_doc = serde_json::json!({
+        "seconds": seconds, "realtime": r.realtime, "ticks": r.counters.ticks,
+        "overruns": r.counters.overruns, "skipped": r.counters.skipped,
+        "queue_capacity": sbw_hil::engine::TELEMETRY_CAPACITY,
+        "queue_high_water": r.telemetry_high_water,
+        "log_dropped": r.counters.telemetry_dropped,
+        "records": lr.records, "messages": lr.messages, "bytes": live_bytes,
+        "mb_per_hour": live_bytes as f64 / 1e6 / seconds * 3600.0,
+        "error": lr.error,
+        "telemetry_error": r.telemetry.error,
+    });
+    if !keep {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    let doc = serde_json::json!({"throughput": throughput, "live": live_doc});
+    if json {
+        return crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"));
+    }
+    let t = &doc["throughput"];
+    let v = &doc["live"];
+    let f = |x: &serde_json::Value| x.as_f64().unwrap_or(f64::NAN);
+    crate::emit(&format!(
+        "writer ({:.0} s of loop time on the simulated clock, best of {}): {:.2} s with the log, {:.2} s without: \
+         {:.1} us per record, {:.0} records/s, {:.0} messages/s, {:.1} MB/s; \
+         the daemon at 1 kHz makes {:.0} records/s, {:.0} messages/s, {:.3} MB/s: {:.0}x headroom\n\
+         real clock ({:.0} s, SCHED_FIFO: {}): {} ticks, {} overruns; record queue high-water {} of {}, {} dropped; \
+         {} records, {} messages, {:.1} MB: {:.0} MB per hour; error: {}\n",
+        f(&t["loop_s"]), repeat.max(1), f(&t["best_wall_with_log_s"]), f(&t["best_wall_without_log_s"]),
+        f(&t["writer_us_per_record"]), f(&t["writer_records_per_s"]), f(&t["writer_messages_per_s"]),
+        f(&t["writer_mb_per_s"]), f(&t["daemon_records_per_s"]), f(&t["daemon_messages_per_s"]),
+        f(&t["daemon_mb_per_s"]), f(&t["headroom"]),
+        seconds, r.realtime, r.counters.ticks, r.counters.overruns, r.telemetry_high_water,
+        sbw_hil::engine::TELEMETRY_CAPACITY, r.counters.telemetry_dropped,
+        lr.records, lr.messages, live_bytes as f64 / 1e6, f(&v["mb_per_hour"]),
+        lr.error.as_deref().unwrap_or("none"),
+    ))
 }
 
 /// `sbw bench can`.
