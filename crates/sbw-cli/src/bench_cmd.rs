@@ -294,7 +294,9 @@ fn bench_log(
     use sbw_hil::config::DaemonConfig;
     for (name, v) in [("--seconds", seconds), ("--throughput-s", throughput_s)] {
         if !(1.0..=86_400.0).contains(&v) {
-            anyhow::bail!("{name}: value {v} is out of range: expected a finite value in [1, 86400]");
+            anyhow::bail!(
+                "{name}: value {v} is out of range: expected a finite value in [1, 86400]"
+            );
         }
     }
     std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
@@ -317,7 +319,10 @@ fn bench_log(
         best_off = best_off.min(t.elapsed_s());
         core::hint::black_box(&off);
         sim.log.enabled = true;
-        sim.log.path = dir.join(format!("throughput-{i}.mcap")).display().to_string();
+        sim.log.path = dir
+            .join(format!("throughput-{i}.mcap"))
+            .display()
+            .to_string();
         let t = Stopwatch::start();
         let on = sbw_hil::daemon::run_simulated(&sim, throughput_s, None)?;
         best_on = best_on.min(t.elapsed_s());

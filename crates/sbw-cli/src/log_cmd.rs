@@ -1,6 +1,7 @@
 //! `sbw log ...`: tools for the MCAP logs of `sbw daemon --log` and
 //! `sbw sim --log` (docs/logging.md): `recover` rewrites a file cut short
-//! (SIGKILL, power loss) into a complete one, `info` summarises a log.
+//! (SIGKILL, power loss) into a complete one, `info` summarises a log,
+//! `export` writes its streams as CSV, `plot` draws its figures.
 
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
@@ -55,6 +56,20 @@ enum LogWhat {
         #[arg(long, short = 'o')]
         out_dir: Option<PathBuf>,
     },
+    /// The figures of `sbw sim --plot` from a log's torque, angle and step
+    /// messages: steering angle, feedback torque `tau_total` and torque
+    /// against angle (`torque_angle`), road-wheel and front-axle motor
+    /// angles and current (`wheel_sync`), the torque terms (`terms`).
+    Plot {
+        /// The log.
+        file: PathBuf,
+        /// The picture: `.png` or `.svg`.
+        #[arg(long, short = 'o')]
+        out: PathBuf,
+        /// `torque_angle`, `wheel_sync` or `terms`.
+        #[arg(long, default_value = "torque_angle")]
+        figure: String,
+    },
 }
 
 pub(crate) fn run(a: &LogArgs) -> Result<()> {
@@ -71,6 +86,7 @@ pub(crate) fn run(a: &LogArgs) -> Result<()> {
             topics,
             out_dir,
         } => export_cmd(file, *csv, topics, out_dir.as_deref()),
+        LogWhat::Plot { file, out, figure } => plot_cmd(file, out, figure),
     }
 }
 
@@ -486,12 +502,15 @@ fn stream_fields(topic: &str) -> Option<&'static [sbw_msg::Field]> {
     }
 }
 
-/// One CDR message (XCDR1 little-endian, the layout of `sbw_msg::schema`)
-/// as CSV cells, in layout order; an `F64Array` is one cell per element
-/// (`name[i]` in the header), a byte string one cell (NUL padding cut).
-fn cdr_cells(fields: &[sbw_msg::Field], data: &[u8], out: &mut String) -> Result<()> {
-    use core::fmt::Write;
-    use sbw_msg::Kind;
+/// Walks one CDR message (XCDR1 little-endian, the layout of
+/// `sbw_msg::schema`): `f(field, bytes)` for every field in layout order.
+/// A message of another layout version than this build's is refused
+/// (every stream starts with `version`).
+fn cdr_walk(
+    fields: &[sbw_msg::Field],
+    data: &[u8],
+    mut f: impl FnMut(&sbw_msg::Field, &[u8]) -> Result<()>,
+) -> Result<()> {
     anyhow::ensure!(
         data.len() >= 4 && data[..4] == sbw_msg::schema::CDR_HEADER,
         "not a little-endian CDR message ({} bytes)",
@@ -499,34 +518,51 @@ fn cdr_cells(fields: &[sbw_msg::Field], data: &[u8], out: &mut String) -> Result
     );
     let body = &data[4..];
     let mut at = 0usize;
-    for f in fields {
-        let align = sbw_msg::schema::cdr_align(f);
+    for fl in fields {
+        let align = sbw_msg::schema::cdr_align(fl);
         let start = at.div_ceil(align) * align;
         let b = body
-            .get(start..start + f.size)
-            .with_context(|| format!("the message ends before field {}", f.name))?;
-        at = start + f.size;
-        let f64_at = |i: usize| {
-            let mut x = [0u8; 8];
-            x.copy_from_slice(&b[i..i + 8]);
-            f64::from_le_bytes(x)
-        };
+            .get(start..start + fl.size)
+            .with_context(|| format!("the message ends before field {}", fl.name))?;
+        at = start + fl.size;
+        if fl.name == "version" {
+            let v = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            anyhow::ensure!(
+                v == sbw_msg::VERSION,
+                "layout version {v}: this sbw reads version {} (docs/telemetry.md)",
+                sbw_msg::VERSION
+            );
+        }
+        f(fl, b)?;
+    }
+    Ok(())
+}
+
+fn le_f64(b: &[u8]) -> f64 {
+    let mut x = [0u8; 8];
+    x.copy_from_slice(&b[..8]);
+    f64::from_le_bytes(x)
+}
+
+/// One CDR message as CSV cells, in layout order; an `F64Array` is one
+/// cell per element (`name[i]` in the header), a byte string one cell (NUL
+/// padding cut).
+fn cdr_cells(fields: &[sbw_msg::Field], data: &[u8], out: &mut String) -> Result<()> {
+    use core::fmt::Write;
+    use sbw_msg::Kind;
+    cdr_walk(fields, data, |f, b| {
         match f.kind {
-            Kind::U32 => {
-                let mut x = [0u8; 4];
-                x.copy_from_slice(b);
-                write!(out, ",{}", u32::from_le_bytes(x))?;
-            }
+            Kind::U32 => write!(out, ",{}", u32::from_le_bytes([b[0], b[1], b[2], b[3]]))?,
             Kind::U64 => {
                 let mut x = [0u8; 8];
                 x.copy_from_slice(b);
                 write!(out, ",{}", u64::from_le_bytes(x))?;
             }
             // Display of f64 is the shortest form that reads back exactly
-            Kind::F64 => write!(out, ",{}", f64_at(0))?,
+            Kind::F64 => write!(out, ",{}", le_f64(b))?,
             Kind::F64Array => {
                 for i in (0..f.size).step_by(8) {
-                    write!(out, ",{}", f64_at(i))?;
+                    write!(out, ",{}", le_f64(&b[i..]))?;
                 }
             }
             Kind::Bytes => {
@@ -539,8 +575,169 @@ fn cdr_cells(fields: &[sbw_msg::Field], data: &[u8], out: &mut String) -> Result
                 }
             }
         }
+        Ok(())
+    })
+}
+
+/// The `f64` fields of one CDR message, by name.
+fn cdr_f64s(fields: &[sbw_msg::Field], data: &[u8]) -> Result<BTreeMap<&'static str, f64>> {
+    let mut m = BTreeMap::new();
+    cdr_walk(fields, data, |f, b| {
+        if f.kind == sbw_msg::Kind::F64 {
+            m.insert(f.name, le_f64(b));
+        }
+        Ok(())
+    })?;
+    Ok(m)
+}
+
+/// A log's figures as rows, one per `/sbw/torque` message, joined by
+/// tick with its `/sbw/angle` message and, where the controller stepped,
+/// the step's measured front-axle current (NaN elsewhere). Time is log
+/// time from the first message, s. Also whether the file ended early.
+fn plot_rows(bytes: &[u8]) -> Result<(Vec<sbw_study::plot::PlotRow>, Option<String>)> {
+    use sbw_hil::log::{topic, StepMessage};
+    use sbw_msg::{AngleSample, Message, TorqueSample};
+    use sbw_study::plot::PlotRow;
+    let nan = f64::NAN;
+    let mut rows: BTreeMap<u64, PlotRow> = BTreeMap::new();
+    let blank = PlotRow {
+        t: nan,
+        steering_angle: nan,
+        steering_torque: nan,
+        eps_torque: nan,
+        road_wheel_target: nan,
+        road_wheel_angle: nan,
+        motor_angle: nan,
+        motor_current: nan,
+        terms: [nan; 6],
+    };
+    let mut first_ns = None;
+    let mut ended = None;
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                ended = Some(e.to_string());
+                break;
+            }
+        };
+        let at = || format!("{} at {} ns", m.channel.topic, m.log_time);
+        let tick_of = |fields: &[sbw_msg::Field]| -> Result<u64> {
+            let mut tick = 0;
+            cdr_walk(fields, &m.data, |f, b| {
+                if f.name == "tick" {
+                    let mut x = [0u8; 8];
+                    x.copy_from_slice(b);
+                    tick = u64::from_le_bytes(x);
+                }
+                Ok(())
+            })?;
+            Ok(tick)
+        };
+        match m.channel.topic.as_str() {
+            topic::TORQUE => {
+                let v = cdr_f64s(TorqueSample::FIELDS, &m.data).with_context(at)?;
+                let tick = tick_of(TorqueSample::FIELDS).with_context(at)?;
+                let t0 = *first_ns.get_or_insert(m.log_time);
+                let r = rows.entry(tick).or_insert(blank);
+                r.t = m.log_time.saturating_sub(t0) as f64 * 1e-9;
+                r.steering_torque = v["tau_total"];
+                r.terms = [
+                    v["tau_map"],
+                    v["tau_fm"],
+                    v["tau_sm"],
+                    v["tau_damp"],
+                    v["tau_inertia"],
+                    v["tau_total"],
+                ];
+            }
+            topic::ANGLE => {
+                let v = cdr_f64s(AngleSample::FIELDS, &m.data).with_context(at)?;
+                let tick = tick_of(AngleSample::FIELDS).with_context(at)?;
+                let r = rows.entry(tick).or_insert(blank);
+                r.steering_angle = v["steering_angle"];
+                r.road_wheel_target = v["road_wheel_target"];
+                r.road_wheel_angle = v["road_wheel_angle"];
+                r.motor_angle = v["axle_motor_angle"];
+            }
+            topic::STEP => {
+                let s: StepMessage = serde_json::from_slice(&m.data).with_context(at)?;
+                rows.entry(s.tick).or_insert(blank).motor_current =
+                    s.inputs.front_axle.motor_current;
+            }
+            _ => {}
+        }
     }
-    Ok(())
+    // a tick needs its torque message (its time); the rest may be NaN
+    let rows: Vec<PlotRow> = rows.into_values().filter(|r| r.t.is_finite()).collect();
+    Ok((rows, ended))
+}
+
+fn plot_cmd(file: &Path, out: &Path, figure: &str) -> Result<()> {
+    use sbw_study::scenario::Figure;
+    if !matches!(
+        out.extension().and_then(|e| e.to_str()),
+        Some("png" | "svg")
+    ) {
+        return Err(crate::coded(
+            crate::exit::USAGE,
+            format!("--out: {}: expected a .png or .svg file", out.display()),
+        ));
+    }
+    let fig = match figure {
+        "torque_angle" => Figure::TorqueAngle,
+        "wheel_sync" => Figure::WheelSync,
+        "terms" => Figure::Terms,
+        other => {
+            return Err(crate::coded(
+                crate::exit::USAGE,
+                format!("--figure: {other:?}: expected torque_angle, wheel_sync or terms"),
+            ))
+        }
+    };
+    let bytes = read(file)?;
+    let (rows, ended) = plot_rows(&bytes).with_context(|| file.display().to_string())?;
+    if rows.is_empty() {
+        return Err(crate::coded(
+            crate::exit::BAD_INPUT,
+            format!(
+                "{}: no {} messages to plot",
+                file.display(),
+                sbw_hil::log::topic::TORQUE
+            ),
+        ));
+    }
+    if let Some(e) = &ended {
+        eprintln!(
+            "sbw log plot: {}: the file ends early ({e}): plotted up to there",
+            file.display()
+        );
+    }
+    let name = file
+        .file_stem()
+        .map_or_else(|| "log".to_string(), |s| s.to_string_lossy().into_owned());
+    let run = sbw_study::plot::PlotRun {
+        name: name.clone(),
+        eps: false,
+        rows,
+    };
+    let title = format!("{} ({} ticks)", file.display(), run.rows.len());
+    sbw_study::plot::plot_runs(
+        out,
+        &title,
+        fig,
+        &[run],
+        "feedback torque tau_total (eq. 24)",
+    )
+    .map_err(|e| crate::coded(crate::exit::RUNTIME, e.to_string()))?;
+    crate::emit(&format!(
+        "{}: {figure} of {}\n",
+        out.display(),
+        file.display()
+    ))
 }
 
 fn csv_header(fields: &[sbw_msg::Field]) -> String {
@@ -653,4 +850,52 @@ fn export_rows(file: &Path, csv: bool, topics: &[String], out_dir: Option<&Path>
         w.flush()?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rows `sbw log plot` draws from a `sbw sim --log` file against
+    /// the run's own records (kept in memory, not read from the log): the
+    /// torque terms are the controller's outputs to the bit, the angle
+    /// stream's road-wheel target is the controller's, time is one period
+    /// behind the record's (wake time against end of period), and nearly
+    /// every tick has its step's front-axle current.
+    #[test]
+    fn a_logs_plot_rows_are_the_runs_records() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let study =
+            sbw_study::scenario::Study::load(&root.join("tests/scenarios/step_15.toml")).unwrap();
+        let spec = &study.runs[0];
+        let log = std::env::temp_dir().join(format!("sbw-plot-rows-{}.mcap", std::process::id()));
+        let out = sbw_study::runner::run_logged(spec, &study.dir, Some(&log)).unwrap();
+        let bytes = std::fs::read(&log).unwrap();
+        let _ = std::fs::remove_file(&log);
+        let (rows, ended) = plot_rows(&bytes).unwrap();
+        assert!(ended.is_none());
+        assert_eq!(rows.len(), out.records.len());
+        let dt = spec.period_ms * 1e-3;
+        let mut stepped = 0;
+        for (i, (row, rec)) in rows.iter().zip(&out.records).enumerate() {
+            let want = sbw_study::plot::PlotRow::of(rec);
+            let bits = |a: &[f64; 6]| a.map(f64::to_bits);
+            assert_eq!(bits(&row.terms), bits(&want.terms), "tick {i}");
+            assert_eq!(
+                row.steering_torque.to_bits(),
+                rec.control.terms.tau_total.to_bits()
+            );
+            assert_eq!(
+                row.road_wheel_target.to_bits(),
+                want.road_wheel_target.to_bits()
+            );
+            // log time counts from the first tick's wake time, the
+            // record's end of period from 0: one period apart
+            assert!((row.t - (rec.t - dt)).abs() < 1e-9, "tick {i}");
+            if row.motor_current.is_finite() {
+                stepped += 1;
+            }
+        }
+        assert!(stepped > rows.len() * 9 / 10, "{stepped} of {}", rows.len());
+    }
 }

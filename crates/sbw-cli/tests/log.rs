@@ -175,6 +175,68 @@ fn a_sim_log_replays_bit_exactly() {
     assert_exact(&log, ticks - 50);
 }
 
+/// Width and height of a PNG file (its IHDR chunk).
+fn png_size(p: &Path) -> (u32, u32) {
+    let b = std::fs::read(p).unwrap();
+    assert_eq!(b[..8], *b"\x89PNG\r\n\x1a\n", "{}: a PNG", p.display());
+    assert_eq!(&b[12..16], b"IHDR");
+    let be = |i: usize| u32::from_be_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
+    (be(16), be(20))
+}
+
+#[test]
+fn log_plot_draws_the_sim_figures_from_a_log_and_refuses_bad_arguments() {
+    let d = scratch("log-plot");
+    let log = d.join("step.mcap");
+    let sim_png = d.join("sim.png");
+    let o = run(sbw()
+        .args([
+            "sim",
+            "tests/scenarios/step_15.toml",
+            "--run",
+            "passenger",
+            "--log",
+        ])
+        .arg(&log)
+        .arg("--plot")
+        .arg(&sim_png));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    // the same figure sizes as sbw sim --plot (crates/sbw-study/src/plot.rs)
+    for (figure, size) in [
+        ("torque_angle", (1800, 560)),
+        ("wheel_sync", (1800, 560)),
+        ("terms", (1500, 900)),
+    ] {
+        let png = d.join(format!("{figure}.png"));
+        let o = run(sbw()
+            .args(["log", "plot"])
+            .arg(&log)
+            .arg("-o")
+            .arg(&png)
+            .args(["--figure", figure]));
+        assert!(o.status.success(), "{figure}: {}", text(&o.stderr));
+        assert_eq!(png_size(&png), size, "{figure}");
+    }
+    assert_eq!(png_size(&sim_png), (1800, 560), "step_15 draws wheel_sync");
+    let svg = d.join("log.svg");
+    let o = run(sbw().args(["log", "plot"]).arg(&log).arg("-o").arg(&svg));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let s = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        s.contains("feedback torque tau_total"),
+        "the torque panel says what it plots"
+    );
+    let o = run(sbw()
+        .args(["log", "plot"])
+        .arg(&log)
+        .args(["-o", "x.png", "--figure", "bode"]));
+    assert_eq!(o.status.code(), Some(64));
+    assert!(text(&o.stderr).contains("torque_angle, wheel_sync or terms"));
+    let o = run(sbw().args(["log", "plot"]).arg(&log).args(["-o", "x.jpg"]));
+    assert_eq!(o.status.code(), Some(64));
+    assert!(text(&o.stderr).contains(".png or .svg"));
+}
+
 #[test]
 fn rotated_files_each_replay_alone() {
     let d = scratch("log-rotate");

@@ -1,6 +1,9 @@
-//! Figures for `sbw sim --plot`: PNG (bitmap) or SVG by file extension,
-//! drawn with plotters and an embedded DejaVu Sans (no system fonts
-//! needed, so a fresh machine renders the same picture).
+//! Figures for `sbw sim --plot` and `sbw log plot`: PNG (bitmap) or SVG
+//! by file extension, drawn with plotters and an embedded DejaVu Sans (no
+//! system fonts needed, so a fresh machine renders the same picture). Both
+//! draw [`PlotRun`]s through the same [`plot_runs`]: a simulated run's
+//! rows come from its records ([`PlotRow::of`]), a log's from its torque,
+//! angle and step messages.
 
 use crate::{runner::RunOutput, scenario::Figure};
 use plotters::prelude::*;
@@ -16,8 +19,71 @@ pub struct PlotError {
     pub message: String,
 }
 
-/// Picks one value out of a record.
-type Column = fn(&crate::sim::TickRecord) -> f64;
+/// Picks one value out of a row.
+type Column = fn(&PlotRow) -> f64;
+
+/// What the figures plot of one tick (angles in rad; NaN: not known at
+/// this tick, left out of the line).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlotRow {
+    /// Time, s.
+    pub t: f64,
+    /// Steering-wheel angle, rad.
+    pub steering_angle: f64,
+    /// The steering torque: the driver's hand torque of a simulated run,
+    /// the feedback torque `tau_total` of a log, Nm.
+    pub steering_torque: f64,
+    /// The EPS reference's driver torque, Nm.
+    pub eps_torque: f64,
+    /// Road-wheel angle target, rad.
+    pub road_wheel_target: f64,
+    /// Road-wheel angle, rad.
+    pub road_wheel_angle: f64,
+    /// Front-axle motor angle, rad.
+    pub motor_angle: f64,
+    /// Front-axle motor current, A.
+    pub motor_current: f64,
+    /// tau_map, tau_fm, tau_sm, tau_damp, tau_inertia, tau_total, Nm.
+    pub terms: [f64; 6],
+}
+
+impl PlotRow {
+    /// The row of a simulated run's record (the plant's true angles and
+    /// current, the driver's hand torque).
+    pub fn of(r: &crate::sim::TickRecord) -> PlotRow {
+        let c = &r.control.terms;
+        PlotRow {
+            t: r.t,
+            steering_angle: r.steering_angle,
+            steering_torque: r.hand_torque,
+            eps_torque: r.eps.driver_torque,
+            road_wheel_target: r.control.road_wheel_target,
+            road_wheel_angle: r.road.road_wheel_angle,
+            motor_angle: r.road.motor_angle,
+            motor_current: r.road.motor_current,
+            terms: [
+                c.tau_map,
+                c.tau_fm,
+                c.tau_sm,
+                c.tau_damp,
+                c.tau_inertia,
+                c.tau_total,
+            ],
+        }
+    }
+}
+
+/// One run of a figure: its legend name, whether it has the EPS
+/// reference, its rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlotRun {
+    /// Legend name.
+    pub name: String,
+    /// Plot the EPS reference's torque beside it.
+    pub eps: bool,
+    /// One row per tick.
+    pub rows: Vec<PlotRow>,
+}
 
 const COLORS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
@@ -80,7 +146,13 @@ fn panel<DB: DrawingBackend>(
         let color = s.color;
         // thin the series to at most ~2000 points for drawing
         let step = (s.points.len() / 2000).max(1);
-        let pts: Vec<(f64, f64)> = s.points.iter().step_by(step).copied().collect();
+        let pts: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .step_by(step)
+            .copied()
+            .collect();
         let anno = if s.dashed {
             chart
                 .draw_series(DashedLineSeries::new(pts, 6, 4, color.stroke_width(2)))
@@ -112,16 +184,16 @@ fn panel<DB: DrawingBackend>(
 }
 
 fn col(
-    outs: &[RunOutput],
-    f: impl Fn(&crate::sim::TickRecord) -> (f64, f64),
+    outs: &[PlotRun],
+    f: impl Fn(&PlotRow) -> (f64, f64),
     dashed: bool,
     suffix: &str,
 ) -> Vec<Series> {
     outs.iter()
         .enumerate()
         .map(|(i, o)| Series {
-            label: format!("{}{suffix}", o.spec.name),
-            points: o.records.iter().map(&f).collect(),
+            label: format!("{}{suffix}", o.name),
+            points: o.rows.iter().map(&f).collect(),
             color: COLORS[i % COLORS.len()],
             dashed,
         })
@@ -132,13 +204,14 @@ fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
     title: &str,
     figure: Figure,
-    outs: &[RunOutput],
+    outs: &[PlotRun],
+    torque_title: &str,
 ) -> Result<(), String> {
     root.fill(&WHITE).map_err(|e| e.to_string())?;
     let root = root
         .titled(title, ("sans-serif", 24))
         .map_err(|e| e.to_string())?;
-    let with_eps = outs.iter().any(|o| o.spec.eps);
+    let with_eps = outs.iter().any(|o| o.eps);
     match figure {
         Figure::TorqueAngle => {
             let areas = root.split_evenly((1, 3));
@@ -149,21 +222,21 @@ fn draw<DB: DrawingBackend>(
                 "angle [deg]",
                 &col(outs, |r| (r.t, r.steering_angle.to_degrees()), false, ""),
             )?;
-            let mut s = col(outs, |r| (r.t, r.hand_torque), false, " SBW");
+            let mut s = col(outs, |r| (r.t, r.steering_torque), false, " SBW");
             if with_eps {
-                s.extend(col(outs, |r| (r.t, r.eps.driver_torque), true, " EPS"));
+                s.extend(col(outs, |r| (r.t, r.eps_torque), true, " EPS"));
             }
-            panel(&areas[1], "steering torque", "t [s]", "torque [Nm]", &s)?;
+            panel(&areas[1], torque_title, "t [s]", "torque [Nm]", &s)?;
             let mut s = col(
                 outs,
-                |r| (r.steering_angle.to_degrees(), r.hand_torque),
+                |r| (r.steering_angle.to_degrees(), r.steering_torque),
                 false,
                 " SBW",
             );
             if with_eps {
                 s.extend(col(
                     outs,
-                    |r| (r.steering_angle.to_degrees(), r.eps.driver_torque),
+                    |r| (r.steering_angle.to_degrees(), r.eps_torque),
                     true,
                     " EPS",
                 ));
@@ -180,13 +253,13 @@ fn draw<DB: DrawingBackend>(
             let areas = root.split_evenly((1, 3));
             let mut s = col(
                 outs,
-                |r| (r.t, r.control.road_wheel_target.to_degrees()),
+                |r| (r.t, r.road_wheel_target.to_degrees()),
                 true,
                 " target",
             );
             s.extend(col(
                 outs,
-                |r| (r.t, r.road.road_wheel_angle.to_degrees()),
+                |r| (r.t, r.road_wheel_angle.to_degrees()),
                 false,
                 " road wheel",
             ));
@@ -196,25 +269,25 @@ fn draw<DB: DrawingBackend>(
                 "front-axle motor angle",
                 "t [s]",
                 "angle [deg]",
-                &col(outs, |r| (r.t, r.road.motor_angle.to_degrees()), false, ""),
+                &col(outs, |r| (r.t, r.motor_angle.to_degrees()), false, ""),
             )?;
             panel(
                 &areas[2],
                 "front-axle motor current",
                 "t [s]",
                 "current [A]",
-                &col(outs, |r| (r.t, r.road.motor_current), false, ""),
+                &col(outs, |r| (r.t, r.motor_current), false, ""),
             )?;
         }
         Figure::Terms => {
             let areas = root.split_evenly((2, 3));
             let terms: [(&str, Column); 6] = [
-                ("torque map", |r| r.control.terms.tau_map),
-                ("front-axle motor torque", |r| r.control.terms.tau_fm),
-                ("steering-wheel motor torque", |r| r.control.terms.tau_sm),
-                ("damping torque", |r| r.control.terms.tau_damp),
-                ("inertia torque", |r| r.control.terms.tau_inertia),
-                ("total feedback torque", |r| r.control.terms.tau_total),
+                ("torque map", |r| r.terms[0]),
+                ("front-axle motor torque", |r| r.terms[1]),
+                ("steering-wheel motor torque", |r| r.terms[2]),
+                ("damping torque", |r| r.terms[3]),
+                ("inertia torque", |r| r.terms[4]),
+                ("total feedback torque", |r| r.terms[5]),
             ];
             for (a, (name, f)) in areas.iter().zip(terms) {
                 panel(
@@ -233,8 +306,29 @@ fn draw<DB: DrawingBackend>(
 
 static FONT: std::sync::Once = std::sync::Once::new();
 
-/// Draws `figure` for the runs into `path` (`.png` or `.svg`).
+/// Draws `figure` for the simulated runs into `path` (`.png` or `.svg`).
 pub fn plot(path: &Path, title: &str, figure: Figure, outs: &[RunOutput]) -> Result<(), PlotError> {
+    let runs: Vec<PlotRun> = outs
+        .iter()
+        .map(|o| PlotRun {
+            name: o.spec.name.clone(),
+            eps: o.spec.eps,
+            rows: o.records.iter().map(PlotRow::of).collect(),
+        })
+        .collect();
+    plot_runs(path, title, figure, &runs, "steering torque")
+}
+
+/// Draws `figure` for `runs` into `path` (`.png` or `.svg`);
+/// `torque_title` names the torque-against-time panel (what
+/// `steering_torque` is).
+pub fn plot_runs(
+    path: &Path,
+    title: &str,
+    figure: Figure,
+    runs: &[PlotRun],
+    torque_title: &str,
+) -> Result<(), PlotError> {
     let perr = |message: String| PlotError {
         path: path.display().to_string(),
         message,
@@ -256,13 +350,15 @@ pub fn plot(path: &Path, title: &str, figure: Figure, outs: &[RunOutput]) -> Res
             BitMapBackend::new(path, (w, h)).into_drawing_area(),
             title,
             figure,
-            outs,
+            runs,
+            torque_title,
         ),
         Some("svg") => draw(
             SVGBackend::new(path, (w, h)).into_drawing_area(),
             title,
             figure,
-            outs,
+            runs,
+            torque_title,
         ),
         other => Err(format!("unknown extension {other:?}: use .png or .svg")),
     }
