@@ -167,7 +167,7 @@ pub(crate) fn daemon_error_code(e: &sbw_hil::daemon::DaemonError) -> u8 {
 fn run_error_code(e: &sbw_study::runner::RunError) -> u8 {
     use sbw_study::{runner::RunError as R, sim::SimError as S};
     match e {
-        R::Preset { .. } => exit::BAD_INPUT,
+        R::Preset { .. } | R::TooLong { .. } => exit::BAD_INPUT,
         R::Sim { error, .. } => match error {
             S::Param(_) | S::Design(_) => exit::BAD_INPUT,
             S::Engine(e) => engine_error_code(e),

@@ -303,6 +303,64 @@ fn configuration_errors_name_the_file_and_the_key() {
 }
 
 #[test]
+fn input_files_that_are_devices_fifos_or_too_large_are_refused_unread() {
+    // each would block or grow without bound if it were read (issue 13,
+    // item 3): refused at once with the path and why, exit 2
+    let dir = scratch("cli-inputs");
+    let fifo = dir.join("fifo.toml");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let big = write(
+        &dir,
+        "big.toml",
+        &"#".repeat(sbw_hil::input::MAX_INPUT_BYTES as usize + 1),
+    );
+    let preset_dev = write(
+        &dir,
+        "preset-dev.toml",
+        &sbw_hil::config::DEFAULT_CONFIG.replacen(
+            "preset = \"passenger\"",
+            "preset = \"/dev/zero\"",
+            1,
+        ),
+    );
+    assert!(std::fs::read_to_string(&preset_dev)
+        .unwrap()
+        .contains("/dev/zero"));
+    for (args, want) in [
+        (
+            vec!["config", "check", "/dev/zero"],
+            "not a regular file (a character device)",
+        ),
+        (
+            vec!["config", "check", s(&fifo)],
+            "not a regular file (a FIFO)",
+        ),
+        (
+            vec!["daemon", "--sim-clock", "--for", "1", "--config", s(&fifo)],
+            "a FIFO",
+        ),
+        (vec!["sim", s(&fifo)], "not a regular file (a FIFO)"),
+        (
+            vec!["config", "check", s(&big)],
+            "too large: expected at most 1048576 bytes",
+        ),
+        (
+            vec!["config", "check", s(&preset_dev)],
+            "preset: unknown preset `/dev/zero`",
+        ),
+    ] {
+        let out = sbw().args(&args).output().unwrap();
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+}
+
+#[test]
 fn a_scenario_says_which_settings_it_overrides() {
     let dir = scratch("cli-overrides");
     let sc = scenario(&dir, "ok.toml", "");

@@ -620,10 +620,10 @@ impl DaemonConfig {
     /// Loads a file.
     pub fn load(path: &Path) -> Result<DaemonConfig, ConfigError> {
         let source = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+        let text = crate::input::read_text(path).map_err(|e| ConfigError {
             source_name: source.clone(),
             key: "(file)".to_string(),
-            message: format!("cannot read: {e}"),
+            message: e.to_string(),
         })?;
         DaemonConfig::parse(&text, &source, path.parent().unwrap_or(Path::new(".")))
     }

@@ -35,8 +35,8 @@ pub enum PresetError {
         name: String,
         /// The built-in names, comma separated.
         builtins: String,
-        /// The I/O error of trying it as a path.
-        io: std::io::Error,
+        /// Why it could not be read as a path.
+        io: crate::input::InputError,
     },
     /// The TOML did not parse into the parameter schema (unknown key,
     /// missing field, wrong type). The message names the key and line.
@@ -76,7 +76,7 @@ pub fn load_preset(name_or_path: &str) -> Result<Params, PresetError> {
         return parse_preset(text, &format!("builtin:{name}"));
     }
     let path = Path::new(name_or_path);
-    match std::fs::read_to_string(path) {
+    match crate::input::read_text(path) {
         Ok(text) => parse_preset(&text, &path.display().to_string()),
         Err(io) => Err(PresetError::Unknown {
             name: name_or_path.to_string(),

@@ -34,6 +34,22 @@ pub enum RunError {
         /// Error.
         error: sbw_hil::preset::PresetError,
     },
+    /// Too many ticks to keep the records in memory.
+    #[error(
+        "run `{run}`: duration_s {duration_s} at period_ms {period_ms} is {ticks} ticks: \
+         expected at most {MAX_RUN_TICKS} ticks (sbw sim keeps a run's records in memory; \
+         sbw daemon --sim-clock --scenario FILE --run {run} streams it)"
+    )]
+    TooLong {
+        /// Run name.
+        run: String,
+        /// Its duration, s.
+        duration_s: f64,
+        /// Its period, ms.
+        period_ms: f64,
+        /// Its ticks.
+        ticks: u64,
+    },
     /// The closed loop could not be built or stepped.
     #[error("run `{run}`: {error}")]
     Sim {
@@ -43,6 +59,11 @@ pub enum RunError {
         error: SimError,
     },
 }
+
+/// The most ticks of one run of [`run`]: its records stay in memory for
+/// the metrics, the CSV and the figures (at most 1 GiB of them: a test
+/// checks it).
+pub const MAX_RUN_TICKS: u64 = 1_000_000;
 
 /// Runs one scenario. Presets named by a relative path are looked up next
 /// to the study file.
@@ -59,6 +80,14 @@ pub fn run_logged(
     dir: &std::path::Path,
     log: Option<&std::path::Path>,
 ) -> Result<RunOutput, RunError> {
+    if spec.ticks() > MAX_RUN_TICKS {
+        return Err(RunError::TooLong {
+            run: spec.name.clone(),
+            duration_s: spec.duration_s,
+            period_ms: spec.period_ms,
+            ticks: spec.ticks(),
+        });
+    }
     let preset = if sbw_hil::preset::BUILTIN_PRESETS
         .iter()
         .any(|(n, _)| *n == spec.preset)
@@ -351,4 +380,33 @@ pub fn write_csv(w: &mut impl Write, recs: &[TickRecord]) -> std::io::Result<()>
         writeln!(w, "{line}")?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_too_long_to_keep_in_memory_is_refused_before_it_allocates() {
+        // the bound keeps the records of the longest allowed run under 1 GiB
+        let record = core::mem::size_of::<crate::sim::TickRecord>() as u64;
+        assert!(MAX_RUN_TICKS * record <= 1 << 30, "{record} B per record");
+        let text = "[[run]]\nname = \"long\"\nspeed_kmh = 80.0\nduration_s = 3600.0\n\
+                    period_ms = 0.1\ninput = { kind = \"step\", amplitude_deg = 15.0, \
+                    start_s = 0.5, rise_s = 0.05 }\n";
+        let study =
+            match crate::scenario::Study::parse(text, "long.toml", std::path::Path::new(".")) {
+                Ok(s) => s,
+                Err(e) => panic!("{e}"),
+            };
+        let e = run(&study.runs[0], std::path::Path::new("."))
+            .map(|_| ())
+            .unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("duration_s 3600 at period_ms 0.1 is 36000000 ticks")
+                && msg.contains("at most 1000000 ticks"),
+            "{msg}"
+        );
+    }
 }

@@ -374,8 +374,8 @@ impl Study {
     /// Loads and validates a study file.
     pub fn load(path: &Path) -> Result<Study, ScenarioError> {
         let source = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| err(&source, "(file)", format!("cannot read: {e}")))?;
+        let text =
+            sbw_hil::input::read_text(path).map_err(|e| err(&source, "(file)", e.to_string()))?;
         Study::parse(&text, &source, path.parent().unwrap_or(Path::new(".")))
     }
 }
