@@ -327,6 +327,35 @@ fn bad_configuration_names_the_field() {
     cfg.envelope.slew_rate = -1.0;
     let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
     assert!(e.contains("envelope.slew_rate"), "{e}");
+    // a hand-wheel actuator's limits (issue 13, item 6): every setting
+    // beyond them is refused with its key, its value and the range
+    type Case = (&'static str, fn(&mut ControlConfig), &'static str);
+    let limits: [Case; 4] = [
+        (
+            "envelope.max_torque",
+            |c| c.envelope.max_torque = 100.0,
+            "[0, 20]",
+        ),
+        (
+            "envelope.slew_rate",
+            |c| c.envelope.slew_rate = 1e6,
+            "[1.5, 1000]",
+        ),
+        // too slow to stop from max_torque within 10 s: the slew is named
+        // with a range that is not empty
+        (
+            "envelope.slew_rate",
+            |c| c.envelope.slew_rate = 1e-3,
+            "[1.5, 1000]",
+        ),
+        ("max_current", |c| c.max_current = 1e4, "[1, 1000]"),
+    ];
+    for (key, set, range) in limits {
+        let mut cfg = ControlConfig::default();
+        set(&mut cfg);
+        let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
+        assert!(e.contains(key) && e.contains(range), "{key}: {e}");
+    }
     assert!(Controller::new(&p, &ControlConfig::default(), 0.0).is_err());
 }
 

@@ -1536,7 +1536,13 @@ fn can_configuration_errors_name_the_key() {
     let base =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/can.toml"))
             .unwrap();
-    let cases: [(&str, &str, &[&str]); 10] = [
+    let cases: [(&str, &str, &[&str]); 11] = [
+        // the steering-wheel drive's own clamp is a hand-wheel's: 20 Nm
+        (
+            "torque_limit_nm = 10.0 ",
+            "torque_limit_nm = 25.0 ",
+            &["steering_wheel.can.torque_limit_nm", "25", "[0.01, 20]"],
+        ),
         // position mode without telling the observer who closes the loop
         (
             "mode = \"torque\"              # torque (torque-mode wheel sync)",

@@ -125,6 +125,11 @@ pub struct ControlConfig {
     pub max_current: f64,
 }
 
+/// The largest `max_current` a configuration may set, A: a plausibility
+/// bound on measured currents (both motors), not an actuator limit; a
+/// hand-wheel or rack motor of this size carries tens of amperes.
+pub const MAX_PLAUSIBLE_CURRENT: f64 = 1000.0;
+
 impl Default for ControlConfig {
     fn default() -> Self {
         ControlConfig {
@@ -172,7 +177,7 @@ impl ControlConfig {
         self.observer.validate()?;
         self.envelope.validate()?;
         ParamError::range("max_wheel_angle_deg", self.max_wheel_angle_deg, 1.0, 3600.0)?;
-        ParamError::range("max_current", self.max_current, 1e-3, 1e4)?;
+        ParamError::range("max_current", self.max_current, 1.0, MAX_PLAUSIBLE_CURRENT)?;
         Ok(())
     }
 }

@@ -45,6 +45,18 @@ impl Faults {
     }
 }
 
+/// The most torque a configuration may ask of the hand-wheel actuator, Nm:
+/// a steering wheel is held by a hand, and no setting may command more
+/// (docs/daemon.md, "Limits").
+pub const HAND_WHEEL_MAX_TORQUE: f64 = 20.0;
+
+/// The fastest slew a configuration may set, Nm/s: 1 Nm per 1 ms tick, the
+/// full [`HAND_WHEEL_MAX_TORQUE`] in no less than 20 ms.
+pub const HAND_WHEEL_MAX_SLEW: f64 = 1000.0;
+
+/// The slowest stop a configuration may set, s ([`EnvelopeParams::ramp_time`]).
+pub const MAX_RAMP_TIME: f64 = 10.0;
+
 /// Envelope parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(
@@ -78,14 +90,26 @@ impl Default for EnvelopeParams {
 impl EnvelopeParams {
     /// Checks every field, naming it as `envelope.<field>`.
     pub fn validate(&self) -> Result<(), ParamError> {
-        ParamError::range("envelope.max_torque", self.max_torque, 0.0, 100.0)?;
-        ParamError::range("envelope.slew_rate", self.slew_rate, 1e-3, 1e6)?;
+        ParamError::range(
+            "envelope.max_torque",
+            self.max_torque,
+            0.0,
+            HAND_WHEEL_MAX_TORQUE,
+        )?;
+        // slow enough to be resisted, fast enough that a stop from
+        // max_torque fits in MAX_RAMP_TIME
+        ParamError::range(
+            "envelope.slew_rate",
+            self.slew_rate,
+            (self.max_torque / MAX_RAMP_TIME).max(1e-3),
+            HAND_WHEEL_MAX_SLEW,
+        )?;
         // the ramp may not be faster than the slew limit allows
         ParamError::range(
             "envelope.ramp_time",
             self.ramp_time,
             (self.max_torque / self.slew_rate).max(1e-3),
-            10.0,
+            MAX_RAMP_TIME,
         )?;
         let mut prev = f64::NEG_INFINITY;
         for p in &self.speed_limit {

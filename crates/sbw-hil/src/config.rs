@@ -480,6 +480,14 @@ impl DaemonConfig {
         }
         if let (BackendKind::Can, Some(c)) = (self.steering_wheel.backend, &self.steering_wheel.can)
         {
+            // the drive's own clamp is a hand-wheel actuator's too
+            range(
+                src,
+                "steering_wheel.can.torque_limit_nm",
+                c.torque_limit_nm,
+                0.01,
+                sbw_control::envelope::HAND_WHEEL_MAX_TORQUE,
+            )?;
             if c.mode != CanMode::Torque {
                 return Err(err(
                     "steering_wheel.can.mode".to_string(),
