@@ -387,6 +387,8 @@ fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
             "rt_problems": report.rt_problems,
             "events": report.events,
             "telemetry_received": report.telemetry_received,
+            "telemetry_high_water": report.telemetry_high_water,
+            "notify_failed": report.notify_failed,
             "telemetry": report.telemetry,
             "tuning": report.tuning,
         });

@@ -313,8 +313,9 @@ struct Info {
     duration_s: f64,
     messages: u64,
     channels: BTreeMap<String, ChannelInfo>,
-    /// The last `records_dropped` event's total (0: none).
-    records_dropped: u64,
+    /// The last `log_dropped` event's total (0: none): records the log's
+    /// queue lost.
+    log_dropped: u64,
     drop_events: u64,
     /// `transition` events (`from -> to: reason`).
     state_changes: Vec<serde_json::Value>,
@@ -403,9 +404,10 @@ fn info(bytes: &[u8]) -> Result<Info> {
                 }
                 "retuned" => i.retuned += 1,
                 "overrun" => i.overrun_events += 1,
-                "records_dropped" => {
+                // `records_dropped` in logs of format 1
+                "log_dropped" | "records_dropped" => {
                     i.drop_events += 1;
-                    i.records_dropped = i.records_dropped.max(v["dropped"].as_u64().unwrap_or(0));
+                    i.log_dropped = i.log_dropped.max(v["dropped"].as_u64().unwrap_or(0));
                 }
                 _ => {}
             }
@@ -454,8 +456,8 @@ fn info_cmd(file: &Path, json: bool) -> Result<()> {
         );
     }
     s += &format!(
-        "drops: {} records ({} events); overrun events: {}; tuning changes: {}\n",
-        i.records_dropped, i.drop_events, i.overrun_events, i.retuned
+        "log drops: {} records ({} events); overrun events: {}; tuning changes: {}\n",
+        i.log_dropped, i.drop_events, i.overrun_events, i.retuned
     );
     s += &format!("state changes ({}):\n", i.state_changes.len());
     for v in &i.state_changes {
@@ -897,5 +899,36 @@ mod tests {
             }
         }
         assert!(stepped > rows.len() * 9 / 10, "{stepped} of {}", rows.len());
+        // a file cut short plots up to its last whole chunk and says so
+        let (cut, ended) = plot_rows(&bytes[..bytes.len() / 2]).unwrap();
+        assert!(ended.is_some());
+        assert!(!cut.is_empty() && cut.len() < rows.len(), "{}", cut.len());
+        // the same rows, but the last, whose angle or step may be in the
+        // chunk that was cut (NaN compares by bits)
+        let bits = |r: &sbw_study::plot::PlotRow| format!("{r:?}");
+        let same = cut[..cut.len() - 1]
+            .iter()
+            .zip(&rows)
+            .all(|(a, b)| bits(a) == bits(b));
+        assert!(same, "the cut file's rows differ from the whole file's");
+    }
+
+    #[test]
+    fn cdr_of_another_layout_version_is_refused() {
+        use sbw_msg::{Message, TorqueSample};
+        let mut buf = [0u8; 512];
+        let n = sbw_msg::schema::encode_cdr(&TorqueSample::default(), &mut buf).unwrap();
+        assert!(cdr_f64s(TorqueSample::FIELDS, &buf[..n]).is_ok());
+        // the version is the body's first field, after the 4-byte header
+        buf[4..8].copy_from_slice(&1u32.to_le_bytes());
+        let e = cdr_f64s(TorqueSample::FIELDS, &buf[..n])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("layout version 1") && e.contains("reads version 2"),
+            "{e}"
+        );
+        let mut cells = String::new();
+        assert!(cdr_cells(TorqueSample::FIELDS, &buf[..n], &mut cells).is_err());
     }
 }

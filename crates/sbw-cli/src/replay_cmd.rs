@@ -59,6 +59,12 @@ pub(crate) fn run(a: &ReplayArgs) -> Result<()> {
                 r.skipped_before_keyframe
             );
         }
+        if r.gaps > 0 {
+            s += &format!(
+                ", {} gap(s) where the log lost records (replayed from the keyframe after each; {} steps skipped)",
+                r.gaps, r.skipped_after_gap
+            );
+        }
         if let Some(t) = &r.truncated {
             s += &format!("; the file ends early ({t}): replayed up to there");
         }

@@ -511,6 +511,104 @@ exit $rc"#;
 }
 
 #[test]
+fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_each_gap() {
+    // 10 kHz (period_ms 0.1) with zstd level 19: the streams and steps are
+    // about 16 MB/s before compression (1.6 MB/s at 1 kHz,
+    // docs/benchmarks.md), several times what zstd compresses per second
+    // at level 19, so the writer falls behind and the record queue (4096
+    // records, 0.4 s here) overflows within the 3 s run
+    let d = scratch("log-drops");
+    let (cfg, prefix) = config(&d, "drops", true, "zstd_level = 19\n");
+    let original = std::fs::read_to_string(&cfg).unwrap();
+    let fast = original
+        .replacen("period_ms = 1.0 ", "period_ms = 0.1 ", 1)
+        .replacen("budget_us = 900.0 ", "budget_us = 90.0 ", 1)
+        .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
+        .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
+    assert!(fast.contains("period_ms = 0.1 "), "the default's period_ms");
+    assert!(
+        fast.contains("consecutive = 1000000"),
+        "the default's [overrun] keys"
+    );
+    std::fs::write(&cfg, fast).unwrap();
+    let log = d.join("drops.mcap");
+    let mut tel = sbw()
+        .args([
+            "telemetry",
+            "--prefix",
+            &prefix,
+            "--csv",
+            "--stream",
+            "status",
+        ])
+        .args(["--for", "60", "--until-stopped"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let tel_err = sbw_tests::cli::lines(tel.stderr.take().unwrap());
+    let tel_out = sbw_tests::cli::lines(tel.stdout.take().unwrap());
+    sbw_tests::cli::wait_for(&tel_err, |l| l.contains("subscribed"), "the subscriber");
+    let o = run(sbw()
+        .args(["daemon", "--for", "3", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--log")
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["faulted"], false, "{report}");
+    let c = &report["counters"];
+    let dropped = c["telemetry_dropped"].as_u64().unwrap();
+    assert!(dropped > 0, "the writer kept up: {report}");
+    // every tick's record reached the log's thread or was counted lost
+    let records = report["log"]["records"].as_u64().unwrap();
+    assert_eq!(records + dropped, c["ticks"].as_u64().unwrap(), "{report}");
+    assert!(report["telemetry_high_water"].as_u64().unwrap() <= 4096);
+    // the live status stream counts them
+    assert!(tel.wait().unwrap().success());
+    let lines: Vec<String> = tel_out.try_iter().collect();
+    let head: Vec<&str> = lines[0].split(',').collect();
+    let at = head.iter().position(|h| *h == "log_dropped").unwrap();
+    let live: Vec<u64> = lines[1..]
+        .iter()
+        .map(|l| l.split(',').nth(at).unwrap().parse().unwrap())
+        .collect();
+    assert!(live.windows(2).all(|w| w[0] <= w[1]), "{live:?}");
+    assert!(*live.last().unwrap() > 0, "{live:?}");
+    // so does the log: its status messages and its log_dropped events
+    let logged_total = report["log"]["dropped"].as_u64().unwrap();
+    let o = run(sbw()
+        .args(["log", "export", "--csv", "--topics", "/sbw/status"])
+        .arg(&log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let csv = text(&o.stdout);
+    let mut rows = csv.lines();
+    let head: Vec<&str> = rows.next().unwrap().split(',').collect();
+    let at = head.iter().position(|h| *h == "log_dropped").unwrap();
+    let in_log: Vec<u64> = rows
+        .map(|l| l.split(',').nth(at).unwrap().parse().unwrap())
+        .collect();
+    assert!(in_log.windows(2).all(|w| w[0] <= w[1]), "{in_log:?}");
+    assert!(*in_log.last().unwrap() <= logged_total && logged_total <= dropped);
+    let o = run(sbw().args(["log", "info", "--json"]).arg(&log));
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["log_dropped"], logged_total, "{info}");
+    let gaps = info["drop_events"].as_u64().unwrap();
+    assert!(gaps > 0, "{info}");
+    // replay restarts at the keyframe the logger writes after each gap and
+    // replays every logged step exactly
+    let (o, v) = replay(&log, &[]);
+    assert!(o.status.success(), "{v}");
+    assert_eq!(v["gaps"], gaps, "{v}");
+    assert_eq!(v["skipped_after_gap"], 0, "{v}");
+    assert_eq!(
+        v["compared"].as_u64().unwrap(),
+        channels(&log)["/sbw/replay/step"].2,
+        "{v}"
+    );
+}
+
+#[test]
 fn log_info_agrees_with_the_runs_report() {
     let d = scratch("log-info");
     let (cfg, _) = config(&d, "info", false, "");
@@ -532,7 +630,7 @@ fn log_info_agrees_with_the_runs_report() {
         i["channels"]["/sbw/replay/step"]["messages"].as_u64(),
         Some(steps)
     );
-    assert_eq!(i["records_dropped"], report["log"]["dropped"], "{i}");
+    assert_eq!(i["log_dropped"], report["log"]["dropped"], "{i}");
     assert!(i["has_summary"].as_bool().unwrap());
     assert!(i["truncated"].is_null(), "{i}");
     // the duration is the span of the messages' log times but the

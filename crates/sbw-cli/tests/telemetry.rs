@@ -168,7 +168,7 @@ for suffix, cls in m.STREAMS.items():
 for k in ["VERSION", "SUBSCRIBER_BUFFER", "HISTORY", "MAX_SUBSCRIBERS", "MAX_PUBLISHERS", "MAX_NODES",
           "MAX_LISTENERS", "MAX_NOTIFIERS", "EVENT_ID_MAX", "STATE_BASE", "FAULT_BASE", "NEW_SAMPLES",
           "STEPPED", "MEASURED_BY_DRIVE", "SATURATED", "SLEW_LIMITED", "RAMPING", "PLANT_TRUTH",
-          "ROAD_WHEEL_SENSOR", "AXLE_FRESH"]:
+          "ROAD_WHEEL_SENSOR", "AXLE_FRESH", "LOGGING", "LOG_STOPPED"]:
     out["consts"][k] = getattr(m, k)
 out["names"] = {"state": m.STATE_NAMES, "health": m.HEALTH_NAMES,
                 "suffix": [m.TORQUE, m.ANGLE, m.STATUS, m.EVENTS, m.SAMPLES]}
@@ -195,7 +195,8 @@ print(json.dumps(out))
             assert_eq!(p[3], r.size, "{suffix}.{}: ctype size", r.name);
         }
     }
-    use sbw_msg::{angle_flags as a, event as e, service as s, torque_flags as t};
+    use sbw_msg::torque_flags as t;
+    use sbw_msg::{angle_flags as a, event as e, service as s, status_flags as f};
     let c = &v["consts"];
     for (k, want) in [
         ("VERSION", sbw_msg::VERSION as usize),
@@ -218,6 +219,8 @@ print(json.dumps(out))
         ("PLANT_TRUTH", a::PLANT_TRUTH as usize),
         ("ROAD_WHEEL_SENSOR", a::ROAD_WHEEL_SENSOR as usize),
         ("AXLE_FRESH", a::AXLE_FRESH as usize),
+        ("LOGGING", f::LOGGING as usize),
+        ("LOG_STOPPED", f::LOG_STOPPED as usize),
     ] {
         assert_eq!(c[k], want, "{k}");
     }

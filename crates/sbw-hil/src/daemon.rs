@@ -357,6 +357,9 @@ pub struct RunReport {
     pub events: Vec<Event>,
     /// Telemetry records received by the consumer.
     pub telemetry_received: u64,
+    /// sd_notify messages (READY, STATUS, STOPPING, WATCHDOG) that could
+    /// not be sent (counted, never fatal).
+    pub notify_failed: u64,
     /// The most records the consumer found waiting in its queue (the
     /// log's and `--trace`'s; capacity ``engine::TELEMETRY_CAPACITY``) when it woke to
     /// drain it: how close the log came to dropping.
@@ -560,6 +563,7 @@ impl RunReport {
             events,
             telemetry_received,
             telemetry_high_water: 0,
+            notify_failed: 0,
             wheel_bus: engine.wheel().bus_report(),
             axle_bus: engine.axle().bus_report(),
             trace_failed: 0,
@@ -638,10 +642,13 @@ pub fn run_simulated_logged(
     let mut events = Vec::new();
     let mut received = 0u64;
     let mut high_water = 0u64;
-    // the loop in slices of one second of loop time (at most the
-    // publisher queue's length), draining the queues in between as the
-    // consumer and publisher threads would
-    let mut slice = (1.0 / engine.dt()).round() as u64;
+    // the loop in slices of one second of loop time (at most the record
+    // queue's and the publisher queue's length, so a slice never
+    // overflows them), draining the queues in between as the consumer and
+    // publisher threads would
+    let mut slice = ((1.0 / engine.dt()).round() as u64)
+        .min(crate::engine::TELEMETRY_CAPACITY as u64 - 1)
+        .max(1);
     if publisher.is_some() {
         slice = slice.min(crate::engine::PUBLISH_CAPACITY as u64 - 1);
     }
@@ -958,6 +965,7 @@ pub fn run_logged(
         _ => None,
     };
     let stats_rt = stats.clone();
+    let watchdog = spawn_watchdog(done.clone(), stats.clone())?;
     let logger = std::thread::Builder::new()
         .name("sbw-log".into())
         .spawn(move || {
@@ -970,9 +978,6 @@ pub fn run_logged(
             // loop and the loop runs, WATCHDOG while ticks advance,
             // STOPPING when the stop begins; errors are counted, never fatal
             let notifier = crate::notify::Notifier::from_env();
-            let ping_every = crate::notify::watchdog_interval().map(|d| d.as_secs_f64());
-            let mut next_ping = 0.0;
-            let mut pinged_ticks = 0u64;
             let mut notify_errors = 0u64;
             let mut count = |r: std::io::Result<()>| {
                 if r.is_err() {
@@ -1016,17 +1021,12 @@ pub fn run_logged(
                     }
                     evs.push(e);
                 }
-                if let (Some(n), Some(every)) = (&notifier, ping_every) {
-                    // one latency sample per tick: the tick counter
-                    let ticks = stats.latency.count();
-                    if watch.elapsed_s() >= next_ping && ticks > pinged_ticks {
-                        count(n.watchdog());
-                        pinged_ticks = ticks;
-                        next_ping = watch.elapsed_s() + every;
-                    }
-                }
-                high_water = high_water.max(telemetry.slots() as u64);
-                while let Ok(r) = telemetry.pop() {
+                // the most waiting at any pop (the queue fills during a
+                // slow drain, not only while the thread sleeps)
+                while let Ok(r) = {
+                    high_water = high_water.max(telemetry.slots() as u64);
+                    telemetry.pop()
+                } {
                     trace_row(&mut trace, &r);
                     if let Some(l) = &mut log {
                         l.record(&r);
@@ -1049,7 +1049,7 @@ pub fn run_logged(
                 t.failed
             });
             let log = log.map(crate::log::McapLogger::finish).or(log_failed);
-            (got, evs, failed, log, high_water)
+            (got, evs, failed, log, high_water, notify_errors)
         })
         .map_err(DaemonError::Thread)?;
     let rt = std::thread::Builder::new()
@@ -1079,7 +1079,9 @@ pub fn run_logged(
         })
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
-    let (received, events, trace_failed, log, high_water) = logger.join().unwrap_or_default();
+    let (received, events, trace_failed, log, high_water, notify_errors) =
+        logger.join().unwrap_or_default();
+    let watchdog_errors = watchdog.map_or(0, |h| h.join().unwrap_or_default());
     if let Some(h) = publisher {
         telemetry_report.published = h.join().unwrap_or_default();
     }
@@ -1099,6 +1101,7 @@ pub fn run_logged(
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.trace_failed = trace_failed;
     report.telemetry_high_water = high_water;
+    report.notify_failed = notify_errors + watchdog_errors;
     report.telemetry = telemetry_report;
     report.tuning = served.changes;
     report.log = log;
@@ -1106,6 +1109,43 @@ pub fn run_logged(
         l.designs_unlogged = designs_unlogged.load(Ordering::Relaxed);
     }
     Ok(report)
+}
+
+/// systemd's watchdog (`WATCHDOG_USEC`), on a thread of its own that does
+/// no other I/O: `WATCHDOG=1` every half timeout while the loop's ticks
+/// advance, so a stalled disk under the log writer cannot get the daemon
+/// killed. None without a watchdog; the thread ends with `done` and
+/// returns the notifications that failed.
+fn spawn_watchdog(
+    done: std::sync::Arc<core::sync::atomic::AtomicBool>,
+    stats: std::sync::Arc<LoopStats>,
+) -> Result<Option<std::thread::JoinHandle<u64>>, DaemonError> {
+    let (Some(n), Some(every)) = (
+        crate::notify::Notifier::from_env(),
+        crate::notify::watchdog_interval(),
+    ) else {
+        return Ok(None);
+    };
+    let every = every.as_secs_f64();
+    std::thread::Builder::new()
+        .name("sbw-watchdog".into())
+        .spawn(move || {
+            let watch = crate::clock::Stopwatch::start();
+            let (mut next_ping, mut pinged_ticks, mut failed) = (0.0, 0u64, 0u64);
+            while !done.load(Ordering::SeqCst) {
+                // one latency sample per tick: the tick counter
+                let ticks = stats.latency.count();
+                if watch.elapsed_s() >= next_ping && ticks > pinged_ticks {
+                    failed += u64::from(n.watchdog().is_err());
+                    pinged_ticks = ticks;
+                    next_ping = watch.elapsed_s() + every;
+                }
+                crate::clock::idle_ms(10);
+            }
+            failed
+        })
+        .map(Some)
+        .map_err(DaemonError::Thread)
 }
 
 /// The publisher thread's loop: wakes half a period after each of the

@@ -53,7 +53,7 @@ pub mod metadata {
 }
 
 /// The format's version (in `sbw.run`, `log_format`).
-pub const LOG_FORMAT: u32 = 1;
+pub const LOG_FORMAT: u32 = 2;
 
 /// One controller step: `Controller::from_parts(design(generation),
 /// state).step(&inputs) == outputs`, to the bit.
@@ -197,6 +197,11 @@ impl LogHealth {
         self.flags.store(sbw_msg::status_flags::LOGGING, Relaxed);
     }
 
+    /// The log was closed at the end of the run (no flag: not logging).
+    fn closed(&self) {
+        self.flags.store(0, core::sync::atomic::Ordering::Relaxed);
+    }
+
     /// Logging stopped on an error (or never started).
     pub fn stopped(&self) {
         self.flags.store(
@@ -332,6 +337,8 @@ struct Channels {
 
 struct File {
     w: mcap::Writer<Out>,
+    /// The same file, for `sync_data` after each timed chunk close.
+    sync: std::fs::File,
     ch: Channels,
     seq: u32,
     len: std::sync::Arc<core::sync::atomic::AtomicU64>,
@@ -357,6 +364,8 @@ pub struct McapLogger {
     timing: StatsSummary,
     last_ns: u64,
     on_error: Option<OnError>,
+    /// The configuration file's text, read once (attached to every file).
+    attachment: Option<String>,
 }
 
 /// Called once with the message when logging stops on an error.
@@ -414,7 +423,13 @@ impl McapLogger {
             timing: StatsSummary::default(),
             last_ns: 0,
             on_error: None,
+            attachment: None,
         };
+        l.attachment = l
+            .setup
+            .config_file
+            .as_deref()
+            .and_then(|p| crate::input::read_text(p).ok());
         if let Err(e) = l.open_file() {
             l.setup.health.stopped();
             return Err(e);
@@ -442,6 +457,7 @@ impl McapLogger {
             std::fs::create_dir_all(dir).map_err(|e| mcap_err(dir, e))?;
         }
         let f = std::fs::File::create(&path).map_err(|e| mcap_err(&path, e))?;
+        let sync = f.try_clone().map_err(|e| mcap_err(&path, e))?;
         let len = std::sync::Arc::new(core::sync::atomic::AtomicU64::new(0));
         let out = Counted {
             inner: std::io::BufWriter::with_capacity(256 * 1024, f),
@@ -539,22 +555,21 @@ impl McapLogger {
             metadata: preset,
         })
         .map_err(e)?;
-        if let Some(cf) = &s.config_file {
-            if let Ok(data) = std::fs::read(cf) {
-                w.attach(&mcap::Attachment {
-                    log_time: 0,
-                    create_time: 0,
-                    name: cf.display().to_string(),
-                    media_type: "application/toml".into(),
-                    data: data.into(),
-                })
-                .map_err(e)?;
-            }
+        if let (Some(cf), Some(data)) = (&s.config_file, &self.attachment) {
+            w.attach(&mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name: cf.display().to_string(),
+                media_type: "application/toml".into(),
+                data: data.as_bytes().into(),
+            })
+            .map_err(e)?;
         }
         self.report.files.push(path.display().to_string());
         self.setup.health.opened();
         self.file = Some(File {
             w,
+            sync,
             ch,
             seq: 0,
             len,
@@ -743,10 +758,12 @@ impl McapLogger {
             self.write_json(Which::Events, ns, &v);
         }
         if c.telemetry_dropped > self.last_counters.telemetry_dropped {
-            let v = serde_json::json!({"kind": "records_dropped", "tick": r.tick,
+            let v = serde_json::json!({"kind": "log_dropped", "tick": r.tick,
                 "dropped": c.telemetry_dropped,
                 "new": c.telemetry_dropped - self.last_counters.telemetry_dropped});
             self.write_json(Which::Events, ns, &v);
+            // replay restarts after a gap: a keyframe at the next step
+            self.last_keyframe_ns = None;
         }
         self.last_counters = c;
         self.report.dropped = c.telemetry_dropped;
@@ -779,10 +796,15 @@ impl McapLogger {
         if let Some(f) = self.file.as_mut() {
             if ns.saturating_sub(f.last_chunk_ns) >= close_ns {
                 f.last_chunk_ns = ns;
-                if let Err(e) = f.w.flush() {
-                    self.stop(format!(
-                        "closing a chunk: {e}; logging stopped, control goes on"
-                    ));
+                // closed, handed to the OS and on the disk: what a crash
+                // or a power loss can lose ends here
+                let closed = f.w.flush().map_err(|e| format!("closing a chunk: {e}"));
+                if let Err(e) = closed.and_then(|()| {
+                    f.sync
+                        .sync_data()
+                        .map_err(|e| format!("syncing the log: {e}"))
+                }) {
+                    self.stop(format!("{e}; logging stopped, control goes on"));
                 }
             }
         }
@@ -818,15 +840,24 @@ impl McapLogger {
     /// Writes the summary and index and closes the file.
     pub fn finish(mut self) -> LogReport {
         if let Some(mut f) = self.file.take() {
-            if let Err(e) = f.w.finish() {
-                self.report
-                    .error
-                    .get_or_insert(format!("finishing the log: {e}"));
-            } else if let Err(e) = f.w.into_inner().inner.flush() {
-                self.report
-                    .error
-                    .get_or_insert(format!("flushing the log: {e}"));
+            let done = match f.w.finish() {
+                Err(e) => Err(format!("finishing the log: {e}")),
+                Ok(_) => match f.w.into_inner().inner.flush() {
+                    Err(e) => Err(format!("flushing the log: {e}")),
+                    Ok(()) => f
+                        .sync
+                        .sync_data()
+                        .map_err(|e| format!("syncing the log: {e}")),
+                },
+            };
+            if let Err(e) = done {
+                self.report.error.get_or_insert(e);
             }
+        }
+        if self.report.error.is_some() {
+            self.setup.health.stopped();
+        } else if self.file.is_none() {
+            self.setup.health.closed();
         }
         self.report
     }

@@ -17,6 +17,13 @@ pub struct ReplayReport {
     pub designs: usize,
     /// Steps logged before the first keyframe (not replayable).
     pub skipped_before_keyframe: u64,
+    /// Gaps in the log: records its queue dropped (`log_dropped` events;
+    /// `records_dropped` in logs of format 1). Replay restarts from the keyframe after each.
+    pub gaps: u64,
+    /// Steps between a gap and the keyframe after it (not replayable; the
+    /// logger writes that keyframe at the first step after a gap, so this
+    /// is 0 for logs of this version).
+    pub skipped_after_gap: u64,
     /// The first difference, if any.
     pub first_difference: Option<Difference>,
     /// The file ended early (a crash; read up to the last whole chunk).
@@ -131,6 +138,8 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
     let mut designs: BTreeMap<u32, DesignMessage> = BTreeMap::new();
     let mut keyframes: Vec<KeyframeMessage> = Vec::new();
     let mut steps: Vec<StepMessage> = Vec::new();
+    // the first tick after each gap (a `log_dropped` event's tick)
+    let mut gap_ticks: Vec<u64> = Vec::new();
     let mut truncated = None;
     let stream = mcap::MessageStream::new(bytes).map_err(|e| ReplayError::Io(e.to_string()))?;
     for m in stream {
@@ -158,6 +167,15 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
                 keyframes.push(serde_json::from_slice(&m.data).map_err(|e| dec("keyframe", e))?)
             }
             topic::STEP => steps.push(serde_json::from_slice(&m.data).map_err(|e| dec("step", e))?),
+            topic::EVENTS => {
+                let v: serde_json::Value =
+                    serde_json::from_slice(&m.data).map_err(|e| dec("event", e))?;
+                if v["kind"] == "log_dropped" || v["kind"] == "records_dropped" {
+                    if let Some(t) = v["tick"].as_u64() {
+                        gap_ticks.push(t);
+                    }
+                }
+            }
             _ => {}
         }
     }
@@ -172,12 +190,22 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
         keyframes_checked: 0,
         designs: designs.len(),
         skipped_before_keyframe: 0,
+        gaps: 0,
+        skipped_after_gap: 0,
         first_difference: None,
         truncated,
     };
+    gap_ticks.sort_unstable();
+    let mut gaps = gap_ticks.iter().peekable();
     let mut kf = keyframes.iter().peekable();
     let mut ctrl: Option<(Controller, u32)> = None;
     for s in &steps {
+        // records were lost before this step: the state is unknown until
+        // the next keyframe
+        while gaps.next_if(|t| **t <= s.tick).is_some() {
+            ctrl = None;
+            report.gaps += 1;
+        }
         // keyframes at or before this tick
         while let Some(k) = kf.peek() {
             if k.tick > s.tick {
@@ -214,7 +242,11 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
             }
         }
         let Some((c, g)) = ctrl.as_mut() else {
-            report.skipped_before_keyframe += 1;
+            if report.gaps > 0 {
+                report.skipped_after_gap += 1;
+            } else {
+                report.skipped_before_keyframe += 1;
+            }
             continue;
         };
         if *g != s.generation {
