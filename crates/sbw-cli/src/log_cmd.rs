@@ -332,6 +332,23 @@ struct Info {
     truncated: Option<String>,
 }
 
+/// Calls `f` with every message of a log in file order, up to the first
+/// record that does not read (a file cut short): that error, if any.
+fn each_message(
+    bytes: &[u8],
+    mut f: impl FnMut(&mcap::Message<'_>) -> Result<()>,
+) -> Result<Option<String>> {
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
+    for m in stream {
+        match m {
+            Ok(m) => f(&m)?,
+            Err(e) => return Ok(Some(e.to_string())),
+        }
+    }
+    Ok(None)
+}
+
 fn info(bytes: &[u8]) -> Result<Info> {
     let mut i = Info {
         has_summary: matches!(mcap::Summary::read(bytes), Ok(Some(_))),
@@ -360,16 +377,7 @@ fn info(bytes: &[u8]) -> Result<Info> {
             }
         }
     }
-    let stream =
-        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                i.truncated.get_or_insert(e.to_string());
-                break;
-            }
-        };
+    let ended = each_message(bytes, |m| {
         i.messages += 1;
         // the first design and events before the first record carry log
         // time 0: the duration is the span of the per-tick channels
@@ -412,6 +420,10 @@ fn info(bytes: &[u8]) -> Result<Info> {
                 _ => {}
             }
         }
+        Ok(())
+    })?;
+    if let Some(e) = ended {
+        i.truncated.get_or_insert(e);
     }
     if i.start_ns > i.end_ns {
         i.start_ns = i.end_ns;
@@ -615,17 +627,7 @@ fn plot_rows(bytes: &[u8]) -> Result<(Vec<sbw_study::plot::PlotRow>, Option<Stri
         terms: [nan; 6],
     };
     let mut first_ns = None;
-    let mut ended = None;
-    let stream =
-        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                ended = Some(e.to_string());
-                break;
-            }
-        };
+    let ended = each_message(bytes, |m| {
         let at = || format!("{} at {} ns", m.channel.topic, m.log_time);
         let tick_of = |fields: &[sbw_msg::Field]| -> Result<u64> {
             let mut tick = 0;
@@ -672,7 +674,8 @@ fn plot_rows(bytes: &[u8]) -> Result<(Vec<sbw_study::plot::PlotRow>, Option<Stri
             }
             _ => {}
         }
-    }
+        Ok(())
+    })?;
     // a tick needs its torque message (its time); the rest may be NaN
     let rows: Vec<PlotRow> = rows.into_values().filter(|r| r.t.is_finite()).collect();
     Ok((rows, ended))

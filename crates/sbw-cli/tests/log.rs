@@ -7,6 +7,7 @@
 //! status stream says so);
 //! a bad `[log]` value is refused with its key, value and range.
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
@@ -155,10 +156,9 @@ fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
     );
 }
 
-#[test]
-fn a_sim_log_replays_bit_exactly() {
-    let d = scratch("log-sim");
-    let log = d.join("step.mcap");
+/// `sbw sim tests/scenarios/step_15.toml --run passenger --log <log>
+/// <extra>...`, which must succeed.
+fn step_sim_logged(log: &Path, extra: &[&OsStr]) {
     let o = run(sbw()
         .args([
             "sim",
@@ -167,8 +167,16 @@ fn a_sim_log_replays_bit_exactly() {
             "passenger",
             "--log",
         ])
-        .arg(&log));
+        .arg(log)
+        .args(extra));
     assert!(o.status.success(), "{}", text(&o.stderr));
+}
+
+#[test]
+fn a_sim_log_replays_bit_exactly() {
+    let d = scratch("log-sim");
+    let log = d.join("step.mcap");
+    step_sim_logged(&log, &[]);
     let ch = channels(&log);
     let ticks = ch["/sbw/torque"].2;
     assert!(ticks >= 2900, "3 s at 1 kHz: {ch:?}");
@@ -189,18 +197,7 @@ fn log_plot_draws_the_sim_figures_from_a_log_and_refuses_bad_arguments() {
     let d = scratch("log-plot");
     let log = d.join("step.mcap");
     let sim_png = d.join("sim.png");
-    let o = run(sbw()
-        .args([
-            "sim",
-            "tests/scenarios/step_15.toml",
-            "--run",
-            "passenger",
-            "--log",
-        ])
-        .arg(&log)
-        .arg("--plot")
-        .arg(&sim_png));
-    assert!(o.status.success(), "{}", text(&o.stderr));
+    step_sim_logged(&log, &[OsStr::new("--plot"), sim_png.as_os_str()]);
     // the same figure sizes as sbw sim --plot (crates/sbw-study/src/plot.rs)
     for (figure, size) in [
         ("torque_angle", (1800, 560)),
@@ -302,15 +299,7 @@ fn a_bad_log_value_is_refused_with_key_value_and_range() {
 fn a_real_clock_run_with_a_live_tuning_change_replays_exactly() {
     let d = scratch("log-tuned");
     let (cfg, prefix) = config(&d, "tuned", true, "");
-    // a test of logging and replay, not of timing: a loaded machine's
-    // overruns must not escalate to a fault here (the escalation has its
-    // own tests in tests/daemon.rs)
-    let original = std::fs::read_to_string(&cfg).unwrap();
-    let relaxed = original
-        .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
-        .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
-    assert_ne!(relaxed, original, "the default's [overrun] keys");
-    std::fs::write(&cfg, relaxed).unwrap();
+    relax_overruns(&cfg, &[]);
     let log = d.join("tuned.mcap");
     let mut daemon = sbw()
         .args(["daemon", "--json", "--for", "5", "--config"])
@@ -392,27 +381,66 @@ fn a_full_disk_stops_logging_not_control() {
     assert_eq!(logged["events"], plain["events"]);
 }
 
+/// A test of logging, not of timing: a loaded machine's overruns must not
+/// escalate to a fault (the escalation has its own tests in
+/// tests/daemon.rs). Rewrites the default's `[overrun]` keys in `cfg` and
+/// each `(from, to)` of `more`, every one of which must be there.
+fn relax_overruns(cfg: &Path, more: &[(&str, &str)]) {
+    let mut text = std::fs::read_to_string(cfg).unwrap();
+    let all = [
+        ("consecutive = 20 ", "consecutive = 1000000 "),
+        ("max_in_window = 100 ", "max_in_window = 1000 "),
+    ];
+    for (from, to) in all.iter().chain(more) {
+        assert!(text.contains(from), "the default config has {from:?}");
+        text = text.replacen(from, to, 1);
+    }
+    std::fs::write(cfg, text).unwrap();
+}
+
+/// `sbw telemetry --csv --stream status` on `prefix` until the daemon
+/// stops, once subscribed: the child and its CSV lines.
+fn status_subscriber(prefix: &str) -> (std::process::Child, std::sync::mpsc::Receiver<String>) {
+    let mut tel = sbw()
+        .args([
+            "telemetry",
+            "--prefix",
+            prefix,
+            "--csv",
+            "--stream",
+            "status",
+        ])
+        .args(["--for", "60", "--until-stopped"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let tel_err = sbw_tests::cli::lines(tel.stderr.take().unwrap());
+    let tel_out = sbw_tests::cli::lines(tel.stdout.take().unwrap());
+    sbw_tests::cli::wait_for(&tel_err, |l| l.contains("subscribed"), "the subscriber");
+    (tel, tel_out)
+}
+
+/// The column `name` of CSV lines (the first is the header), as numbers.
+fn csv_column(lines: &[String], name: &str) -> Vec<u64> {
+    let head: Vec<&str> = lines[0].split(',').collect();
+    let at = head
+        .iter()
+        .position(|h| *h == name)
+        .unwrap_or_else(|| panic!("column {name} in {head:?}"));
+    lines[1..]
+        .iter()
+        .map(|l| l.split(',').nth(at).unwrap().parse().unwrap())
+        .collect()
+}
+
 /// Status rows of `sbw telemetry --csv --stream status`: (tick, state,
 /// flags, log_files).
 fn status_rows(lines: &[String]) -> Vec<(u64, u32, u32, u32)> {
-    let head: Vec<&str> = lines[0].split(',').collect();
-    let col = |name: &str| {
-        head.iter()
-            .position(|h| *h == name)
-            .unwrap_or_else(|| panic!("column {name} in {head:?}"))
-    };
-    let (tick, state, flags, files) = (col("tick"), col("state"), col("flags"), col("log_files"));
-    lines[1..]
-        .iter()
-        .map(|l| {
-            let c: Vec<&str> = l.split(',').collect();
-            (
-                c[tick].parse().unwrap(),
-                c[state].parse().unwrap(),
-                c[flags].parse().unwrap(),
-                c[files].parse().unwrap(),
-            )
-        })
+    let [tick, state, flags, files] =
+        ["tick", "state", "flags", "log_files"].map(|c| csv_column(lines, c));
+    (0..tick.len())
+        .map(|i| (tick[i], state[i] as u32, flags[i] as u32, files[i] as u32))
         .collect()
 }
 
@@ -429,23 +457,7 @@ fn a_disk_that_fills_mid_run_stops_logging_not_control_and_the_status_stream_say
     let mnt = d.join("small");
     std::fs::create_dir_all(&mnt).unwrap();
     let kept = d.join("kept.mcap");
-    let mut tel = sbw()
-        .args([
-            "telemetry",
-            "--prefix",
-            &prefix,
-            "--csv",
-            "--stream",
-            "status",
-        ])
-        .args(["--for", "60", "--until-stopped"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let tel_err = sbw_tests::cli::lines(tel.stderr.take().unwrap());
-    let tel_out = sbw_tests::cli::lines(tel.stdout.take().unwrap());
-    sbw_tests::cli::wait_for(&tel_err, |l| l.contains("subscribed"), "the subscriber");
+    let (mut tel, tel_out) = status_subscriber(&prefix);
     // the file is copied out before the namespace (and its mount) ends
     let script = r#"mount -t tmpfs -o size=640k tmpfs "$1" || exit 90
 "$2" daemon --for 6 --json --config "$3" --log "$1/run.mcap"; rc=$?
@@ -519,36 +531,15 @@ fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_ea
     // records, 0.4 s here) overflows within the 3 s run
     let d = scratch("log-drops");
     let (cfg, prefix) = config(&d, "drops", true, "zstd_level = 19\n");
-    let original = std::fs::read_to_string(&cfg).unwrap();
-    let fast = original
-        .replacen("period_ms = 1.0 ", "period_ms = 0.1 ", 1)
-        .replacen("budget_us = 900.0 ", "budget_us = 90.0 ", 1)
-        .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
-        .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
-    assert!(fast.contains("period_ms = 0.1 "), "the default's period_ms");
-    assert!(
-        fast.contains("consecutive = 1000000"),
-        "the default's [overrun] keys"
+    relax_overruns(
+        &cfg,
+        &[
+            ("period_ms = 1.0 ", "period_ms = 0.1 "),
+            ("budget_us = 900.0 ", "budget_us = 90.0 "),
+        ],
     );
-    std::fs::write(&cfg, fast).unwrap();
     let log = d.join("drops.mcap");
-    let mut tel = sbw()
-        .args([
-            "telemetry",
-            "--prefix",
-            &prefix,
-            "--csv",
-            "--stream",
-            "status",
-        ])
-        .args(["--for", "60", "--until-stopped"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let tel_err = sbw_tests::cli::lines(tel.stderr.take().unwrap());
-    let tel_out = sbw_tests::cli::lines(tel.stdout.take().unwrap());
-    sbw_tests::cli::wait_for(&tel_err, |l| l.contains("subscribed"), "the subscriber");
+    let (mut tel, tel_out) = status_subscriber(&prefix);
     let o = run(sbw()
         .args(["daemon", "--for", "3", "--json", "--config"])
         .arg(&cfg)
@@ -566,13 +557,7 @@ fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_ea
     assert!(report["telemetry_high_water"].as_u64().unwrap() <= 4096);
     // the live status stream counts them
     assert!(tel.wait().unwrap().success());
-    let lines: Vec<String> = tel_out.try_iter().collect();
-    let head: Vec<&str> = lines[0].split(',').collect();
-    let at = head.iter().position(|h| *h == "log_dropped").unwrap();
-    let live: Vec<u64> = lines[1..]
-        .iter()
-        .map(|l| l.split(',').nth(at).unwrap().parse().unwrap())
-        .collect();
+    let live = csv_column(&tel_out.try_iter().collect::<Vec<_>>(), "log_dropped");
     assert!(live.windows(2).all(|w| w[0] <= w[1]), "{live:?}");
     assert!(*live.last().unwrap() > 0, "{live:?}");
     // so does the log: its status messages and its log_dropped events
@@ -581,13 +566,8 @@ fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_ea
         .args(["log", "export", "--csv", "--topics", "/sbw/status"])
         .arg(&log));
     assert!(o.status.success(), "{}", text(&o.stderr));
-    let csv = text(&o.stdout);
-    let mut rows = csv.lines();
-    let head: Vec<&str> = rows.next().unwrap().split(',').collect();
-    let at = head.iter().position(|h| *h == "log_dropped").unwrap();
-    let in_log: Vec<u64> = rows
-        .map(|l| l.split(',').nth(at).unwrap().parse().unwrap())
-        .collect();
+    let csv: Vec<String> = text(&o.stdout).lines().map(String::from).collect();
+    let in_log = csv_column(&csv, "log_dropped");
     assert!(in_log.windows(2).all(|w| w[0] <= w[1]), "{in_log:?}");
     assert!(*in_log.last().unwrap() <= logged_total && logged_total <= dropped);
     let o = run(sbw().args(["log", "info", "--json"]).arg(&log));
