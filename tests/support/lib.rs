@@ -522,6 +522,24 @@ pub mod cli {
         text
     }
 
+    /// A configuration's text with the loop's overrun escalation relaxed
+    /// (`[overrun] consecutive` and `max_in_window` of the default raised
+    /// far out of reach): for tests of telemetry or logging on the real
+    /// clock, not of timing, which a loaded machine's overruns must not
+    /// end in a fault (the escalation has its own tests in
+    /// tests/daemon.rs). Each key must be the default's.
+    pub fn relax_overruns(text: &str) -> String {
+        let mut text = text.to_string();
+        for (from, to) in [
+            ("consecutive = 20 ", "consecutive = 1000000 "),
+            ("max_in_window = 100 ", "max_in_window = 1000 "),
+        ] {
+            assert!(text.contains(from), "the default config has {from:?}");
+            text = text.replacen(from, to, 1);
+        }
+        text
+    }
+
     /// A `sbw daemon --sim-clock --for <secs> --json --config <cfg> --log
     /// <log> [--trace <trace>]` run by `sbw` (the [`sbw`] command), which
     /// must succeed: its JSON report and counted ticks and steps.

@@ -381,17 +381,11 @@ fn a_full_disk_stops_logging_not_control() {
     assert_eq!(logged["events"], plain["events"]);
 }
 
-/// A test of logging, not of timing: a loaded machine's overruns must not
-/// escalate to a fault (the escalation has its own tests in
-/// tests/daemon.rs). Rewrites the default's `[overrun]` keys in `cfg` and
-/// each `(from, to)` of `more`, every one of which must be there.
+/// `sbw_tests::cli::relax_overruns` on the file `cfg`, and each `(from,
+/// to)` of `more`, every one of which must be there.
 fn relax_overruns(cfg: &Path, more: &[(&str, &str)]) {
-    let mut text = std::fs::read_to_string(cfg).unwrap();
-    let all = [
-        ("consecutive = 20 ", "consecutive = 1000000 "),
-        ("max_in_window = 100 ", "max_in_window = 1000 "),
-    ];
-    for (from, to) in all.iter().chain(more) {
+    let mut text = sbw_tests::cli::relax_overruns(&std::fs::read_to_string(cfg).unwrap());
+    for (from, to) in more {
         assert!(text.contains(from), "the default config has {from:?}");
         text = text.replacen(from, to, 1);
     }
@@ -454,6 +448,7 @@ fn a_disk_that_fills_mid_run_stops_logging_not_control_and_the_status_stream_say
     // 2.5 s of the 6 s run.
     let d = scratch("log-fills");
     let (cfg, prefix) = config(&d, "fills", true, "");
+    relax_overruns(&cfg, &[]);
     let mnt = d.join("small");
     std::fs::create_dir_all(&mnt).unwrap();
     let kept = d.join("kept.mcap");
@@ -524,11 +519,13 @@ exit $rc"#;
 
 #[test]
 fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_each_gap() {
-    // 10 kHz (period_ms 0.1) with zstd level 19: the streams and steps are
-    // about 16 MB/s before compression (1.6 MB/s at 1 kHz,
-    // docs/benchmarks.md), several times what zstd compresses per second
-    // at level 19, so the writer falls behind and the record queue (4096
-    // records, 0.4 s here) overflows within the 3 s run
+    // 10 kHz (period_ms 0.1) with zstd level 19: a tick's messages are
+    // about 1.6 KB before compression (a 1339 B step, two 132 B streams:
+    // docs/benchmarks.md, "MCAP logging"), 16 MB/s at 10 kHz, and zstd's
+    // level 19 compresses a few MB/s on one core (not measured here: if a
+    // machine keeps up, this test fails on `dropped > 0` and says so), so
+    // the writer falls behind and the record queue (4096 records, 0.4 s
+    // here) overflows within the 3 s run
     let d = scratch("log-drops");
     let (cfg, prefix) = config(&d, "drops", true, "zstd_level = 19\n");
     relax_overruns(
@@ -586,6 +583,30 @@ fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_ea
         channels(&log)["/sbw/replay/step"].2,
         "{v}"
     );
+    // and a gap hides no difference: a changed gain is still found
+    let (o, v) = replay(&log, &["--set", "control.compensation.k_damp=0.2"]);
+    assert_eq!(o.status.code(), Some(8), "{v}");
+    assert!(v["first_difference"]["signal"].is_string(), "{v}");
+}
+
+#[test]
+fn a_sim_clock_run_at_a_short_period_drops_nothing() {
+    // the simulated clock's slices are at most the record queue's length:
+    // at period_ms 0.2 one second of loop time is 5000 ticks, more than
+    // the 4096-record queue (before the fix a review measured 2712 of 15020
+    // records dropped in this run)
+    let d = scratch("log-short-period");
+    let (cfg, _) = config(&d, "short", false, "");
+    relax_overruns(&cfg, &[("period_ms = 1.0 ", "period_ms = 0.2 ")]);
+    let log = d.join("short.mcap");
+    let (report, ticks, _) = logged_sim_run(sbw(), &cfg, "3", &log, None);
+    assert_eq!(report["counters"]["telemetry_dropped"], 0, "{report}");
+    assert_eq!(report["log"]["records"], ticks, "{report}");
+    assert!(
+        report["telemetry_high_water"].as_u64().unwrap() <= 4095,
+        "{report}"
+    );
+    assert_exact(&log, ticks - 50);
 }
 
 #[test]

@@ -70,7 +70,8 @@ fn python_mcap_reads_our_log_and_its_values_equal_the_trace() {
     let py = sbw_tests::python();
     let d = sbw_tests::cli::scratch("logpy");
     let prefix = format!("sbw/test-logpy-{}", std::process::id());
-    let cfg_text = sbw_tests::cli::config_text(&prefix);
+    // a test of the log, not of timing: no overrun fault on a loaded machine
+    let cfg_text = sbw_tests::cli::relax_overruns(&sbw_tests::cli::config_text(&prefix));
     let cfg = d.join("daemon.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("run.mcap");
@@ -268,7 +269,8 @@ fn a_sigkilled_log_is_readable_to_its_last_chunk_and_recovers_into_a_complete_fi
     let py = sbw_tests::python();
     let d = sbw_tests::cli::scratch("logkill");
     let prefix = format!("sbw/test-logkill-{}", std::process::id());
-    let cfg_text = sbw_tests::cli::config_text(&prefix);
+    // a test of the log, not of timing: no overrun fault on a loaded machine
+    let cfg_text = sbw_tests::cli::relax_overruns(&sbw_tests::cli::config_text(&prefix));
     let cfg = d.join("daemon.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let log = d.join("killed.mcap");

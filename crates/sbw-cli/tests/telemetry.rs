@@ -37,9 +37,12 @@ fn tmp(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// The default configuration on `prefix`, written to a file.
+/// The default configuration on `prefix` (overrun escalation relaxed),
+/// written to a file.
 fn config(name: &str, prefix: &str, extra: &str) -> PathBuf {
-    let text = sbw_tests::cli::config_text(prefix);
+    // telemetry on the real clock, not timing: no overrun fault on a
+    // loaded machine (the simulated clock has no overruns)
+    let text = sbw_tests::cli::relax_overruns(&sbw_tests::cli::config_text(prefix));
     let p = tmp(&format!("{name}.toml"));
     std::fs::write(&p, text + extra).unwrap();
     p

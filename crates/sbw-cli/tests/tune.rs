@@ -16,13 +16,9 @@ fn sbw() -> Command {
 /// The default configuration with its own prefix and tuning setting.
 fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
     let prefix = format!("sbw/test-tune-{}-{tag}", std::process::id());
-    let text = sbw_tests::cli::config_text(&prefix)
-        .replace("tuning = true", &format!("tuning = {tuning}"))
-        // a test of tuning, not of timing: a loaded machine's overruns must
-        // not escalate to a fault (tests/daemon.rs tests the escalation)
-        .replacen("consecutive = 20 ", "consecutive = 1000000 ", 1)
-        .replacen("max_in_window = 100 ", "max_in_window = 1000 ", 1);
-    assert!(text.contains("consecutive = 1000000 "), "[overrun] relaxed");
+    // a test of tuning, not of timing
+    let text = sbw_tests::cli::relax_overruns(&sbw_tests::cli::config_text(&prefix))
+        .replace("tuning = true", &format!("tuning = {tuning}"));
     let dir = sbw_tests::cli::scratch(&format!("tune-{tag}"));
     let path = dir.join("daemon.toml");
     std::fs::write(&path, text).unwrap();

@@ -361,8 +361,9 @@ pub struct RunReport {
     /// not be sent (counted, never fatal).
     pub notify_failed: u64,
     /// The most records the consumer found waiting in its queue (the
-    /// log's and `--trace`'s; capacity ``engine::TELEMETRY_CAPACITY``) when it woke to
-    /// drain it: how close the log came to dropping.
+    /// log's and `--trace`'s; capacity `engine::TELEMETRY_CAPACITY`) at any
+    /// pop: how close the log came to dropping (on the simulated clock,
+    /// about one slice of the loop).
     pub telemetry_high_water: u64,
     /// The steering wheel's bus figures (a CAN drive).
     pub wheel_bus: Option<BusReport>,

@@ -824,7 +824,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         if over {
             // a stall counts once for the late tick and once for every
             // deadline it swallowed
-            let n = 1 + timing.skipped.min(u32::MAX as u64) as u32;
+            let n = (timing.skipped.min(u32::MAX as u64) as u32).saturating_add(1);
             self.counters.overruns += n as u64;
             self.consecutive_overruns = self.consecutive_overruns.saturating_add(n);
             self.window_overruns = self.window_overruns.saturating_add(n);
@@ -929,7 +929,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         let state_before = self.state;
         self.pending_ticks = self
             .pending_ticks
-            .saturating_add(1 + timing.skipped.min(u32::MAX as u64) as u32);
+            .saturating_add((timing.skipped.min(u32::MAX as u64) as u32).saturating_add(1));
         // the run time counts periods, skipped deadlines included (`--for`
         // is loop time, not executed ticks)
         if self

@@ -337,8 +337,10 @@ struct Channels {
 
 struct File {
     w: mcap::Writer<Out>,
-    /// The same file, for `sync_data` after each timed chunk close.
+    /// The same file, for `sync_data` after a timed chunk close.
     sync: std::fs::File,
+    /// Since the last `sync_data` (wall time).
+    synced: crate::clock::Stopwatch,
     ch: Channels,
     seq: u32,
     len: std::sync::Arc<core::sync::atomic::AtomicU64>,
@@ -458,6 +460,15 @@ impl McapLogger {
         }
         let f = std::fs::File::create(&path).map_err(|e| mcap_err(&path, e))?;
         let sync = f.try_clone().map_err(|e| mcap_err(&path, e))?;
+        // the new file's directory entry on the disk too (a power loss
+        // must not take the whole file)
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        std::fs::File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(|e| mcap_err(dir, e))?;
         let len = std::sync::Arc::new(core::sync::atomic::AtomicU64::new(0));
         let out = Counted {
             inner: std::io::BufWriter::with_capacity(256 * 1024, f),
@@ -570,6 +581,7 @@ impl McapLogger {
         self.file = Some(File {
             w,
             sync,
+            synced: crate::clock::Stopwatch::start(),
             ch,
             seq: 0,
             len,
@@ -796,14 +808,19 @@ impl McapLogger {
         if let Some(f) = self.file.as_mut() {
             if ns.saturating_sub(f.last_chunk_ns) >= close_ns {
                 f.last_chunk_ns = ns;
-                // closed, handed to the OS and on the disk: what a crash
-                // or a power loss can lose ends here
-                let closed = f.w.flush().map_err(|e| format!("closing a chunk: {e}"));
-                if let Err(e) = closed.and_then(|()| {
-                    f.sync
+                // closed and handed to the OS: what a crash can lose ends
+                // here; and on the disk (what a power loss can lose), at
+                // most once per chunk_close_s of wall time (the simulated
+                // clock runs many loop seconds per second)
+                let mut closed = f.w.flush().map_err(|e| format!("closing a chunk: {e}"));
+                if closed.is_ok() && f.synced.elapsed_s() >= self.setup.log.chunk_close_s {
+                    f.synced = crate::clock::Stopwatch::start();
+                    closed = f
+                        .sync
                         .sync_data()
-                        .map_err(|e| format!("syncing the log: {e}"))
-                }) {
+                        .map_err(|e| format!("syncing the log: {e}"));
+                }
+                if let Err(e) = closed {
                     self.stop(format!("{e}; logging stopped, control goes on"));
                 }
             }
@@ -825,8 +842,18 @@ impl McapLogger {
             return;
         }
         if let Some(mut f) = self.file.take() {
-            if let Err(e) = f.w.finish() {
-                self.stop(format!("finishing a rotated file: {e}"));
+            let done = match f.w.finish() {
+                Err(e) => Err(format!("finishing a rotated file: {e}")),
+                Ok(_) => match f.w.into_inner().inner.flush() {
+                    Err(e) => Err(format!("flushing a rotated file: {e}")),
+                    Ok(()) => f
+                        .sync
+                        .sync_data()
+                        .map_err(|e| format!("syncing a rotated file: {e}")),
+                },
+            };
+            if let Err(e) = done {
+                self.stop(e);
                 return;
             }
         }
@@ -856,7 +883,7 @@ impl McapLogger {
         }
         if self.report.error.is_some() {
             self.setup.health.stopped();
-        } else if self.file.is_none() {
+        } else {
             self.setup.health.closed();
         }
         self.report

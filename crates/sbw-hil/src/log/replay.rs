@@ -286,6 +286,8 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
             return Ok(report);
         }
     }
+    // gaps after the last step (the run ended behind the writer)
+    report.gaps += gaps.count() as u64;
     Ok(report)
 }
 
