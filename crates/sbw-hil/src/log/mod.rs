@@ -841,18 +841,8 @@ impl McapLogger {
         if !(by_size || by_time) {
             return;
         }
-        if let Some(mut f) = self.file.take() {
-            let done = match f.w.finish() {
-                Err(e) => Err(format!("finishing a rotated file: {e}")),
-                Ok(_) => match f.w.into_inner().inner.flush() {
-                    Err(e) => Err(format!("flushing a rotated file: {e}")),
-                    Ok(()) => f
-                        .sync
-                        .sync_data()
-                        .map_err(|e| format!("syncing a rotated file: {e}")),
-                },
-            };
-            if let Err(e) = done {
+        if let Some(f) = self.file.take() {
+            if let Err(e) = f.close("a rotated file") {
                 self.stop(e);
                 return;
             }
@@ -866,18 +856,8 @@ impl McapLogger {
 
     /// Writes the summary and index and closes the file.
     pub fn finish(mut self) -> LogReport {
-        if let Some(mut f) = self.file.take() {
-            let done = match f.w.finish() {
-                Err(e) => Err(format!("finishing the log: {e}")),
-                Ok(_) => match f.w.into_inner().inner.flush() {
-                    Err(e) => Err(format!("flushing the log: {e}")),
-                    Ok(()) => f
-                        .sync
-                        .sync_data()
-                        .map_err(|e| format!("syncing the log: {e}")),
-                },
-            };
-            if let Err(e) = done {
+        if let Some(f) = self.file.take() {
+            if let Err(e) = f.close("the log") {
                 self.report.error.get_or_insert(e);
             }
         }
@@ -891,6 +871,22 @@ impl McapLogger {
 }
 
 impl File {
+    /// Writes the summary and index, flushes and syncs the file (`what`
+    /// names it in the error).
+    fn close(mut self, what: &str) -> Result<(), String> {
+        self.w
+            .finish()
+            .map_err(|e| format!("finishing {what}: {e}"))?;
+        self.w
+            .into_inner()
+            .inner
+            .flush()
+            .map_err(|e| format!("flushing {what}: {e}"))?;
+        self.sync
+            .sync_data()
+            .map_err(|e| format!("syncing {what}: {e}"))
+    }
+
     /// The bytes written so far (the chunk in progress is in memory).
     fn w_len(&self) -> u64 {
         self.len.load(core::sync::atomic::Ordering::Relaxed)
