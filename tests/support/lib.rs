@@ -499,12 +499,77 @@ pub mod cli {
 
     /// A fresh, empty directory for one test's files:
     /// `<tmp>/sbw-<tag>-<pid>` (anything a previous process of the same
-    /// pid left there is removed).
-    pub fn scratch(tag: &str) -> PathBuf {
+    /// pid left there is removed), removed again when the guard drops,
+    /// unless the test is failing (then it is kept for the post-mortem and
+    /// its path printed). A guard that never drops (one kept in a
+    /// `static`) is swept by a later test process: every `<tmp>/sbw-*-<pid>`
+    /// whose process is gone is removed by the next `scratch`.
+    pub fn scratch(tag: &str) -> Scratch {
+        sweep_dead();
         let d = std::env::temp_dir().join(format!("sbw-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display()));
-        d
+        Scratch(d)
+    }
+
+    /// A test's scratch directory ([`scratch`]): a `Path` that removes
+    /// itself when dropped.
+    #[derive(Debug)]
+    pub struct Scratch(PathBuf);
+
+    impl core::ops::Deref for Scratch {
+        type Target = Path;
+        fn deref(&self) -> &Path {
+            &self.0
+        }
+    }
+
+    impl AsRef<Path> for Scratch {
+        fn as_ref(&self) -> &Path {
+            &self.0
+        }
+    }
+
+    impl AsRef<std::ffi::OsStr> for Scratch {
+        fn as_ref(&self) -> &std::ffi::OsStr {
+            self.0.as_os_str()
+        }
+    }
+
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            if std::thread::panicking() {
+                eprintln!("kept for the post-mortem: {}", self.0.display());
+            } else {
+                let _ = std::fs::remove_dir_all(&self.0);
+            }
+        }
+    }
+
+    /// Removes `<tmp>/sbw-<anything>-<pid>` directories whose process is
+    /// gone (no `/proc/<pid>`), once per process.
+    fn sweep_dead() {
+        static SWEPT: std::sync::Once = std::sync::Once::new();
+        SWEPT.call_once(|| {
+            let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else {
+                return;
+            };
+            for e in entries.flatten() {
+                let name = e.file_name();
+                let Some(name) = name.to_str() else { continue };
+                let Some(pid) = name
+                    .strip_prefix("sbw-")
+                    .and_then(|r| r.rsplit_once('-'))
+                    .and_then(|(_, pid)| pid.parse::<i32>().ok())
+                else {
+                    continue;
+                };
+                let gone = pid > 0 && !Path::new("/proc").join(pid.to_string()).exists();
+                if gone && e.file_type().is_ok_and(|t| t.is_dir()) {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        });
     }
 
     /// The built-in default configuration's text with its telemetry (and

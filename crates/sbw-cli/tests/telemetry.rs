@@ -32,7 +32,7 @@ fn prefix(name: &str) -> String {
 
 /// A file in this binary's scratch directory (one for all its tests).
 fn tmp(name: &str) -> PathBuf {
-    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    static DIR: std::sync::OnceLock<sbw_tests::cli::Scratch> = std::sync::OnceLock::new();
     DIR.get_or_init(|| sbw_tests::cli::scratch("telemetry"))
         .join(name)
 }

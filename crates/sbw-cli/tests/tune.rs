@@ -13,8 +13,9 @@ fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
 }
 
-/// The default configuration with its own prefix and tuning setting.
-fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
+/// The default configuration with its own prefix and tuning setting, in a
+/// scratch directory (the guard: the directory lives as long as it).
+fn config(tag: &str, tuning: bool) -> (sbw_tests::cli::Scratch, PathBuf, String) {
     let prefix = format!("sbw/test-tune-{}-{tag}", std::process::id());
     // a test of tuning, not of timing
     let text = sbw_tests::cli::relax_overruns(&sbw_tests::cli::config_text(&prefix))
@@ -22,7 +23,7 @@ fn config(tag: &str, tuning: bool) -> (PathBuf, String) {
     let dir = sbw_tests::cli::scratch(&format!("tune-{tag}"));
     let path = dir.join("daemon.toml");
     std::fs::write(&path, text).unwrap();
-    (path, prefix)
+    (dir, path, prefix)
 }
 
 fn daemon(cfg: &PathBuf, secs: f64) -> Child {
@@ -60,7 +61,7 @@ fn wait_for_service(prefix: &str, d: &mut Child) -> Output {
 
 #[test]
 fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
-    let (cfg, prefix) = config("on", true);
+    let (_dir, cfg, prefix) = config("on", true);
     let mut d = daemon(&cfg, 6.0);
     let list = wait_for_service(&prefix, &mut d);
     let list = text(&list.stdout);
@@ -189,7 +190,7 @@ fn a_change_is_accepted_with_its_tick_listed_logged_and_a_bad_one_refused() {
 
 #[test]
 fn a_daemon_with_tuning_disabled_refuses_every_client() {
-    let (cfg, prefix) = config("off", false);
+    let (_dir, cfg, prefix) = config("off", false);
     let mut d = daemon(&cfg, 2.5);
     // the daemon is up once its loop reports Active
     sbw_hil::clock::idle_ms(1000);
