@@ -1422,6 +1422,28 @@ fn torque_mode_delivers_the_commanded_torque_one_period_later() {
 // ---------------------------------------------------------------------
 
 #[test]
+fn a_partial_control_section_keeps_the_defaults_of_the_keys_it_does_not_give() {
+    // issue 13, item 9: docs/daemon.md says sections are optional; a
+    // section may give any of its keys (an unknown one is still refused)
+    let base = sbw_hil::config::DEFAULT_CONFIG;
+    let from = "# [control.envelope]\n# max_torque = 15.0";
+    assert!(base.contains(from), "the default's commented envelope");
+    let text = base.replacen(from, "[control.envelope]\nslew_rate = 400.0", 1);
+    let cfg = sbw_hil::config::DaemonConfig::parse(&text, "partial.toml", Path::new("."))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let want = sbw_control::envelope::EnvelopeParams {
+        slew_rate: 400.0,
+        ..Default::default()
+    };
+    assert_eq!(cfg.control.envelope, want);
+    let text = base.replacen(from, "[control.envelope]\nslew_rat = 400.0", 1);
+    let e = sbw_hil::config::DaemonConfig::parse(&text, "partial.toml", Path::new("."))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("slew_rat") && e.contains("unknown field"), "{e}");
+}
+
+#[test]
 fn configuration_errors_name_file_key_value_and_range() {
     let base = sbw_hil::config::DEFAULT_CONFIG;
     let edits: [(&str, &str, &[&str]); 8] = [

@@ -43,7 +43,7 @@ pub enum Scheduling {
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct FixedGains {
     /// k_feel.
@@ -66,7 +66,7 @@ impl Default for FixedGains {
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct TorqueLoopTuning {
     /// Horizon of the integral weight, s (Bryson: max integral =

@@ -62,7 +62,7 @@ pub const MAX_RAMP_TIME: f64 = 10.0;
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct EnvelopeParams {
     /// Absolute torque limit, Nm.

@@ -40,7 +40,7 @@ use sbw_model::ParamError;
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct CompensationParams {
     /// Whether the compensation torques are added.

@@ -169,7 +169,7 @@ pub enum TorqueSample {
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct ObserverTuning {
     /// Encoder counts per motor turn (quadrature edges; an ODrive with a

@@ -52,7 +52,7 @@ pub const CELLS: usize = 3;
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct Schedule {
     /// The three cells in ascending speed.

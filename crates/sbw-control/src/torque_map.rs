@@ -21,7 +21,7 @@ use sbw_model::ParamError;
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct TorqueMapParams {
     /// k_beta, 1/(km/h)^3 (negative: torque rises with speed).

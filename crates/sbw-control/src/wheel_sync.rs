@@ -79,7 +79,7 @@ pub const NA: usize = NX + 1;
 #[cfg_attr(
     feature = "serde",
     derive(serde::Serialize, serde::Deserialize),
-    serde(deny_unknown_fields)
+    serde(deny_unknown_fields, default)
 )]
 pub struct WheelSyncTuning {
     /// Largest acceptable road-wheel angle error, deg.
