@@ -361,6 +361,45 @@ fn input_files_that_are_devices_fifos_or_too_large_are_refused_unread() {
 }
 
 #[test]
+fn paths_and_files_are_not_trusted() {
+    // issue 13, item 10: a run's name names output files, so a path in it
+    // is refused; a file that is not TOML is reported by line and column,
+    // never echoed (a preset path may name any file)
+    let dir = scratch("cli-paths");
+    let sc = write(
+        &dir,
+        "evil.toml",
+        "[[run]]\nname = \"../../evil\"\nspeed_kmh = 80.0\nduration_s = 1.0\n\
+         input = { kind = \"step\", amplitude_deg = 15.0, start_s = 0.5, rise_s = 0.05 }\n",
+    );
+    let out = sbw().args(["sim", s(&sc)]).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("run[0].name") && err.contains("../../evil"),
+        "{err}"
+    );
+    let secret = write(&dir, "secret", "root:S3CRET-HASH:19000:0:99999:7:::\n");
+    let cfg = write(
+        &dir,
+        "leak.toml",
+        &sbw_hil::config::DEFAULT_CONFIG.replacen(
+            "preset = \"passenger\"",
+            &format!("preset = {:?}", secret.display().to_string()),
+            1,
+        ),
+    );
+    let out = sbw().args(["config", "check", s(&cfg)]).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("preset") && err.contains("line 1, column"),
+        "{err}"
+    );
+    assert!(!err.contains("S3CRET") && !err.contains("19000"), "{err}");
+}
+
+#[test]
 fn a_scenario_says_which_settings_it_overrides() {
     let dir = scratch("cli-overrides");
     let sc = scenario(&dir, "ok.toml", "");

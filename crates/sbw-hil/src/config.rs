@@ -613,7 +613,7 @@ impl DaemonConfig {
         let mut cfg: DaemonConfig = toml::from_str(text).map_err(|e| ConfigError {
             source_name: source.to_string(),
             key: "(file)".to_string(),
-            message: e.to_string().trim_end().to_string(),
+            message: crate::input::toml_error(text, &e),
         })?;
         if !crate::preset::BUILTIN_PRESETS
             .iter()

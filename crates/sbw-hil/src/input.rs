@@ -85,6 +85,26 @@ pub fn read_text(path: &Path) -> Result<String, InputError> {
     Ok(String::from_utf8(bytes)?)
 }
 
+/// A TOML parse error of `text` as `line L, column C: message`: where and
+/// what, never the file's contents (the file may be any file a path
+/// names, `/etc/shadow` included).
+pub fn toml_error(text: &str, e: &toml::de::Error) -> String {
+    // the error without the input renders its message and the key path
+    // (`in \`driver\``) but not the offending line
+    let mut bare = e.clone();
+    bare.set_input(None);
+    let msg = bare.to_string().trim_end().replace('\n', "; ");
+    match e.span() {
+        Some(span) => {
+            let before = text.get(..span.start.min(text.len())).unwrap_or("");
+            let line = before.matches('\n').count() + 1;
+            let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+            format!("line {line}, column {column}: {msg}")
+        }
+        None => msg,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,5 +144,14 @@ mod tests {
             Err(InputError::Io(_))
         ));
         let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_toml_error_says_where_and_what_but_never_echoes_the_file() {
+        let text = "a = 1\nsecret:x:19000:0:99999:7:::\n";
+        let e = toml::from_str::<toml::Table>(text).unwrap_err();
+        let m = toml_error(text, &e);
+        assert!(m.starts_with("line 2, column "), "{m}");
+        assert!(!m.contains("secret") && !m.contains("19000"), "{m}");
     }
 }

@@ -61,7 +61,7 @@ pub enum PresetError {
 pub fn parse_preset(text: &str, source_name: &str) -> Result<Params, PresetError> {
     let params: Params = toml::from_str(text).map_err(|e| PresetError::Parse {
         source_name: source_name.to_string(),
-        message: e.to_string().trim_end().to_string(),
+        message: crate::input::toml_error(text, &e),
     })?;
     params.validate().map_err(|error| PresetError::Invalid {
         source_name: source_name.to_string(),

@@ -212,6 +212,23 @@ fn err(source: &str, key: impl Into<String>, message: impl Into<String>) -> Scen
 impl RunSpec {
     fn validate(&self, source: &str, ix: usize) -> Result<(), ScenarioError> {
         let k = |f: &str| format!("run[{ix}].{f}");
+        // a run's name becomes a file name (`--out`, `--plot`): no path
+        let ok = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
+        if self.name.is_empty()
+            || self.name.len() > 64
+            || self.name.starts_with('.')
+            || !self.name.chars().all(ok)
+        {
+            return Err(err(
+                source,
+                k("name"),
+                format!(
+                    "value {:?} is not allowed: expected 1 to 64 characters of A-Z a-z 0-9 _ - ., \
+                     not starting with '.' (a run's name names its output files)",
+                    self.name
+                ),
+            ));
+        }
         check_range(source, k("speed_kmh"), self.speed_kmh, MIN_KMH, V_MAX_KMH)?;
         check_range(source, k("mu"), self.mu, 0.05, 2.0)?;
         check_range(source, k("duration_s"), self.duration_s, 1e-3, 3600.0)?;
@@ -297,8 +314,8 @@ impl Expect {
 impl Study {
     /// Parses and validates study text.
     pub fn parse(text: &str, source: &str, dir: &Path) -> Result<Study, ScenarioError> {
-        let raw: RawStudy =
-            toml::from_str(text).map_err(|e| err(source, "(file)", e.to_string().trim_end()))?;
+        let raw: RawStudy = toml::from_str(text)
+            .map_err(|e| err(source, "(file)", sbw_hil::input::toml_error(text, &e)))?;
         if raw.run.is_empty() {
             return Err(err(source, "run", "at least one [[run]] is required"));
         }
