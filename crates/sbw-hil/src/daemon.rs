@@ -590,10 +590,30 @@ fn open_trace(
     .transpose()
 }
 
-fn trace_row<W: std::io::Write>(t: &mut Option<TraceWriter<W>>, r: &TickRecord) {
-    if let Some(t) = t {
-        t.row(r);
+/// Drains the record queue into the trace and the log (the consumer's
+/// work, on either clock): the records taken; `high_water` keeps the most
+/// that were waiting at any pop (the queue fills during a slow drain, not
+/// only while the consumer sleeps).
+fn drain_records<W: std::io::Write>(
+    q: &mut rtrb::Consumer<TickRecord>,
+    trace: &mut Option<TraceWriter<W>>,
+    log: &mut Option<crate::log::McapLogger>,
+    high_water: &mut u64,
+) -> u64 {
+    let mut n = 0;
+    while let Ok(r) = {
+        *high_water = (*high_water).max(q.slots() as u64);
+        q.pop()
+    } {
+        if let Some(t) = trace.as_mut() {
+            t.row(&r);
+        }
+        if let Some(l) = log.as_mut() {
+            l.record(&r);
+        }
+        n += 1;
     }
+    n
 }
 
 /// Runs the same loop on the simulated clock on the calling thread, as fast
@@ -670,14 +690,12 @@ pub fn run_simulated_logged(
             }
             events.push(e);
         }
-        high_water = high_water.max(consumers.telemetry.slots() as u64);
-        while let Ok(r) = consumers.telemetry.pop() {
-            trace_row(&mut trace, &r);
-            if let Some(l) = &mut log {
-                l.record(&r);
-            }
-            received += 1;
-        }
+        received += drain_records(
+            &mut consumers.telemetry,
+            &mut trace,
+            &mut log,
+            &mut high_water,
+        );
         if let (Some(p), Some(q)) = (&mut publisher, &mut consumers.publish) {
             p.publish_batch(q, || stats.summary());
         }
@@ -985,6 +1003,14 @@ pub fn run_logged(
                     notify_errors += 1;
                 }
             };
+            // the designs of applied tuning changes, for the log
+            let log_designs = |log: &mut Option<crate::log::McapLogger>| {
+                while let Ok((c, cfg)) = design_rx.try_recv() {
+                    if let Some(l) = log.as_mut() {
+                        l.design(c.generation, c.tick, &cfg, c.key, &c.to);
+                    }
+                }
+            };
             loop {
                 let finished = done.load(Ordering::SeqCst);
                 if let (Some(t), Some((every, f))) = (next_report, &on_stats) {
@@ -996,11 +1022,7 @@ pub fn run_logged(
                 if let Some(l) = &mut log {
                     l.set_timing(stats.summary());
                 }
-                while let Ok((c, cfg)) = design_rx.try_recv() {
-                    if let Some(l) = &mut log {
-                        l.design(c.generation, c.tick, &cfg, c.key, &c.to);
-                    }
-                }
+                log_designs(&mut log);
                 while let Ok(e) = events.pop() {
                     on_event(&e);
                     if let Some(l) = &mut log {
@@ -1022,25 +1044,10 @@ pub fn run_logged(
                     }
                     evs.push(e);
                 }
-                // the most waiting at any pop (the queue fills during a
-                // slow drain, not only while the thread sleeps)
-                while let Ok(r) = {
-                    high_water = high_water.max(telemetry.slots() as u64);
-                    telemetry.pop()
-                } {
-                    trace_row(&mut trace, &r);
-                    if let Some(l) = &mut log {
-                        l.record(&r);
-                    }
-                    got += 1;
-                }
+                got += drain_records(&mut telemetry, &mut trace, &mut log, &mut high_water);
                 if finished {
                     // a change the tuning thread sent as the loop ended
-                    while let Ok((c, cfg)) = design_rx.try_recv() {
-                        if let Some(l) = &mut log {
-                            l.design(c.generation, c.tick, &cfg, c.key, &c.to);
-                        }
-                    }
+                    log_designs(&mut log);
                     break;
                 }
                 crate::clock::idle_ms(20);

@@ -874,6 +874,18 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         }
     }
 
+    /// Ends the run at once from inside a tick (a lost drive): the stop,
+    /// then the tick counted and its record, which carries the counters
+    /// with this tick in them, as every record does.
+    fn stop_now_and_end_tick(&mut self) -> Flow {
+        self.stop_now();
+        self.tick += 1;
+        self.counters.ticks += 1;
+        self.rec.state_after = self.state as u8;
+        self.push_record();
+        Flow::Done
+    }
+
     /// Publishes this tick's record (built in place in `self.rec`): a copy
     /// into the queue when there is one.
     fn push_record(&mut self) {
@@ -1017,12 +1029,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                     },
                     _ => Reason::SteeringWheelLost,
                 });
-                self.stop_now();
-                self.tick += 1;
-                self.counters.ticks += 1;
-                self.rec.state_after = self.state as u8;
-                self.push_record();
-                return Flow::Done;
+                return self.stop_now_and_end_tick();
             }
             Health::Stale(_) => self.counters.wheel_stale += 1,
             Health::Fresh => self.wheel_seen = Some(self.wheel_sample.measured_at),
@@ -1158,12 +1165,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         self.rec.wheel_command = self.wheel_command;
         if self.wheel.write(now, self.wheel_command).is_err() {
             self.fault(Reason::SteeringWheelLost);
-            self.stop_now();
-            self.tick += 1;
-            self.counters.ticks += 1;
-            self.rec.state_after = self.state as u8;
-            self.push_record();
-            return Flow::Done;
+            return self.stop_now_and_end_tick();
         }
         if let Some(cmd) = self.rec.axle_command {
             if self.axle.write(now, cmd).is_err() {
