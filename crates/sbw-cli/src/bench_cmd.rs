@@ -139,7 +139,17 @@ fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
     // measure, do not stop: the benchmark reports overruns instead
     cfg.overrun.consecutive = u32::MAX;
     cfg.overrun.max_in_window = cfg.overrun.window_ticks;
-    let report = sbw_hil::daemon::run(&cfg, Some(seconds), |_| {}, None, |_| Ok(()), None, |_| {})?;
+    let report = sbw_hil::daemon::run(
+        &cfg,
+        Some(seconds),
+        |_| {},
+        None,
+        |_| Ok(()),
+        None,
+        |_| {},
+        None,
+        None,
+    )?;
     let cycles = (seconds * 1000.0 / cfg.period_ms).round() as u64;
     let interval_us = (cfg.period_ms * 1000.0).round() as u64;
     let ct = std::process::Command::new("cyclictest")
@@ -354,7 +364,7 @@ fn bench_log(
     let mut live = cfg.clone();
     live.log.enabled = true;
     live.log.path = dir.join("live.mcap").display().to_string();
-    let r = sbw_hil::daemon::run_logged(
+    let r = sbw_hil::daemon::run(
         &live,
         Some(seconds),
         |_| {},

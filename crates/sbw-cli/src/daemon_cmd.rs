@@ -185,7 +185,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             });
             (every, f)
         });
-    let result = daemon::run_logged(
+    let result = daemon::run(
         &cfg,
         run_for,
         |e| match e.reason {

@@ -834,34 +834,12 @@ pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 /// every `every_s` seconds, read lock-free from the loop's histograms;
 /// `on_telemetry` is called once, before the loop starts, with the
 /// telemetry's state (a publisher that could not open is reported there
-/// and the run goes on without telemetry).
+/// and the run goes on without telemetry). With `[log] enabled` the
+/// `sbw-log` thread writes the MCAP log: `config_file` is the file the
+/// configuration came from (attached), `on_log_error` is called once when
+/// logging stops on an error.
 #[allow(clippy::too_many_arguments)] // one call site per front end; each argument is a hook
 pub fn run(
-    cfg: &DaemonConfig,
-    run_for: Option<f64>,
-    on_event: impl Fn(&Event) + Send + 'static,
-    on_stats: Option<(f64, StatsCallback)>,
-    on_rt_status: impl FnOnce(&crate::rt::RtStatus) -> Result<(), String> + Send + 'static,
-    trace: Option<&std::path::Path>,
-    on_telemetry: impl FnOnce(&TelemetryReport),
-) -> Result<RunReport, DaemonError> {
-    run_logged(
-        cfg,
-        run_for,
-        on_event,
-        on_stats,
-        on_rt_status,
-        trace,
-        on_telemetry,
-        None,
-        None,
-    )
-}
-
-/// [`run`] with the configuration file's path for the log's attachment
-/// (`[log] enabled`: the `sbw-log` thread writes the MCAP log).
-#[allow(clippy::too_many_arguments)] // as `run`
-pub fn run_logged(
     cfg: &DaemonConfig,
     run_for: Option<f64>,
     on_event: impl Fn(&Event) + Send + 'static,
