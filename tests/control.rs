@@ -561,3 +561,146 @@ fn a_new_design_swapped_in_keeps_the_state_and_the_torque_continuous() {
     );
     assert_eq!(c.config(), &tuned);
 }
+
+// ---------------------------------------------------------------------
+// The virtual end stop (issue 13, item 7)
+// ---------------------------------------------------------------------
+
+/// The lock angle and the angle where the stop zone begins, rad.
+fn stop_zone(cfg: &ControlConfig) -> (f64, f64) {
+    let lock = cfg.max_wheel_angle_deg.to_radians();
+    let width = (cfg.envelope.max_torque / cfg.end_stop.stiffness_nm_per_deg).to_radians();
+    (lock, lock - width)
+}
+
+#[test]
+fn beyond_the_lock_the_end_stop_holds_at_max_torque_whatever_the_speed_limit() {
+    let p = preset("passenger");
+    let cfg = ControlConfig::default();
+    let (lock, _) = stop_zone(&cfg);
+    let max = cfg.envelope.max_torque;
+    // the speed limit at 0 km/h (8 Nm) is below max_torque: the stop's
+    // authority is max_torque
+    assert!(cfg.envelope.limit_at(0.0) < max);
+    for kmh in [0.0, 40.0, 120.0] {
+        for past_deg in [1.0, 50.0, 1000.0] {
+            for sign in [1.0, -1.0] {
+                let mut c = Controller::new(&p, &cfg, DT).unwrap();
+                let angle = sign * (lock + f64::to_radians(past_deg));
+                let mut i = inputs(angle, kmh, 0.0, 0.0);
+                i.front_axle.motor_angle = angle / p.steering_ratio;
+                // from rest the slew limit needs max / slew_step ticks
+                let ticks = (max / c.envelope().slew_step()).ceil() as usize + 1;
+                let mut o = c.step(&i);
+                for _ in 0..ticks {
+                    o = c.step(&i);
+                    assert!(
+                        o.faults.is_empty(),
+                        "{kmh} km/h, {past_deg} deg: {:?}",
+                        o.faults
+                    );
+                    assert!(o.motor_torque * sign <= 0.0, "pushes towards centre");
+                }
+                assert_eq!(
+                    o.motor_torque,
+                    -sign * max,
+                    "{kmh} km/h, {past_deg} deg past"
+                );
+                assert!(o.end_stop * sign < 0.0);
+            }
+        }
+    }
+}
+
+#[test]
+fn outside_the_stop_zone_the_end_stop_changes_nothing_to_the_bit() {
+    // a sweep to just short of the zone, at three speeds: enabled and
+    // disabled controllers give identical outputs
+    let p = preset("passenger");
+    let on = ControlConfig::default();
+    let off = ControlConfig {
+        end_stop: sbw_control::config::EndStop {
+            enabled: false,
+            ..on.end_stop
+        },
+        ..on
+    };
+    let (_, begin) = stop_zone(&on);
+    for kmh in [0.0, 40.0, 120.0] {
+        let mut a = Controller::new(&p, &on, DT).unwrap();
+        let mut b = Controller::new(&p, &off, DT).unwrap();
+        for k in 0..4000 {
+            let angle = 0.999 * begin * libm::sin(k as f64 * DT * 2.0);
+            let i = inputs(angle, kmh, 1.0, 3.0);
+            let (oa, ob) = (a.step(&i), b.step(&i));
+            assert_eq!(oa, ob, "tick {k} at {kmh} km/h");
+            assert_eq!(oa.end_stop, 0.0, "tick {k} at {kmh} km/h");
+        }
+    }
+}
+
+#[test]
+fn the_end_stop_is_not_faded_in() {
+    // torque_scale 0 (the first fade-in tick) scales the feel law, not the
+    // stop: the same angles give the same stop demand and the wheel is held
+    let p = preset("passenger");
+    let cfg = ControlConfig::default();
+    let (lock, begin) = stop_zone(&cfg);
+    let mut faded = Controller::new(&p, &cfg, DT).unwrap();
+    let mut full = Controller::new(&p, &cfg, DT).unwrap();
+    let mut last = 0.0;
+    // a sweep from the zone's start to past the lock, then held there
+    for k in 0..1100 {
+        let angle = begin + (lock + 0.2 - begin) * (k.min(1000) as f64 / 1000.0);
+        let mut i = inputs(angle, 40.0, 0.0, 0.0);
+        let full_o = full.step(&i);
+        i.torque_scale = 0.0;
+        let o = faded.step(&i);
+        assert_eq!(o.end_stop, full_o.end_stop, "tick {k}");
+        assert!(o.faults.is_empty());
+        last = o.motor_torque;
+    }
+    assert_eq!(last, -cfg.envelope.max_torque);
+}
+
+#[test]
+fn an_end_stop_zone_wider_than_the_lock_is_refused_by_name() {
+    let p = preset("passenger");
+    let mut cfg = ControlConfig::default();
+    // 15 Nm at 0.01 Nm/deg needs 1500 deg, beyond the 450 deg lock
+    cfg.end_stop.stiffness_nm_per_deg = 0.01;
+    let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
+    assert!(e.contains("end_stop.stiffness_nm_per_deg"), "{e}");
+    assert!(e.contains("0.01"), "{e}");
+    cfg.end_stop.stiffness_nm_per_deg = 1.0;
+    cfg.end_stop.damping_nm_s_per_deg = 2.0;
+    let e = Controller::new(&p, &cfg, DT).unwrap_err().to_string();
+    assert!(e.contains("end_stop.damping_nm_s_per_deg"), "{e}");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+
+    /// Any angle, inside or far beyond the lock, at any speed: within
+    /// max_torque, slewed, no fault (an out-of-range angle is held, not a
+    /// reason to let go).
+    #[test]
+    fn any_angle_stays_within_max_torque_and_slew_and_never_faults(
+        seq in proptest::collection::vec((-20.0f64..20.0, 0.0f64..200.0), 1..400),
+    ) {
+        let p = preset("passenger");
+        let cfg = ControlConfig::default();
+        let mut c = Controller::new(&p, &cfg, DT).unwrap();
+        let slew = c.envelope().slew_step();
+        let mut prev = 0.0;
+        for (angle, kmh) in seq {
+            let mut i = inputs(angle, kmh, 0.0, 0.0);
+            i.front_axle.motor_angle = angle / p.steering_ratio;
+            let o = c.step(&i);
+            prop_assert!(o.motor_torque.abs() <= cfg.envelope.max_torque);
+            prop_assert!((o.motor_torque - prev).abs() <= slew * (1.0 + 1e-12));
+            prop_assert!(o.faults.is_empty(), "{:?}", o.faults);
+            prev = o.motor_torque;
+        }
+    }
+}

@@ -1993,3 +1993,109 @@ fn missed_deadlines_saturate_the_default_wheel_sync_and_not_a_softer_tuning() {
         }
     }
 }
+
+// ---------------------------------------------------------------------
+// The end stop on the simulated wheel (issue 13, item 7)
+// ---------------------------------------------------------------------
+
+/// The default configuration at 40 km/h with the driver's input `input`.
+fn at_40_with(input: sbw_hil::backend::sim::driver::Profile) -> DaemonConfig {
+    let mut cfg = cfg();
+    cfg.speed_kmh = 40.0;
+    cfg.driver.input = input;
+    cfg
+}
+
+#[test]
+fn a_hand_torque_in_the_fade_in_ends_held_at_the_end_stop_as_after_it() {
+    use sbw_hil::backend::sim::driver::Profile;
+    // 10 Nm from 0.1 s (inside the 0.5 s fade-in, when the feel torque is
+    // still small and the wheel runs into the stop) and from 1 s (after
+    // it): 10 Nm is below max_torque (15 Nm), so the end stop, which
+    // reaches max_torque at the lock, holds the wheel short of it in both
+    let lock = cfg().control.max_wheel_angle_deg.to_radians();
+    for start in [0.1, 1.0] {
+        let cfg = at_40_with(Profile::HandTorque {
+            points: vec![[0.0, 0.0], [start, 0.0], [start + 0.1, 10.0]],
+        });
+        assert!(cfg.fade_in_s > start || start >= 1.0);
+        let (mut e, mut c) = started(&cfg, Some(6.0));
+        let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+        assert_eq!(
+            e.exit_reason(),
+            Some(Reason::DurationElapsed),
+            "10 Nm from {start} s: {:?}",
+            path(&r.events)
+        );
+        // it reached the stop zone, and was held short of the lock for
+        // the last second of the run
+        let peak = r
+            .records
+            .iter()
+            .map(|x| x.wheel.position.abs())
+            .fold(0.0, f64::max);
+        assert!(
+            peak > lock - 15f64.to_radians(),
+            "from {start} s: peak {peak} rad"
+        );
+        let last_s = r
+            .records
+            .iter()
+            .filter(|x| x.stepped && x.tick >= 5000 && x.tick < 6000);
+        for x in last_s {
+            assert!(
+                x.wheel.position.abs() < lock,
+                "from {start} s, tick {}: {} rad",
+                x.tick,
+                x.wheel.position
+            );
+        }
+    }
+}
+
+#[test]
+fn a_wheel_pushed_past_the_lock_is_held_at_max_torque_not_let_go() {
+    use sbw_hil::backend::sim::driver::Profile;
+    // the driver's stiff arm turns the wheel 30 deg past the 450 deg lock
+    // at 200 deg/s and holds it there: the controller pushes back with the
+    // whole max_torque and never faults (it used to latch OUT_OF_RANGE at
+    // the lock and ramp to zero: a limp wheel exactly when it is out of
+    // range)
+    let cfg = at_40_with(Profile::Ramp {
+        rate_deg_s: 200.0,
+        max_deg: 480.0,
+        start_s: 0.6,
+    });
+    let lock = cfg.control.max_wheel_angle_deg.to_radians();
+    let max = cfg.control.envelope.max_torque;
+    let (mut e, mut c) = started(&cfg, Some(4.5));
+    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(
+        e.exit_reason(),
+        Some(Reason::DurationElapsed),
+        "{:?}",
+        path(&r.events)
+    );
+    let stop = event_to(&r.events, State::Stopping).tick;
+    let beyond: Vec<&TickRecord> = r
+        .records
+        .iter()
+        .filter(|x| x.stepped && x.tick < stop && x.wheel.position > lock)
+        .collect();
+    // 30 deg at 200 deg/s, then held until 4.5 s: well over a second
+    assert!(
+        beyond.len() > 1000,
+        "{} ticks beyond the lock",
+        beyond.len()
+    );
+    for x in &beyond {
+        assert!(x.outputs.faults.is_empty());
+        assert!(x.outputs.motor_torque < 0.0, "tick {}: pushes back", x.tick);
+    }
+    // once the slew has reached it, the whole max_torque
+    let slew_ticks =
+        (max / (cfg.control.envelope.slew_rate * cfg.period_ms * 1e-3)).ceil() as usize;
+    for x in &beyond[slew_ticks..] {
+        assert_eq!(x.outputs.motor_torque, -max, "tick {}", x.tick);
+    }
+}

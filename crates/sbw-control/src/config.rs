@@ -82,6 +82,40 @@ impl Default for TorqueLoopTuning {
     }
 }
 
+/// The virtual end stop near the lock angle ([`ControlConfig::max_wheel_angle_deg`]):
+/// a stiff, damped torque that rises from zero `max_torque / stiffness`
+/// before the lock to the envelope's full `max_torque` at it, with the
+/// envelope's `max_torque` as its authority whatever the speed-dependent
+/// limit, and not faded in at start. An angle beyond the lock holds the
+/// wheel at full torque instead of faulting (docs/safety.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields, default)
+)]
+pub struct EndStop {
+    /// Whether the end stop acts.
+    pub enabled: bool,
+    /// Stiffness, Nm/deg.
+    pub stiffness_nm_per_deg: f64,
+    /// Damping inside the stop zone, Nm s/deg.
+    pub damping_nm_s_per_deg: f64,
+}
+
+impl Default for EndStop {
+    /// 1 Nm/deg: the default 15 Nm in the last 15 deg before the lock.
+    /// 0.04 Nm s/deg (2.3 Nm s/rad): a damping ratio of about 0.7 with the
+    /// passenger preset's 0.045 kg m^2 wheel (`c = 2 zeta sqrt(k J)`).
+    fn default() -> Self {
+        EndStop {
+            enabled: true,
+            stiffness_nm_per_deg: 1.0,
+            damping_nm_s_per_deg: 0.04,
+        }
+    }
+}
+
 /// The full controller configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(
@@ -118,8 +152,11 @@ pub struct ControlConfig {
     pub observer: ObserverTuning,
     /// Output safety envelope.
     pub envelope: EnvelopeParams,
-    /// Largest physically possible steering-wheel angle, deg (the paper's
-    /// 405); beyond it the angle input is a fault.
+    /// The virtual end stop before the lock angle.
+    pub end_stop: EndStop,
+    /// The lock angle: the largest steering-wheel angle, deg (the paper's
+    /// 405). The law sees the angle clamped to it; beyond it the end stop
+    /// holds the wheel at full torque (not a fault).
     pub max_wheel_angle_deg: f64,
     /// Largest plausible motor current magnitude, A; beyond it a fault.
     pub max_current: f64,
@@ -146,6 +183,7 @@ impl Default for ControlConfig {
             front_axle_actuation: Actuation::Voltage,
             observer: ObserverTuning::default(),
             envelope: EnvelopeParams::default(),
+            end_stop: EndStop::default(),
             max_wheel_angle_deg: 450.0,
             max_current: 500.0,
         }
@@ -177,6 +215,20 @@ impl ControlConfig {
         self.observer.validate()?;
         self.envelope.validate()?;
         ParamError::range("max_wheel_angle_deg", self.max_wheel_angle_deg, 1.0, 3600.0)?;
+        let e = &self.end_stop;
+        // the stop zone (max_torque / stiffness) must fit inside the lock
+        ParamError::range(
+            "end_stop.stiffness_nm_per_deg",
+            e.stiffness_nm_per_deg,
+            self.envelope.max_torque / self.max_wheel_angle_deg,
+            100.0,
+        )?;
+        ParamError::range(
+            "end_stop.damping_nm_s_per_deg",
+            e.damping_nm_s_per_deg,
+            0.0,
+            1.0,
+        )?;
         ParamError::range("max_current", self.max_current, 1.0, MAX_PLAUSIBLE_CURRENT)?;
         Ok(())
     }

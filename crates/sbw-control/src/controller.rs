@@ -191,6 +191,10 @@ pub struct Outputs {
     /// The gap was longer than [`MAX_GAP_TICKS`]: filters and observer
     /// restarted from this tick's measurement.
     pub restarted: bool,
+    /// The end stop's torque demand this tick, Nm, motor sign (zero away
+    /// from the lock); included in `motor_torque`.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub end_stop: f64,
 }
 
 /// Everything designed from the parameters and the configuration.
@@ -566,9 +570,11 @@ impl Controller {
         } else {
             0.0
         };
-        let (motor_torque, env) = s
-            .envelope
-            .step(&d.envelope, -terms.tau_total * scale, v, ramp);
+        // the end stop is not faded in: it holds from the first tick
+        let stop = end_stop(d, inp.steering_angle, dr.rate);
+        let (motor_torque, env) =
+            s.envelope
+                .step_with_hold(&d.envelope, -terms.tau_total * scale, stop, v, ramp);
         let sw = &d.params.steering_wheel;
         let (steering_voltage, tl_sat) = match d.cfg.actuation {
             Actuation::Voltage => s.torque_loop.step(
@@ -639,14 +645,42 @@ impl Controller {
             torque_loop_saturated: tl_sat,
             wheel_sync_saturated: ws_sat,
             restarted,
+            end_stop: stop,
         };
         self.last
     }
 }
 
+/// The virtual end stop's torque demand, Nm, motor sign, at the (clamped)
+/// steering angle `angle` and rate `rate`, rad and rad/s: zero until
+/// `max_torque / stiffness` before the lock; inside, a spring that reaches
+/// `max_torque` at the lock plus a damper on the rate (both pushing back
+/// towards centre). Finite for finite inputs; zero when disabled.
+pub fn end_stop(d: &Design, angle: f64, rate: f64) -> f64 {
+    let e = &d.cfg.end_stop;
+    if !e.enabled {
+        return 0.0;
+    }
+    let deg = 180.0 / core::f64::consts::PI;
+    let max = d.cfg.envelope.max_torque;
+    let lock = d.cfg.max_wheel_angle_deg / deg;
+    let begin = lock - max / (e.stiffness_nm_per_deg * deg);
+    let excess = libm::fabs(angle) - begin;
+    if excess.is_nan() || excess <= 0.0 {
+        return 0.0;
+    }
+    // the spring as a fraction of the zone: exactly max_torque at the lock
+    let spring = max * (excess / (lock - begin));
+    let c = e.damping_nm_s_per_deg * deg;
+    let rate = if rate.is_finite() { rate } else { 0.0 };
+    -libm::copysign(spring, angle) - c * rate
+}
+
 /// Checks and sanitizes inputs: a non-finite value is replaced by the last
 /// good one and raises [`Faults::NON_FINITE`]; a finite value outside its
-/// physical range is clamped to it and raises [`Faults::OUT_OF_RANGE`]. A
+/// physical range is clamped to it and raises [`Faults::OUT_OF_RANGE`],
+/// except the steering angle, which is clamped to the lock without a fault
+/// (the end stop holds it; [`end_stop`]). A
 /// front-axle sample that is not fresh is replaced by the last good one
 /// without a fault (its status says so). Only sanitized values reach the
 /// filters, the observer and the integrators, so one wild sample cannot
@@ -666,6 +700,11 @@ fn sanitize(d: &Design, s: &mut ControllerState, i: &Inputs) -> Inputs {
     let g = s.last_good;
     let max_angle = d.cfg.max_wheel_angle_deg.to_radians();
     let max_i = d.cfg.max_current;
+    // the steering angle beyond the lock is clamped without a fault: the
+    // end stop holds the wheel there (a jump is the engine's AngleJump)
+    if out.steering_angle.is_finite() {
+        out.steering_angle = out.steering_angle.clamp(-max_angle, max_angle);
+    }
     fix(
         &mut out.steering_angle,
         g.steering_angle,

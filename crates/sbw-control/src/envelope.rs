@@ -3,7 +3,9 @@
 //! tick, and a ramp to zero on request or on a fault.
 //!
 //! The output is always within `max_torque` and never moves by more than
-//! the slew step in a tick. The speed-dependent limit is itself slewed: when
+//! the slew step in a tick. A demand is clipped to the speed-dependent
+//! limit; a hold torque (the virtual end stop) adds to it with authority up
+//! to `max_torque`. The speed-dependent limit is itself slewed: when
 //! the speed reading drops (a real car does not, a sensor can), the limit in
 //! force follows at the slew rate, so bound and rate limit never conflict. A non-finite demand
 //! never reaches the output: the envelope ramps the last safe output
@@ -189,6 +191,19 @@ impl EnvelopeState {
         v_kmh: f64,
         ramp: bool,
     ) -> (f64, EnvelopeReport) {
+        self.step_with_hold(e, demand, 0.0, v_kmh, ramp)
+    }
+
+    /// [`Envelope::step_with_hold`] with the parameters of `e` on this state.
+    #[inline]
+    pub fn step_with_hold(
+        &mut self,
+        e: &Envelope,
+        demand: f64,
+        hold: f64,
+        v_kmh: f64,
+        ramp: bool,
+    ) -> (f64, EnvelopeReport) {
         let mut rep = EnvelopeReport::default();
         let s = e.slew_step();
         let target = e.p.limit_at(v_kmh);
@@ -201,23 +216,49 @@ impl EnvelopeState {
             } else {
                 self.out - libm::copysign(s, self.out)
             };
-            // the limit in force still applies while ramping
-            self.out = next.clamp(-self.limit, self.limit);
+            // the limit in force still applies while ramping (the larger
+            // max_torque while an output held past it by the end stop
+            // comes down, so the ramp never jumps)
+            let bound = if self.out.abs() > self.limit {
+                e.p.max_torque
+            } else {
+                self.limit
+            };
+            self.out = next.clamp(-bound, bound);
             return (self.out, rep);
         }
         let lim = self.limit;
         let clipped = demand.clamp(-lim, lim);
         rep.saturated = clipped != demand;
-        let delta = clipped - self.out;
+        // a finite hold (the end stop) adds to the clipped demand with
+        // authority up to max_torque; a non-finite one is no hold
+        let hold = if hold.is_finite() { hold } else { 0.0 };
+        let max = e.p.max_torque;
+        let wanted = if hold == 0.0 {
+            clipped
+        } else {
+            let w = (clipped + hold).clamp(-max, max);
+            rep.saturated |= w != clipped + hold;
+            w
+        };
+        // the bound in force: the speed limit, or max_torque while the hold
+        // pushes (and while the output still exceeds the speed limit after
+        // a hold, so that leaving the stop slews down rather than jumps)
+        let bound = if hold != 0.0 || self.out.abs() > lim {
+            max
+        } else {
+            lim
+        };
+        let delta = wanted - self.out;
         let next = if delta.abs() > s {
             rep.slew_limited = true;
             self.out + libm::copysign(s, delta)
         } else {
-            clipped
+            wanted
         };
-        // |out| <= old limit and the limit fell by at most s: clamping moves
+        // |out| <= old bound and the limit fell by at most s: clamping moves
         // the output by at most s as well.
-        self.out = next.clamp(-lim, lim);
+        self.out = next.clamp(-bound, bound);
         (self.out, rep)
     }
 }
@@ -289,8 +330,22 @@ impl Envelope {
     /// limits.
     #[inline]
     pub fn step(&mut self, demand: f64, v_kmh: f64, ramp: bool) -> (f64, EnvelopeReport) {
+        self.step_with_hold(demand, 0.0, v_kmh, ramp)
+    }
+
+    /// [`Envelope::step`] with a hold torque (the end stop) added after the
+    /// speed-dependent limit: the sum is bounded by `max_torque` alone and
+    /// slewed like any demand; a ramp (stop or fault) ignores the hold.
+    #[inline]
+    pub fn step_with_hold(
+        &mut self,
+        demand: f64,
+        hold: f64,
+        v_kmh: f64,
+        ramp: bool,
+    ) -> (f64, EnvelopeReport) {
         let mut s = self.s;
-        let r = s.step(self, demand, v_kmh, ramp);
+        let r = s.step_with_hold(self, demand, hold, v_kmh, ramp);
         self.s = s;
         r
     }
