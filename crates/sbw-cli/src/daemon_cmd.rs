@@ -282,6 +282,7 @@ pub(crate) fn apply_scenario(
     cfg.period_ms = spec.period_ms;
     cfg.sim.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
     cfg.driver.input = spec.input.clone();
+    cfg.inject = spec.inject.clone();
     // the scenario's controller choices (scheduling, compensation, k_feel)
     // over the configuration's [control] section, which keeps the rest
     // (actuation, observer, envelope)
@@ -292,7 +293,7 @@ pub(crate) fn apply_scenario(
     cfg.control.fixed = from_run.fixed;
     eprintln!(
         "{who}: scenario {} run {}: overrides {}preset, speed_kmh, mu, period_ms, \
-         sim.steering_wheel.encoder_counts, driver.input and control.scheduling, \
+         sim.steering_wheel.encoder_counts, driver.input, inject and control.scheduling, \
          control.compensation.enabled, control.schedule, control.fixed",
         path.display(),
         spec.name,

@@ -155,7 +155,7 @@ fn engine_error_code(e: &sbw_hil::engine::EngineError) -> u8 {
 pub(crate) fn daemon_error_code(e: &sbw_hil::daemon::DaemonError) -> u8 {
     use sbw_hil::daemon::DaemonError as E;
     match e {
-        E::Preset(_) | E::Param(_) => exit::BAD_INPUT,
+        E::Preset(_) | E::Param(_) | E::Config(_) => exit::BAD_INPUT,
         E::Engine(e) => engine_error_code(e),
         E::NoRealTime(_) => exit::NO_RT,
         E::Thread(_) | E::Trace { .. } | E::Tuning(_) => exit::RUNTIME,
@@ -167,7 +167,7 @@ pub(crate) fn daemon_error_code(e: &sbw_hil::daemon::DaemonError) -> u8 {
 fn run_error_code(e: &sbw_study::runner::RunError) -> u8 {
     use sbw_study::{runner::RunError as R, sim::SimError as S};
     match e {
-        R::Preset { .. } | R::TooLong { .. } => exit::BAD_INPUT,
+        R::Preset { .. } | R::TooLong { .. } | R::Inject { .. } => exit::BAD_INPUT,
         R::Sim { error, .. } => match error {
             S::Param(_) | S::Design(_) => exit::BAD_INPUT,
             S::Engine(e) => engine_error_code(e),

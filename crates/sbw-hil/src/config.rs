@@ -335,6 +335,9 @@ pub struct DaemonConfig {
     /// The MCAP log (docs/logging.md).
     #[serde(default)]
     pub log: crate::log::LogConfig,
+    /// Injected faults (`[[inject]]`, docs/safety.md): none unless given.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inject: Vec<crate::inject::InjectSpec>,
 }
 
 /// A configuration error: file, key, and what is wrong.
@@ -650,7 +653,13 @@ impl DaemonConfig {
         self.validate(src)
     }
 
+    /// The checked schedule of injected faults.
+    pub fn inject_plan(&self, src: &str) -> Result<crate::inject::Plan, ConfigError> {
+        crate::inject::Plan::check(&self.inject, src, "inject")
+    }
+
     fn validate(&self, src: &str) -> Result<(), ConfigError> {
+        self.inject_plan(src)?;
         range(src, "speed_kmh", self.speed_kmh, MIN_KMH, V_MAX_KMH)?;
         range(src, "mu", self.mu, 0.05, 2.0)?;
         range(src, "period_ms", self.period_ms, 0.1, 20.0)?;

@@ -22,6 +22,7 @@ use crate::engine::{
     Consumers, Engine, EngineError, EngineSettings, Event, Flow, Reason, State, Timing,
 };
 use crate::histogram::{Histogram, Summary};
+use crate::inject::{InjectClock, Injector, Target};
 use crate::telemetry::{TickRecord, TraceWriter};
 use core::sync::atomic::{AtomicU32, Ordering};
 
@@ -289,6 +290,10 @@ pub fn build_engine(
         (BackendKind::Can, Some(c)) => can(c, "can front axle")?,
         _ => Box::new(sim_axle),
     };
+    // the injected faults (none: the decorators pass everything through)
+    let plan = cfg.inject_plan("the configuration")?;
+    let wheel: Box<dyn Drive> = Box::new(Injector::new(wheel, &plan, Target::SteeringWheel));
+    let axle: Box<dyn Drive> = Box::new(Injector::new(axle, &plan, Target::FrontAxle));
     let mut settings = EngineSettings::of(cfg, run_for);
     if !publish {
         settings.publish_capacity = 0;
@@ -305,6 +310,9 @@ pub enum DaemonError {
     /// A parameter is out of range.
     #[error("{0}")]
     Param(#[from] sbw_model::ParamError),
+    /// A configuration value is out of range.
+    #[error("{0}")]
+    Config(#[from] crate::config::ConfigError),
     /// The engine could not be built or started.
     #[error("{0}")]
     Engine(#[from] EngineError),
@@ -659,7 +667,10 @@ pub fn run_simulated_logged(
         build_engine(cfg, &params, Some(run_for), true, publisher.is_some())?;
     engine.start()?;
     let stats = Box::new(LoopStats::default());
-    let mut clock = crate::clock::SimClock::new();
+    let mut clock = InjectClock::new(
+        crate::clock::SimClock::new(),
+        &cfg.inject_plan("the configuration")?,
+    );
     let mut events = Vec::new();
     let mut received = 0u64;
     let mut high_water = 0u64;
@@ -852,6 +863,7 @@ pub fn run(
 ) -> Result<RunReport, DaemonError> {
     let mut trace = open_trace(trace)?;
     let params = crate::load_preset(&cfg.preset)?;
+    let plan = cfg.inject_plan("the configuration")?;
     let (mut log, log_failed, log_health) =
         open_log(log_setup(cfg, &params, "daemon", config_file));
     if let (Some(l), Some(f)) = (log.as_mut(), on_log_error) {
@@ -1057,7 +1069,7 @@ pub fn run(
                 done_rt.store(true, Ordering::SeqCst);
                 return Err(e.into());
             }
-            let mut clock = crate::clock::RealClock;
+            let mut clock = InjectClock::new(crate::clock::RealClock, &plan);
             run_loop(&mut engine, &mut clock, &Signals, &stats, &mut |_| {});
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);

@@ -15,6 +15,7 @@ pub mod config;
 pub mod daemon;
 pub mod engine;
 pub mod histogram;
+pub mod inject;
 pub mod input;
 pub mod ipc;
 pub mod lock;

@@ -50,6 +50,14 @@ pub enum RunError {
         /// Its ticks.
         ticks: u64,
     },
+    /// The run's injected faults are not valid.
+    #[error("run `{run}`: {error}")]
+    Inject {
+        /// Run name.
+        run: String,
+        /// Error.
+        error: sbw_hil::config::ConfigError,
+    },
     /// The closed loop could not be built or stepped.
     #[error("run `{run}`: {error}")]
     Sim {
@@ -103,6 +111,14 @@ pub fn run_logged(
     let mut opts = SimOptions::new(spec.speed_kmh, spec.mu, spec.period_ms * 1e-3);
     opts.eps = spec.eps;
     opts.sensors.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
+    // checked when the study was loaded; checked again, never unchecked
+    opts.inject =
+        sbw_hil::inject::Plan::check(&spec.inject, &spec.name, "inject").map_err(|e| {
+            RunError::Inject {
+                run: spec.name.clone(),
+                error: e,
+            }
+        })?;
     let sim_err = |error| RunError::Sim {
         run: spec.name.clone(),
         error,

@@ -83,6 +83,9 @@ pub struct RunSpec {
     pub eps: bool,
     /// The driver input.
     pub input: Profile,
+    /// Faults injected into the run (docs/safety.md); none unless given.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inject: Vec<sbw_hil::inject::InjectSpec>,
 }
 
 /// A trend or bound a study must show.
@@ -254,6 +257,7 @@ impl RunSpec {
             0.0,
             1e7,
         )?;
+        sbw_hil::inject::Plan::check(&self.inject, source, &k("inject"))?;
         self.input
             .validate(source, &format!("run[{ix}].input"), self.duration_s)
     }

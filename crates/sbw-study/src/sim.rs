@@ -23,6 +23,7 @@ use sbw_hil::{
     config::{HealthConfig, OverrunConfig, SimConfig},
     daemon::{run_loop, LoopStats, UntilTick},
     engine::{Consumers, Engine, EngineError, EngineSettings, Reason, State},
+    inject::{InjectClock, Injector, Plan, Target},
 };
 use sbw_model::{
     eps::{EpsOutputs, EpsReference},
@@ -45,6 +46,8 @@ pub struct SimOptions {
     pub driver: DriverParams,
     /// Whether to run the EPS reference alongside.
     pub eps: bool,
+    /// Faults injected into the drives and the clock (none by default).
+    pub inject: Plan,
 }
 
 impl SimOptions {
@@ -57,6 +60,7 @@ impl SimOptions {
             sensors: SimConfig::default(),
             driver: DriverParams::default(),
             eps: false,
+            inject: Plan::default(),
         }
     }
 
@@ -134,9 +138,9 @@ pub enum SimError {
 
 /// A simulation in progress.
 pub struct Simulation {
-    engine: Engine<SimWheel, SimAxle>,
+    engine: Engine<Injector<SimWheel>, Injector<SimAxle>>,
     consumers: Consumers,
-    clock: SimClock,
+    clock: InjectClock<SimClock>,
     stats: Box<LoopStats>,
     eps: Option<EpsReference>,
     dt: f64,
@@ -200,6 +204,8 @@ impl Simulation {
             // no publisher: a study publishes nothing
             publish_capacity: 0,
         };
+        let wheel = Injector::new(wheel, &opts.inject, Target::SteeringWheel);
+        let axle = Injector::new(axle, &opts.inject, Target::FrontAxle);
         let (mut engine, consumers) = Engine::new(design, settings, wheel, axle)?;
         engine.start()?;
         let op = Operating {
@@ -220,7 +226,7 @@ impl Simulation {
         Ok(Simulation {
             engine,
             consumers,
-            clock: SimClock::new(),
+            clock: InjectClock::new(SimClock::new(), &opts.inject),
             stats: Box::default(),
             eps,
             dt: opts.dt,
@@ -229,7 +235,7 @@ impl Simulation {
     }
 
     /// The engine (controller, drives, counters).
-    pub fn engine(&self) -> &Engine<SimWheel, SimAxle> {
+    pub fn engine(&self) -> &Engine<Injector<SimWheel>, Injector<SimAxle>> {
         &self.engine
     }
 
@@ -249,12 +255,12 @@ impl Simulation {
             &mut self.clock,
             &UntilTick(core::cell::Cell::new(0), ticks),
             &self.stats,
-            &mut |e: &Engine<SimWheel, SimAxle>| {
+            &mut |e: &Engine<Injector<SimWheel>, Injector<SimAxle>>| {
                 let Some(rec) = e.last_record() else {
                     return;
                 };
-                let w = e.wheel().truth();
-                let a = e.axle().truth();
+                let w = e.wheel().inner().truth();
+                let a = e.axle().inner().truth();
                 let t = (rec.tick + 1) as f64 * dt;
                 let eps_out = match eps.as_mut() {
                     Some(r) => match r.step(w.motion) {
