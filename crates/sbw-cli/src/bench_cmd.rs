@@ -68,6 +68,11 @@ enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+    /// A soak: the daemon on the real clock for `--seconds` with telemetry,
+    /// tuning and the log on, under a background load; reports overruns,
+    /// skipped ticks, queue high-water marks, drops, and RSS, descriptors
+    /// and threads at the start and the end.
+    Soak(crate::soak_cmd::SoakArgs),
     /// Simulation speed: run each scenario of a file `--repeat` times on one
     /// thread and report simulated seconds per wall-clock second.
     Sim {
@@ -220,6 +225,7 @@ pub(crate) fn run(a: &BenchArgs) -> Result<()> {
             json,
         } => bench_loop(*seconds, *priority, *json),
         BenchWhat::Can { config, ticks } => bench_can(config, *ticks),
+        BenchWhat::Soak(a) => crate::soak_cmd::run(a),
         BenchWhat::Log {
             seconds,
             throughput_s,

@@ -36,6 +36,7 @@ mod model_cmd;
 mod observer_cmd;
 mod replay_cmd;
 mod sim_cmd;
+mod soak_cmd;
 mod telemetry_cmd;
 mod tune_cmd;
 

@@ -1,0 +1,238 @@
+//! `sbw bench soak`: the daemon on the real clock for a long time, with
+//! telemetry, live tuning and the MCAP log on, under a background load it
+//! generates (CPU, memory churn and file writes on threads of normal
+//! priority); reports overruns, skipped ticks, the record queue's
+//! high-water mark, drops, and the process's RSS, open file descriptors
+//! and threads at the start and at the end of the run. Figures, not
+//! assertions (docs/benchmarks.md).
+
+use anyhow::{Context, Result};
+use core::sync::atomic::{AtomicBool, Ordering};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+/// Arguments of `sbw bench soak`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct SoakArgs {
+    /// Seconds to run (1-604800).
+    #[arg(long, default_value_t = 600.0)]
+    seconds: f64,
+    /// Background load threads (0-64; default: one per CPU).
+    #[arg(long)]
+    load_threads: Option<usize>,
+    /// How often to sample RSS, descriptors and threads, s (0.1-3600).
+    #[arg(long, default_value_t = 1.0)]
+    sample_every: f64,
+    /// Directory for the logs and the load's files (removed afterwards).
+    #[arg(long, default_value = "target/bench-soak")]
+    dir: PathBuf,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One sample of the process's resources.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+struct Resources {
+    /// Seconds since the soak started.
+    t_s: f64,
+    /// Resident set, KiB (`VmRSS`).
+    rss_kib: u64,
+    /// Open file descriptors (`/proc/self/fd`).
+    fds: u64,
+    /// Threads (`Threads`).
+    threads: u64,
+}
+
+fn status_field(status: &str, key: &str) -> u64 {
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(key))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+fn resources(t_s: f64) -> Resources {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count() as u64);
+    Resources {
+        t_s,
+        rss_kib: status_field(&status, "VmRSS:"),
+        // read_dir holds one descriptor of its own while counting
+        fds: fds.saturating_sub(1),
+        threads: status_field(&status, "Threads:"),
+    }
+}
+
+/// One load thread: CPU work, a 4 MiB allocation filled and freed, and
+/// every 16th round 1 MiB written to its own file (truncated each time),
+/// until `stop`. Returns the rounds done.
+fn load(stop: &AtomicBool, file: &Path) -> u64 {
+    let mut rounds = 0u64;
+    let mut x = 0x9e37_79b9_7f4a_7c15u64;
+    while !stop.load(Ordering::Relaxed) {
+        for _ in 0..200_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+        }
+        let v = vec![(x & 0xff) as u8; 4 << 20];
+        core::hint::black_box(&v);
+        if rounds % 16 == 0 {
+            // a failed write only makes the load lighter
+            let _ = std::fs::write(file, &v[..1 << 20]);
+        }
+        rounds += 1;
+    }
+    core::hint::black_box(x);
+    rounds
+}
+
+pub(crate) fn run(a: &SoakArgs) -> Result<()> {
+    use sbw_hil::config::DaemonConfig;
+    let check = |name: &str, v: f64, lo: f64, hi: f64| {
+        if !(v.is_finite() && v >= lo && v <= hi) {
+            anyhow::bail!("{name}: value {v} is out of range: expected a finite value in [{lo}, {hi}]");
+        }
+        Ok(())
+    };
+    check("--seconds", a.seconds, 1.0, 604_800.0)?;
+    check("--sample-every", a.sample_every, 0.1, 3600.0)?;
+    let cpus = std::thread::available_parallelism().map_or(1, usize::from);
+    let threads = a.load_threads.unwrap_or(cpus);
+    check("--load-threads", threads as f64, 0.0, 64.0)?;
+    std::fs::create_dir_all(&a.dir).with_context(|| format!("create {}", a.dir.display()))?;
+    let mut cfg = DaemonConfig::builtin_default();
+    // measure, do not stop: overruns are reported instead
+    cfg.overrun.consecutive = u32::MAX;
+    cfg.overrun.max_in_window = cfg.overrun.window_ticks;
+    cfg.telemetry.prefix = format!("sbw/bench-soak-{}", std::process::id());
+    cfg.log.enabled = true;
+    cfg.log.path = a.dir.join("logs").display().to_string();
+    // a new file every minute: rotation is part of what runs for long
+    cfg.log.rotate_s = 60.0;
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut workers = Vec::new();
+    for i in 0..threads {
+        let stop = stop.clone();
+        let file = a.dir.join(format!("load-{i}.bin"));
+        workers.push(
+            std::thread::Builder::new()
+                .name(format!("sbw-load-{i}"))
+                .spawn(move || load(&stop, &file))
+                .context("spawn a load thread")?,
+        );
+    }
+    let watch = sbw_hil::clock::Stopwatch::start();
+    let samples: Arc<Mutex<Vec<Resources>>> = Arc::new(Mutex::new(Vec::new()));
+    let s = samples.clone();
+    let on_stats: sbw_hil::daemon::StatsCallback = Box::new(move |_| {
+        let r = resources(watch.elapsed_s());
+        if let Ok(mut v) = s.lock() {
+            v.push(r);
+        }
+    });
+    let before = resources(0.0);
+    let report = sbw_hil::daemon::run(
+        &cfg,
+        Some(a.seconds),
+        |_| {},
+        Some((a.sample_every, on_stats)),
+        |_| Ok(()),
+        None,
+        |_| {},
+        None,
+        None,
+    );
+    stop.store(true, Ordering::Relaxed);
+    let rounds: u64 = workers.into_iter().map(|w| w.join().unwrap_or(0)).sum();
+    let after = resources(watch.elapsed_s());
+    let r = report?;
+    let samples = samples.lock().map(|v| v.clone()).unwrap_or_default();
+    let _ = std::fs::remove_dir_all(&a.dir);
+    // start: the first sample inside the run (the loop up, the queues and
+    // the log open); end: the last one
+    let first = samples.first().copied().unwrap_or_default();
+    let last = samples.last().copied().unwrap_or_default();
+    let max_rss = samples.iter().map(|x| x.rss_kib).max().unwrap_or(0);
+    let log = r.log.clone().unwrap_or_default();
+    // the reason as the JSON report names it (`duration_elapsed`)
+    let reason = serde_json::to_value(r.reason).unwrap_or_default();
+    let reason_name = reason["reason"].as_str().unwrap_or("-").to_string();
+    let doc = serde_json::json!({
+        "seconds": a.seconds,
+        "load_threads": threads,
+        "load_rounds": rounds,
+        "realtime": r.realtime,
+        "rt_problems": r.rt_problems,
+        "reason": reason,
+        "ticks": r.counters.ticks,
+        "overruns": r.counters.overruns,
+        "skipped": r.counters.skipped,
+        "wake_latency_p99_us": r.stats.wake_latency.p99_us,
+        "wake_latency_max_us": r.stats.wake_latency.max_us,
+        "compute_p99_us": r.stats.compute.p99_us,
+        "compute_max_us": r.stats.compute.max_us,
+        "record_queue_capacity": sbw_hil::engine::TELEMETRY_CAPACITY,
+        "record_queue_high_water": r.telemetry_high_water,
+        "records_dropped": r.counters.telemetry_dropped,
+        "publish_dropped": r.counters.publish_dropped,
+        "events_dropped": r.counters.events_dropped,
+        "log_files": log.files.len(),
+        "log_records": log.records,
+        "log_error": log.error,
+        "telemetry_error": r.telemetry.error,
+        "before_run": before,
+        "start": first,
+        "end": last,
+        "after_run": after,
+        "rss_growth_kib": last.rss_kib as i64 - first.rss_kib as i64,
+        "rss_max_kib": max_rss,
+        "fd_growth": last.fds as i64 - first.fds as i64,
+        "thread_growth": last.threads as i64 - first.threads as i64,
+        "samples": samples.len(),
+    });
+    if a.json {
+        return crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"));
+    }
+    crate::emit(&format!(
+        "soak: {:.0} s on the real clock (SCHED_FIFO: {}), {} load threads ({} rounds); stopped: {}\n\
+         loop: {} ticks, {} overruns, {} skipped; wake-up p99/max {:.0}/{:.0} us, compute p99/max {:.1}/{:.1} us\n\
+         queues: records high-water {} of {}, dropped {}; publish dropped {}; events dropped {}\n\
+         log: {} files, {} records, error: {}\n\
+         resources (start -> end of the run, {} samples): RSS {} -> {} KiB ({:+} KiB, max {}), \
+         descriptors {} -> {} ({:+}), threads {} -> {} ({:+})\n",
+        a.seconds,
+        r.realtime,
+        threads,
+        rounds,
+        reason_name,
+        r.counters.ticks,
+        r.counters.overruns,
+        r.counters.skipped,
+        r.stats.wake_latency.p99_us,
+        r.stats.wake_latency.max_us,
+        r.stats.compute.p99_us,
+        r.stats.compute.max_us,
+        r.telemetry_high_water,
+        sbw_hil::engine::TELEMETRY_CAPACITY,
+        r.counters.telemetry_dropped,
+        r.counters.publish_dropped,
+        r.counters.events_dropped,
+        log.files.len(),
+        log.records,
+        log.error.as_deref().unwrap_or("none"),
+        samples.len(),
+        first.rss_kib,
+        last.rss_kib,
+        last.rss_kib as i64 - first.rss_kib as i64,
+        max_rss,
+        first.fds,
+        last.fds,
+        last.fds as i64 - first.fds as i64,
+        first.threads,
+        last.threads,
+        last.threads as i64 - first.threads as i64,
+    ))
+}
