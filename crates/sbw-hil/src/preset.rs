@@ -166,4 +166,102 @@ mod tests {
             );
         }
     }
+
+    /// The passenger preset with the dotted `field` set to `v`.
+    fn with(field: &str, v: f64) -> String {
+        let mut t: toml::Table = toml::from_str(BUILTIN_PRESETS[0].1).unwrap();
+        let (path, leaf) = field.rsplit_once('.').map_or(("", field), |(p, l)| (p, l));
+        let mut table = &mut t;
+        for k in path.split('.').filter(|k| !k.is_empty()) {
+            table = table[k].as_table_mut().unwrap_or_else(|| panic!("{field}"));
+        }
+        assert!(table.contains_key(leaf), "the preset has no `{field}`");
+        table.insert(leaf.to_string(), toml::Value::Float(v));
+        toml::to_string(&t).unwrap()
+    }
+
+    /// Every leaf key of a TOML table, dotted.
+    fn leaves(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+        for (k, v) in t {
+            let key = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            match v {
+                toml::Value::Table(sub) => leaves(&key, sub, out),
+                _ => out.push(key),
+            }
+        }
+    }
+
+    #[test]
+    fn every_parameter_of_every_preset_has_a_bound_and_every_bound_a_parameter() {
+        let bounded: Vec<&str> = Params::bounds().map(|b| b.field).collect();
+        for (name, text) in BUILTIN_PRESETS {
+            let mut keys = Vec::new();
+            leaves("", &toml::from_str(text).unwrap(), &mut keys);
+            keys.sort();
+            let mut want: Vec<String> = bounded.iter().map(|f| f.to_string()).collect();
+            want.sort();
+            assert_eq!(keys, want, "{name}");
+        }
+    }
+
+    #[test]
+    fn every_parameter_beyond_either_end_of_its_bound_is_refused_by_name() {
+        for b in Params::bounds() {
+            let below = [b.min.next_down(), b.min - (b.max - b.min)];
+            let above = [b.max.next_up(), b.max * 10.0, 1e30];
+            for v in below.into_iter().chain(above) {
+                let e = parse_preset(&with(b.field, v), "x.toml").unwrap_err();
+                let PresetError::Invalid { error, .. } = &e else {
+                    panic!("{}: {e}", b.field);
+                };
+                assert_eq!(error.field, b.field, "{e}");
+                assert_eq!(error.value.to_bits(), v.to_bits(), "{e}");
+                assert_eq!(
+                    error.requirement,
+                    sbw_model::Requirement::Range {
+                        min: b.min,
+                        max: b.max
+                    }
+                );
+                let m = e.to_string();
+                assert!(m.contains("x.toml") && m.contains(b.field), "{m}");
+            }
+            // the ends themselves are in range: whatever else they upset
+            // (the total trail), it is not this field
+            for v in [b.min, b.max] {
+                if let Err(PresetError::Invalid { error, .. }) =
+                    parse_preset(&with(b.field, v), "x.toml")
+                {
+                    assert_ne!(error.field, b.field, "{error}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_bounds_table_of_docs_model_md_is_the_codes() {
+        let doc = include_str!("../../../docs/model.md");
+        let table = doc
+            .split("### Plausibility bounds")
+            .nth(1)
+            .expect("docs/model.md has a Plausibility bounds section");
+        let rows: Vec<(String, f64, f64)> = table
+            .lines()
+            .skip_while(|l| !l.starts_with("| `"))
+            .take_while(|l| l.starts_with("| `"))
+            .map(|l| {
+                let c: Vec<&str> = l.split('|').map(str::trim).collect();
+                let num = |s: &str| s.parse::<f64>().unwrap_or_else(|e| panic!("{l}: {e}"));
+                (c[1].trim_matches('`').to_string(), num(c[2]), num(c[3]))
+            })
+            .collect();
+        let code: Vec<(String, f64, f64)> = Params::bounds()
+            .map(|b| (b.field.to_string(), b.min, b.max))
+            .collect();
+        assert_eq!(rows, code);
+    }
 }

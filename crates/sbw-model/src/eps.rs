@@ -22,6 +22,7 @@
 //! fine-step reference).
 
 use crate::{
+    params::Bound,
     tire::{self, TireParams},
     vehicle::VehicleParams,
     ParamError, StepError,
@@ -63,19 +64,61 @@ pub struct EpsParams {
 }
 
 impl EpsParams {
-    /// Checks every field, naming it as `eps.<field>`.
+    /// Plausibility ranges, in field order, for a column EPS of a
+    /// passenger car (the presets: the values of `configs/presets/*.toml`
+    /// `[eps]`, the same in all three).
+    pub const BOUNDS: [Bound; 11] = [
+        // As the SBW ratio (`crate::params::STEERING_RATIO`).
+        Bound::new(
+            "eps.steering_ratio",
+            crate::params::STEERING_RATIO.min,
+            crate::params::STEERING_RATIO.max,
+        ),
+        // 1e-3 kg m^2 (a bare hub) to 1 kg m^2, 25 times a rim's 0.04.
+        Bound::new("eps.wheel_inertia", 1e-3, 1.0),
+        // 0 to 10 Nm s/rad: 500 times the presets' 0.02.
+        Bound::new("eps.wheel_damping", 0.0, 10.0),
+        // 10 Nm/rad (0.17 Nm/deg) to 1e4 Nm/rad (a near-rigid column);
+        // torsion bars are 1-3 Nm/deg, the presets' 115 Nm/rad is 2.
+        Bound::new("eps.torsion_bar_stiffness", 10.0, 1e4),
+        // 0 to 10 Nm s/rad: 200 times the presets' 0.05.
+        Bound::new("eps.torsion_bar_damping", 0.0, 10.0),
+        // 1e-3 to 10 kg m^2 at the pinion, 100 times the presets' 0.09.
+        Bound::new("eps.column_inertia", 1e-3, 10.0),
+        // 0 to 100 Nm s/rad: 250 times the presets' 0.4.
+        Bound::new("eps.column_damping", 0.0, 100.0),
+        // 0 (unassisted) to 100; boost gains at standstill are 5-20, the
+        // presets' 8.
+        Bound::new("eps.assist_gain", 0.0, 100.0),
+        // 1 km/h to 250 km/h, the model's top speed (the presets: 40).
+        Bound::new("eps.assist_speed_ref_kmh", 1.0, 250.0),
+        // 0 to 10 Nm of torsion-bar torque, more than a driver's whole
+        // effort in normal driving (the presets: 0.3).
+        Bound::new("eps.assist_deadband", 0.0, 10.0),
+        // 0 to 1000 Nm at the column: 10 times a column EPS's 60-100 Nm
+        // (the presets: 60).
+        Bound::new("eps.assist_limit", 0.0, 1000.0),
+    ];
+
+    /// Checks every field against [`EpsParams::BOUNDS`], naming it as
+    /// `eps.<field>`.
     pub fn validate(&self) -> Result<(), ParamError> {
-        ParamError::range("eps.steering_ratio", self.steering_ratio, 1.0, 100.0)?;
-        ParamError::positive("eps.wheel_inertia", self.wheel_inertia)?;
-        ParamError::non_negative("eps.wheel_damping", self.wheel_damping)?;
-        ParamError::positive("eps.torsion_bar_stiffness", self.torsion_bar_stiffness)?;
-        ParamError::non_negative("eps.torsion_bar_damping", self.torsion_bar_damping)?;
-        ParamError::positive("eps.column_inertia", self.column_inertia)?;
-        ParamError::non_negative("eps.column_damping", self.column_damping)?;
-        ParamError::non_negative("eps.assist_gain", self.assist_gain)?;
-        ParamError::positive("eps.assist_speed_ref_kmh", self.assist_speed_ref_kmh)?;
-        ParamError::non_negative("eps.assist_deadband", self.assist_deadband)?;
-        ParamError::non_negative("eps.assist_limit", self.assist_limit)?;
+        let v = [
+            self.steering_ratio,
+            self.wheel_inertia,
+            self.wheel_damping,
+            self.torsion_bar_stiffness,
+            self.torsion_bar_damping,
+            self.column_inertia,
+            self.column_damping,
+            self.assist_gain,
+            self.assist_speed_ref_kmh,
+            self.assist_deadband,
+            self.assist_limit,
+        ];
+        for (b, v) in Self::BOUNDS.iter().zip(v) {
+            b.check(v)?;
+        }
         Ok(())
     }
 

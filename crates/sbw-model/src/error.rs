@@ -18,12 +18,30 @@ pub enum Requirement {
     },
 }
 
+/// A number as the messages print it: plain decimals from 1e-4 to below
+/// 1e9 (and 0, NaN, inf), the exponent form beyond (`1e30`, `1e-30`), so
+/// that a mistyped exponent reads as one instead of as 31 digits.
+struct Num(f64);
+
+impl fmt::Display for Num {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let a = self.0.abs();
+        if !self.0.is_finite() || a == 0.0 || (1e-4..1e9).contains(&a) {
+            write!(f, "{}", self.0)
+        } else {
+            write!(f, "{:e}", self.0)
+        }
+    }
+}
+
 impl fmt::Display for Requirement {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Requirement::Positive => f.write_str("a finite value > 0"),
             Requirement::NonNegative => f.write_str("a finite value >= 0"),
-            Requirement::Range { min, max } => write!(f, "a finite value in [{min}, {max}]"),
+            Requirement::Range { min, max } => {
+                write!(f, "a finite value in [{}, {}]", Num(*min), Num(*max))
+            }
         }
     }
 }
@@ -45,7 +63,9 @@ impl fmt::Display for ParamError {
         write!(
             f,
             "parameter `{}` = {} is out of range: expected {}",
-            self.field, self.value, self.requirement
+            self.field,
+            Num(self.value),
+            self.requirement
         )
     }
 }
@@ -110,3 +130,30 @@ impl fmt::Display for StepError {
 }
 
 impl core::error::Error for StepError {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::string::ToString;
+
+    #[test]
+    fn messages_print_plain_decimals_and_exponents_beyond() {
+        let msg = |v: f64| {
+            ParamError::range("x", v, 1e-5, 1.0)
+                .unwrap_err()
+                .to_string()
+        };
+        assert_eq!(
+            msg(1e30),
+            "parameter `x` = 1e30 is out of range: expected a finite value in [1e-5, 1]"
+        );
+        assert!(msg(1e-30).contains("= 1e-30 "), "{}", msg(1e-30));
+        assert!(msg(-0.001).contains("= -0.001 "), "{}", msg(-0.001));
+        assert!(msg(2.5).contains("= 2.5 "), "{}", msg(2.5));
+        assert!(msg(f64::NAN).contains("= NaN "), "{}", msg(f64::NAN));
+        assert!(msg(-f64::INFINITY).contains("= -inf "));
+        assert!(msg(0.0).contains("= 0 "));
+        assert!(msg(123456789.0).contains("= 123456789 "));
+        assert!(msg(1.24e34).contains("= 1.24e34 "));
+    }
+}

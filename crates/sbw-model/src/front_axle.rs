@@ -21,7 +21,7 @@
 //! (`2 k_lf`) in both places. `tau` is the self-aligning torque of the axle
 //! (see [`crate::tire`]) plus any external disturbance.
 
-use crate::{motor::DcMotorParams, motor_fields, ParamError, StateSpace};
+use crate::{motor::DcMotorParams, motor_fields, params::Bound, ParamError, StateSpace};
 use nalgebra::{SMatrix, Vector2};
 
 /// Parameters of the front-axle mechanism. Values refer to the motor shaft
@@ -56,17 +56,60 @@ pub struct FrontAxleParams {
 }
 
 impl FrontAxleParams {
-    /// Checks every field, naming it as `front_axle.<field>`.
+    /// Plausibility ranges of the mechanism's own fields, in field order
+    /// (the motor's are [`DcMotorParams::BOUNDS`]). The lower ends admit
+    /// the paper's printed Table 2, which is bench-scale (0.025 Nm/rad of
+    /// pinion, 32 g of rack, a 0.36 mm steering arm); the upper ends lie
+    /// beyond a heavy vehicle's.
+    pub const BOUNDS: [Bound; 8] = [
+        // 1e-3 is 25 times under the paper's printed 0.025; a solid steel
+        // shaft of 25 mm by 50 mm is about 6e4 Nm/rad, and 1e6 is 16 times
+        // that (the passenger preset: 2000).
+        Bound::new("front_axle.pinion_stiffness", 1e-3, 1e6),
+        // A 1 mm bench gear to 4 times the paper's 25 mm (cars: 5-12 mm).
+        Bound::new("front_axle.pinion_radius", 1e-3, 0.1),
+        // 1 g (a bench slider; the paper's printed 32 g) to 100 kg, 12
+        // times a car's rack and tie rods (8 kg).
+        Bound::new("front_axle.rack_mass", 1e-3, 100.0),
+        // 0 to 1e5 N s/m: 10 kN, a car's largest rack force, at a fast
+        // 0.1 m/s (the presets: 0.015 and 2000).
+        Bound::new("front_axle.rack_damping", 0.0, 1e5),
+        // 1e-5 is 60 times under the paper's printed 6.2e-4; a tie rod of
+        // 1e7 N/m on a 0.15 m arm is 2.3e5 Nm/rad, and 1e6 is 4 times
+        // that (the passenger preset: 15000).
+        Bound::new("front_axle.linkage_stiffness", 1e-5, 1e6),
+        // 0.1 mm (the paper's printed 0.36 mm) to 0.5 m, beyond a truck's
+        // arm (cars: 0.1-0.2 m).
+        Bound::new("front_axle.steering_arm", 1e-4, 0.5),
+        // 0 to 1e4 Nm s/rad: 10 kNm at 1 rad/s, 5 times a heavy vehicle's
+        // largest aligning torque (the presets: 6.2e-4 and 30).
+        Bound::new("front_axle.kingpin_damping", 0.0, 1e4),
+        // 1e-5 (30 times under the paper's printed 3.6e-4) to 100 kg m^2,
+        // beyond a truck's front wheels (a car's: 1.2).
+        Bound::new("front_axle.wheel_inertia", 1e-5, 100.0),
+    ];
+
+    /// The own fields in the order of [`FrontAxleParams::BOUNDS`].
+    fn values(&self) -> [f64; 8] {
+        [
+            self.pinion_stiffness,
+            self.pinion_radius,
+            self.rack_mass,
+            self.rack_damping,
+            self.linkage_stiffness,
+            self.steering_arm,
+            self.kingpin_damping,
+            self.wheel_inertia,
+        ]
+    }
+
+    /// Checks every field against its bound, naming it as
+    /// `front_axle.<field>` (the motor's as `front_axle.motor.<field>`).
     pub fn validate(&self) -> Result<(), ParamError> {
         self.motor.validate(&motor_fields!("front_axle.motor"))?;
-        ParamError::positive("front_axle.pinion_stiffness", self.pinion_stiffness)?;
-        ParamError::positive("front_axle.pinion_radius", self.pinion_radius)?;
-        ParamError::positive("front_axle.rack_mass", self.rack_mass)?;
-        ParamError::non_negative("front_axle.rack_damping", self.rack_damping)?;
-        ParamError::positive("front_axle.linkage_stiffness", self.linkage_stiffness)?;
-        ParamError::positive("front_axle.steering_arm", self.steering_arm)?;
-        ParamError::non_negative("front_axle.kingpin_damping", self.kingpin_damping)?;
-        ParamError::positive("front_axle.wheel_inertia", self.wheel_inertia)?;
+        for (b, v) in Self::BOUNDS.iter().zip(self.values()) {
+            b.check(v)?;
+        }
         Ok(())
     }
 

@@ -34,7 +34,7 @@ pub mod vehicle;
 
 pub use error::{ParamError, Requirement, StepError};
 pub use linear::{Discrete, DiscretizeError, StateSpace};
-pub use params::Params;
+pub use params::{Bound, Params};
 
 /// Standard gravity, m/s^2 (used by the parameter estimation of eq. (22)).
 pub const GRAVITY: f64 = 9.80665;

@@ -16,7 +16,7 @@
 //! sign and its (1) uses the "lumped torque stiffness" as torque constant;
 //! see `docs/model.md`.
 
-use crate::{linear::StateSpace, ParamError, StepError};
+use crate::{linear::StateSpace, params::Bound, ParamError, StepError};
 use nalgebra::{Matrix3, Matrix3x2, SVector, Vector2, Vector3};
 
 /// Parameters of a DC motor with its rigidly attached load, referred to the
@@ -44,15 +44,59 @@ pub struct DcMotorParams {
 }
 
 impl DcMotorParams {
-    /// Checks every field; `fields` gives the dotted names used in errors
-    /// (see [`motor_fields!`](crate::motor_fields)).
+    /// Plausibility ranges, in field order, for either motor of a
+    /// passenger-car or bench steer-by-wire system, referred to the shaft
+    /// the model uses (the steering-wheel shaft, the pinion), gear
+    /// included. The presets span 0.12-5.64 ohm, 0.15-17 mH, 0.024-0.9
+    /// Nm/A, 0.0036-0.045 kg m^2, 0.0036-0.05 Nm s/rad and 12-24 V.
+    pub const BOUNDS: [Bound; 6] = [
+        // 1 mohm is about the drive's cable and connectors alone, under the
+        // 10-20 mohm of a 12 V EPS motor's winding; 100 ohm is a small
+        // bench motor drawing 0.24 A at stall on 24 V.
+        Bound::new("resistance", 1e-3, 100.0),
+        // 1 uH is under the tens of uH of a low-voltage servo; 1 H is 60
+        // times the paper's 17 mH.
+        Bound::new("inductance", 1e-6, 1.0),
+        // 1 mNm/A is a toy motor; 10 Nm/A is 11 times the passenger
+        // preset's geared 0.9 Nm/A (a 0.1 Nm/A motor behind 100:1).
+        Bound::new("motor_constant", 1e-3, 10.0),
+        // 1e-5 kg m^2 is a bare 100 W servo rotor (a bench with no wheel);
+        // 1 kg m^2 is 20 times a rim and rotor (0.045) and 15 times a
+        // rotor reflected through an 18:1 gear.
+        Bound::new("inertia", 1e-5, 1.0),
+        // 0 is ideal bearings; 10 Nm s/rad asks 10 Nm of the hand at
+        // 1 rad/s, 200 times the presets' largest.
+        Bound::new("damping", 0.0, 10.0),
+        // 5 V is a bench supply; 100 V is above the 60 V of automotive
+        // voltage class A, which steering actuators stay within (12, 24,
+        // 48 V).
+        Bound::new("voltage_limit", 5.0, 100.0),
+    ];
+
+    /// The fields in the order of [`DcMotorParams::BOUNDS`].
+    fn values(&self) -> [f64; 6] {
+        [
+            self.resistance,
+            self.inductance,
+            self.motor_constant,
+            self.inertia,
+            self.damping,
+            self.voltage_limit,
+        ]
+    }
+
+    /// Checks every field against [`DcMotorParams::BOUNDS`]; `fields` gives
+    /// the dotted names used in errors (see
+    /// [`motor_fields!`](crate::motor_fields)).
     pub fn validate(&self, fields: &MotorFieldNames) -> Result<(), ParamError> {
-        ParamError::positive(fields.resistance, self.resistance)?;
-        ParamError::positive(fields.inductance, self.inductance)?;
-        ParamError::positive(fields.motor_constant, self.motor_constant)?;
-        ParamError::positive(fields.inertia, self.inertia)?;
-        ParamError::non_negative(fields.damping, self.damping)?;
-        ParamError::positive(fields.voltage_limit, self.voltage_limit)?;
+        for ((field, b), v) in fields
+            .all()
+            .into_iter()
+            .zip(Self::BOUNDS)
+            .zip(self.values())
+        {
+            ParamError::range(field, v, b.min, b.max)?;
+        }
         Ok(())
     }
 
@@ -123,6 +167,20 @@ pub struct MotorFieldNames {
     pub damping: &'static str,
     /// Name of `voltage_limit`.
     pub voltage_limit: &'static str,
+}
+
+impl MotorFieldNames {
+    /// The names in the order of [`DcMotorParams::BOUNDS`].
+    pub fn all(&self) -> [&'static str; 6] {
+        [
+            self.resistance,
+            self.inductance,
+            self.motor_constant,
+            self.inertia,
+            self.damping,
+            self.voltage_limit,
+        ]
+    }
 }
 
 /// Builds a [`MotorFieldNames`] with the fields under a literal prefix.

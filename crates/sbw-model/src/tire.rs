@@ -16,7 +16,7 @@
 //! paper's, a simplification (in the linear range cornering stiffness
 //! hardly depends on friction); it is kept because its Table 5 rests on it.
 
-use crate::ParamError;
+use crate::{params::Bound, ParamError};
 
 /// Tire and kingpin geometry for the aligning torque. The paper gives none;
 /// the presets use typical passenger-car values (see `docs/model.md`).
@@ -34,10 +34,21 @@ pub struct TireParams {
 }
 
 impl TireParams {
-    /// Checks every field, naming it as `tire.<field>`.
+    /// Plausibility ranges, in field order (the presets: 35 mm and 20 mm).
+    pub const BOUNDS: [Bound; 2] = [
+        // 0 (a fully slid tire) to 0.2 m, 4 times a car tire's 20-50 mm at
+        // small slip.
+        Bound::new("tire.pneumatic_trail", 0.0, 0.2),
+        // -50 mm (a little negative caster) to 0.2 m, beyond the largest
+        // caster trail of a truck's axle.
+        Bound::new("tire.mechanical_trail", -0.05, 0.2),
+    ];
+
+    /// Checks every field against [`TireParams::BOUNDS`], naming it as
+    /// `tire.<field>`, and that the total trail is positive.
     pub fn validate(&self) -> Result<(), ParamError> {
-        ParamError::range("tire.pneumatic_trail", self.pneumatic_trail, 0.0, 0.2)?;
-        ParamError::range("tire.mechanical_trail", self.mechanical_trail, -0.05, 0.2)?;
+        Self::BOUNDS[0].check(self.pneumatic_trail)?;
+        Self::BOUNDS[1].check(self.mechanical_trail)?;
         ParamError::positive(
             "tire.pneumatic_trail + tire.mechanical_trail",
             self.total_trail(),

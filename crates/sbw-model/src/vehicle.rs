@@ -14,7 +14,7 @@
 //! the lever arms in the `beta` term, and writes `1 +` where `-1 +` belongs;
 //! its (17) flips the sign of the `beta` term. See `docs/model.md`.
 
-use crate::{ParamError, StateSpace, GRAVITY};
+use crate::{params::Bound, ParamError, StateSpace, GRAVITY};
 use nalgebra::{Matrix2, Vector2};
 
 /// Single-track vehicle parameters (Table 3).
@@ -46,14 +46,38 @@ pub const MIN_SPEED: f64 = 0.5;
 pub const MAX_SPEED: f64 = 250.0 / 3.6;
 
 impl VehicleParams {
-    /// Checks every field, naming it as `vehicle.<field>`.
+    /// Plausibility ranges, in field order: from a go-kart with its
+    /// driver to a heavy truck (the presets: a 1535 kg car).
+    pub const BOUNDS: [Bound; 6] = [
+        // 100 kg (a kart and driver) to 50 t (a 44 t truck with margin).
+        Bound::new("vehicle.mass", 100.0, 5e4),
+        // 10 kg m^2 (a kart: about 30) to 1e6 (a truck: 1e5-5e5; the
+        // presets: 2149).
+        Bound::new("vehicle.yaw_inertia", 10.0, 1e6),
+        // 0.1 m (a kart's half wheelbase is 0.5 m) to 10 m (a bus's whole
+        // wheelbase is 6-7 m); the presets: 1.0 and 1.4.
+        Bound::new("vehicle.l_f", 0.1, 10.0),
+        Bound::new("vehicle.l_r", 0.1, 10.0),
+        // 1e3 N/rad (a kart axle: about 5e3) to 5e6 N/rad (a truck's twin-
+        // tire axle: about 1e6); the presets: 35-90 kN/rad.
+        Bound::new("vehicle.c_f", 1e3, 5e6),
+        Bound::new("vehicle.c_r", 1e3, 5e6),
+    ];
+
+    /// Checks every field against [`VehicleParams::BOUNDS`], naming it as
+    /// `vehicle.<field>`.
     pub fn validate(&self) -> Result<(), ParamError> {
-        ParamError::positive("vehicle.mass", self.mass)?;
-        ParamError::positive("vehicle.yaw_inertia", self.yaw_inertia)?;
-        ParamError::positive("vehicle.l_f", self.l_f)?;
-        ParamError::positive("vehicle.l_r", self.l_r)?;
-        ParamError::positive("vehicle.c_f", self.c_f)?;
-        ParamError::positive("vehicle.c_r", self.c_r)?;
+        let v = [
+            self.mass,
+            self.yaw_inertia,
+            self.l_f,
+            self.l_r,
+            self.c_f,
+            self.c_r,
+        ];
+        for (b, v) in Self::BOUNDS.iter().zip(v) {
+            b.check(v)?;
+        }
         Ok(())
     }
 
