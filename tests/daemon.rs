@@ -1479,11 +1479,11 @@ fn configuration_errors_name_file_key_value_and_range() {
             &["stale_after", "stale_after_ticks"],
         ),
         (
-            "[sim.steering_wheel]\nencoder_counts = 200000000",
+            "[sim.steering_wheel]\nencoder_counts = 2000000000",
             &[
                 "sim.steering_wheel.encoder_counts",
-                "200000000",
-                "[0, 100000000]",
+                "2000000000",
+                "[360, 1073741824]",
             ],
         ),
         (
@@ -1532,6 +1532,74 @@ fn configuration_errors_name_file_key_value_and_range() {
             assert!(e.contains(n), "`{n}` missing in: {e}");
         }
     }
+}
+
+/// The default configuration with the virtual driver turning the wheel
+/// by 90 deg in 0.2 s (a raised cosine: 707 deg/s at its steepest, over a
+/// third of the plausible 2000 deg/s) and the steering wheel's encoder at
+/// `counts` per turn, parsed and validated.
+fn fast_turn(counts: u32) -> Result<DaemonConfig, sbw_hil::config::ConfigError> {
+    let text = sbw_hil::config::DEFAULT_CONFIG.replacen(
+        "input = { kind = \"sine\", amplitude_deg = 12.0, frequency_hz = 0.2, start_s = 0.5, fade_s = 2.0 }",
+        "input = { kind = \"step\", amplitude_deg = 90.0, start_s = 0.7, rise_s = 0.2 }",
+        1,
+    );
+    assert_ne!(text, sbw_hil::config::DEFAULT_CONFIG, "fixture edit");
+    let text = format!("{text}\n[sim.steering_wheel]\nencoder_counts = {counts}\n");
+    DaemonConfig::parse(&text, "x.toml", Path::new("."))
+}
+
+#[test]
+fn the_coarsest_encoder_the_angle_jump_check_allows_runs_a_fast_turn_and_a_coarser_is_refused() {
+    // the derivation (sensors::min_wheel_encoder_counts): one count at most
+    // half of 2000 deg/s x 1 ms, so 360 counts per turn
+    let min = sbw_hil::backend::sim::sensors::min_wheel_encoder_counts(2000.0, 1.0);
+    assert_eq!(min, 360);
+    assert_eq!(
+        sbw_hil::backend::sim::sensors::min_wheel_encoder_counts(500.0, 0.1),
+        14_400
+    );
+    for counts in [1, 3, 16, min - 1] {
+        let e = fast_turn(counts).unwrap_err();
+        assert_eq!(e.key, "sim.steering_wheel.encoder_counts", "{e}");
+        assert!(e.message.contains("[360, 1073741824]"), "{e}");
+    }
+    let ideal = fast_turn(0).unwrap();
+    let cfg = fast_turn(min).unwrap();
+    let (mut e, mut c) = started(&cfg, Some(1.5));
+    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(
+        e.exit_reason(),
+        Some(Reason::DurationElapsed),
+        "{:?}",
+        r.events
+    );
+    // the wheel did turn, and its reading moved in whole counts
+    let q = core::f64::consts::TAU / f64::from(min);
+    let last = r.records.last().unwrap().inputs.steering_angle;
+    assert!(
+        (last.to_degrees() - 90.0).abs() < 5.0,
+        "{}",
+        last.to_degrees()
+    );
+    assert!(r.records.iter().all(|t| {
+        let n = t.inputs.steering_angle / q;
+        (n - n.round()).abs() < 1e-6
+    }));
+    let steepest = r
+        .records
+        .windows(2)
+        .map(|w| (w[1].inputs.steering_angle - w[0].inputs.steering_angle).abs())
+        .fold(0.0, f64::max);
+    // one count at least (half of one, for the rounding of n q - m q)
+    assert!(steepest >= 0.5 * q, "the reading never moved by a count");
+    // the same turn read by a coarser encoder (validation bypassed): every
+    // count is a jump, and the run ends in one
+    let mut coarse = ideal;
+    coarse.sim.steering_wheel.sensors.encoder_counts = 90;
+    let (mut e, mut c) = started(&coarse, Some(1.5));
+    run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(e.exit_reason(), Some(Reason::AngleJump));
 }
 
 #[test]

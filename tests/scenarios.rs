@@ -254,3 +254,53 @@ fn bad_scenarios_are_rejected_with_file_key_and_range() {
         "{e}"
     );
 }
+
+#[test]
+fn driver_tables_and_encoders_are_bounded_with_the_key_named() {
+    // a table at the bound parses and runs' validation passes; one point
+    // more is refused with the run's key, the count and the range
+    let max = sbw_hil::backend::sim::driver::MAX_TABLE_POINTS;
+    let table = |n: usize| {
+        let points: Vec<String> = (0..n).map(|i| format!("[{},0]", i as f64 * 1e-3)).collect();
+        GOOD.replacen(
+            "{ kind = \"sine\", amplitude_deg = 10.0, frequency_hz = 0.5 }",
+            &format!("{{ kind = \"table\", points = [{}] }}", points.join(",")),
+            1,
+        )
+    };
+    let ok = table(max);
+    assert_ne!(ok, GOOD);
+    Study::parse(&ok, "good.toml", Path::new(".")).unwrap();
+    let e = parse(&table(max + 1));
+    assert!(
+        e.contains("run[0].input.points") && e.contains("100001") && e.contains("1 to 100000"),
+        "{e}"
+    );
+    // the steering wheel's encoder: the angle-jump check's minimum at the
+    // run's period (360 counts at 1 ms, 3600 at 0.1 ms)
+    let with =
+        |extra: &str| GOOD.replacen("duration_s = 2.0", &format!("duration_s = 2.0\n{extra}"), 1);
+    for ok in [
+        "encoder_counts = 0",
+        "encoder_counts = 360",
+        "period_ms = 0.1\nencoder_counts = 3600",
+    ] {
+        Study::parse(&with(ok), "good.toml", Path::new("."))
+            .unwrap_or_else(|e| panic!("{ok}: {e}"));
+    }
+    for (bad, range) in [
+        ("encoder_counts = 16", "[360, 1073741824]"),
+        ("encoder_counts = 359", "[360, 1073741824]"),
+        (
+            "period_ms = 0.1\nencoder_counts = 2000",
+            "[3600, 1073741824]",
+        ),
+        ("encoder_counts = 2000000000", "[360, 1073741824]"),
+    ] {
+        let e = parse(&with(bad));
+        assert!(
+            e.contains("run[0].encoder_counts") && e.contains(range),
+            "{bad}: {e}"
+        );
+    }
+}

@@ -533,6 +533,12 @@ fn a_writer_that_falls_behind_drops_counted_records_and_replay_restarts_after_ea
         &[
             ("period_ms = 1.0 ", "period_ms = 0.1 "),
             ("budget_us = 900.0 ", "budget_us = 90.0 "),
+            // the coarsest wheel encoder the angle-jump check allows at
+            // 0.1 ms (docs/daemon.md): 3600 counts, not the default 2000
+            (
+                "\n[log]\n",
+                "\n[sim.steering_wheel]\nencoder_counts = 3600\n\n[log]\n",
+            ),
         ],
     );
     let log = d.join("drops.mcap");

@@ -285,6 +285,10 @@ impl<'de> Deserialize<'de> for SimConfig {
     }
 }
 
+/// The default `[faults] max_wheel_rate_deg_s` (`configs/default.toml`),
+/// also the studies' (`sbw sim`), deg/s.
+pub const DEFAULT_MAX_WHEEL_RATE_DEG_S: f64 = 2000.0;
+
 /// Sensor plausibility limits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -721,12 +725,14 @@ impl DaemonConfig {
             ("sim.front_axle", &self.sim.front_axle),
         ] {
             let key = |f: &str| format!("{side}.{f}");
-            range(
+            // the angle-jump check reads the steering wheel's encoder only
+            let jump = (side == "sim.steering_wheel")
+                .then_some((self.faults.max_wheel_rate_deg_s, self.period_ms));
+            crate::backend::sim::sensors::check_encoder_counts(
                 src,
                 &key("encoder_counts"),
-                c.sensors.encoder_counts as f64,
-                0.0,
-                1e8,
+                c.sensors.encoder_counts,
+                jump,
             )?;
             range(
                 src,

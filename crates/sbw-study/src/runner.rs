@@ -392,7 +392,8 @@ mod tests {
         let record = core::mem::size_of::<crate::sim::TickRecord>() as u64;
         assert!(MAX_RUN_TICKS * record <= 1 << 30, "{record} B per record");
         let text = "[[run]]\nname = \"long\"\nspeed_kmh = 80.0\nduration_s = 3600.0\n\
-                    period_ms = 0.1\ninput = { kind = \"step\", amplitude_deg = 15.0, \
+                    period_ms = 0.1\nencoder_counts = 3600\n\
+                    input = { kind = \"step\", amplitude_deg = 15.0, \
                     start_s = 0.5, rise_s = 0.05 }\n";
         let study =
             match crate::scenario::Study::parse(text, "long.toml", std::path::Path::new(".")) {

@@ -247,12 +247,15 @@ impl RunSpec {
         if let Some(kf) = self.k_feel {
             check_range(source, k("k_feel"), kf, 0.1, 1.0)?;
         }
-        check_range(
+        // the studies run the angle-jump check at the default rate
+        sbw_hil::backend::sim::sensors::check_encoder_counts(
             source,
-            k("encoder_counts"),
-            self.encoder_counts as f64,
-            0.0,
-            1e7,
+            &k("encoder_counts"),
+            self.encoder_counts,
+            Some((
+                sbw_hil::config::DEFAULT_MAX_WHEEL_RATE_DEG_S,
+                self.period_ms,
+            )),
         )?;
         self.input
             .validate(source, &format!("run[{ix}].input"), self.duration_s)

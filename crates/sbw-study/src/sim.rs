@@ -182,7 +182,7 @@ impl Simulation {
             // studies measure the law, not the start-up: full authority
             // from the first active tick
             fade_in_s: 0.0,
-            max_wheel_rate: 2000f64.to_radians(),
+            max_wheel_rate: sbw_hil::config::DEFAULT_MAX_WHEEL_RATE_DEG_S.to_radians(),
             // the simulated clock is never late
             overrun: OverrunConfig {
                 budget_us: 1e6,

@@ -165,22 +165,35 @@ fn smooth_step(t: f64, rise: f64) -> (f64, f64, f64) {
     }
 }
 
+/// The most points a `table` or `hand_torque` profile may have: 100 s of a
+/// driver trace recorded at 1 kHz (and more than a 1 MiB input file holds
+/// in the usual notation). It bounds the profile's memory (1.6 MB); the
+/// per-tick lookup is a binary search whatever the size.
+pub const MAX_TABLE_POINTS: usize = 100_000;
+
+/// Linear interpolation through ascending `[t, y]` points, held beyond the
+/// ends, with its slope: `(y, dy/dt)`. The segment is found by binary
+/// search, O(log n) per call; the arithmetic is that of a scan for the
+/// first point later than `t`. No panic: an empty table is 0, a NaN time
+/// holds the last point.
 fn interp(points: &[[f64; 2]], t: f64) -> (f64, f64) {
-    match points {
-        [] => (0.0, 0.0),
-        [p] => (p[1], 0.0),
-        _ => {
-            if t <= points[0][0] {
-                return (points[0][1], 0.0);
-            }
-            for w in points.windows(2) {
-                if t < w[1][0] {
-                    let slope = (w[1][1] - w[0][1]) / (w[1][0] - w[0][0]);
-                    return (w[0][1] + slope * (t - w[0][0]), slope);
-                }
-            }
-            (points[points.len() - 1][1], 0.0)
+    let (Some(first), Some(last)) = (points.first(), points.last()) else {
+        return (0.0, 0.0);
+    };
+    if points.len() == 1 || t <= first[0] {
+        return (first[1], 0.0);
+    }
+    if t.is_nan() {
+        return (last[1], 0.0);
+    }
+    // the first point later than t
+    let i = points.partition_point(|p| p[0] <= t);
+    match (i.checked_sub(1).and_then(|j| points.get(j)), points.get(i)) {
+        (Some(a), Some(b)) => {
+            let slope = (b[1] - a[1]) / (b[0] - a[0]);
+            (a[1] + slope * (t - a[0]), slope)
         }
+        _ => (last[1], 0.0),
     }
 }
 
@@ -240,11 +253,15 @@ impl Profile {
                 }
             }
             Profile::Table { points } | Profile::HandTorque { points } => {
-                if points.is_empty() {
+                if points.is_empty() || points.len() > MAX_TABLE_POINTS {
                     return Err(err(
                         source,
                         ki("points"),
-                        "needs at least one [t, value] point",
+                        format!(
+                            "value of {} [t, value] points is out of range: expected 1 to \
+                             {MAX_TABLE_POINTS} points",
+                            points.len()
+                        ),
                     ));
                 }
                 let is_torque = matches!(self, Profile::HandTorque { .. });
@@ -392,6 +409,112 @@ impl Profile {
         match self {
             Profile::Release { release_s, .. } => Some(*release_s),
             _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::sim::sensors::Noise;
+
+    /// The lookup as it was: a scan for the first point later than `t`.
+    fn interp_scan(points: &[[f64; 2]], t: f64) -> (f64, f64) {
+        match points {
+            [] => (0.0, 0.0),
+            [p] => (p[1], 0.0),
+            _ => {
+                if t <= points[0][0] {
+                    return (points[0][1], 0.0);
+                }
+                for w in points.windows(2) {
+                    if t < w[1][0] {
+                        let slope = (w[1][1] - w[0][1]) / (w[1][0] - w[0][0]);
+                        return (w[0][1] + slope * (t - w[0][0]), slope);
+                    }
+                }
+                (points[points.len() - 1][1], 0.0)
+            }
+        }
+    }
+
+    /// `n` points of strictly ascending time from `t0`, random gaps and
+    /// values.
+    fn random_table(noise: &mut Noise, n: usize, t0: f64) -> Vec<[f64; 2]> {
+        let mut t = t0;
+        (0..n)
+            .map(|_| {
+                let p = [t, 800.0 * noise.uniform() - 400.0];
+                t += 1e-4 + noise.uniform();
+                p
+            })
+            .collect()
+    }
+
+    fn same_bits(a: (f64, f64), b: (f64, f64)) -> bool {
+        a.0.to_bits() == b.0.to_bits() && a.1.to_bits() == b.1.to_bits()
+    }
+
+    #[test]
+    fn the_binary_search_gives_the_scans_bits_everywhere() {
+        let mut noise = Noise::new(13);
+        for n in [0, 1, 2, 3, 10, 1000] {
+            let t0 = 0.5 * noise.uniform();
+            let table = random_table(&mut noise, n, t0);
+            let end = table.last().map_or(1.0, |p| p[0]);
+            let mut times = vec![-1.0, 0.0, end, end + 1.0, 1e9, f64::NAN, -0.0];
+            for p in &table {
+                // on every point, and just either side of it
+                times.extend([p[0], p[0] - 1e-9, p[0] + 1e-9]);
+                times.push(f64::from_bits(p[0].to_bits() + 1));
+            }
+            for _ in 0..5000 {
+                times.push((end + 2.0) * noise.uniform() - 1.0);
+            }
+            for t in times {
+                let (fast, scan) = (interp(&table, t), interp_scan(&table, t));
+                assert!(same_bits(fast, scan), "n {n} t {t}: {fast:?} vs {scan:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_table_holds_its_ends_and_interpolates_between() {
+        let table = [[1.0, 10.0], [2.0, 30.0], [4.0, 10.0]];
+        assert_eq!(interp(&table, 0.0), (10.0, 0.0));
+        assert_eq!(interp(&table, 1.5), (20.0, 20.0));
+        assert_eq!(interp(&table, 2.0), (30.0, -10.0));
+        assert_eq!(interp(&table, 3.0), (20.0, -10.0));
+        assert_eq!(interp(&table, 4.0), (10.0, 0.0));
+        assert_eq!(interp(&table, 100.0), (10.0, 0.0));
+    }
+
+    #[test]
+    fn a_table_of_the_largest_size_passes_and_one_point_more_is_refused() {
+        let points =
+            |n: usize| -> Vec<[f64; 2]> { (0..n).map(|i| [i as f64 * 1e-3, 0.0]).collect() };
+        for angle in [true, false] {
+            let profile = |n| {
+                if angle {
+                    Profile::Table { points: points(n) }
+                } else {
+                    Profile::HandTorque { points: points(n) }
+                }
+            };
+            profile(MAX_TABLE_POINTS)
+                .validate("x.toml", "driver.input", 3600.0)
+                .unwrap();
+            for n in [0, MAX_TABLE_POINTS + 1] {
+                let e = profile(n)
+                    .validate("x.toml", "driver.input", 3600.0)
+                    .unwrap_err();
+                assert_eq!(e.key, "driver.input.points");
+                let m = e.to_string();
+                assert!(
+                    m.contains(&format!("{n} ")) && m.contains("expected 1 to 100000"),
+                    "{m}"
+                );
+            }
         }
     }
 }

@@ -12,12 +12,81 @@
 use crate::clock::Nanos;
 use serde::{Deserialize, Serialize};
 
+/// The finest encoder a simulated drive may model, counts per turn of the
+/// modelled shaft: 2^30. The finest shaft encoders a steering actuator
+/// carries are 24-bit; 2^30 leaves a 64:1 gear behind one (the front
+/// axle's counts are at the pinion), and the quantizer is exact far
+/// beyond it.
+pub const MAX_ENCODER_COUNTS: u32 = 1 << 30;
+
+/// The coarsest steering-wheel encoder the engine's angle-jump check
+/// (`[faults] max_wheel_rate_deg_s`, `engine::Reason::AngleJump`) can work
+/// with at that rate and a period of `period_ms`, counts per turn.
+///
+/// The check faults when the reading moves by more than
+/// `s = max_wheel_rate * period` in one tick. A reading quantized to a
+/// count `q` is within `q/2` of the true angle, so over one tick it moves
+/// by at most the true motion plus `q`. With `q <= s/2` a wheel turning at
+/// up to half the plausible maximum rate never trips the check (`s/2 + q <=
+/// s`), and one count is a step of half the threshold. So the count must
+/// be at most `s/2`: at least `720 / s` counts per turn with `s` in
+/// degrees, `720000 / (max_wheel_rate_deg_s * period_ms)`, rounded up
+/// (360 at the default 2000 deg/s and 1 ms: one degree per count). A
+/// coarser encoder makes every step of one count look like a jump, and a
+/// run ends in `AngleJump` as soon as the wheel turns. (0, the exact
+/// angle, is always allowed.)
+pub fn min_wheel_encoder_counts(max_wheel_rate_deg_s: f64, period_ms: f64) -> u32 {
+    let n = libm::ceil(720_000.0 / (max_wheel_rate_deg_s * period_ms));
+    if n.is_finite() && n >= 1.0 {
+        // at most MAX_ENCODER_COUNTS for any rate and period the
+        // configuration allows; larger asks for more than any encoder
+        n.min(f64::from(MAX_ENCODER_COUNTS)) as u32
+    } else {
+        1
+    }
+}
+
+/// Checks the encoder counts of a simulated drive: 0 (the exact angle) or
+/// a whole number up to [`MAX_ENCODER_COUNTS`], on the steering wheel
+/// (`wheel` gives the angle-jump check's `(max_wheel_rate_deg_s,
+/// period_ms)`) at least [`min_wheel_encoder_counts`]. The error names
+/// `key` in `source`, the value and the allowed range.
+pub fn check_encoder_counts(
+    source: &str,
+    key: &str,
+    counts: u32,
+    wheel: Option<(f64, f64)>,
+) -> Result<(), crate::config::ConfigError> {
+    let min = wheel.map_or(1, |(rate, period)| min_wheel_encoder_counts(rate, period));
+    if counts == 0 || (min..=MAX_ENCODER_COUNTS).contains(&counts) {
+        return Ok(());
+    }
+    let why = match wheel {
+        Some((rate, period)) if counts < min => format!(
+            " (one count may be at most half the angle-jump threshold, \
+             faults.max_wheel_rate_deg_s = {rate} deg/s over period_ms = {period} ms: \
+             {} deg per tick; docs/daemon.md)",
+            rate * period * 1e-3
+        ),
+        _ => String::new(),
+    };
+    Err(crate::config::ConfigError {
+        source_name: source.to_string(),
+        key: key.to_string(),
+        message: format!(
+            "value {counts} is out of range: expected 0 (the exact angle) or a count per turn \
+             in [{min}, {MAX_ENCODER_COUNTS}]{why}"
+        ),
+    })
+}
+
 /// Sensor settings of one simulated drive.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SensorConfig {
     /// Encoder counts per turn of the modelled shaft (steering-wheel shaft,
-    /// pinion); 0: the exact angle.
+    /// pinion); 0: the exact angle. At most [`MAX_ENCODER_COUNTS`]; on the
+    /// steering wheel at least [`min_wheel_encoder_counts`].
     pub encoder_counts: u32,
     /// Current-sensor noise, A rms per sample (0: none).
     pub current_noise_a: f64,
