@@ -53,14 +53,21 @@ fn status_field(status: &str, key: &str) -> u64 {
         .unwrap_or(0)
 }
 
-fn resources(t_s: f64) -> Resources {
+/// The process's resources now; descriptors open on a file under `load`
+/// (the load threads' own writes, open only while they write) are not
+/// counted.
+fn resources(t_s: f64, load: &Path) -> Resources {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count() as u64);
+    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| {
+        d.filter_map(Result::ok)
+            .filter(|e| std::fs::read_link(e.path()).is_ok_and(|t| !t.starts_with(load)))
+            .count() as u64
+    });
     Resources {
         t_s,
         rss_kib: status_field(&status, "VmRSS:"),
-        // read_dir holds one descriptor of its own while counting
-        fds: fds.saturating_sub(1),
+        // (read_dir's own descriptor is counted in every sample alike)
+        fds,
         threads: status_field(&status, "Threads:"),
     }
 }
@@ -93,7 +100,9 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     use sbw_hil::config::DaemonConfig;
     let check = |name: &str, v: f64, lo: f64, hi: f64| {
         if !(v.is_finite() && v >= lo && v <= hi) {
-            anyhow::bail!("{name}: value {v} is out of range: expected a finite value in [{lo}, {hi}]");
+            anyhow::bail!(
+                "{name}: value {v} is out of range: expected a finite value in [{lo}, {hi}]"
+            );
         }
         Ok(())
     };
@@ -102,7 +111,10 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     let cpus = std::thread::available_parallelism().map_or(1, usize::from);
     let threads = a.load_threads.unwrap_or(cpus);
     check("--load-threads", threads as f64, 0.0, 64.0)?;
-    std::fs::create_dir_all(&a.dir).with_context(|| format!("create {}", a.dir.display()))?;
+    let load_dir = a.dir.join("load");
+    std::fs::create_dir_all(&load_dir).with_context(|| format!("create {}", load_dir.display()))?;
+    // canonical, as /proc/self/fd's links are
+    let load_dir = load_dir.canonicalize().unwrap_or(load_dir);
     let mut cfg = DaemonConfig::builtin_default();
     // measure, do not stop: overruns are reported instead
     cfg.overrun.consecutive = u32::MAX;
@@ -116,7 +128,7 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     let mut workers = Vec::new();
     for i in 0..threads {
         let stop = stop.clone();
-        let file = a.dir.join(format!("load-{i}.bin"));
+        let file = a.dir.join("load").join(format!("{i}.bin"));
         workers.push(
             std::thread::Builder::new()
                 .name(format!("sbw-load-{i}"))
@@ -127,13 +139,14 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     let watch = sbw_hil::clock::Stopwatch::start();
     let samples: Arc<Mutex<Vec<Resources>>> = Arc::new(Mutex::new(Vec::new()));
     let s = samples.clone();
+    let ld = load_dir.clone();
     let on_stats: sbw_hil::daemon::StatsCallback = Box::new(move |_| {
-        let r = resources(watch.elapsed_s());
+        let r = resources(watch.elapsed_s(), &ld);
         if let Ok(mut v) = s.lock() {
             v.push(r);
         }
     });
-    let before = resources(0.0);
+    let before = resources(0.0, &load_dir);
     let report = sbw_hil::daemon::run(
         &cfg,
         Some(a.seconds),
@@ -147,7 +160,7 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     );
     stop.store(true, Ordering::Relaxed);
     let rounds: u64 = workers.into_iter().map(|w| w.join().unwrap_or(0)).sum();
-    let after = resources(watch.elapsed_s());
+    let after = resources(watch.elapsed_s(), &load_dir);
     let r = report?;
     let samples = samples.lock().map(|v| v.clone()).unwrap_or_default();
     let _ = std::fs::remove_dir_all(&a.dir);
