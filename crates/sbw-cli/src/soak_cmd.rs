@@ -86,7 +86,7 @@ fn load(stop: &AtomicBool, file: &Path) -> u64 {
         }
         let v = vec![(x & 0xff) as u8; 4 << 20];
         core::hint::black_box(&v);
-        if rounds % 16 == 0 {
+        if rounds.is_multiple_of(16) {
             // a failed write only makes the load lighter
             let _ = std::fs::write(file, &v[..1 << 20]);
         }
