@@ -79,7 +79,7 @@ fn load(stop: &AtomicBool, file: &Path) -> u64 {
         }
         let v = vec![(x & 0xff) as u8; 4 << 20];
         core::hint::black_box(&v);
-        if rounds % 16 == 0 {
+        if rounds.is_multiple_of(16) {
             // a failed write only makes the load lighter
             let _ = std::fs::write(file, &v[..1 << 20]);
         }
@@ -93,7 +93,9 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     use sbw_hil::config::DaemonConfig;
     let check = |name: &str, v: f64, lo: f64, hi: f64| {
         if !(v.is_finite() && v >= lo && v <= hi) {
-            anyhow::bail!("{name}: value {v} is out of range: expected a finite value in [{lo}, {hi}]");
+            anyhow::bail!(
+                "{name}: value {v} is out of range: expected a finite value in [{lo}, {hi}]"
+            );
         }
         Ok(())
     };
