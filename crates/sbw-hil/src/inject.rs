@@ -14,7 +14,8 @@
 //!   value of one signal), `drive_error` (the drive reports a fault of its
 //!   own, with a code) and `lost` (the device stops answering);
 //! - on the clock: `stall` (one wake-up late by a number of ms) and
-//!   `overruns` (a burst of wake-ups, each late by a number of us).
+//!   `overruns` (a number of wake-ups, each late by a number of us: in a
+//!   row, a burst, or one in every `every`, spread out).
 //!
 //! Each is active from `at_s` (loop time since the first read, or the
 //! first deadline for the clock) for `for_s` (to the end when not given).
@@ -75,7 +76,9 @@ pub struct InjectSpec {
     /// How long it lasts, s (drive faults; to the end when not given).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub for_s: Option<f64>,
-    /// `drop`: every this many samples one is lost (1: all).
+    /// `drop`: every this many samples one is lost (1: all);
+    /// `overruns`: one wake-up in this many is late (1, the default: in a
+    /// row).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub every: Option<u32>,
     /// `delay`: reads late.
@@ -127,12 +130,15 @@ pub enum Kind {
     Lost,
     /// One wake-up late by this many ns.
     Stall(Nanos),
-    /// `count` wake-ups in a row, each late by `late` ns.
+    /// `count` wake-ups, one in every `every` (1: in a row), each late
+    /// by `late` ns.
     Overruns {
         /// How many.
         count: u32,
         /// How late, ns.
         late: Nanos,
+        /// One wake-up in this many is late, the first at the start.
+        every: u32,
     },
 }
 
@@ -206,7 +212,7 @@ impl InjectSpec {
             "out_of_range" => &["for_s", "signal", "value"],
             "drive_error" => &["for_s", "code"],
             "stall" => &["ms"],
-            "overruns" => &["count", "late_us"],
+            "overruns" => &["count", "late_us", "every"],
             _ => &["for_s"],
         };
         let given = [
@@ -305,6 +311,7 @@ impl InjectSpec {
                         1e6,
                     )? * 1e-6,
                 ),
+                every: range("every", f64::from(self.every.unwrap_or(1)), 1.0, 1000.0)? as u32,
             },
         };
         Ok(Fault {
@@ -541,7 +548,10 @@ pub struct InjectClock<C> {
     inner: C,
     plan: Plan,
     t0: Option<Nanos>,
+    /// Late wake-ups each fault has caused.
     done: [u32; MAX_INJECT],
+    /// Wake-ups since each fault started.
+    seen: [u64; MAX_INJECT],
 }
 
 impl<C: Clock> InjectClock<C> {
@@ -552,6 +562,7 @@ impl<C: Clock> InjectClock<C> {
             plan: plan.on(Target::Clock),
             t0: None,
             done: [0; MAX_INJECT],
+            seen: [0; MAX_INJECT],
         }
     }
 
@@ -579,9 +590,16 @@ impl<C: Clock> Clock for InjectClock<C> {
                     self.done[i] = 1;
                     late = late.max(ns);
                 }
-                Kind::Overruns { count, late: ns } if self.done[i] < count => {
-                    self.done[i] += 1;
-                    late = late.max(ns);
+                Kind::Overruns {
+                    count,
+                    late: ns,
+                    every,
+                } if self.done[i] < count => {
+                    if self.seen[i].is_multiple_of(u64::from(every)) {
+                        self.done[i] += 1;
+                        late = late.max(ns);
+                    }
+                    self.seen[i] += 1;
                 }
                 _ => {}
             }
@@ -596,6 +614,196 @@ mod tests {
 
     fn spec(text: &str) -> InjectSpec {
         toml::from_str(text).unwrap()
+    }
+
+    const P: Nanos = 1_000_000;
+
+    fn plan(entries: &[&str]) -> Plan {
+        let specs: Vec<InjectSpec> = entries.iter().map(|t| spec(t)).collect();
+        Plan::check(&specs, "f.toml", "inject").unwrap()
+    }
+
+    /// A drive whose n-th read (0-based) measures position n at the read's
+    /// time; it keeps the last command written.
+    #[derive(Debug, Default)]
+    struct Counter {
+        reads: u32,
+        last: Option<Command>,
+    }
+
+    impl Drive for Counter {
+        fn name(&self) -> &'static str {
+            "counter"
+        }
+        fn capabilities(&self) -> Capabilities {
+            Capabilities {
+                torque: true,
+                voltage: true,
+                position: false,
+            }
+        }
+        fn request_enable(&mut self, _: CommandKind) -> Result<(), BackendError> {
+            Ok(())
+        }
+        fn disable(&mut self) -> Result<(), BackendError> {
+            Ok(())
+        }
+        fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
+            let s = DriveSample {
+                measured_at: now,
+                position: f64::from(self.reads),
+                state: DriveState::ClosedLoop,
+                ..DriveSample::default()
+            };
+            self.reads += 1;
+            Ok(s)
+        }
+        fn write(&mut self, _: Nanos, cmd: Command) -> Result<(), BackendError> {
+            self.last = Some(cmd);
+            Ok(())
+        }
+    }
+
+    fn wheel(entries: &[&str]) -> Injector<Counter> {
+        Injector::new(Counter::default(), &plan(entries), Target::SteeringWheel)
+    }
+
+    #[test]
+    fn time_starts_at_the_first_read_and_a_lost_drive_answers_lost() {
+        // first read at 5 ms: the loss 1 ms later is at 6 ms, not 1 ms
+        let mut d = wheel(&["kind = 'lost'\ntarget = 'steering_wheel'\nat_s = 0.001"]);
+        assert!(d.read(5 * P).is_ok());
+        assert_eq!(d.write(5 * P, Command::Torque(1.0)), Ok(()));
+        assert_eq!(d.inner().last, Some(Command::Torque(1.0)));
+        assert_eq!(d.read(6 * P), Err(BackendError::Lost));
+        assert_eq!(d.write(6 * P, Command::Idle), Err(BackendError::Lost));
+        // the lost drive is not read or written
+        assert_eq!(d.inner().reads, 1);
+        assert_eq!(d.inner().last, Some(Command::Torque(1.0)));
+        // at 0: lost from the first read on
+        let mut d = wheel(&["kind = 'lost'\ntarget = 'steering_wheel'\nat_s = 0"]);
+        assert_eq!(d.read(P), Err(BackendError::Lost));
+        // faults on the other side are not this drive's
+        let mut d = wheel(&["kind = 'lost'\ntarget = 'front_axle'\nat_s = 0"]);
+        assert!(d.read(P).is_ok());
+    }
+
+    #[test]
+    fn freeze_repeats_the_previous_sample_with_its_timestamp_for_its_window() {
+        // reads at k ms from 0: frozen for [2 ms, 4 ms), reads 2 and 3
+        let mut d =
+            wheel(&["kind = 'freeze'\ntarget = 'steering_wheel'\nat_s = 0.002\nfor_s = 0.002"]);
+        let got: Vec<(f64, Nanos)> = (0..6)
+            .map(|k| {
+                let s = d.read(k * P).unwrap();
+                (s.position, s.measured_at)
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (0.0, 0),
+                (1.0, P),
+                (1.0, P),
+                (1.0, P),
+                (4.0, 4 * P),
+                (5.0, 5 * P)
+            ]
+        );
+    }
+
+    #[test]
+    fn a_corrupt_signal_lasts_its_window_only() {
+        let mut d = wheel(&[
+            "kind = 'jump'\ntarget = 'steering_wheel'\nat_s = 0.001\nfor_s = 0.001\nsignal = 'position'\nby = 0.5",
+            "kind = 'nan'\ntarget = 'steering_wheel'\nat_s = 0.003\nfor_s = 0.001\nsignal = 'current'",
+        ]);
+        let got: Vec<(f64, bool)> = (0..5)
+            .map(|k| {
+                let s = d.read(k * P).unwrap();
+                (s.position, s.current.is_nan())
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (0.0, false),
+                (1.5, false),
+                (2.0, false),
+                (3.0, true),
+                (4.0, false)
+            ]
+        );
+    }
+
+    #[test]
+    fn a_drive_error_reports_the_code_and_executes_idle_only() {
+        let mut d = wheel(&[
+            "kind = 'drive_error'\ntarget = 'steering_wheel'\nat_s = 0.001\nfor_s = 0.001\ncode = 7",
+        ]);
+        let s = d.read(0).unwrap();
+        assert_eq!((s.state, s.error), (DriveState::ClosedLoop, 0));
+        d.write(0, Command::Torque(1.0)).unwrap();
+        assert_eq!(d.inner().last, Some(Command::Torque(1.0)));
+        // from the read at 1 ms: the sample says Fault with the code, and
+        // the write at that time reaches the drive as Idle
+        let s = d.read(P).unwrap();
+        assert_eq!((s.state, s.error), (DriveState::Fault, 7));
+        d.write(P, Command::Torque(1.0)).unwrap();
+        assert_eq!(d.inner().last, Some(Command::Idle));
+        let s = d.read(2 * P).unwrap();
+        assert_eq!((s.state, s.error), (DriveState::ClosedLoop, 0));
+        d.write(2 * P, Command::Torque(2.0)).unwrap();
+        assert_eq!(d.inner().last, Some(Command::Torque(2.0)));
+    }
+
+    /// A clock that records how late each wake-up was asked to be.
+    #[derive(Debug, Default)]
+    struct Asked {
+        late: Vec<Nanos>,
+        next: Nanos,
+    }
+
+    impl Clock for Asked {
+        fn now(&mut self) -> Nanos {
+            0
+        }
+        fn sleep_until(&mut self, t: Nanos) {
+            self.late.push(t - self.next);
+        }
+    }
+
+    fn late_wakeups(entries: &[&str], n: u64) -> Vec<Nanos> {
+        let mut c = InjectClock::new(Asked::default(), &plan(entries));
+        // deadlines every ms from 1 ms (the loop's first): t0 = 1 ms
+        for k in 1..=n {
+            c.inner.next = k * P;
+            c.sleep_until(k * P);
+        }
+        c.inner.late.clone()
+    }
+
+    #[test]
+    fn a_stall_is_one_late_wake_up_and_overruns_come_in_a_row_or_spread() {
+        let us = 1_000;
+        assert_eq!(
+            late_wakeups(&["kind = 'stall'\nat_s = 0.002\nms = 2.5"], 6),
+            [0, 0, 2500 * us, 0, 0, 0]
+        );
+        assert_eq!(
+            late_wakeups(
+                &["kind = 'overruns'\nat_s = 0.001\ncount = 3\nlate_us = 950"],
+                6
+            ),
+            [0, 950 * us, 950 * us, 950 * us, 0, 0]
+        );
+        assert_eq!(
+            late_wakeups(
+                &["kind = 'overruns'\nat_s = 0.001\ncount = 3\nlate_us = 950\nevery = 2"],
+                9
+            ),
+            [0, 950 * us, 0, 950 * us, 0, 950 * us, 0, 0, 0]
+        );
     }
 
     #[test]
@@ -640,6 +848,11 @@ mod tests {
                 "clock",
             ),
             ("kind = 'stall'\nat_s = -1\nms = 3", "inject[0].at_s", "-1"),
+            (
+                "kind = 'overruns'\nat_s = 1\ncount = 3\nlate_us = 950\nevery = 0",
+                "inject[0].every",
+                "[1, 1000]",
+            ),
             (
                 "kind = 'delay'\ntarget = 'front_axle'\nat_s = 1\nreads = 65",
                 "inject[0].reads",
