@@ -42,8 +42,9 @@ use sbw_hil::{
     config::DaemonConfig,
     daemon::{run_loop, LoopStats, StopSource},
     engine::{Consumers, Engine, Event, Reason, Side, State, TickRecord},
+    inject::{Injector, Target},
 };
-use sbw_tests::{config_with, drives, engine_over, largest_current, preset, NO_TORQUE_RULES};
+use sbw_tests::{config_with, drives, engine_over, largest_current, plan, preset, NO_TORQUE_RULES};
 
 /// The loop period of every configuration here, ns (1 ms).
 const P: Nanos = 1_000_000;
@@ -900,6 +901,16 @@ fn can_engine(fw: FirmwareGen) -> Loop<CanWheel, SimAxle> {
 /// [`can_engine`], the steering wheel configured as a CAN side with its
 /// own `lost_after_ticks` when given.
 fn can_engine_with(fw: FirmwareGen, lost_after: Option<u32>) -> Loop<CanWheel, SimAxle> {
+    can_engine_over(fw, lost_after, |w| w)
+}
+
+/// [`can_engine_with`], the emulated axis over `wrap` of the simulated
+/// wheel (the fault injector, say).
+fn can_engine_over<D: Drive>(
+    fw: FirmwareGen,
+    lost_after: Option<u32>,
+    wrap: impl FnOnce(SimWheel) -> D,
+) -> Loop<OdriveDrive<EmulatedBus<D>>, SimAxle> {
     let mut cfg = torque_cfg();
     let mut c = can_cfg(fw, -1, 3.0);
     if let Some(n) = lost_after {
@@ -909,7 +920,11 @@ fn can_engine_with(fw: FirmwareGen, lost_after: Option<u32>) -> Loop<CanWheel, S
     }
     let (w, a) = drives(&cfg);
     let mut clock = SimClock::new();
-    let mut wheel = OdriveDrive::new(emulated(w, &c, k_wheel(&cfg)), c, "can steering wheel");
+    let mut wheel = OdriveDrive::new(
+        emulated(wrap(w), &c, k_wheel(&cfg)),
+        c,
+        "can steering wheel",
+    );
     wheel
         .connect(&mut clock)
         .unwrap_or_else(|e| panic!("connect: {e}"));
@@ -922,7 +937,7 @@ fn can_engine_with(fw: FirmwareGen, lost_after: Option<u32>) -> Loop<CanWheel, S
     l
 }
 
-fn faulted(l: &Loop<CanWheel, SimAxle>, from_tick: u64) -> &Event {
+fn faulted<W: Drive>(l: &Loop<W, SimAxle>, from_tick: u64) -> &Event {
     l.events
         .iter()
         .find(|ev| ev.to == State::Fault && ev.tick >= from_tick)
@@ -1740,17 +1755,23 @@ fn implausible_values_silent_streams_and_a_down_interface_are_faults() {
 #[test]
 fn a_failed_plant_step_in_the_emulator_is_the_drives_fault() {
     let fw = FirmwareGen::V05;
-    let mut l = can_engine(fw);
-    let k0 = l.e.tick_count();
-    // the simulated drive is lost from now on (its clock started at the
-    // host's first frame, long before)
-    l.e.wheel_mut()
-        .bus_mut()
-        .axis_mut()
-        .drive_mut()
-        .faults_mut()
-        .lose_after_s = Some(0.0);
-    l.ticks(200);
+    // the simulated drive is lost from 0.5 s of its loop time on: its
+    // time starts at the emulator's first read of it, at the host's first
+    // frame (connect, clock 0), and the host's tick k runs at (k + 1) ms,
+    // so the emulator's read at 0.5 s is in tick 499's, after can_engine's
+    // 300 ticks to Active
+    let lost = plan("[[inject]]\nkind = 'lost'\ntarget = 'steering_wheel'\nat_s = 0.5");
+    let mut l = can_engine_over(fw, None, |w| Injector::new(w, &lost, Target::SteeringWheel));
+    let k0 = 499;
+    l.ticks(k0 - l.e.tick_count());
+    assert_eq!(l.e.state(), State::Active, "{:?}", l.events);
+    assert_eq!(l.e.wheel().bus().axis().drive_errors, 0);
+    l.ticks(1);
+    assert!(
+        l.e.wheel().bus().axis().drive_errors > 0,
+        "the drive is lost in tick {k0}"
+    );
+    l.ticks(199);
     let ev = *faulted(&l, k0);
     assert_eq!(
         ev.reason,

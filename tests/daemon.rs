@@ -13,17 +13,19 @@ use sbw_control::{
 use sbw_hil::{
     backend::{
         contract::{check, ContractOptions, Violation},
-        sim::{SimAxle, SimWheel, SIM_ERROR_INJECTED, SIM_ERROR_PLANT},
+        sim::{SimAxle, SimWheel, SIM_ERROR_PLANT},
         BackendError, Command, CommandKind, Drive, DriveSample, DriveState, Health,
     },
     clock::{Clock, Nanos, SimClock},
     config::DaemonConfig,
     daemon::{run_loop, run_simulated, LoopStats, NoStop},
     engine::{Engine, EngineError, EngineSettings, Event, Reason, Side, State, TickRecord},
+    inject::{InjectClock, Injector, Plan, Target},
 };
 use sbw_tests::{
-    config_with, design, drives, engine_over, largest_current, preset, run_recorded, started,
-    Counted, GlitchDrive, Recorded, ScriptedStop, StallClock, NO_TORQUE_RULES,
+    config_with, design, drives, engine_over, inject_clock, injected, largest_current, plan,
+    preset, run_recorded, stall_at_tick, started, Counted, Recorded, ScriptedStop, INJECTED_CODE,
+    NO_TORQUE_RULES,
 };
 use std::path::Path;
 
@@ -141,18 +143,55 @@ fn every_simulated_drive_meets_the_contract_in_every_capability_set() {
             |noise| sim_axle(&cfg, noise, caps),
         );
     }
+    // the daemon's drives are the simulated ones inside the injector: with
+    // no faults planned it passes the contract too
+    let none = Plan::default();
+    contract_on(
+        "injector over the sim wheel",
+        cfg.sim.steering_wheel.sensors.current_noise_a,
+        cfg.sim.steering_wheel.enable_ticks,
+        |noise| {
+            Injector::new(
+                sim_wheel(&cfg, noise, (true, true)),
+                &none,
+                Target::SteeringWheel,
+            )
+        },
+    );
+    contract_on(
+        "injector over the sim axle",
+        cfg.sim.front_axle.sensors.current_noise_a,
+        cfg.sim.front_axle.enable_ticks,
+        |noise| {
+            Injector::new(
+                sim_axle(&cfg, noise, (true, true)),
+                &none,
+                Target::FrontAxle,
+            )
+        },
+    );
     // a lost drive answers Err(Lost), never a stale sample passed off as
-    // fresh (the loss counts from the first write)
-    let mut w = sim_wheel(&cfg, true, (true, true));
-    w.faults_mut().lose_after_s = Some(0.0);
+    // fresh. The loss counts from the first read (the injector's time
+    // base, not the first write): lost 1 ms after it
+    let lost = plan(
+        "[[inject]]\nkind = 'lost'\ntarget = 'steering_wheel'\nat_s = 0.001\n\
+         [[inject]]\nkind = 'lost'\ntarget = 'front_axle'\nat_s = 0.001",
+    );
+    let mut w = Injector::new(
+        sim_wheel(&cfg, true, (true, true)),
+        &lost,
+        Target::SteeringWheel,
+    );
     assert!(w.read(P).is_ok());
     assert_eq!(w.write(P, Command::Idle), Ok(()));
     assert_eq!(w.read(2 * P), Err(BackendError::Lost));
     assert_eq!(w.write(2 * P, Command::Idle), Err(BackendError::Lost));
-    let mut a = sim_axle(&cfg, true, (true, true));
-    a.faults_mut().lose_after_s = Some(0.0);
+    // a write before any read starts no time: the first read (2 ms) does
+    let mut a = Injector::new(sim_axle(&cfg, true, (true, true)), &lost, Target::FrontAxle);
     assert_eq!(a.write(P, Command::Idle), Ok(()));
-    assert_eq!(a.read(2 * P), Err(BackendError::Lost));
+    assert!(a.read(2 * P).is_ok());
+    assert_eq!(a.read(3 * P), Err(BackendError::Lost));
+    assert_eq!(a.write(3 * P, Command::Idle), Err(BackendError::Lost));
 }
 
 fn kind_of(c: &Command) -> Option<CommandKind> {
@@ -380,9 +419,9 @@ impl SimState for SimAxle {
     }
 }
 
-impl<D: SimState> SimState for GlitchDrive<D> {
+impl<D: SimState + Drive> SimState for Injector<D> {
     fn sim_state(&self) -> DriveState {
-        self.inner.sim_state()
+        self.inner().sim_state()
     }
 }
 
@@ -409,30 +448,19 @@ struct StopCase {
     name: &'static str,
     run_for: Option<f64>,
     cfg: fn(&mut DaemonConfig),
-    wheel: fn(&mut SimWheel),
-    axle: fn(&mut SimAxle),
-    glitch: (u64, fn(&mut DriveSample)),
+    /// `[[inject]]` entries (loop time: 1.0 s is tick 1000).
+    inject: &'static str,
     step_cost: Nanos,
     stop: (u64, u64),
     want: Reason,
 }
 
-const NO_GLITCH: (u64, fn(&mut DriveSample)) = (u64::MAX, |_| {});
-
-type CaseEngine = Engine<Counted<GlitchDrive<SimWheel>>, Counted<SimAxle>>;
+type CaseEngine = Engine<Counted<Injector<SimWheel>>, Counted<Injector<SimAxle>>>;
 
 fn run_case(k: &StopCase) -> (CaseEngine, Recorded) {
     let mut cfg = cfg();
     (k.cfg)(&mut cfg);
-    let (mut w, mut a) = drives(&cfg);
-    (k.wheel)(&mut w);
-    (k.axle)(&mut a);
-    let w = GlitchDrive {
-        inner: w,
-        at: k.glitch.0,
-        n: 0,
-        f: k.glitch.1,
-    };
+    let (w, a) = injected(&cfg, &plan(k.inject));
     let (mut e, mut c) = engine_over(&cfg, k.run_for, Counted::new(w), Counted::new(a));
     e.start().unwrap();
     let mut clock = SimClock::new();
@@ -451,9 +479,7 @@ fn stop_cases() -> Vec<StopCase> {
         name: "",
         run_for: Some(2.0),
         cfg: |_| {},
-        wheel: |_| {},
-        axle: |_| {},
-        glitch: NO_GLITCH,
+        inject: "",
         step_cost: 0,
         stop: (u64::MAX, u64::MAX),
         want: Reason::DurationElapsed,
@@ -486,31 +512,32 @@ fn stop_cases() -> Vec<StopCase> {
         },
         StopCase {
             name: "steering wheel lost",
-            wheel: |w| w.faults_mut().lose_after_s = Some(1.0),
+            inject: "[[inject]]\nkind = 'lost'\ntarget = 'steering_wheel'\nat_s = 1.0",
             want: Reason::SteeringWheelLost,
             ..base
         },
         StopCase {
             name: "front axle lost",
-            axle: |a| a.faults_mut().lose_after_s = Some(1.0),
+            inject: "[[inject]]\nkind = 'lost'\ntarget = 'front_axle'\nat_s = 1.0",
             want: Reason::FrontAxleLost,
             ..base
         },
         StopCase {
             name: "steering-wheel drive fault",
-            wheel: |w| w.faults_mut().drive_fault_after_s = Some(1.0),
+            inject:
+                "[[inject]]\nkind = 'drive_error'\ntarget = 'steering_wheel'\nat_s = 1.0\ncode = 2",
             want: Reason::DriveFault {
                 side: Side::SteeringWheel,
-                code: SIM_ERROR_INJECTED,
+                code: INJECTED_CODE,
             },
             ..base
         },
         StopCase {
             name: "front-axle drive fault",
-            axle: |a| a.faults_mut().drive_fault_after_s = Some(1.0),
+            inject: "[[inject]]\nkind = 'drive_error'\ntarget = 'front_axle'\nat_s = 1.0\ncode = 2",
             want: Reason::DriveFault {
                 side: Side::FrontAxle,
-                code: SIM_ERROR_INJECTED,
+                code: INJECTED_CODE,
             },
             ..base
         },
@@ -523,13 +550,15 @@ fn stop_cases() -> Vec<StopCase> {
         },
         StopCase {
             name: "controller fault (NaN current)",
-            glitch: (1000, |s| s.current = f64::NAN),
+            inject: "[[inject]]\nkind = 'nan'\ntarget = 'steering_wheel'\nat_s = 1.0\n\
+                     for_s = 0.001\nsignal = 'current'",
             want: Reason::ControllerFault(Faults::NON_FINITE.0),
             ..base
         },
         StopCase {
             name: "angle jump",
-            glitch: (1000, |s| s.position += 0.5),
+            inject: "[[inject]]\nkind = 'jump'\ntarget = 'steering_wheel'\nat_s = 1.0\n\
+                     for_s = 0.001\nsignal = 'position'\nby = 0.5",
             want: Reason::AngleJump,
             ..base
         },
@@ -628,7 +657,7 @@ fn a_stall_skips_deadlines_and_the_controller_is_told_the_real_elapsed_time() {
         let cfg = cfg();
         let at = 1000;
         let (mut e, mut c) = started(&cfg, Some(2.0));
-        let mut clock = StallClock::at_tick(at, P, stall);
+        let mut clock = stall_at_tick(at, stall);
         let stats = LoopStats::default();
         let mut recs = Vec::new();
         run_loop(&mut e, &mut clock, &NoStop, &stats, &mut |_| {
@@ -679,7 +708,7 @@ fn a_gap_longer_than_max_gap_ticks_restarts_the_filters() {
     cfg.overrun.consecutive = 1000;
     cfg.overrun.max_in_window = 1000;
     let (mut e, mut c) = started(&cfg, Some(2.0));
-    let mut clock = StallClock::at_tick(1000, P, 25_000_000);
+    let mut clock = stall_at_tick(1000, 25_000_000);
     let r = run_recorded(&mut e, &mut c, &mut clock, &NoStop);
     assert!(!e.faulted(), "{:?}", e.exit_reason());
     let restarted: Vec<&TickRecord> = r.records.iter().filter(|r| r.outputs.restarted).collect();
@@ -696,7 +725,7 @@ fn overruns_escalate_on_consecutive_count() {
     let consecutive = cfg.overrun.consecutive as u64;
     for (skipped, fault) in [(consecutive - 2, false), (consecutive - 1, true)] {
         let (mut e, mut c) = started(&cfg, Some(2.0));
-        let mut clock = StallClock::at_tick(1000, P, skipped * P + P / 2);
+        let mut clock = stall_at_tick(1000, skipped * P + P / 2);
         let r = run_recorded(&mut e, &mut c, &mut clock, &NoStop);
         assert_eq!(e.counters().overruns, 1 + skipped);
         if fault {
@@ -722,24 +751,15 @@ fn overruns_escalate_on_consecutive_count() {
     assert_ramps_to_zero(&cfg, &r.records, f.tick);
 }
 
-/// The simulated clock, waking 0.95 ms late on every `every`-th deadline.
-struct Periodic {
-    inner: SimClock,
-    n: u64,
-    every: u64,
-}
-
-impl Clock for Periodic {
-    fn now(&mut self) -> Nanos {
-        self.inner.now()
-    }
-    fn sleep_until(&mut self, t: Nanos) {
-        self.n += 1;
-        if self.n.is_multiple_of(self.every) {
-            self.inner.stall_once = 950_000;
-        }
-        self.inner.sleep_until(t);
-    }
+/// The simulated clock, waking `late_us` late at every `every`-th sleep
+/// of the loop (the `every`-th, the `2 every`-th, ...: the first is tick
+/// `every - 1`'s, before any deadline is skipped), to the end of any test
+/// run (`overruns`: at most 1e5 of them).
+fn periodic(every: u64, late_us: f64) -> InjectClock<SimClock> {
+    inject_clock(&plan(&format!(
+        "[[inject]]\nkind = 'overruns'\nat_s = {:?}\ncount = 100000\nlate_us = {late_us:?}\nevery = {every}",
+        (every - 1) as f64 * 1e-3
+    )))
 }
 
 #[test]
@@ -755,11 +775,7 @@ fn overruns_spread_over_a_window_escalate_too() {
     assert_eq!(cfg.overrun.window_ticks, 1000);
     for (every, fault) in [(2, true), (20, false)] {
         let (mut e, mut c) = started(&cfg, Some(3.0));
-        let mut clock = Periodic {
-            inner: SimClock::new(),
-            n: 0,
-            every,
-        };
+        let mut clock = periodic(every, 950.0);
         let r = run_recorded(&mut e, &mut c, &mut clock, &NoStop);
         let over: Vec<u64> = r
             .records
@@ -783,12 +799,22 @@ fn overruns_spread_over_a_window_escalate_too() {
 // 5. Health: late frames, lost drives, drive faults
 // ---------------------------------------------------------------------
 
+/// `[[inject]]` for late frames on `side`: its reads of ticks `from..from +
+/// count` (one read a tick, loop time from tick 0's) return the previous
+/// sample again, with its old timestamp (`freeze`).
+fn late_frames(side: &str, from: u64, count: u64) -> String {
+    format!(
+        "[[inject]]\nkind = 'freeze'\ntarget = '{side}'\nat_s = {:?}\nfor_s = {:?}\n",
+        from as f64 * 1e-3,
+        count as f64 * 1e-3
+    )
+}
+
 #[test]
 fn late_steering_wheel_frames_hold_the_command_without_a_fault() {
     let cfg = cfg();
     let (from, count) = (1000u64, 5u64);
-    let (mut w, a) = drives(&cfg);
-    w.faults_mut().stale_reads = Some((from, count));
+    let (w, a) = injected(&cfg, &plan(&late_frames("steering_wheel", from, count)));
     let (mut e, mut c) = engine_over(&cfg, Some(2.0), w, a);
     e.start().unwrap();
     let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
@@ -873,8 +899,7 @@ fn steering_wheel_frames_late_beyond_lost_after_ticks_are_a_lost_wheel() {
     let lost_after = cfg.health.lost_after_ticks as u64;
     let from = 1000u64;
     for (count, lost) in [(lost_after, false), (lost_after + 1, true)] {
-        let (mut w, a) = drives(&cfg);
-        w.faults_mut().stale_reads = Some((from, count));
+        let (w, a) = injected(&cfg, &plan(&late_frames("steering_wheel", from, count)));
         let (mut e, mut c) = engine_over(&cfg, Some(2.0), Counted::new(w), Counted::new(a));
         e.start().unwrap();
         let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
@@ -903,8 +928,7 @@ fn steering_wheel_frames_late_beyond_lost_after_ticks_are_a_lost_wheel() {
 fn late_front_axle_frames_are_stepped_as_stale_without_a_fault() {
     let cfg = cfg();
     let (from, count) = (1000u64, 5u64);
-    let (w, mut a) = drives(&cfg);
-    a.faults_mut().stale_reads = Some((from, count));
+    let (w, a) = injected(&cfg, &plan(&late_frames("front_axle", from, count)));
     let (mut e, mut c) = engine_over(&cfg, Some(2.0), w, a);
     e.start().unwrap();
     let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
@@ -919,8 +943,8 @@ fn late_front_axle_frames_are_stepped_as_stale_without_a_fault() {
     assert_eq!(after.axle_health, Health::Fresh);
     assert_eq!(after.inputs.front_axle.status, AxleStatus::Fresh);
     // frames late for longer than lost_after_ticks: a lost axle
-    let (w, mut a) = drives(&cfg);
-    a.faults_mut().stale_reads = Some((from, 2 * cfg.health.lost_after_ticks as u64));
+    let long = 2 * cfg.health.lost_after_ticks as u64;
+    let (w, a) = injected(&cfg, &plan(&late_frames("front_axle", from, long)));
     let (mut e, mut c) = engine_over(&cfg, Some(2.0), w, a);
     e.start().unwrap();
     run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
@@ -930,9 +954,9 @@ fn late_front_axle_frames_are_stepped_as_stale_without_a_fault() {
 #[test]
 fn a_lost_front_axle_is_disabled_once_never_written_and_the_torque_ramps() {
     let cfg = cfg();
-    let (w, mut a) = drives(&cfg);
-    // the loss counts from the first write (tick 0): tick 1500
-    a.faults_mut().lose_after_s = Some(1.5);
+    // the loss counts from the first read (tick 0): tick 1500
+    let lost = plan("[[inject]]\nkind = 'lost'\ntarget = 'front_axle'\nat_s = 1.5");
+    let (w, a) = injected(&cfg, &lost);
     let (mut e, mut c) = engine_over(&cfg, Some(4.0), Counted::new(w), Counted::new(a));
     e.start().unwrap();
     let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
@@ -971,39 +995,52 @@ fn a_lost_front_axle_is_disabled_once_never_written_and_the_torque_ramps() {
 fn injected_drive_faults_name_the_side_and_the_code() {
     for side in [Side::SteeringWheel, Side::FrontAxle] {
         let cfg = cfg();
-        let (mut w, mut a) = drives(&cfg);
-        // the drive faults at its write at 1 s (tick 1000); the engine sees
-        // it in the sample of tick 1001
-        match side {
-            Side::SteeringWheel => w.faults_mut().drive_fault_after_s = Some(1.0),
-            Side::FrontAxle => a.faults_mut().drive_fault_after_s = Some(1.0),
-        }
+        let target = match side {
+            Side::SteeringWheel => "steering_wheel",
+            Side::FrontAxle => "front_axle",
+        };
+        // the drive reports its fault from its read at 1 s (tick 1000) on,
+        // and the engine sees it in that tick's sample. (The simulated
+        // drive's old hook faulted the drive at its write of tick 1000, so
+        // the engine saw it one tick later, at 1001; the injector corrupts
+        // the sample itself, so the reaction is measured from the tick the
+        // fault appears.)
+        let fault = plan(&format!(
+            "[[inject]]\nkind = 'drive_error'\ntarget = '{target}'\nat_s = 1.0\ncode = {INJECTED_CODE}"
+        ));
+        let (w, a) = injected(&cfg, &fault);
         let (mut e, mut c) = engine_over(&cfg, Some(3.0), Counted::new(w), Counted::new(a));
         e.start().unwrap();
         let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
         let want = Reason::DriveFault {
             side,
-            code: SIM_ERROR_INJECTED,
+            code: INJECTED_CODE,
         };
         assert_eq!(e.exit_reason(), Some(want));
         let f = event_to(&r.events, State::Fault);
-        assert_eq!((f.tick, f.reason), (1001, want));
-        let rec = &r.records[1001];
+        assert_eq!((f.tick, f.reason), (1000, want));
+        let rec = &r.records[1000];
         let h = match side {
             Side::SteeringWheel => rec.wheel_health,
             Side::FrontAxle => rec.axle_health,
         };
-        assert_eq!(h, Health::DriveFault(SIM_ERROR_INJECTED));
+        assert_eq!(h, Health::DriveFault(INJECTED_CODE));
+        // the tick before was healthy on both sides
+        let before = &r.records[999];
+        assert_eq!(
+            (before.wheel_health, before.axle_health),
+            (Health::Fresh, Health::Fresh)
+        );
         match side {
             // the wheel cannot ramp: stopped at once
             Side::SteeringWheel => {
-                assert_eq!(r.records.len(), 1002);
+                assert_eq!(r.records.len(), 1001);
                 assert_eq!(r.events.last().unwrap().reason, Reason::ImmediateStop);
             }
             // the axle is dropped, the wheel ramps
             Side::FrontAxle => {
-                assert_ramps_to_zero(&cfg, &r.records, 1001);
-                assert!(r.records[1001..].iter().all(|r| r.axle_command.is_none()));
+                assert_ramps_to_zero(&cfg, &r.records, 1000);
+                assert!(r.records[1000..].iter().all(|r| r.axle_command.is_none()));
             }
         }
         assert_stopped_and_disabled(&e);
@@ -1012,25 +1049,28 @@ fn injected_drive_faults_name_the_side_and_the_code() {
 
 #[test]
 fn a_sensor_glitch_ramps_the_torque_to_zero_and_stops() {
-    type Case = (fn(&mut DriveSample), Reason);
-    let cases: [Case; 3] = [
-        (|s| s.position += 0.5, Reason::AngleJump),
+    // one read's sample corrupted: tick 2500's (loop time 2.5 s)
+    let cases = [
         (
-            |s| s.current = f64::NAN,
+            "kind = 'jump'\nsignal = 'position'\nby = 0.5",
+            Reason::AngleJump,
+        ),
+        (
+            "kind = 'nan'\nsignal = 'current'",
             Reason::ControllerFault(Faults::NON_FINITE.0),
         ),
         // beyond the wheel's travel, and a jump: the jump is seen first
-        (|s| s.position = 100.0, Reason::AngleJump),
+        (
+            "kind = 'out_of_range'\nsignal = 'position'\nvalue = 100.0",
+            Reason::AngleJump,
+        ),
     ];
     for (glitch, want) in cases {
         let cfg = cfg();
-        let (w, a) = drives(&cfg);
-        let w = GlitchDrive {
-            inner: w,
-            at: 2500,
-            n: 0,
-            f: glitch,
-        };
+        let glitch = plan(&format!(
+            "[[inject]]\n{glitch}\ntarget = 'steering_wheel'\nat_s = 2.5\nfor_s = 0.001"
+        ));
+        let (w, a) = injected(&cfg, &glitch);
         let (mut e, mut c) = engine_over(&cfg, Some(5.0), w, a);
         e.start().unwrap();
         let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
@@ -1181,6 +1221,17 @@ fn a_plant_step_that_fails_is_a_drive_fault() {
 // 7. Determinism
 // ---------------------------------------------------------------------
 
+/// A 2.5 ms stall at tick 1200, then three late frames on each side, the
+/// wheel's at 1.5 s and the axle's at 1.7 s of loop time (ticks 1498 and
+/// 1698: the stall's two skipped deadlines are loop time without a tick).
+fn stall_and_late_frames() -> Plan {
+    plan(&format!(
+        "[[inject]]\nkind = 'stall'\nat_s = 1.2\nms = 2.5\n{}{}",
+        late_frames("steering_wheel", 1500, 3),
+        late_frames("front_axle", 1700, 3)
+    ))
+}
+
 #[test]
 fn same_config_same_records_to_the_bit() {
     // realistic sensors (seeded noise, encoders, delay), a stall and late
@@ -1189,13 +1240,11 @@ fn same_config_same_records_to_the_bit() {
     // bits (PartialEq alone would take -0.0 for 0.0)
     let go = || {
         let cfg = cfg();
-        let (mut w, mut a) = drives(&cfg);
-        w.faults_mut().stale_reads = Some((1500, 3));
-        a.faults_mut().stale_reads = Some((1700, 3));
+        let faults = stall_and_late_frames();
+        let (w, a) = injected(&cfg, &faults);
         let (mut e, mut c) = engine_over(&cfg, Some(3.0), w, a);
         e.start().unwrap();
-        let mut clock = StallClock::at_tick(1200, P, 2_500_000);
-        run_recorded(&mut e, &mut c, &mut clock, &NoStop)
+        run_recorded(&mut e, &mut c, &mut inject_clock(&faults), &NoStop)
     };
     let (a, b) = (go(), go());
     assert!(a.records.len() > 3000);
@@ -1248,13 +1297,11 @@ fn replay_sequence(design: &Design, recs: &[TickRecord]) {
 #[test]
 fn replaying_the_records_reproduces_every_step_to_the_bit() {
     let cfg = cfg();
-    let (mut w, mut a) = drives(&cfg);
-    w.faults_mut().stale_reads = Some((1500, 3));
-    a.faults_mut().stale_reads = Some((1700, 3));
+    let faults = stall_and_late_frames();
+    let (w, a) = injected(&cfg, &faults);
     let (mut e, mut c) = engine_over(&cfg, Some(3.0), w, a);
     e.start().unwrap();
-    let mut clock = StallClock::at_tick(1200, P, 2_500_000);
-    let recs = run_recorded(&mut e, &mut c, &mut clock, &NoStop).records;
+    let recs = run_recorded(&mut e, &mut c, &mut inject_clock(&faults), &NoStop).records;
     let design = *e.controller().design();
     // every path is in the records: sub-steps, a stale axle, the ramp
     let steps: Vec<&Inputs> = recs
@@ -1987,28 +2034,6 @@ fn a_design_swapped_in_between_ticks_runs_on_and_replays_with_its_generation() {
     assert_eq!(e.design_generation(), 1);
 }
 
-/// Stalls the loop by `stall` ns every `every` sleeps (a loaded machine,
-/// the software-emulated VM of the vcan test).
-struct RepeatedStalls {
-    inner: SimClock,
-    every: u64,
-    stall: Nanos,
-    sleeps: u64,
-}
-
-impl Clock for RepeatedStalls {
-    fn now(&mut self) -> Nanos {
-        self.inner.now()
-    }
-    fn sleep_until(&mut self, t: Nanos) {
-        self.sleeps += 1;
-        if self.sleeps.is_multiple_of(self.every) {
-            self.inner.stall_once = self.stall;
-        }
-        self.inner.sleep_until(t)
-    }
-}
-
 /// A known difference, kept checked: the default wheel-sync tuning (Bryson
 /// 0.1 deg road-wheel error) is too stiff to ride out missed deadlines on
 /// the real clock: a 3.5 ms stall every 50 ticks drives the torque-mode
@@ -2038,12 +2063,9 @@ fn missed_deadlines_saturate_the_default_wheel_sync_and_not_a_softer_tuning() {
             cfg.control.wheel_sync.max_integral_deg_s = 0.05;
         }
         let (mut e, mut c) = started(&cfg, Some(5.0));
-        let mut clock = RepeatedStalls {
-            inner: SimClock::new(),
-            every: 50,
-            stall: 3_500_000,
-            sleeps: 0,
-        };
+        // a 3.5 ms stall every 50 sleeps (a loaded machine, the
+        // software-emulated VM of the vcan test)
+        let mut clock = periodic(50, 3500.0);
         let rec = run_recorded(&mut e, &mut c, &mut clock, &NoStop);
         assert!(e.counters().skipped > 200, "{:?}", e.counters());
         let saturated = rec

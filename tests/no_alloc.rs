@@ -7,20 +7,25 @@
 //! fault, late frames on either side, a lost wheel, a lost axle, drive
 //! faults, a NaN and an angle jump from a sensor, one and two stop
 //! requests, and a full telemetry queue (it is never drained while
-//! counting). Everything is built before counting starts. A second test
+//! counting). Every fault is injected by the daemon's own decorators
+//! (`sbw_hil::inject`: the drives and the clock inside them, as in the
+//! daemon), so their per-tick path is counted too. Everything is built
+//! before counting starts. A second test
 //! runs the loop with telemetry on, a live publisher thread and a
 //! connected subscriber.
 
 use sbw_control::controller::MAX_GAP_TICKS;
 use sbw_hil::{
-    backend::{sim::SIM_ERROR_INJECTED, Drive},
+    backend::Drive,
     clock::{Clock, SimClock},
     config::DaemonConfig,
     daemon::{run_loop, LoopStats, NoStop, StopSource},
     engine::{Consumers, Engine, Reason, Side, State, TELEMETRY_CAPACITY},
 };
 use sbw_tests::alloc_count::{allocations, Counting};
-use sbw_tests::{drives, engine_over, GlitchDrive, ScriptedStop, StallClock};
+use sbw_tests::{
+    drives, engine_over, inject_clock, injected, plan, stall_at_tick, ScriptedStop, INJECTED_CODE,
+};
 
 #[global_allocator]
 static A: Counting = Counting;
@@ -60,8 +65,10 @@ fn the_loop_allocates_nothing_on_any_path() {
     let run = 6.0;
     let long = (run / (cfg.period_ms * 1e-3)) as u64;
     assert!(long > TELEMETRY_CAPACITY as u64, "runs overflow the queue");
+    // the daemon's composition: the drives inside the injector, with no
+    // faults planned
     let plain = |run_for: Option<f64>| {
-        let (w, a) = drives(&cfg);
+        let (w, a) = injected(&cfg, &sbw_hil::inject::Plan::default());
         let (mut e, c) = engine_over(&cfg, run_for, w, a);
         e.start().unwrap();
         (e, c)
@@ -98,7 +105,7 @@ fn the_loop_allocates_nothing_on_any_path() {
     assert_eq!(e.exit_reason(), Some(Reason::OverrunEscalation));
     assert_eq!(e.state(), State::Stopped);
     let (mut e, _c) = plain(Some(run));
-    let mut clock = StallClock::at_tick(1000, P, 19 * P + P / 2);
+    let mut clock = stall_at_tick(1000, 19 * P + P / 2);
     assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "stall escalation");
     assert_eq!(e.exit_reason(), Some(Reason::OverrunEscalation));
     assert_eq!(e.counters().skipped, 19);
@@ -116,7 +123,7 @@ fn the_loop_allocates_nothing_on_any_path() {
     //    MAX_GAP_TICKS: the filters and the observer restart)
     for (stall, elapsed_at, elapsed) in [(2_500_000, 1000, 3), (9_500_000, 1000, 10)] {
         let (mut e, mut c) = plain(Some(run));
-        let mut clock = StallClock::at_tick(1000, P, stall);
+        let mut clock = stall_at_tick(1000, stall);
         assert_eq!(counted(&mut e, &mut clock, &NoStop), 0, "stall {stall} ns");
         assert!(!e.faulted());
         let r = record_at(&mut c, elapsed_at);
@@ -130,7 +137,7 @@ fn the_loop_allocates_nothing_on_any_path() {
     let (w, a) = drives(&wide);
     let (mut e, mut c) = engine_over(&wide, Some(run), w, a);
     e.start().unwrap();
-    let mut clock = StallClock::at_tick(1000, P, 25_000_000);
+    let mut clock = stall_at_tick(1000, 25_000_000);
     assert_eq!(
         counted(&mut e, &mut clock, &NoStop),
         0,
@@ -141,50 +148,54 @@ fn the_loop_allocates_nothing_on_any_path() {
     assert!(r.inputs.elapsed_ticks > MAX_GAP_TICKS && r.outputs.restarted);
 
     // 4. late frames: five on the wheel (held command, no step), five on
-    //    the axle (stepped as stale)
-    let (mut w, mut a) = drives(&cfg);
-    w.faults_mut().stale_reads = Some((2000, 5));
-    a.faults_mut().stale_reads = Some((3000, 5));
+    //    the axle (stepped as stale), from ticks 2000 and 3000; and, on
+    //    the same run, a burst of 5 late wake-ups of 950 us at tick 4000
+    //    (overruns under the escalation's limit)
+    let faults = plan(
+        "[[inject]]\nkind = 'freeze'\ntarget = 'steering_wheel'\nat_s = 2.0\nfor_s = 0.005\n\
+         [[inject]]\nkind = 'freeze'\ntarget = 'front_axle'\nat_s = 3.0\nfor_s = 0.005\n\
+         [[inject]]\nkind = 'overruns'\nat_s = 4.0\ncount = 5\nlate_us = 950",
+    );
+    let (w, a) = injected(&cfg, &faults);
     let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
     e.start().unwrap();
     assert_eq!(
-        counted(&mut e, &mut SimClock::new(), &NoStop),
+        counted(&mut e, &mut inject_clock(&faults), &NoStop),
         0,
         "late frames"
     );
     assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
     assert_eq!(e.counters().wheel_stale, 5);
     assert!(e.counters().axle_stale >= 5);
+    assert_eq!(e.counters().overruns, 5);
 
     // 5. losses and drive faults, each its own safe state
-    type Inject = fn(&mut sbw_hil::backend::sim::SimWheel, &mut sbw_hil::backend::sim::SimAxle);
-    let cases: [(Inject, Reason); 4] = [
+    let cases = [
         (
-            |w, _| w.faults_mut().lose_after_s = Some(2.0),
+            "kind = 'lost'\ntarget = 'steering_wheel'",
             Reason::SteeringWheelLost,
         ),
         (
-            |_, a| a.faults_mut().lose_after_s = Some(2.0),
+            "kind = 'lost'\ntarget = 'front_axle'",
             Reason::FrontAxleLost,
         ),
         (
-            |w, _| w.faults_mut().drive_fault_after_s = Some(2.0),
+            "kind = 'drive_error'\ntarget = 'steering_wheel'\ncode = 2",
             Reason::DriveFault {
                 side: Side::SteeringWheel,
-                code: SIM_ERROR_INJECTED,
+                code: INJECTED_CODE,
             },
         ),
         (
-            |_, a| a.faults_mut().drive_fault_after_s = Some(2.0),
+            "kind = 'drive_error'\ntarget = 'front_axle'\ncode = 2",
             Reason::DriveFault {
                 side: Side::FrontAxle,
-                code: SIM_ERROR_INJECTED,
+                code: INJECTED_CODE,
             },
         ),
     ];
-    for (inject, want) in cases {
-        let (mut w, mut a) = drives(&cfg);
-        inject(&mut w, &mut a);
+    for (fault, want) in cases {
+        let (w, a) = injected(&cfg, &plan(&format!("[[inject]]\n{fault}\nat_s = 2.0")));
         let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
         e.start().unwrap();
         assert_eq!(
@@ -198,22 +209,21 @@ fn the_loop_allocates_nothing_on_any_path() {
 
     // 6. sensor glitches at tick 3000: a NaN current (controller fault),
     //    an angle jump; each ramps and stops
-    type Glitch = fn(&mut sbw_hil::backend::DriveSample);
-    let glitches: [(Glitch, Reason); 2] = [
+    let glitches = [
         (
-            |s| s.current = f64::NAN,
+            "kind = 'nan'\nsignal = 'current'",
             Reason::ControllerFault(sbw_control::Faults::NON_FINITE.0),
         ),
-        (|s| s.position += 0.5, Reason::AngleJump),
+        (
+            "kind = 'jump'\nsignal = 'position'\nby = 0.5",
+            Reason::AngleJump,
+        ),
     ];
-    for (f, want) in glitches {
-        let (w, a) = drives(&cfg);
-        let w = GlitchDrive {
-            inner: w,
-            at: 3000,
-            n: 0,
-            f,
-        };
+    for (glitch, want) in glitches {
+        let glitch = plan(&format!(
+            "[[inject]]\n{glitch}\ntarget = 'steering_wheel'\nat_s = 3.0\nfor_s = 0.001"
+        ));
+        let (w, a) = injected(&cfg, &glitch);
         let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
         e.start().unwrap();
         assert_eq!(

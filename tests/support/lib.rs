@@ -1,19 +1,25 @@
 //! Shared helpers for the workspace-level tests: preset loading, an
 //! independent fine-step reference integrator, and for the daemon tests
-//! the engine over the simulated drives, drive wrappers that inject faults
-//! or count what the engine does to a drive, scripted stop requests and a
-//! simulated clock that stalls once. None of the per-tick helpers
-//! allocates (`tests/no_alloc.rs` runs them under a counting allocator).
+//! the engine over the simulated drives, faults injected by the daemon's
+//! own decorators (`sbw_hil::inject`, from `[[inject]]` entries written
+//! as a configuration's: [`plan`], [`injected`], [`inject_clock`]), a drive
+//! wrapper that counts what the engine does to a drive, and scripted stop
+//! requests. None of the per-tick helpers allocates (`tests/no_alloc.rs`
+//! runs them under a counting allocator).
 
 use core::cell::Cell;
 use nalgebra::SVector;
 use sbw_control::Design;
 use sbw_hil::{
-    backend::{BackendError, Command, CommandKind, Drive, DriveSample},
+    backend::{
+        sim::{SimAxle, SimWheel},
+        BackendError, Command, CommandKind, Drive, DriveSample,
+    },
     clock::{Clock, Nanos, SimClock},
     config::DaemonConfig,
     daemon::{run_loop, sim_drives, LoopStats, StopSource},
     engine::{Consumers, Engine, EngineSettings, Event, TickRecord},
+    inject::{InjectClock, Injector, Plan, Target},
 };
 use sbw_model::{linear::rk4_step, Params, StateSpace};
 
@@ -136,32 +142,46 @@ pub fn run_recorded<W: Drive, A: Drive>(
     out
 }
 
-/// A drive that corrupts its reading once, at read number `at` (fault
-/// injection for the daemon tests).
-pub struct GlitchDrive<B> {
-    /// The wrapped drive.
-    pub inner: B,
-    /// Which read to corrupt (0-based).
-    pub at: u64,
-    /// Reads so far.
-    pub n: u64,
-    /// The corruption.
-    pub f: fn(&mut DriveSample),
+/// The error code the tests' injected drive faults carry (`drive_error`'s
+/// `code`; the simulated drive's own codes are `SIM_ERROR_*`, and 0x2 was
+/// its injected fault's before the injector replaced it).
+pub const INJECTED_CODE: u32 = 0x2;
+
+/// The faults of `entries`, `[[inject]]` tables in TOML, checked as a
+/// configuration file's are (`DaemonConfig::inject_plan`); panics with the
+/// checker's message (tests only). Times are loop time: a drive's from its
+/// first read (tick 0, on the simulated clock), the clock's from the first
+/// deadline (tick 0's); the default configuration's period is 1 ms, so
+/// `at_s = 0.001 * k` is tick k until a stall shifts the ticks.
+pub fn plan(entries: &str) -> Plan {
+    config_with(entries)
+        .inject_plan("test.toml")
+        .unwrap_or_else(|e| panic!("test faults: {e}"))
 }
 
-impl<B: Drive> Drive for GlitchDrive<B> {
-    crate::forward_drive!(inner; capabilities, request_enable, disable, write);
-    fn name(&self) -> &'static str {
-        "glitching drive"
-    }
-    fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
-        let mut s = self.inner.read(now)?;
-        if self.n == self.at {
-            (self.f)(&mut s);
-        }
-        self.n += 1;
-        Ok(s)
-    }
+/// The simulated drives of a configuration inside the injector, with the
+/// faults of `plan` on each side.
+pub fn injected(cfg: &DaemonConfig, plan: &Plan) -> (Injector<SimWheel>, Injector<SimAxle>) {
+    let (w, a) = drives(cfg);
+    (
+        Injector::new(w, plan, Target::SteeringWheel),
+        Injector::new(a, plan, Target::FrontAxle),
+    )
+}
+
+/// The simulated clock at 0 with the clock faults of `plan`.
+pub fn inject_clock(plan: &Plan) -> InjectClock<SimClock> {
+    InjectClock::new(SimClock::new(), plan)
+}
+
+/// The simulated clock at 0, stalling once by `stall` ns at the deadline
+/// of tick `tick` (`kind = "stall"`; the default 1 ms period).
+pub fn stall_at_tick(tick: u64, stall: Nanos) -> InjectClock<SimClock> {
+    inject_clock(&plan(&format!(
+        "[[inject]]\nkind = \"stall\"\nat_s = {:?}\nms = {:?}",
+        tick as f64 * 1e-3,
+        stall as f64 * 1e-6
+    )))
 }
 
 /// A drive that counts what the engine does to it (no allocation: plain
@@ -272,48 +292,6 @@ impl StopSource for ScriptedStop {
         } else {
             0
         }
-    }
-}
-
-/// The simulated clock, stalling once by `stall` ns at the first sleep for
-/// a deadline at or after `at` ns (as a loaded hypervisor does), through
-/// [`SimClock::stall_once`].
-#[derive(Debug, Clone, Copy)]
-pub struct StallClock {
-    /// The clock.
-    pub inner: SimClock,
-    /// Stall at the first deadline at or after this, ns.
-    pub at: Nanos,
-    /// For this long, ns.
-    pub stall: Nanos,
-    /// Whether it has stalled.
-    pub done: bool,
-}
-
-impl StallClock {
-    /// A clock at 0 that stalls by `stall` ns at the deadline of tick
-    /// `tick` (deadline `(tick + 1) * period`: `run_loop` starts one period
-    /// after the clock's time).
-    pub fn at_tick(tick: u64, period: Nanos, stall: Nanos) -> Self {
-        StallClock {
-            inner: SimClock::new(),
-            at: (tick + 1) * period,
-            stall,
-            done: false,
-        }
-    }
-}
-
-impl Clock for StallClock {
-    fn now(&mut self) -> Nanos {
-        self.inner.now()
-    }
-    fn sleep_until(&mut self, t: Nanos) {
-        if !self.done && t >= self.at {
-            self.done = true;
-            self.inner.stall_once = self.stall;
-        }
-        self.inner.sleep_until(t);
     }
 }
 

@@ -55,17 +55,15 @@ impl Clock for RealClock {
     }
 }
 
-/// A simulated clock: sleeping jumps time to the deadline; `compute` adds a
-/// fixed cost to every `now` call after a wake-up, to model tick compute
-/// time (0 by default). Runs as fast as the machine can.
+/// A simulated clock: sleeping jumps time to the deadline; `step_cost`
+/// adds a fixed cost to every `now` call, to model tick compute time (0 by
+/// default). Runs as fast as the machine can. Late wake-ups (stalls,
+/// overruns) are injected by wrapping it in `inject::InjectClock`.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct SimClock {
     t: Nanos,
     /// Extra nanoseconds added at each `now` (simulated work), normally 0.
     pub step_cost: Nanos,
-    /// Extra nanoseconds added at the next wake-up only (a simulated stall
-    /// of the machine), then reset.
-    pub stall_once: Nanos,
 }
 
 impl SimClock {
@@ -85,8 +83,6 @@ impl Clock for SimClock {
         if t > self.t {
             self.t = t;
         }
-        self.t += self.stall_once;
-        self.stall_once = 0;
     }
 }
 

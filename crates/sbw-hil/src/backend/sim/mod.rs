@@ -40,25 +40,10 @@ use sensors::{Sensor, SensorConfig};
 
 /// Error code of a simulated drive whose plant model failed a step.
 pub const SIM_ERROR_PLANT: u32 = 0x1;
-/// Error code of an injected drive fault.
-pub const SIM_ERROR_INJECTED: u32 = 0x2;
 
 /// Most model periods one `write` advances (a stall longer than this is
 /// cut short; at 1 ms, one second).
 pub const MAX_CATCH_UP_PERIODS: u64 = 1000;
-
-/// Fault injection for a simulated drive (tests, `sbw daemon` studies).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct SimFaults {
-    /// From this loop time on (s after the first write), `read` and
-    /// `write` return `Err(Lost)`.
-    pub lose_after_s: Option<f64>,
-    /// From this loop time on, the drive reports a fault of its own.
-    pub drive_fault_after_s: Option<f64>,
-    /// Reads `[from, from + count)` (0-based) return the previous sample
-    /// again: late frames.
-    pub stale_reads: Option<(u64, u64)>,
-}
 
 /// The voltage that brings a winding's current to `target` by the end of
 /// the period (deadbeat on the exact electrical model, back-EMF at the
@@ -88,11 +73,8 @@ struct DriveCore {
     kind: Option<CommandKind>,
     t0: Option<Nanos>,
     steps: u64,
-    reads: u64,
     error: u32,
     held: Command,
-    faults: SimFaults,
-    last_sample: Option<DriveSample>,
     /// The last `(now - t0, grid index)` of `periods_due`: every tick asks
     /// for the same `now` three times and then for `now` one period later,
     /// so the division is almost never needed.
@@ -110,26 +92,10 @@ impl DriveCore {
             kind: None,
             t0: None,
             steps: 0,
-            reads: 0,
             error: 0,
             held: Command::Idle,
-            faults: SimFaults::default(),
-            last_sample: None,
             grid: (0, 0),
         }
-    }
-
-    fn time_s(&self, now: Nanos) -> f64 {
-        match self.t0 {
-            Some(t0) => now.saturating_sub(t0) as f64 * 1e-9,
-            None => 0.0,
-        }
-    }
-
-    fn lost(&self, now: Nanos) -> bool {
-        self.faults
-            .lose_after_s
-            .is_some_and(|t| self.t0.is_some() && self.time_s(now) >= t)
     }
 
     fn request_enable(
@@ -191,22 +157,10 @@ impl DriveCore {
         target.saturating_sub(self.steps).min(MAX_CATCH_UP_PERIODS)
     }
 
-    /// Advances the handshake and the injected faults after a write; the
-    /// command the drive executes (anything but a closed-loop command of
-    /// the enabled kind is `Idle`).
-    fn executed(
-        &mut self,
-        now: Nanos,
-        caps: Capabilities,
-        cmd: Command,
-    ) -> Result<Command, BackendError> {
-        if self
-            .faults
-            .drive_fault_after_s
-            .is_some_and(|t| self.time_s(now) >= t)
-        {
-            self.fault(SIM_ERROR_INJECTED);
-        }
+    /// Advances the handshake after a write; the command the drive
+    /// executes (anything but a closed-loop command of the enabled kind is
+    /// `Idle`).
+    fn executed(&mut self, caps: Capabilities, cmd: Command) -> Result<Command, BackendError> {
         if self.state == DriveState::Starting {
             self.waited += 1;
             if self.waited >= self.enable_ticks {
@@ -245,19 +199,15 @@ impl DriveCore {
         self.held = Command::Idle;
     }
 
-    /// A read at `now`: lost, or the sensor's measurement as a sample (or
-    /// the previous sample again for an injected late frame).
+    /// A read at `now`: the sensor's measurement as a sample.
     fn read(
-        &mut self,
+        &self,
         now: Nanos,
         m: sensors::Measured,
         bus_voltage: f64,
         road_wheel_angle: Option<f64>,
-    ) -> Result<DriveSample, BackendError> {
-        if self.lost(now) {
-            return Err(BackendError::Lost);
-        }
-        let s = DriveSample {
+    ) -> DriveSample {
+        DriveSample {
             measured_at: m.at.unwrap_or(now).min(now),
             position: m.position,
             velocity: m.velocity,
@@ -268,25 +218,6 @@ impl DriveCore {
             error: self.error,
             road_wheel_angle,
             rack_position: None,
-        };
-        Ok(self.sample(s))
-    }
-
-    /// Wraps a fresh sample, or repeats the last one for an injected late
-    /// frame.
-    fn sample(&mut self, fresh: DriveSample) -> DriveSample {
-        let n = self.reads;
-        self.reads += 1;
-        let late = self
-            .faults
-            .stale_reads
-            .is_some_and(|(from, count)| n >= from && n < from + count);
-        match (late, self.last_sample) {
-            (true, Some(s)) => s,
-            _ => {
-                self.last_sample = Some(fresh);
-                fresh
-            }
         }
     }
 }
@@ -320,22 +251,17 @@ macro_rules! sim_drive {
             }
 
             fn read(&mut self, now: Nanos) -> Result<DriveSample, BackendError> {
-                if !self.core.lost(now) {
-                    let n = self.core.periods_due(now, 0);
-                    self.advance(n, self.core.held);
-                }
+                let n = self.core.periods_due(now, 0);
+                self.advance(n, self.core.held);
                 let (m, bus, road_wheel) = self.sample_parts();
-                self.core.read(now, m, bus, road_wheel)
+                Ok(self.core.read(now, m, bus, road_wheel))
             }
 
             fn write(&mut self, now: Nanos, cmd: Command) -> Result<(), BackendError> {
-                if self.core.lost(now) {
-                    return Err(BackendError::Lost);
-                }
                 let caps = self.capabilities();
                 let behind = self.core.periods_due(now, 0);
                 self.advance(behind, self.core.held);
-                let exec = self.core.executed(now, caps, cmd);
+                let exec = self.core.executed(caps, cmd);
                 let run = *exec.as_ref().unwrap_or(&Command::Idle);
                 self.core.held = run;
                 let n = self.core.periods_due(now, 1);
@@ -422,11 +348,6 @@ impl SimWheel {
             voltage_capable: true,
             truth: WheelTruth::default(),
         })
-    }
-
-    /// Fault injection.
-    pub fn faults_mut(&mut self) -> &mut SimFaults {
-        &mut self.core.faults
     }
 
     /// The drive's state.
@@ -564,11 +485,6 @@ impl SimAxle {
             voltage_capable: true,
             road_wheel_sensor: false,
         })
-    }
-
-    /// Fault injection.
-    pub fn faults_mut(&mut self) -> &mut SimFaults {
-        &mut self.core.faults
     }
 
     /// The drive's state.
