@@ -405,7 +405,7 @@ fn a_scenario_says_which_settings_it_overrides() {
     let sc = scenario(&dir, "ok.toml", "");
     let cfg = write(&dir, "plain.toml", sbw_hil::config::DEFAULT_CONFIG);
     let fields = "preset, speed_kmh, mu, period_ms, sim.steering_wheel.encoder_counts, \
-                  driver.input and control.scheduling, control.compensation.enabled, \
+                  driver.input, inject and control.scheduling, control.compensation.enabled, \
                   control.schedule, control.fixed";
     for (with_config, prefix) in [(true, "overrides the config's "), (false, "overrides ")] {
         let mut c = sbw();
