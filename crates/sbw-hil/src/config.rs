@@ -25,19 +25,31 @@ pub const MIN_KMH: f64 = 2.0;
 pub const DEFAULT_CONFIG: &str = include_str!("../../../configs/default.toml");
 
 /// Which implementation drives an actuator side.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum BackendKind {
     /// The plant model of `sbw-model`.
+    #[default]
     Sim,
     /// An ODrive-compatible drive on SocketCAN (CANSimple): the side's
     /// `can` table.
     Can,
 }
 
-/// Real-time settings of the loop thread.
+impl BackendKind {
+    /// The configuration's name of it (`"sim"`, `"can"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Sim => "sim",
+            BackendKind::Can => "can",
+        }
+    }
+}
+
+/// Real-time settings of the loop thread. Every key optional (the
+/// defaults are those of `configs/default.toml`), as in every section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct RtConfig {
     /// SCHED_FIFO priority, 1-99.
     pub priority: i32,
@@ -51,9 +63,21 @@ pub struct RtConfig {
     pub require_rt: bool,
 }
 
+impl Default for RtConfig {
+    fn default() -> Self {
+        RtConfig {
+            priority: 80,
+            cpu: -1,
+            lock_memory: true,
+            dma_latency: true,
+            require_rt: false,
+        }
+    }
+}
+
 /// Overrun detection and escalation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct OverrunConfig {
     /// A tick whose wake-up latency plus compute exceeds this is an overrun, us.
     pub budget_us: f64,
@@ -65,9 +89,20 @@ pub struct OverrunConfig {
     pub max_in_window: u32,
 }
 
+impl Default for OverrunConfig {
+    fn default() -> Self {
+        OverrunConfig {
+            budget_us: 900.0,
+            consecutive: 20,
+            window_ticks: 1000,
+            max_in_window: 100,
+        }
+    }
+}
+
 /// One actuator side.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
 pub struct SideConfig {
     /// Implementation.
     pub backend: BackendKind,
@@ -78,13 +113,52 @@ pub struct SideConfig {
 
 /// The virtual driver (with a simulated steering wheel).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(from = "RawDriver")]
 pub struct DriverConfig {
     /// The driver's arm.
     #[serde(flatten)]
     pub arm: DriverParams,
     /// What the driver does.
     pub input: Profile,
+}
+
+impl Default for DriverConfig {
+    /// A 12 deg, 0.2 Hz weave from 0.5 s, faded in over 2 s, by the default
+    /// arm (`configs/default.toml`).
+    fn default() -> Self {
+        DriverConfig {
+            arm: DriverParams::default(),
+            input: Profile::Sine {
+                amplitude_deg: 12.0,
+                frequency_hz: 0.2,
+                start_s: 0.5,
+                fade_s: 2.0,
+            },
+        }
+    }
+}
+
+/// `[driver]` as a file gives it: every key optional (a flattened
+/// [`DriverParams`] would need both of its keys).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDriver {
+    bandwidth_hz: Option<f64>,
+    zeta: Option<f64>,
+    input: Option<Profile>,
+}
+
+impl From<RawDriver> for DriverConfig {
+    fn from(r: RawDriver) -> Self {
+        let d = DriverConfig::default();
+        DriverConfig {
+            arm: DriverParams {
+                bandwidth_hz: r.bandwidth_hz.unwrap_or(d.arm.bandwidth_hz),
+                zeta: r.zeta.unwrap_or(d.arm.zeta),
+            },
+            input: r.input.unwrap_or(d.input),
+        }
+    }
 }
 
 /// How the engine judges the drives' samples and handshakes.
@@ -287,16 +361,29 @@ impl<'de> Deserialize<'de> for SimConfig {
 
 /// Sensor plausibility limits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct FaultConfig {
     /// Fastest the steering wheel can physically turn, deg/s; a larger
     /// angle change in one tick is a fault.
     pub max_wheel_rate_deg_s: f64,
 }
 
-/// The daemon configuration.
+impl Default for FaultConfig {
+    fn default() -> Self {
+        FaultConfig {
+            max_wheel_rate_deg_s: 2000.0,
+        }
+    }
+}
+
+/// The daemon configuration. Every key and every section is optional: what
+/// a file leaves out keeps the value of `configs/default.toml` (the
+/// `Default`s here; `crates/sbw-cli/tests/cli.rs`
+/// `a_configuration_may_give_part_of_any_section` checks that the two
+/// agree), so a file may give only `preset` and the keys it changes; an
+/// unknown key is still refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct DaemonConfig {
     /// Plant preset (built-in name or TOML path, relative to this file).
     pub preset: String,
@@ -321,33 +408,66 @@ pub struct DaemonConfig {
     /// Virtual driver (used when the steering wheel is simulated).
     pub driver: DriverConfig,
     /// Sample health thresholds and the enable timeout.
-    #[serde(default)]
     pub health: HealthConfig,
     /// Sensors of the simulated drives.
-    #[serde(default)]
     pub sim: SimConfig,
     /// Control law settings; every section optional (defaults: docs/control.md).
-    #[serde(default)]
     pub control: ControlConfig,
     /// Live telemetry and tuning.
-    #[serde(default)]
     pub telemetry: TelemetryConfig,
     /// The MCAP log (docs/logging.md).
-    #[serde(default)]
     pub log: crate::log::LogConfig,
 }
 
-/// A configuration error: file, key, and what is wrong.
-#[derive(Debug, thiserror::Error)]
-#[error("{source_name}: {key}: {message}")]
+impl Default for DaemonConfig {
+    /// The values of `configs/default.toml` (the preset by name, not yet
+    /// resolved against a directory).
+    fn default() -> Self {
+        DaemonConfig {
+            preset: crate::preset::DEFAULT_PRESET.to_string(),
+            speed_kmh: 80.0,
+            mu: 1.0,
+            period_ms: 1.0,
+            fade_in_s: 0.5,
+            rt: RtConfig::default(),
+            overrun: OverrunConfig::default(),
+            faults: FaultConfig::default(),
+            steering_wheel: SideConfig::default(),
+            front_axle: SideConfig::default(),
+            driver: DriverConfig::default(),
+            health: HealthConfig::default(),
+            sim: SimConfig::default(),
+            control: ControlConfig::default(),
+            telemetry: TelemetryConfig::default(),
+            log: crate::log::LogConfig::default(),
+        }
+    }
+}
+
+/// A configuration error: file, key, and what is wrong. An error of the
+/// whole file (it cannot be read, it does not parse) has an empty `key`:
+/// `a.toml: line 4, column 1: ...`.
+#[derive(Debug)]
 pub struct ConfigError {
     /// File or `builtin:default`.
     pub source_name: String,
-    /// Dotted key.
+    /// Dotted key, or empty for the whole file.
     pub key: String,
     /// The value and the allowed range, or the parser's message.
     pub message: String,
 }
+
+impl core::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        if self.key.is_empty() {
+            write!(f, "{}: {}", self.source_name, self.message)
+        } else {
+            write!(f, "{}: {}: {}", self.source_name, self.key, self.message)
+        }
+    }
+}
+
+impl core::error::Error for ConfigError {}
 
 /// `None` when `v` is finite and in `[lo, hi]`, else the message that says
 /// so (one wording for every range check of the configuration).
@@ -612,7 +732,7 @@ impl DaemonConfig {
     pub fn parse(text: &str, source: &str, dir: &Path) -> Result<DaemonConfig, ConfigError> {
         let mut cfg: DaemonConfig = toml::from_str(text).map_err(|e| ConfigError {
             source_name: source.to_string(),
-            key: "(file)".to_string(),
+            key: String::new(),
             message: crate::input::toml_error(text, &e),
         })?;
         if !crate::preset::BUILTIN_PRESETS
@@ -630,7 +750,7 @@ impl DaemonConfig {
         let source = path.display().to_string();
         let text = crate::input::read_text(path).map_err(|e| ConfigError {
             source_name: source.clone(),
-            key: "(file)".to_string(),
+            key: String::new(),
             message: e.to_string(),
         })?;
         DaemonConfig::parse(&text, &source, path.parent().unwrap_or(Path::new(".")))
@@ -805,12 +925,30 @@ impl DaemonConfig {
                 e.value, e.requirement
             ),
         })?;
-        // the preset must load
-        crate::load_preset(&self.preset).map_err(|e| ConfigError {
+        // the preset must load, and give a controller design and (for the
+        // simulated sides) a plant: what the daemon builds before it runs
+        let preset_err = |message: String| ConfigError {
             source_name: src.to_string(),
             key: "preset".to_string(),
-            message: e.to_string(),
+            message,
+        };
+        let params = crate::load_preset(&self.preset).map_err(|e| preset_err(e.to_string()))?;
+        sbw_control::Design::new(&params, &self.control, self.period_ms * 1e-3).map_err(|e| {
+            preset_err(format!(
+                "value {:?}: no controller design for it with this [control]: {e}",
+                self.preset
+            ))
         })?;
+        if self.steering_wheel.backend == BackendKind::Sim
+            || self.front_axle.backend == BackendKind::Sim
+        {
+            crate::daemon::sim_drives(self, &params).map_err(|e| {
+                preset_err(format!(
+                    "value {:?}: the simulated drives cannot be built: {e}",
+                    self.preset
+                ))
+            })?;
+        }
         Ok(())
     }
 }
