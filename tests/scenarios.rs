@@ -247,10 +247,39 @@ fn bad_scenarios_are_rejected_with_file_key_and_range() {
     }
     // expectations must name existing runs
     let e = parse(
-        &(GOOD.to_string() + "\n[[expect]]\nkind = \"bound\"\nrun = \"b\"\nmetric = \"x\"\n"),
+        &(GOOD.to_string()
+            + "\n[[expect]]\nkind = \"bound\"\nrun = \"b\"\nmetric = \"rms_torque_nm\"\nmax = 1.0\n"),
     );
     assert!(
         e.contains("expect[0]") && e.contains("unknown run `b`"),
         "{e}"
     );
+}
+
+/// Every metric a shipped run computes is in `metrics::NAMES`, the list a
+/// study's `[[expect]]` is checked against before it runs (issue 13, item
+/// 9): the golden files hold every metric of every shipped run.
+#[test]
+fn every_computed_metric_is_a_known_name() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/expected");
+    let mut seen = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().and_then(|x| x.to_str()) != Some("json") {
+            continue;
+        }
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap())
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        for (run, metrics) in v.as_object().unwrap() {
+            for name in metrics.as_object().unwrap().keys() {
+                seen += 1;
+                assert!(
+                    sbw_study::metrics::NAMES.contains(&name.as_str()),
+                    "{}: run {run}: metric {name} is not in metrics::NAMES",
+                    p.display()
+                );
+            }
+        }
+    }
+    assert!(seen > 100, "{seen}");
 }

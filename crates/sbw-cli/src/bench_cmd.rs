@@ -128,11 +128,10 @@ fn cyclictest_summary(text: &str) -> Option<serde_json::Value> {
 }
 
 fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
-    if !(1.0..=86_400.0).contains(&seconds) {
-        anyhow::bail!(
-            "--seconds: value {seconds} is out of range: expected a finite value in [1, 86400]"
-        );
-    }
+    crate::model_cmd::flag_range("seconds", seconds, 1.0, 86_400.0, " s")?;
+    // SCHED_FIFO's priorities: without one the benchmark measures nothing
+    // real-time (and cyclictest would be run without it too)
+    crate::model_cmd::flag_range("priority", f64::from(priority), 1.0, 99.0, "")?;
     use sbw_hil::config::DaemonConfig;
     let mut cfg = DaemonConfig::builtin_default();
     cfg.rt.priority = priority;
@@ -204,7 +203,7 @@ fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
             "cyclictest: NOT RUN or no output ({}) -- no ratio\n",
             match &ct {
                 Err(e) => format!("{e}; install Debian's rt-tests"),
-                Ok(o) => format!("exit {:?}: {}", o.status.code(), String::from_utf8_lossy(&o.stderr).trim()),
+                Ok(o) => format!("{}: {}", o.status, String::from_utf8_lossy(&o.stderr).trim()),
             }
         )),
     }
@@ -302,12 +301,8 @@ fn bench_log(
 ) -> Result<()> {
     use sbw_hil::clock::Stopwatch;
     use sbw_hil::config::DaemonConfig;
-    for (name, v) in [("--seconds", seconds), ("--throughput-s", throughput_s)] {
-        if !(1.0..=86_400.0).contains(&v) {
-            anyhow::bail!(
-                "{name}: value {v} is out of range: expected a finite value in [1, 86400]"
-            );
-        }
+    for (name, v) in [("seconds", seconds), ("throughput-s", throughput_s)] {
+        crate::model_cmd::flag_range(name, v, 1.0, 86_400.0, " s")?;
     }
     std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
     let mut cfg = DaemonConfig::builtin_default();

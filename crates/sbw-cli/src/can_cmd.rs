@@ -208,8 +208,9 @@ pub(crate) fn motor_sim(a: &MotorSimArgs) -> Result<ExitCode> {
         Err(c) => return code(c),
     };
     eprintln!(
-        "sbw motor-sim: {:?} as ODrive node {} (firmware {}) on {}, {} ms period{}",
-        a.side,
+        "sbw motor-sim: {} as ODrive node {} (firmware {}) on {}, {} ms period{}",
+        clap::ValueEnum::to_possible_value(&a.side)
+            .map_or_else(String::new, |v| v.get_name().to_string()),
         can.node_id,
         can.firmware.name(),
         can.interface,

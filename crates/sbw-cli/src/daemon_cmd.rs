@@ -155,12 +155,12 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
     }
     daemon::install_signal_handlers();
     eprintln!(
-        "sbw daemon: preset {}, {} km/h, period {} ms, steering wheel {:?}, front axle {:?}{}",
+        "sbw daemon: preset {}, {} km/h, period {} ms, steering wheel {}, front axle {}{}",
         cfg.preset,
         cfg.speed_kmh,
         cfg.period_ms,
-        cfg.steering_wheel.backend,
-        cfg.front_axle.backend,
+        cfg.steering_wheel.backend.name(),
+        cfg.front_axle.backend.name(),
         run_for.map(|s| format!(", for {s} s")).unwrap_or_default()
     );
     if let Some(s) = a.report_every {
@@ -193,10 +193,7 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
                 "sbw daemon: tick {}: tuned {key} (design generation {generation})",
                 e.tick
             ),
-            _ => eprintln!(
-                "sbw daemon: tick {}: {:?} -> {:?} ({:?})",
-                e.tick, e.from, e.to, e.reason
-            ),
+            _ => eprintln!("sbw daemon: {}", transition(e)),
         },
         on_stats,
         move |st| {
@@ -261,12 +258,17 @@ pub(crate) fn apply_scenario(
             return Err(exit::BAD_INPUT);
         }
     };
-    let spec = match run {
-        Some(n) => study.runs.iter().find(|r| r.name == n),
-        None => study.runs.first(),
-    };
-    let Some(spec) = spec else {
-        eprintln!("error: {}: no run named {:?}", path.display(), run);
+    let Some((ix, spec)) = (match run {
+        Some(n) => study.runs.iter().enumerate().find(|(_, r)| r.name == n),
+        None => study.runs.iter().enumerate().next(),
+    }) else {
+        let names: Vec<&str> = study.runs.iter().map(|r| r.name.as_str()).collect();
+        eprintln!(
+            "error: {}: --run: value `{}` is not a run of the file: expected one of {}",
+            path.display(),
+            run.unwrap_or_default(),
+            names.join(", ")
+        );
         return Err(exit::BAD_INPUT);
     };
     cfg.preset = if sbw_hil::BUILTIN_PRESETS
@@ -305,10 +307,25 @@ pub(crate) fn apply_scenario(
         cfg_source(from_config),
         path.display()
     )) {
-        eprintln!("error: {e}");
+        if e.key == "preset" {
+            // the preset is the run's: name its key in the scenario file
+            eprintln!("error: {}: run[{ix}].preset: {}", path.display(), e.message);
+        } else {
+            eprintln!("error: {e}");
+        }
         return Err(exit::BAD_INPUT);
     }
     Ok(spec.duration_s)
+}
+
+/// A transition in words: `tick 12: active -> fault (controller fault:
+/// input out of range)`; a live-tuning change says what was tuned.
+fn transition(e: &sbw_hil::engine::Event) -> String {
+    if e.from == e.to {
+        format!("tick {}: {}", e.tick, e.reason)
+    } else {
+        format!("tick {}: {} -> {} ({})", e.tick, e.from, e.to, e.reason)
+    }
 }
 
 fn cfg_source(from_config: bool) -> &'static str {
@@ -323,16 +340,15 @@ fn finish(a: &DaemonArgs, report: daemon::RunReport) -> Result<ExitCode> {
     if a.sim_clock {
         eprintln!("sbw daemon: {}", report.telemetry.notice());
         for e in &report.events {
-            eprintln!(
-                "sbw daemon: tick {}: {:?} -> {:?} ({:?})",
-                e.tick, e.from, e.to, e.reason
-            );
+            eprintln!("sbw daemon: {}", transition(e));
         }
     }
     let s = &report.stats;
     eprintln!(
-        "sbw daemon: stopped ({:?}), {} ticks, {} skipped, {} overruns; wake-up latency p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.0} us; compute p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.1} us",
-        report.reason,
+        "sbw daemon: stopped ({}), {} ticks, {} skipped, {} overruns; wake-up latency p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.0} us; compute p50/p99/p99.9/max {:.0}/{:.0}/{:.0}/{:.1} us",
+        report
+            .reason
+            .map_or_else(|| "no reason recorded".to_string(), |r| r.to_string()),
         report.counters.ticks,
         report.counters.skipped,
         report.counters.overruns,

@@ -55,16 +55,20 @@ pub(crate) fn run(a: &GainsArgs) -> Result<()> {
     for (i, b) in rep.bands.iter().enumerate() {
         let _ = writeln!(
             out,
-            "\n== band {i}: {}-{} km/h, |delta_sw| {}-{} deg: k_feel {}, max torque error {} Nm (paper k1..k3 {:?})",
+            "\n== band {i}: {}-{} km/h, |delta_sw| {}-{} deg: k_feel {}, max torque error {} Nm (paper k1..k3 {}, {}, {})",
             b.speed_kmh[0], b.speed_kmh[1], b.angle_deg[0], b.angle_deg[1], b.k_feel,
-            b.max_torque_error, b.paper_gains
+            b.max_torque_error, b.paper_gains[0], b.paper_gains[1], b.paper_gains[2]
         );
         let _ = writeln!(out, "  steering-wheel torque loop:");
         lqr(&mut out, &b.torque_loop);
         let _ = writeln!(
             out,
-            "  wheel sync spectral radius on the full plant: {:?}",
+            "  wheel sync spectral radius on the full plant: {}",
             b.wheel_sync_spectral_radius_on_plant
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     let _ = writeln!(

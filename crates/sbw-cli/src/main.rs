@@ -190,6 +190,18 @@ fn code_of(e: &anyhow::Error) -> u8 {
         if let Some(d) = cause.downcast_ref::<sbw_hil::daemon::DaemonError>() {
             return daemon_error_code(d);
         }
+        // the model's report: a parameter, a design or a numerical failure,
+        // all from the preset and the flags
+        if cause.is::<sbw_study::inspect::InspectError>() {
+            return exit::BAD_INPUT;
+        }
+        if let Some(e) = cause.downcast_ref::<sbw_study::observer_study::StudyError>() {
+            use sbw_study::observer_study::StudyError as E;
+            return match e {
+                E::Design(_) => exit::BAD_INPUT,
+                E::Step { .. } => exit::RUNTIME,
+            };
+        }
         if cause.is::<sbw_hil::config::ConfigError>()
             || cause.is::<sbw_hil::PresetError>()
             || cause.is::<sbw_model::ParamError>()

@@ -33,7 +33,25 @@ fn print_matrix(out: &mut String, name: &str, m: &Rows) {
     }
 }
 
+/// `--FLAG`'s value in `[lo, hi]` (in the flag's own unit), else an
+/// error naming the flag, the value and the range (exit 2).
+pub(crate) fn flag_range(flag: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<()> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(crate::coded(
+            crate::exit::BAD_INPUT,
+            format!("--{flag}: value {v} is out of range: expected a finite value in [{lo}, {hi}]{unit}"),
+        ))
+    }
+}
+
 pub(crate) fn run(a: &ModelArgs) -> Result<()> {
+    // the flags in their own units (the model checks m/s and s)
+    use sbw_hil::config::{MIN_KMH, V_MAX_KMH};
+    flag_range("speed", a.speed, MIN_KMH, V_MAX_KMH, " km/h")?;
+    flag_range("mu", a.mu, 0.05, 2.0, "")?;
+    flag_range("period-ms", a.period_ms, 0.01, 100.0, " ms")?;
     let params = sbw_hil::load_preset(&a.preset)?;
     let report = model_report(&a.preset, &params, a.speed, a.mu, a.period_ms * 1e-3)?;
     if a.json {

@@ -11,7 +11,9 @@ pub(crate) struct SimArgs {
     /// Scenario (study) file, TOML; see docs/scenarios.md.
     scenario: PathBuf,
     /// Write the time series as CSV. With several runs, one file per run:
-    /// `NAME_<run>.csv`.
+    /// `NAME_<run>.csv` (then FILE must not be a device or FIFO such as
+    /// /dev/stdout: use --run to pick one run). No two outputs may be the
+    /// same file.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Draw the study's figure (.png or .svg).
@@ -37,6 +39,90 @@ fn csv_path(out: &Path, run: &str, many: bool) -> PathBuf {
     out.with_file_name(format!("{stem}_{run}.csv"))
 }
 
+/// A file's identity for comparing outputs: the device and inode of one
+/// that exists (two names of one file, a symbolic link, `/dev/stdout` and
+/// `/proc/self/fd/1`), else its directory resolved and its name.
+#[derive(PartialEq, Eq)]
+enum Identity {
+    Inode(u64, u64),
+    Path(PathBuf),
+}
+
+fn identity(p: &Path) -> Identity {
+    use std::os::unix::fs::MetadataExt as _;
+    if let Ok(m) = std::fs::metadata(p) {
+        return Identity::Inode(m.dev(), m.ino());
+    }
+    let dir = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+    Identity::Path(dir.join(p.file_name().unwrap_or_default()))
+}
+
+/// Every output file of the command (`(flag, path)`), checked before any
+/// run: `--plot`'s extension is one it draws; with several runs `--out`
+/// and `--log` must be regular files or absent (their per-run names are
+/// made from them; a device such as /dev/stdout has none); and no two
+/// outputs are one file (they would overwrite each other).
+fn outputs(a: &SimArgs, study: &Study) -> Result<Vec<(&'static str, PathBuf)>> {
+    let bad = |m: String| crate::coded(crate::exit::BAD_INPUT, m);
+    let usage = |m: String| crate::coded(crate::exit::USAGE, m);
+    let many = study.runs.len() > 1;
+    let mut outs: Vec<(&'static str, PathBuf)> = Vec::new();
+    for (flag, path) in [("--out", &a.out), ("--log", &a.log)] {
+        let Some(p) = path else { continue };
+        if p.as_os_str() == "-" {
+            return Err(usage(format!(
+                "{flag} -: sbw sim writes files, not `-`: name a file (/dev/stdout for one \
+                 run, picked with --run NAME)"
+            )));
+        }
+        if many {
+            if let Ok(m) = std::fs::metadata(p) {
+                if !m.is_file() {
+                    return Err(usage(format!(
+                        "{flag} {}: not a regular file, and {} has {} runs, written to one file \
+                         each (NAME_<run>.{}): name a file, or pick one run with --run NAME",
+                        p.display(),
+                        a.scenario.display(),
+                        study.runs.len(),
+                        if flag == "--out" { "csv" } else { "mcap" }
+                    )));
+                }
+            }
+        }
+        for spec in &study.runs {
+            let q = csv_path(p, &spec.name, many);
+            let q = if many && flag == "--log" {
+                q.with_extension("mcap")
+            } else {
+                q
+            };
+            outs.push((flag, q));
+        }
+    }
+    if let Some(p) = &a.plot {
+        sbw_study::plot::format_of(p).map_err(|e| bad(format!("--plot {}: {e}", p.display())))?;
+        outs.push(("--plot", p.clone()));
+    }
+    for (i, (fa, pa)) in outs.iter().enumerate() {
+        if let Some((fb, pb)) = outs[..i]
+            .iter()
+            .find(|(_, pb)| identity(pb) == identity(pa))
+        {
+            return Err(usage(format!(
+                "{fb} {} and {fa} {} are the same file: one would overwrite the other; \
+                 give each output its own file",
+                pb.display(),
+                pa.display()
+            )));
+        }
+    }
+    Ok(outs)
+}
+
 pub(crate) fn run(a: &SimArgs) -> Result<()> {
     let mut study = Study::load(&a.scenario)?;
     if let Some(name) = &a.run {
@@ -49,6 +135,8 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         }
         study.expect.clear();
     }
+    // every output checked before anything runs or is written
+    outputs(a, &study)?;
     let mut outs = Vec::new();
     let many = study.runs.len() > 1;
     for spec in &study.runs {
@@ -118,11 +206,11 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
         for o in &outs {
             let _ = writeln!(
                 s,
-                "\n== {} ({} km/h, mu {}, {:?}, compensation {}, {} ticks)",
+                "\n== {} ({} km/h, mu {}, {}, compensation {}, {} ticks)",
                 o.spec.name,
                 o.spec.speed_kmh,
                 o.spec.mu,
-                o.spec.controller,
+                o.spec.controller.name(),
                 o.spec.compensation,
                 o.records.len()
             );

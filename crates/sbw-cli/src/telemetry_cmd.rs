@@ -476,7 +476,7 @@ pub(crate) fn telemetry(a: &TelemetryArgs) -> Result<ExitCode> {
     }
     let summary = serde_json::json!({
         "prefix": prefix,
-        "wait": format!("{:?}", a.wait).to_lowercase(),
+        "wait": clap::ValueEnum::to_possible_value(&a.wait).map(|v| v.get_name().to_string()),
         "seconds": watch.elapsed_s(),
         "torque": torque,
         "angle": angle,

@@ -157,7 +157,8 @@ fn every_exit_code_of_the_table() {
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "{err}");
     assert!(
-        err.contains("Active -> Fault (ControllerFault(2))") && err.contains("RampComplete"),
+        err.contains("active -> fault (controller fault: input out of range)")
+            && err.contains("torque ramped to zero"),
         "{err}"
     );
     let diverging = write(
@@ -446,9 +447,9 @@ fn the_daemon_runs_on_the_real_clock_and_stops_cleanly() {
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{err}");
     assert!(
-        err.contains("Init -> Enabling")
-            && err.contains("Enabling -> Active")
-            && err.contains("RampComplete"),
+        err.contains("init -> enabling")
+            && err.contains("enabling -> active")
+            && err.contains("torque ramped to zero"),
         "{err}"
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -491,8 +492,8 @@ fn sigint_and_sigterm_stop_cleanly() {
         let r = sbw_tests::cli::lines(child.stderr.take().unwrap());
         sbw_tests::cli::wait_for(
             &r,
-            |l| l.contains("Enabling -> Active"),
-            "Enabling -> Active",
+            |l| l.contains("enabling -> active"),
+            "enabling -> active",
         );
         signal(child.id(), sig);
         let seen: String = r.iter().map(|l| l + "\n").collect();
@@ -506,7 +507,7 @@ fn sigint_and_sigterm_stop_cleanly() {
         let status = child.wait().unwrap();
         assert_eq!(status.code(), Some(0), "{sig}: {seen}");
         assert!(
-            seen.contains("Active -> Stopping (StopRequested)"),
+            seen.contains("active -> stopping (stop requested)"),
             "{sig}: {seen}"
         );
         let v: serde_json::Value = serde_json::from_slice(&stdout).unwrap();
@@ -736,4 +737,344 @@ fn every_signal_stops_the_daemon_with_its_ramp_or_is_ignored() {
         assert_eq!(v["reason"]["reason"], "stop_requested", "{what}");
         assert_eq!(v["state"], "stopped", "{what}");
     }
+}
+
+/// One refusal: the arguments, the exit code, what the message must say
+/// (key, value, range) and what it must not (the wrong key, Rust's debug
+/// form).
+struct Refusal<'a> {
+    args: Vec<String>,
+    code: i32,
+    says: &'a [&'a str],
+    never: &'a [&'a str],
+}
+
+fn check_refusals(cases: &[Refusal<'_>]) {
+    for c in cases {
+        let out = sbw().args(&c.args).output().unwrap();
+        let err = text(&out.stderr);
+        let what = format!("{:?}: {err}", c.args);
+        assert_eq!(out.status.code(), Some(c.code), "{what}");
+        for w in c.says {
+            assert!(err.contains(w), "wants {w:?}: {what}");
+        }
+        for w in c.never.iter().chain(&["Some(", "Os {", "(file)"]) {
+            assert!(!err.contains(w), "must not say {w:?}: {what}");
+        }
+    }
+}
+
+/// A scenario of `runs` (names) sharing `defaults`, with `extra` appended.
+fn study(dir: &Path, name: &str, defaults: &str, runs: &[&str], extra: &str) -> PathBuf {
+    let mut t = format!(
+        "[defaults]\nspeed_kmh = 80.0\nduration_s = 0.2\neps = false\n\
+         input = {{ kind = \"step\", amplitude_deg = 5.0, start_s = 0.05, rise_s = 0.05 }}\n{defaults}\n"
+    );
+    for r in runs {
+        t += &format!("[[run]]\nname = \"{r}\"\n");
+    }
+    write(dir, name, &(t + extra))
+}
+
+/// The passenger preset with one line changed, and a configuration using it.
+fn preset_config(dir: &Path, tag: &str, from: &str, to: &str) -> PathBuf {
+    let p = sbw_hil::BUILTIN_PRESETS[0].1;
+    assert!(p.contains(from), "{from}");
+    write(dir, &format!("{tag}-preset.toml"), &p.replacen(from, to, 1));
+    write(
+        dir,
+        &format!("{tag}.toml"),
+        &format!("preset = \"{tag}-preset.toml\"\n"),
+    )
+}
+
+/// Issue 13, item 9: exit codes and errors that name the real key, the
+/// value and the range, in words (never Rust's debug form), before
+/// anything runs.
+#[test]
+fn errors_name_the_real_key_value_and_range_with_the_bad_input_code() {
+    let dir = scratch("cli-keys");
+    let sv = |v: &[&str]| v.iter().map(|a| a.to_string()).collect::<Vec<_>>();
+    let bad_preset = study(
+        &dir,
+        "bad-preset.toml",
+        "preset = \"no-such.toml\"",
+        &["a"],
+        "",
+    );
+    let lqr = preset_config(&dir, "lqr", "inductance = 0.00035", "inductance = 1e30");
+    let damping = preset_config(&dir, "damping", "damping = 0.03 ", "damping = 1e308 ");
+    let slew = write(&dir, "slew.toml", "[control.envelope]\nslew_rate = 0.001\n");
+    let defaults_range = study(&dir, "defaults-range.toml", "mu = 9.0", &["a"], "");
+    let defaults_type = study(&dir, "defaults-type.toml", "mu = \"dry\"", &["a", "b"], "");
+    let expect = |name: &str, e: &str| {
+        study(
+            &dir,
+            name,
+            "",
+            &["a"],
+            &format!("[[expect]]\nkind = \"bound\"\nrun = \"a\"\n{e}\n"),
+        )
+    };
+    let metric = expect("metric.toml", "metric = \"no_such_metric\"\nmin = 1.0");
+    let empty = expect(
+        "empty.toml",
+        "metric = \"rms_torque_nm\"\nmin = 2.0\nmax = 1.0",
+    );
+    let nan = expect("nan.toml", "metric = \"rms_torque_nm\"\nmax = nan");
+    let ok = study(&dir, "ok.toml", "", &["a"], "");
+    let syntax = write(&dir, "syntax.toml", "speed_kmh = 80.0\n\n[rt\n");
+    let cases = [
+        Refusal {
+            args: sv(&["daemon", "--sim-clock", "--scenario", s(&bad_preset)]),
+            code: 2,
+            says: &["bad-preset.toml: run[0].preset", "no-such.toml"],
+            never: &["builtin:default"],
+        },
+        Refusal {
+            args: sv(&["config", "check", s(&lqr)]),
+            code: 2,
+            says: &[
+                "lqr.toml: preset",
+                "lqr-preset.toml",
+                "LQR design `torque_loop",
+            ],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["bench", "loop", "--priority", "0", "--seconds", "1"]),
+            code: 2,
+            says: &["--priority: value 0", "[1, 99]"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["bench", "loop", "--priority", "100", "--seconds", "1"]),
+            code: 2,
+            says: &["--priority: value 100", "[1, 99]"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["model", "--speed", "1000"]),
+            code: 2,
+            says: &["--speed: value 1000", "[2, 120] km/h"],
+            never: &["277.7", "69.4", "`speed`"],
+        },
+        Refusal {
+            args: sv(&["model", "--preset", s(&dir.join("damping-preset.toml"))]),
+            code: 2,
+            says: &["steering_wheel.damping", "1e308"],
+            never: &["`period`"],
+        },
+        Refusal {
+            args: sv(&["config", "check", s(&damping)]),
+            code: 2,
+            says: &["damping.toml: preset", "steering_wheel.damping", "1e308"],
+            never: &["`period`"],
+        },
+        Refusal {
+            args: sv(&["config", "check", s(&slew)]),
+            code: 2,
+            says: &["control.envelope.slew_rate: value 0.001", "[1.5, 1000]"],
+            never: &["ramp_time", "missing field"],
+        },
+        Refusal {
+            args: sv(&["sim", s(&defaults_range)]),
+            code: 2,
+            says: &["defaults.mu: value 9", "[0.05, 2]"],
+            never: &["run[0]"],
+        },
+        Refusal {
+            args: sv(&["sim", s(&defaults_type)]),
+            code: 2,
+            says: &["defaults.mu: invalid type", "\"dry\""],
+            never: &["run[0]"],
+        },
+        Refusal {
+            args: sv(&["sim", s(&metric)]),
+            code: 2,
+            says: &["expect[0].metric: value `no_such_metric`", "rms_torque_nm"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&empty)]),
+            code: 2,
+            says: &["expect[0].min: value 2", "max = 1", "min <= max"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&nan)]),
+            code: 2,
+            says: &["expect[0].max: value NaN", "finite"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&ok), "--plot", s(&dir.join("x.jpg"))]),
+            code: 2,
+            says: &["x.jpg", "`.jpg`", ".png or .svg"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&ok), "--plot", s(&dir.join("none/x.png"))]),
+            code: 1,
+            says: &["x.png", "cannot create the file: No such file or directory"],
+            never: &["ImageError", "IoError"],
+        },
+        Refusal {
+            args: sv(&["config", "check", s(&syntax)]),
+            code: 2,
+            says: &["syntax.toml: line 3, column 4: unclosed table"],
+            never: &[],
+        },
+    ];
+    check_refusals(&cases);
+    // refused before running: nothing of the run on stdout
+    let out = sbw().args(["sim", s(&metric)]).output().unwrap();
+    assert!(out.stdout.is_empty(), "{}", text(&out.stdout));
+    // .PNG is a PNG
+    let png = dir.join("fig.PNG");
+    let out = sbw()
+        .args(["sim", s(&ok), "--plot", s(&png)])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+}
+
+/// Issue 13, item 9: every section and key of a daemon configuration is
+/// optional (a file may give `preset` and what it changes), and an unknown
+/// key is still refused.
+#[test]
+fn a_configuration_may_give_part_of_any_section() {
+    let dir = scratch("cli-partial");
+    for (name, body) in [
+        ("empty.toml", ""),
+        ("preset.toml", "preset = \"paper\"\nspeed_kmh = 60.0\n"),
+        (
+            "driver.toml",
+            "[driver]\ninput = { kind = \"sine\", amplitude_deg = 10.0, frequency_hz = 0.5 }\n",
+        ),
+        ("driver-arm.toml", "[driver]\nzeta = 0.7\n"),
+        ("rt.toml", "[rt]\npriority = 70\n"),
+        ("overrun.toml", "[overrun]\nbudget_us = 800.0\n"),
+        ("faults.toml", "[faults]\n"),
+        ("side.toml", "[steering_wheel]\n[front_axle]\n"),
+        ("envelope.toml", "[control.envelope]\nslew_rate = 500.0\n"),
+        ("log.toml", "[log]\nzstd_level = 5\n"),
+        ("telemetry.toml", "[telemetry]\nenabled = false\n"),
+    ] {
+        let p = write(&dir, name, body);
+        let out = sbw().args(["config", "check", s(&p)]).output().unwrap();
+        assert_eq!(out.status.code(), Some(0), "{name}: {}", text(&out.stderr));
+    }
+    // what is left out is the default configuration's
+    let empty = sbw_hil::config::DaemonConfig::parse("", "empty", Path::new(".")).unwrap();
+    assert_eq!(empty, sbw_hil::config::DaemonConfig::builtin_default());
+    let p = write(&dir, "unknown.toml", "[rt]\npriorty = 70\n");
+    let out = sbw().args(["config", "check", s(&p)]).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("unknown field `priorty`") && err.contains("rt"),
+        "{err}"
+    );
+    let p = write(&dir, "range.toml", "[driver]\nzeta = 9.0\n");
+    let out = sbw().args(["config", "check", s(&p)]).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("driver.zeta: value 9") && err.contains("[0.1, 5]"),
+        "{err}"
+    );
+}
+
+/// Issue 13, item 9: the daemon says why it stopped in words.
+#[test]
+fn the_daemon_says_why_it_stopped_in_words() {
+    let out = sbw()
+        .args(["daemon", "--sim-clock", "--for", "0.2"])
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("stopped (run time elapsed), "), "{err}");
+    assert!(
+        err.contains("steering wheel sim, front axle sim")
+            || err.contains("stopping (run time elapsed)"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("Some(") && !err.contains("DurationElapsed") && !err.contains("Sim,"),
+        "{err}"
+    );
+}
+
+/// Issue 13, item 10: outputs that would overwrite each other, or per-run
+/// files made from a device's name, are refused before anything runs or
+/// is written.
+#[test]
+fn outputs_that_collide_or_cannot_hold_several_runs_are_refused_before_running() {
+    let dir = scratch("cli-outputs");
+    let sv = |v: &[&str]| v.iter().map(|a| a.to_string()).collect::<Vec<_>>();
+    let two = study(&dir, "two.toml", "", &["a", "b"], "");
+    let one = study(&dir, "one.toml", "", &["a"], "");
+    let fig = dir.join("fig.svg");
+    let same = dir.join(".").join("fig.svg");
+    let csv = dir.join("x.csv");
+    let real = write(&dir, "real.csv", "keep\n");
+    let link = dir.join("link.svg");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    let cases = [
+        Refusal {
+            args: sv(&["sim", s(&two), "--out", "/dev/stdout"]),
+            code: 64,
+            says: &[
+                "--out /dev/stdout: not a regular file",
+                "2 runs",
+                "--run NAME",
+            ],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&two), "--out", "-"]),
+            code: 64,
+            says: &["--out -"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&one), "--out", s(&fig), "--plot", s(&same)]),
+            code: 64,
+            says: &["are the same file", "fig.svg"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&one), "--out", s(&csv), "--log", s(&csv)]),
+            code: 64,
+            says: &["--out", "--log", "are the same file"],
+            never: &[],
+        },
+        Refusal {
+            args: sv(&["sim", s(&one), "--out", s(&real), "--plot", s(&link)]),
+            code: 64,
+            says: &["are the same file"],
+            never: &[],
+        },
+    ];
+    check_refusals(&cases);
+    assert!(!Path::new("/dev/stdout_a.csv").exists());
+    assert!(!fig.exists() && !csv.exists());
+    assert_eq!(std::fs::read_to_string(&real).unwrap(), "keep\n");
+    // one run may go to a device
+    let out = sbw()
+        .args(["sim", s(&two), "--run", "a", "--out", "/dev/stdout"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).starts_with("t_s,"));
+    // several runs to per-run files beside --out
+    let out = sbw()
+        .args(["sim", s(&two), "--out", s(&csv)])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(dir.join("x_a.csv").exists() && dir.join("x_b.csv").exists());
 }

@@ -574,7 +574,7 @@ fn a_stalled_or_killed_subscriber_changes_nothing_in_the_loop() {
     let mut killed = stalled_subscriber(&py, &p);
     let (mut tel, tel_err) = telemetry_until_stopped(&p);
     let (daemon, daemon_err) =
-        daemon_until(&["--for", "3", "--json"], &cfg, Stdio::piped(), "-> Active");
+        daemon_until(&["--for", "3", "--json"], &cfg, Stdio::piped(), "-> active");
     killed.kill().unwrap(); // SIGKILL
     killed.wait().unwrap();
     let out = daemon.wait_with_output().unwrap();
@@ -606,7 +606,7 @@ fn a_daemon_killed_with_sigkill_restarts_on_its_prefix_and_is_found_again() {
     let p = prefix("restart");
     let cfg = config("restart", &p, "");
     let (mut tel, tel_err) = telemetry_until_stopped(&p);
-    let (mut first, first_err) = daemon_until(&["--for", "60"], &cfg, Stdio::null(), "-> Active");
+    let (mut first, first_err) = daemon_until(&["--for", "60"], &cfg, Stdio::null(), "-> active");
     // let it publish a while, then kill it without a chance to clean up
     sbw_hil::clock::idle_ms(500);
     first.kill().unwrap();

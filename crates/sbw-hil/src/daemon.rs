@@ -300,13 +300,13 @@ pub fn build_engine(
 #[derive(Debug, thiserror::Error)]
 pub enum DaemonError {
     /// The preset did not load.
-    #[error("{0}")]
+    #[error(transparent)]
     Preset(#[from] crate::preset::PresetError),
     /// A parameter is out of range.
-    #[error("{0}")]
+    #[error(transparent)]
     Param(#[from] sbw_model::ParamError),
     /// The engine could not be built or started.
-    #[error("{0}")]
+    #[error(transparent)]
     Engine(#[from] EngineError),
     /// Real-time scheduling was required and is not available.
     #[error("real-time scheduling required (--require-rt) but not available: {0}")]
@@ -321,7 +321,7 @@ pub enum DaemonError {
     #[error("CAN: {0}")]
     CanConnect(ConnectError),
     /// Another process drives that drive.
-    #[error("{0}")]
+    #[error(transparent)]
     Locked(#[from] crate::lock::LockError),
     /// The live-tuning service did not start.
     #[error("live tuning: {0}")]
@@ -1015,7 +1015,7 @@ pub fn run(
                             }
                             State::Fault | State::Stopping => {
                                 count(n.stopping());
-                                count(n.status(&format!("{:?}: {:?}", e.to, e.reason)));
+                                count(n.status(&format!("{}: {}", e.to, e.reason)));
                             }
                             _ => {}
                         }

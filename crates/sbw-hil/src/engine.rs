@@ -316,7 +316,7 @@ pub enum EngineError {
         accepted: String,
     },
     /// A drive refused to enable.
-    #[error("enabling the {side:?} drive: {error}")]
+    #[error("enabling the {side} drive: {error}")]
     Enable {
         /// Which side.
         side: Side,

@@ -13,6 +13,7 @@ pub mod backend;
 pub mod clock;
 pub mod config;
 pub mod daemon;
+pub mod describe;
 pub mod engine;
 pub mod histogram;
 pub mod input;

@@ -16,6 +16,10 @@ pub enum Requirement {
         /// Largest allowed value.
         max: f64,
     },
+    /// A value with which the model stays finite when discretized at the
+    /// loop period (a valid period and a model that overflows: this
+    /// parameter, the most extreme, is orders of magnitude off).
+    Discretizable,
 }
 
 impl fmt::Display for Requirement {
@@ -24,6 +28,10 @@ impl fmt::Display for Requirement {
             Requirement::Positive => f.write_str("a finite value > 0"),
             Requirement::NonNegative => f.write_str("a finite value >= 0"),
             Requirement::Range { min, max } => write!(f, "a finite value in [{min}, {max}]"),
+            Requirement::Discretizable => f.write_str(
+                "a value many orders of magnitude nearer a physical one: with this one the \
+                 model overflows when discretized at the loop period",
+            ),
         }
     }
 }
@@ -42,11 +50,15 @@ pub struct ParamError {
 
 impl fmt::Display for ParamError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "parameter `{}` = {} is out of range: expected {}",
-            self.field, self.value, self.requirement
-        )
+        write!(f, "parameter `{}` = ", self.field)?;
+        // an extreme value in exponent form: 1e308, not 309 digits
+        let v = self.value;
+        if v.is_finite() && v != 0.0 && !(1e-6..1e16).contains(&v.abs()) {
+            write!(f, "{v:e}")?;
+        } else {
+            write!(f, "{v}")?;
+        }
+        write!(f, " is out of range: expected {}", self.requirement)
     }
 }
 
@@ -60,6 +72,7 @@ impl ParamError {
                 Requirement::Positive => value > 0.0,
                 Requirement::NonNegative => value >= 0.0,
                 Requirement::Range { min, max } => value >= min && value <= max,
+                Requirement::Discretizable => true,
             };
         if ok {
             Ok(())

@@ -56,6 +56,43 @@ impl DcMotorParams {
         Ok(())
     }
 
+    /// The error for a model that cannot be discretized: the parameter
+    /// furthest from 1 in orders of magnitude (the one that made it
+    /// overflow), with [`crate::Requirement::Discretizable`].
+    pub fn most_extreme(&self, names: &MotorFieldNames) -> ParamError {
+        let fields = [
+            (names.resistance, self.resistance),
+            (names.inductance, self.inductance),
+            (names.motor_constant, self.motor_constant),
+            (names.inertia, self.inertia),
+            (names.damping, self.damping),
+        ];
+        // a zero (no damping) is no extreme
+        let decades = |v: f64| {
+            if v == 0.0 {
+                0.0
+            } else {
+                libm::fabs(libm::log10(libm::fabs(v)))
+            }
+        };
+        let (field, value) =
+            fields.iter().copied().fold(
+                fields[0],
+                |a, b| {
+                    if decades(b.1) > decades(a.1) {
+                        b
+                    } else {
+                        a
+                    }
+                },
+            );
+        ParamError {
+            field,
+            value,
+            requirement: crate::Requirement::Discretizable,
+        }
+    }
+
     /// Continuous model, state `[angle, rate, current]`, inputs
     /// `[voltage, external torque]`.
     pub fn state_space(&self) -> StateSpace<3, 2> {
@@ -172,14 +209,13 @@ pub struct MotorState {
 impl SteeringWheel {
     /// Builds the stepper at period `dt`; validates the parameters.
     pub fn new(params: DcMotorParams, dt: f64) -> Result<Self, ParamError> {
-        params.validate(&motor_fields!("steering_wheel"))?;
+        let names = motor_fields!("steering_wheel");
+        params.validate(&names)?;
         ParamError::positive("period", dt)?;
         let ss = params.state_space();
-        let disc = ss.discretize(dt).map_err(|_| ParamError {
-            field: "period",
-            value: dt,
-            requirement: crate::Requirement::Positive,
-        })?;
+        // a valid period and a model that does not discretize: a parameter
+        // so extreme (1e308, 1e-30) that the model overflows; it is named
+        let disc = ss.discretize(dt).map_err(|_| params.most_extreme(&names))?;
         Ok(SteeringWheel {
             params,
             ss,

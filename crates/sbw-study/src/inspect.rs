@@ -85,7 +85,7 @@ pub struct ModelReport {
 #[derive(Debug, thiserror::Error)]
 pub enum InspectError {
     /// A parameter or operating value is out of range.
-    #[error("{0}")]
+    #[error(transparent)]
     Param(#[from] ParamError),
     /// A numerical step failed.
     #[error("{0}")]

@@ -152,6 +152,56 @@ const EPS_NAMES: [&str; 9] = [
     "eps_torque_at_zero_angle_nm",
 ];
 
+/// Every metric a run can have (which ones a run has depends on its input:
+/// the step and release metrics, the EPS comparisons), for checking a
+/// study's expectations before anything runs (docs/scenarios.md lists them).
+pub const NAMES: &[&str] = &[
+    "peak_torque_nm",
+    "rms_torque_nm",
+    "steering_stiffness_nm_per_deg",
+    "torque_gradient_0g_nm_per_g",
+    "torque_gradient_0p1g_nm_per_g",
+    "torque_at_0p1g_nm",
+    "lateral_acc_at_zero_torque_g",
+    "angle_hysteresis_deg",
+    "torque_at_zero_angle_nm",
+    "eps_peak_torque_nm",
+    "eps_rms_torque_nm",
+    "eps_steering_stiffness_nm_per_deg",
+    "eps_torque_gradient_0g_nm_per_g",
+    "eps_torque_gradient_0p1g_nm_per_g",
+    "eps_torque_at_0p1g_nm",
+    "eps_lateral_acc_at_zero_torque_g",
+    "eps_angle_hysteresis_deg",
+    "eps_torque_at_zero_angle_nm",
+    "peak_lateral_acc_g",
+    "peak_angle_deg",
+    "rms_feedback_torque_nm",
+    "rms_tau_map_nm",
+    "rms_tau_fm_nm",
+    "rms_tau_sm_nm",
+    "rms_tau_damp_nm",
+    "rms_tau_inertia_nm",
+    "rms_road_wheel_error_deg",
+    "rms_aligning_torque_nm",
+    "wheel_sync_saturated_fraction",
+    "fault_ticks",
+    "rms_error_vs_eps_nm",
+    "sbw_over_eps_rms",
+    "gradient_sbw_minus_eps_nm_per_g",
+    "hysteresis_sbw_minus_eps_deg",
+    "angle_at_release_deg",
+    "returnability_overshoot_deg",
+    "returnability_residual_deg",
+    "returnability_fraction_left",
+    "road_wheel_rise_time_s",
+    "road_wheel_overshoot_pct",
+    "road_wheel_steady_state_error_pct",
+    "road_wheel_tracking_overshoot_pct",
+    "motor_angle_per_steering_angle",
+    "road_wheel_per_steering_angle",
+];
+
 /// Computes the metrics. `release` is the hands-off time of a release
 /// profile; `settle` skips the first `settle` seconds (start-up).
 pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metrics {

@@ -84,7 +84,7 @@ pub struct ObserverFigures {
 #[derive(Debug, thiserror::Error)]
 pub enum StudyError {
     /// The controller (or a plant) could not be designed.
-    #[error("{0}")]
+    #[error(transparent)]
     Design(#[from] DesignError),
     /// A plant refused a step (diverged or a non-finite command).
     #[error("{arm} plant step at t = {t} s: {error}")]

@@ -345,22 +345,50 @@ pub fn plot_runs(
         Figure::Terms => (1500, 900),
         _ => (1800, 560),
     };
-    match path.extension().and_then(|e| e.to_str()) {
-        Some("png") => draw(
+    let format = format_of(path).map_err(perr)?;
+    // the file is created here, so that a path that cannot be written is
+    // said in words (the image backend reports it only in Rust's debug form)
+    std::fs::File::create(path).map_err(|e| perr(format!("cannot create the file: {e}")))?;
+    match format {
+        Format::Png => draw(
             BitMapBackend::new(path, (w, h)).into_drawing_area(),
             title,
             figure,
             runs,
             torque_title,
         ),
-        Some("svg") => draw(
+        Format::Svg => draw(
             SVGBackend::new(path, (w, h)).into_drawing_area(),
             title,
             figure,
             runs,
             torque_title,
         ),
-        other => Err(format!("unknown extension {other:?}: use .png or .svg")),
     }
     .map_err(perr)
+}
+
+/// An image format `plot_runs` draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// A PNG bitmap.
+    Png,
+    /// An SVG drawing.
+    Svg,
+}
+
+/// The format of `path` by its extension, in any case (`.png`, `.PNG`,
+/// `.svg`), else why not (the extension named, never in Rust's debug form).
+pub fn format_of(path: &Path) -> Result<Format, String> {
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("png") => Ok(Format::Png),
+        Some("svg") => Ok(Format::Svg),
+        Some(other) => Err(format!(
+            "extension `.{other}` is not an image format sbw draws: expected .png or .svg"
+        )),
+        None => Err("no extension: expected a file name ending in .png or .svg".to_string()),
+    }
 }

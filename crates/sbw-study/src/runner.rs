@@ -250,7 +250,11 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     let x = metric(outs, run, mname)?;
                     let ok = min.is_none_or(|m| x >= m) && max.is_none_or(|m| x <= m);
                     Verdict {
-                        what: format!("{run}.{mname} = {x:.6} in [{min:?}, {max:?}]"),
+                        what: format!(
+                            "{run}.{mname} = {x:.6} in [{}, {}]",
+                            min.map_or("-inf".to_string(), |m| m.to_string()),
+                            max.map_or("inf".to_string(), |m| m.to_string())
+                        ),
                         ok,
                         differs: None,
                     }
@@ -265,7 +269,14 @@ pub fn check(study: &Study, outs: &[RunOutput]) -> Vec<Verdict> {
                     let xs = xs?;
                     let ok = xs.windows(2).all(|w| w[1] > w[0]);
                     Verdict {
-                        what: format!("{mname} increases along {runs:?}: {xs:.4?}"),
+                        what: format!(
+                            "{mname} increases along {}: {}",
+                            runs.join(", "),
+                            xs.iter()
+                                .map(|x| format!("{x:.4}"))
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
                         ok,
                         differs: None,
                     }

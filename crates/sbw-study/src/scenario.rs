@@ -26,6 +26,16 @@ pub enum Variant {
     LqrGs,
 }
 
+impl Variant {
+    /// The file's name of it (`"lqr"`, `"lqr_gs"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Lqr => "lqr",
+            Variant::LqrGs => "lqr_gs",
+        }
+    }
+}
+
 fn default_period_ms() -> f64 {
     1.0
 }
@@ -315,21 +325,50 @@ impl Study {
     /// Parses and validates study text.
     pub fn parse(text: &str, source: &str, dir: &Path) -> Result<Study, ScenarioError> {
         let raw: RawStudy = toml::from_str(text)
-            .map_err(|e| err(source, "(file)", sbw_hil::input::toml_error(text, &e)))?;
+            .map_err(|e| err(source, "", sbw_hil::input::toml_error(text, &e)))?;
         if raw.run.is_empty() {
             return Err(err(source, "run", "at least one [[run]] is required"));
         }
         let defaults = raw.defaults.unwrap_or_default();
         let mut runs: Vec<RunSpec> = Vec::new();
         for (i, r) in raw.run.iter().enumerate() {
+            // a key's error names where the key is written: the run, or
+            // `[defaults]` when the run takes it from there
+            let at = |path: &str| {
+                let top = path.split(['.', '[']).next().unwrap_or(path);
+                if !r.contains_key(top) && defaults.contains_key(top) {
+                    format!("defaults.{path}")
+                } else {
+                    format!("run[{i}].{path}")
+                }
+            };
             let merged = merge(&defaults, r);
             let spec: RunSpec =
                 toml::Value::Table(merged)
                     .try_into()
                     .map_err(|e: toml::de::Error| {
-                        err(source, format!("run[{i}]"), e.to_string().trim_end())
+                        let text = e.to_string();
+                        let mut lines: Vec<&str> = text.trim_end().lines().collect();
+                        // toml ends the message with the key path: "in `speed_kmh`"
+                        let path = lines
+                            .last()
+                            .and_then(|l| l.strip_prefix("in `"))
+                            .and_then(|l| l.strip_suffix('`'))
+                            .map(str::to_string);
+                        match path {
+                            Some(p) => {
+                                lines.pop();
+                                err(source, at(&p), lines.join("; "))
+                            }
+                            None => err(source, format!("run[{i}]"), lines.join("; ")),
+                        }
                     })?;
-            spec.validate(source, i)?;
+            spec.validate(source, i).map_err(|mut e| {
+                if let Some(path) = e.key.strip_prefix(&format!("run[{i}].")) {
+                    e.key = at(path);
+                }
+                e
+            })?;
             if runs.iter().any(|o| o.name == spec.name) {
                 return Err(err(
                     source,
@@ -352,6 +391,49 @@ impl Study {
                     ))
                 }
             };
+            let key = |f: &str| format!("expect[{i}].{f}");
+            let metric = match e {
+                Expect::Bound { metric, .. }
+                | Expect::Increasing { metric, .. }
+                | Expect::Less { metric, .. }
+                | Expect::Ratio { metric, .. } => metric,
+            };
+            if !crate::metrics::NAMES.contains(&metric.as_str()) {
+                return Err(err(
+                    source,
+                    key("metric"),
+                    format!(
+                        "value `{metric}` is not a metric: expected one of the metrics of \
+                         docs/scenarios.md ({})",
+                        crate::metrics::NAMES.join(", ")
+                    ),
+                ));
+            }
+            // a bound is finite, and its lower end not above its upper
+            let bounds = |min: Option<f64>, max: Option<f64>| {
+                for (f, v) in [("min", min), ("max", max)] {
+                    if let Some(v) = v.filter(|v| !v.is_finite()) {
+                        return Err(err(
+                            source,
+                            key(f),
+                            format!("value {v} is not allowed: expected a finite number"),
+                        ));
+                    }
+                }
+                if let (Some(lo), Some(hi)) = (min, max) {
+                    if lo > hi {
+                        return Err(err(
+                            source,
+                            key("min"),
+                            format!(
+                                "value {lo} is above max = {hi}: expected min <= max (no value \
+                                 lies in an empty range)"
+                            ),
+                        ));
+                    }
+                }
+                Ok(())
+            };
             match e {
                 Expect::Bound { run, min, max, .. } => {
                     check(run)?;
@@ -362,19 +444,49 @@ impl Study {
                             "a bound needs `min`, `max` or both",
                         ));
                     }
+                    bounds(*min, *max)?;
                 }
                 Expect::Increasing { runs, .. } => {
                     for r in runs {
                         check(r)?;
                     }
+                    if runs.len() < 2 {
+                        return Err(err(
+                            source,
+                            key("runs"),
+                            format!(
+                                "{} run(s): expected at least 2 (a trend needs two points)",
+                                runs.len()
+                            ),
+                        ));
+                    }
                 }
-                Expect::Less { lower, higher, .. } => {
+                Expect::Less {
+                    lower,
+                    higher,
+                    margin,
+                    ..
+                } => {
                     check(lower)?;
                     check(higher)?;
+                    if !margin.is_finite() {
+                        return Err(err(
+                            source,
+                            key("margin"),
+                            format!("value {margin} is not allowed: expected a finite number"),
+                        ));
+                    }
                 }
-                Expect::Ratio { run, base, .. } => {
+                Expect::Ratio {
+                    run,
+                    base,
+                    min,
+                    max,
+                    ..
+                } => {
                     check(run)?;
                     check(base)?;
+                    bounds(Some(*min), Some(*max))?;
                 }
             }
         }
@@ -391,8 +503,7 @@ impl Study {
     /// Loads and validates a study file.
     pub fn load(path: &Path) -> Result<Study, ScenarioError> {
         let source = path.display().to_string();
-        let text =
-            sbw_hil::input::read_text(path).map_err(|e| err(&source, "(file)", e.to_string()))?;
+        let text = sbw_hil::input::read_text(path).map_err(|e| err(&source, "", e.to_string()))?;
         Study::parse(&text, &source, path.parent().unwrap_or(Path::new(".")))
     }
 }

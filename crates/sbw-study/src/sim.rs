@@ -106,13 +106,13 @@ pub struct TickRecord {
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// A parameter is out of range.
-    #[error("{0}")]
+    #[error(transparent)]
     Param(#[from] ParamError),
     /// The controller design failed.
     #[error("controller design: {0}")]
-    Design(#[from] DesignError),
+    Design(DesignError),
     /// The engine could not be built or started.
-    #[error("{0}")]
+    #[error(transparent)]
     Engine(#[from] EngineError),
     /// The EPS reference refused a step.
     #[error("EPS reference step at t = {t} s: {error}")]
@@ -123,7 +123,7 @@ pub enum SimError {
         error: StepError,
     },
     /// The engine stopped on a fault before the run's end.
-    #[error("the engine stopped on a fault at t = {t} s: {reason:?}")]
+    #[error("the engine stopped on a fault at t = {t} s: {reason}")]
     Fault {
         /// When.
         t: f64,
@@ -151,7 +151,7 @@ impl Simulation {
         profile: Profile,
         opts: SimOptions,
     ) -> Result<Simulation, SimError> {
-        let design = Design::new(params, cfg, opts.dt)?;
+        let design = Design::new(params, cfg, opts.dt).map_err(SimError::Design)?;
         Simulation::with_design(design, profile, opts)
     }
 

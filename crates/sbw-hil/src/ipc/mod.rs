@@ -146,6 +146,6 @@ pub enum TuneOpenError {
     #[error("no daemon serves {0}: none runs with this prefix, or its tuning is disabled ([telemetry] enabled = false or tuning = false)")]
     Absent(String),
     /// Anything else.
-    #[error("{0}")]
+    #[error(transparent)]
     Ipc(#[from] IpcError),
 }

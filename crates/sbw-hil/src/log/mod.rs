@@ -657,7 +657,15 @@ impl McapLogger {
         };
         match serde_json::to_vec(v) {
             Ok(bytes) => self.write_raw(ch, log_ns, &bytes),
-            Err(e) => self.stop(format!("encoding a {which:?} message: {e}")),
+            Err(e) => self.stop(format!(
+                "encoding a {} message: {e}",
+                match which {
+                    Which::Events => "event",
+                    Which::Step => "step",
+                    Which::Keyframe => "keyframe",
+                    Which::Design => "design",
+                }
+            )),
         }
     }
 

@@ -182,7 +182,7 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
     let mut built: BTreeMap<u32, Design> = BTreeMap::new();
     for (g, d) in &designs {
         let design = Design::new(&d.params, &d.control, d.dt)
-            .map_err(|e| ReplayError::Design(format!("design generation {g}: {e:?}")))?;
+            .map_err(|e| ReplayError::Design(format!("design generation {g}: {e}")))?;
         built.insert(*g, design);
     }
     let mut report = ReplayReport {
@@ -258,7 +258,7 @@ pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, Repl
             })?;
             c.swap_design(*d).map_err(|e| {
                 ReplayError::Design(format!(
-                    "tick {}: swapping in generation {}: {e:?}",
+                    "tick {}: swapping in generation {}: {e}",
                     s.tick, s.generation
                 ))
             })?;

@@ -288,7 +288,7 @@ impl Service {
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
     /// The service or its server port did not open.
-    #[error("{0}")]
+    #[error(transparent)]
     Ipc(#[from] IpcError),
     /// The thread did not spawn.
     #[error("spawning the tuning thread: {0}")]
@@ -365,10 +365,10 @@ pub fn spawn(
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
     /// The service is absent or did not open.
-    #[error("{0}")]
+    #[error(transparent)]
     Open(#[from] TuneOpenError),
     /// A port did not open or a request could not be sent.
-    #[error("{0}")]
+    #[error(transparent)]
     Ipc(#[from] IpcError),
     /// No answer in time.
     #[error("no answer from {service} within {secs} s: {why}")]
