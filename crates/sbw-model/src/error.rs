@@ -16,6 +16,10 @@ pub enum Requirement {
         /// Largest allowed value.
         max: f64,
     },
+    /// A value with which the model stays finite when discretized at the
+    /// loop period (a valid period and a model that overflows: this
+    /// parameter, the most extreme, is orders of magnitude off).
+    Discretizable,
 }
 
 /// A number as the messages print it: plain decimals from 1e-4 to below
@@ -42,6 +46,10 @@ impl fmt::Display for Requirement {
             Requirement::Range { min, max } => {
                 write!(f, "a finite value in [{}, {}]", Num(*min), Num(*max))
             }
+            Requirement::Discretizable => f.write_str(
+                "a value many orders of magnitude nearer a physical one: with this one the \
+                 model overflows when discretized at the loop period",
+            ),
         }
     }
 }
@@ -80,6 +88,7 @@ impl ParamError {
                 Requirement::Positive => value > 0.0,
                 Requirement::NonNegative => value >= 0.0,
                 Requirement::Range { min, max } => value >= min && value <= max,
+                Requirement::Discretizable => true,
             };
         if ok {
             Ok(())
