@@ -831,13 +831,17 @@ fn errors_name_the_real_key_value_and_range_with_the_bad_input_code() {
             says: &["bad-preset.toml: run[0].preset", "no-such.toml"],
             never: &["builtin:default"],
         },
+        // an inductance of 1e30 H made the LQR design fail where `config
+        // check` used to say ok; the plausibility bounds (item 11) now
+        // refuse it first, by name
         Refusal {
             args: sv(&["config", "check", s(&lqr)]),
             code: 2,
             says: &[
                 "lqr.toml: preset",
                 "lqr-preset.toml",
-                "LQR design `torque_loop",
+                "steering_wheel.inductance",
+                "[1e-6, 1]",
             ],
             never: &[],
         },
