@@ -704,3 +704,77 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn the_end_stop_never_pushes_away_from_centre_on_the_way_back() {
+    // into the stop zone past the lock, then back out at 400 deg/s: the
+    // stop's demand never points away from centre
+    let p = preset("passenger");
+    let cfg = ControlConfig::default();
+    let (lock, begin) = stop_zone(&cfg);
+    let mut c = Controller::new(&p, &cfg, DT).unwrap();
+    let rate = 400f64.to_radians();
+    let mut angle = begin;
+    let mut k = 0;
+    while angle < lock + 0.1 {
+        angle += rate * DT;
+        let o = c.step(&inputs(angle, 40.0, 0.0, 0.0));
+        assert!(o.end_stop <= 0.0, "tick {k} in: {}", o.end_stop);
+        k += 1;
+    }
+    while angle > begin - 0.1 {
+        angle -= rate * DT;
+        let o = c.step(&inputs(angle, 40.0, 0.0, 0.0));
+        assert!(
+            o.end_stop <= 0.0,
+            "tick {k} out, {} deg: {}",
+            angle.to_degrees(),
+            o.end_stop
+        );
+        k += 1;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+
+    /// A retune of `max_torque` (any value, at any state, the wheel at the
+    /// stop or not, ramping or not) never moves the output by more than a
+    /// slew step: it comes down to a lower limit at the slew rate.
+    #[test]
+    fn a_retune_of_max_torque_never_breaks_the_slew_limit(
+        warm in 1usize..400,
+        angle in -9.0f64..9.0,
+        kmh in 0.0f64..150.0,
+        new_max in 0.5f64..20.0,
+        ramp in proptest::bool::ANY,
+        after in 1usize..200,
+    ) {
+        let p = preset("passenger");
+        let cfg = ControlConfig::default();
+        let mut c = Controller::new(&p, &cfg, DT).unwrap();
+        let slew = c.envelope().slew_step();
+        let mut i = inputs(angle, kmh, 0.0, 0.0);
+        i.front_axle.motor_angle = angle / p.steering_ratio;
+        let mut prev = 0.0;
+        for _ in 0..warm {
+            prev = c.step(&i).motor_torque;
+        }
+        let mut tuned = cfg;
+        tuned.envelope.max_torque = new_max;
+        for pt in tuned.envelope.speed_limit.iter_mut() {
+            pt[1] = pt[1].min(new_max);
+        }
+        tuned.envelope.slew_rate = cfg.envelope.slew_rate;
+        tuned.envelope.ramp_time = tuned.envelope.ramp_time.max(new_max / tuned.envelope.slew_rate);
+        let design = sbw_control::Design::new(&p, &tuned, DT).unwrap();
+        c.swap_design(design).unwrap();
+        i.ramp_down = ramp;
+        for k in 0..after {
+            let o = c.step(&i);
+            prop_assert!((o.motor_torque - prev).abs() <= slew * (1.0 + 1e-12),
+                "tick {k} after the retune: {prev} -> {}", o.motor_torque);
+            prev = o.motor_torque;
+        }
+    }
+}

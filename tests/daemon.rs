@@ -1079,6 +1079,13 @@ fn a_sensor_glitch_ramps_the_torque_to_zero_and_stops() {
         assert_eq!(e.state(), State::Stopped);
         assert_ramps_to_zero(&cfg, &r.records, 2500);
         assert!(r.records.iter().all(|r| r.outputs.motor_torque.is_finite()));
+        if want == Reason::AngleJump {
+            // the jumped sample is not stepped on: the controller saw the
+            // last good angle in the fault tick
+            let (before, at) = (&r.records[2499], &r.records[2500]);
+            assert_ne!(at.wheel.position, before.wheel.position);
+            assert_eq!(at.inputs.steering_angle, before.inputs.steering_angle);
+        }
     }
 }
 

@@ -49,6 +49,12 @@ pub(crate) struct DaemonArgs {
     /// with this path; the loop never waits for it).
     #[arg(long, value_name = "FILE.mcap")]
     log: Option<PathBuf>,
+    /// Run the configuration's or the scenario run's injected faults
+    /// (`[[inject]]`, docs/safety.md) on the real clock too: without this
+    /// flag a configuration that injects faults runs only with
+    /// `--sim-clock`, so a test setting never reaches a bench by mistake.
+    #[arg(long)]
+    inject_faults: bool,
 }
 
 /// Arguments of `sbw config`.
@@ -130,6 +136,22 @@ pub(crate) fn daemon(a: &DaemonArgs) -> Result<ExitCode> {
             eprintln!("error: --log: log.{key}: {message}");
             return Ok(ExitCode::from(exit::BAD_INPUT));
         }
+    }
+    if !cfg.inject.is_empty() {
+        if !a.sim_clock && !a.inject_faults {
+            eprintln!(
+                "error: inject: the configuration injects {} fault(s) ([[inject]] or the \
+                 scenario run's inject list, docs/safety.md): a test setting; it runs with \
+                 --sim-clock, or on the real clock with --inject-faults",
+                cfg.inject.len()
+            );
+            return Ok(ExitCode::from(exit::BAD_INPUT));
+        }
+        eprintln!(
+            "sbw daemon: INJECTING {} FAULT(S) (docs/safety.md): a fault this run reports \
+             may be an injected one",
+            cfg.inject.len()
+        );
     }
     let require = cfg.rt.require_rt;
     let lock_memory = cfg.rt.lock_memory;

@@ -185,6 +185,7 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
                     "controller": o.spec.controller,
                     "compensation": o.spec.compensation,
                     "ticks": o.records.len(),
+                    "fault": o.fault,
                     "metrics": o.metrics,
                 })
             })
@@ -214,6 +215,15 @@ pub(crate) fn run(a: &SimArgs) -> Result<()> {
                 o.spec.compensation,
                 o.records.len()
             );
+            if let Some(f) = &o.fault {
+                let _ = writeln!(
+                    s,
+                    "  ended at t = {:.3} s in a fault: {} (injected faults: {})",
+                    f.t_s,
+                    f.reason,
+                    o.spec.inject.len()
+                );
+            }
             for (k, v) in &o.metrics {
                 let _ = writeln!(s, "  {k:<34} {v:>12.5}");
             }

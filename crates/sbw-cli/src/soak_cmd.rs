@@ -1,7 +1,7 @@
 //! `sbw bench soak`: the daemon on the real clock for a long time, with
 //! telemetry, live tuning and the MCAP log on, under a background load it
-//! generates (CPU, memory churn and file writes on threads of normal
-//! priority); reports overruns, skipped ticks, the record queue's
+//! generates (CPU, memory churn and file writes in processes of normal
+//! priority, so that what is measured is the daemon's own); reports overruns, skipped ticks, the record queue's
 //! high-water mark, drops, and the process's RSS, open file descriptors
 //! and threads at the start and at the end of the run. Figures, not
 //! assertions (docs/benchmarks.md).
@@ -17,18 +17,25 @@ pub(crate) struct SoakArgs {
     /// Seconds to run (1-604800).
     #[arg(long, default_value_t = 600.0)]
     seconds: f64,
-    /// Background load threads (0-64; default: one per CPU).
+    /// Background load processes (0-64; default: one per CPU).
     #[arg(long)]
     load_threads: Option<usize>,
     /// How often to sample RSS, descriptors and threads, s (0.1-3600).
     #[arg(long, default_value_t = 1.0)]
     sample_every: f64,
-    /// Directory for the logs and the load's files (removed afterwards).
+    /// Directory in which a fresh `sbw-soak-<pid>` directory holds the
+    /// logs and the load's files (that one removed afterwards, nothing
+    /// else).
     #[arg(long, default_value = "target/bench-soak")]
     dir: PathBuf,
     /// JSON output.
     #[arg(long)]
     json: bool,
+    /// Internal: be one load process writing to this file, until stdin
+    /// closes (the soak starts these; the load runs in processes of its
+    /// own so that the daemon's RSS and descriptors are the daemon's).
+    #[arg(long, hide = true)]
+    load_worker: Option<PathBuf>,
 }
 
 /// One sample of the process's resources.
@@ -53,16 +60,10 @@ fn status_field(status: &str, key: &str) -> u64 {
         .unwrap_or(0)
 }
 
-/// The process's resources now; descriptors open on a file under `load`
-/// (the load threads' own writes, open only while they write) are not
-/// counted.
-fn resources(t_s: f64, load: &Path) -> Resources {
+/// The process's resources now (the load runs in processes of its own).
+fn resources(t_s: f64) -> Resources {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| {
-        d.filter_map(Result::ok)
-            .filter(|e| std::fs::read_link(e.path()).is_ok_and(|t| !t.starts_with(load)))
-            .count() as u64
-    });
+    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count() as u64);
     Resources {
         t_s,
         rss_kib: status_field(&status, "VmRSS:"),
@@ -72,7 +73,7 @@ fn resources(t_s: f64, load: &Path) -> Resources {
     }
 }
 
-/// One load thread: CPU work, a 4 MiB allocation filled and freed, and
+/// One load process's work: CPU, 4 MiB of memory filled and freed, and
 /// every 16th round 1 MiB written to its own file (truncated each time),
 /// until `stop`. Returns the rounds done.
 fn load(stop: &AtomicBool, file: &Path) -> u64 {
@@ -84,7 +85,12 @@ fn load(stop: &AtomicBool, file: &Path) -> u64 {
             x ^= x >> 7;
             x ^= x << 17;
         }
-        let v = vec![(x & 0xff) as u8; 4 << 20];
+        // 4 MiB touched in a 48 MiB allocation: above glibc's largest
+        // dynamic mmap threshold (32 MiB), so it is mapped and unmapped
+        // each round and the load's churn never stays in the RSS that the
+        // soak measures
+        let mut v: Vec<u8> = Vec::with_capacity(48 << 20);
+        v.resize(4 << 20, (x & 0xff) as u8);
         core::hint::black_box(&v);
         if rounds.is_multiple_of(16) {
             // a failed write only makes the load lighter
@@ -96,8 +102,28 @@ fn load(stop: &AtomicBool, file: &Path) -> u64 {
     rounds
 }
 
+/// A load process: [`load`] until its stdin closes (the soak holds the
+/// other end; it closes when the soak ends or dies), then its rounds on
+/// stdout.
+fn load_worker(file: &Path) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    std::thread::spawn(move || {
+        use std::io::Read;
+        let mut buf = [0u8; 64];
+        // end of file or an error: either way, stop
+        while matches!(std::io::stdin().read(&mut buf), Ok(n) if n > 0) {}
+        s.store(true, Ordering::Relaxed);
+    });
+    let rounds = load(&stop, file);
+    crate::emit(&format!("{rounds}\n"))
+}
+
 pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     use sbw_hil::config::DaemonConfig;
+    if let Some(file) = &a.load_worker {
+        return load_worker(file);
+    }
     let check = |name: &str, v: f64, lo: f64, hi: f64| {
         if !(v.is_finite() && v >= lo && v <= hi) {
             anyhow::bail!(
@@ -111,42 +137,42 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     let cpus = std::thread::available_parallelism().map_or(1, usize::from);
     let threads = a.load_threads.unwrap_or(cpus);
     check("--load-threads", threads as f64, 0.0, 64.0)?;
-    let load_dir = a.dir.join("load");
+    // a fresh directory of its own inside --dir, the only one removed
+    let work = a.dir.join(format!("sbw-soak-{}", std::process::id()));
+    let load_dir = work.join("load");
     std::fs::create_dir_all(&load_dir).with_context(|| format!("create {}", load_dir.display()))?;
-    // canonical, as /proc/self/fd's links are
-    let load_dir = load_dir.canonicalize().unwrap_or(load_dir);
     let mut cfg = DaemonConfig::builtin_default();
     // measure, do not stop: overruns are reported instead
     cfg.overrun.consecutive = u32::MAX;
     cfg.overrun.max_in_window = cfg.overrun.window_ticks;
     cfg.telemetry.prefix = format!("sbw/bench-soak-{}", std::process::id());
     cfg.log.enabled = true;
-    cfg.log.path = a.dir.join("logs").display().to_string();
+    cfg.log.path = work.join("logs").display().to_string();
     // a new file every minute: rotation is part of what runs for long
     cfg.log.rotate_s = 60.0;
-    let stop = Arc::new(AtomicBool::new(false));
+    let exe = std::env::current_exe().context("the sbw executable")?;
     let mut workers = Vec::new();
     for i in 0..threads {
-        let stop = stop.clone();
-        let file = a.dir.join("load").join(format!("{i}.bin"));
         workers.push(
-            std::thread::Builder::new()
-                .name(format!("sbw-load-{i}"))
-                .spawn(move || load(&stop, &file))
-                .context("spawn a load thread")?,
+            std::process::Command::new(&exe)
+                .args(["bench", "soak", "--load-worker"])
+                .arg(load_dir.join(format!("{i}.bin")))
+                .stdin(std::process::Stdio::piped())
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .context("start a load process")?,
         );
     }
     let watch = sbw_hil::clock::Stopwatch::start();
     let samples: Arc<Mutex<Vec<Resources>>> = Arc::new(Mutex::new(Vec::new()));
     let s = samples.clone();
-    let ld = load_dir.clone();
     let on_stats: sbw_hil::daemon::StatsCallback = Box::new(move |_| {
-        let r = resources(watch.elapsed_s(), &ld);
+        let r = resources(watch.elapsed_s());
         if let Ok(mut v) = s.lock() {
             v.push(r);
         }
     });
-    let before = resources(0.0, &load_dir);
+    let before = resources(0.0);
     let report = sbw_hil::daemon::run(
         &cfg,
         Some(a.seconds),
@@ -158,12 +184,20 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         None,
         None,
     );
-    stop.store(true, Ordering::Relaxed);
-    let rounds: u64 = workers.into_iter().map(|w| w.join().unwrap_or(0)).sum();
-    let after = resources(watch.elapsed_s(), &load_dir);
+    let mut rounds = 0u64;
+    for mut w in workers {
+        // closing its stdin stops it; it prints its rounds
+        drop(w.stdin.take());
+        let out = w.wait_with_output().context("wait for a load process")?;
+        rounds += String::from_utf8_lossy(&out.stdout)
+            .trim()
+            .parse::<u64>()
+            .unwrap_or(0);
+    }
+    let after = resources(watch.elapsed_s());
     let r = report?;
     let samples = samples.lock().map(|v| v.clone()).unwrap_or_default();
-    let _ = std::fs::remove_dir_all(&a.dir);
+    let _ = std::fs::remove_dir_all(&work);
     // start: the first sample inside the run (the loop up, the queues and
     // the log open); end: the last one
     let first = samples.first().copied().unwrap_or_default();
@@ -205,6 +239,10 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         "fd_growth": last.fds as i64 - first.fds as i64,
         "thread_growth": last.threads as i64 - first.threads as i64,
         "samples": samples.len(),
+        // RSS at the start, at each quarter of the run and at the end
+        "rss_kib_quartiles": (0..=4)
+            .map(|q| samples.get((samples.len().saturating_sub(1)) * q / 4).map_or(0, |x| x.rss_kib))
+            .collect::<Vec<_>>(),
     });
     if a.json {
         return crate::emit(&(serde_json::to_string_pretty(&doc)? + "\n"));

@@ -15,13 +15,15 @@ use std::path::Path;
 /// The reaction the docs promise for a class.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Reaction {
-    /// A fault with this reason (the JSON `reason.reason`), reached at most
-    /// this many ticks after the fault was injected.
+    /// A fault with this reason (the JSON `reason.reason`), reached exactly
+    /// this many ticks after the fault was injected (derived from the
+    /// design, not read off a run: a sample is judged in the tick it is
+    /// read; the overrun escalation counts `overrun.consecutive`).
     Fault(&'static str, u64),
-    /// The faulted side's samples are held as stale from at most 1 tick
-    /// after the fault, then the side is lost (a fault with this reason)
-    /// after `health.lost_after_ticks` (20).
-    HoldThenFault(&'static str),
+    /// The faulted side's samples are held as stale from the tick of the
+    /// fault, then the side is lost (a fault with this reason) this many
+    /// ticks after it.
+    HoldThenFault(&'static str, u64),
     /// Degraded, no fault: the run ends when its duration elapses.
     RunsOn,
 }
@@ -29,64 +31,53 @@ enum Reaction {
 use Reaction::*;
 
 /// Where the fault removes the data the torque depends on, the reaction
-/// (fault or hold) comes within this many ticks (issue 13).
+/// (fault or hold) comes within this many ticks (issue 13); each such
+/// class below is held to its exact design value, all of them within it.
 const DATA_LOSS_REACTION_TICKS: u64 = 5;
 
-/// `[health] lost_after_ticks` of the default configuration.
+/// `[health] lost_after_ticks` of the default configuration: a side whose
+/// sample is this old, or stale this many ticks in a row, is lost.
 const LOST_AFTER: u64 = 20;
 
+/// `[sim.front_axle] delay_ticks` of the default configuration: the front
+/// axle's samples are one period old when read, so a frozen axle reaches
+/// `LOST_AFTER` one tick sooner.
+const AXLE_DELAY: u64 = 1;
+
+/// `[overrun] consecutive` of the default configuration.
+const CONSECUTIVE: u64 = 20;
+
 const CLASSES: &[(&str, Reaction)] = &[
+    ("wheel_lost", Fault("steering_wheel_lost", 0)),
+    ("axle_lost", Fault("front_axle_lost", 0)),
+    ("wheel_drive_error", Fault("drive_fault", 0)),
+    ("axle_drive_error", Fault("drive_fault", 0)),
+    ("wheel_nan_angle", Fault("controller_fault", 0)),
+    ("wheel_nan_current", Fault("controller_fault", 0)),
+    ("axle_nan_current", Fault("controller_fault", 0)),
+    ("wheel_angle_jump", Fault("angle_jump", 0)),
+    ("wheel_current_out_of_range", Fault("controller_fault", 0)),
     (
-        "wheel_lost",
-        Fault("steering_wheel_lost", DATA_LOSS_REACTION_TICKS),
+        "wheel_frozen",
+        HoldThenFault("steering_wheel_lost", LOST_AFTER),
     ),
     (
-        "axle_lost",
-        Fault("front_axle_lost", DATA_LOSS_REACTION_TICKS),
+        "axle_frozen",
+        HoldThenFault("front_axle_lost", LOST_AFTER - AXLE_DELAY),
     ),
-    (
-        "wheel_drive_error",
-        Fault("drive_fault", DATA_LOSS_REACTION_TICKS),
-    ),
-    (
-        "axle_drive_error",
-        Fault("drive_fault", DATA_LOSS_REACTION_TICKS),
-    ),
-    (
-        "wheel_nan_angle",
-        Fault("controller_fault", DATA_LOSS_REACTION_TICKS),
-    ),
-    (
-        "wheel_nan_current",
-        Fault("controller_fault", DATA_LOSS_REACTION_TICKS),
-    ),
-    (
-        "axle_nan_current",
-        Fault("controller_fault", DATA_LOSS_REACTION_TICKS),
-    ),
-    (
-        "wheel_angle_jump",
-        Fault("angle_jump", DATA_LOSS_REACTION_TICKS),
-    ),
-    (
-        "wheel_current_out_of_range",
-        Fault("controller_fault", DATA_LOSS_REACTION_TICKS),
-    ),
-    ("wheel_frozen", HoldThenFault("steering_wheel_lost")),
-    ("axle_frozen", HoldThenFault("front_axle_lost")),
     ("wheel_drop_one_in_three", RunsOn),
     ("wheel_delay_one", RunsOn),
-    (
-        "wheel_delay_beyond_lost",
-        Fault("steering_wheel_lost", DATA_LOSS_REACTION_TICKS),
-    ),
+    ("wheel_delay_beyond_lost", Fault("steering_wheel_lost", 0)),
     ("wheel_duplicate", RunsOn),
     ("stall_5ms", RunsOn),
-    // 25 ms of skipped deadlines: 20 consecutive overruns escalate (the
-    // wake-up that ends the stall counts them all at once)
-    ("stall_25ms", Fault("overrun_escalation", 1)),
-    // one overrun a tick: the 20th in a row escalates
-    ("overrun_burst", Fault("overrun_escalation", 20)),
+    // 25 ms of skipped deadlines: more than `consecutive` overruns, all
+    // counted by the wake-up that ends the stall
+    ("stall_25ms", Fault("overrun_escalation", 0)),
+    // one overrun a tick: the `consecutive`-th in a row escalates
+    (
+        "overrun_burst",
+        Fault("overrun_escalation", CONSECUTIVE - 1),
+    ),
 ];
 
 /// One row of a `--trace` file.
@@ -98,6 +89,7 @@ struct Row {
     wheel_health: String,
     axle_health: String,
     stepped: bool,
+    command: f64,
 }
 
 fn read_trace(p: &Path) -> Vec<Row> {
@@ -109,13 +101,14 @@ fn read_trace(p: &Path) -> Vec<Row> {
             .position(|h| *h == n)
             .unwrap_or_else(|| panic!("{n}"))
     };
-    let (tick, state, torque, wh, ah, st) = (
+    let (tick, state, torque, wh, ah, st, cmd) = (
         col("tick"),
         col("state"),
         col("motor_torque_nm"),
         col("wheel_health"),
         col("axle_health"),
         col("stepped"),
+        col("wheel_command_nm"),
     );
     lines
         .map(|l| {
@@ -127,6 +120,7 @@ fn read_trace(p: &Path) -> Vec<Row> {
                 wheel_health: f[wh].to_string(),
                 axle_health: f[ah].to_string(),
                 stepped: f[st] == "1",
+                command: f[cmd].parse().unwrap(),
             }
         })
         .collect()
@@ -142,6 +136,14 @@ fn every_fault_class_is_detected_reacted_to_in_time_and_stays_in_the_envelope() 
     let names: Vec<&str> = study.runs.iter().map(|r| r.name.as_str()).collect();
     let ours: Vec<&str> = CLASSES.iter().map(|c| c.0).collect();
     assert_eq!(names, ours, "tests/faults/classes.toml and CLASSES");
+    // the classes that remove data are held to the issue's 5 ticks
+    for (name, want) in CLASSES {
+        if let Fault(_, t) | HoldThenFault(_, t) = want {
+            let data = !name.starts_with("stall") && !name.starts_with("overrun");
+            let react = if let HoldThenFault(..) = want { 0 } else { *t };
+            assert!(!data || react <= DATA_LOSS_REACTION_TICKS, "{name}");
+        }
+    }
     // telemetry off: the runs are about the loop (and share no prefix)
     let cfg = dir.join("quiet.toml");
     let text_cfg = sbw_hil::config::DEFAULT_CONFIG.replacen(
@@ -211,22 +213,19 @@ fn every_fault_class_is_detected_reacted_to_in_time_and_stays_in_the_envelope() 
                 println!("| `{name}` | runs on (`{reason}`) | - | - | {peak:.2} |");
                 continue;
             }
-            Fault(why, within) => {
+            Fault(why, ticks) => {
                 assert_eq!(reason, why, "{name}: {}", text(&out.stderr));
                 let f = fault_tick.unwrap_or_else(|| panic!("{name}: no fault"));
-                assert!(
-                    f - at <= within,
-                    "{name}: fault {} ticks after the injection",
-                    f - at
-                );
+                assert_eq!(f - at, ticks, "{name}: fault ticks after the injection");
                 (f - at, f)
             }
-            HoldThenFault(why) => {
+            HoldThenFault(why, lost) => {
                 assert_eq!(reason, why, "{name}: {}", text(&out.stderr));
-                // held stale from the next tick: the controller does not
+                // held stale from the fault's tick: the controller does not
                 // step on it (wheel) or the observer predicts (axle)
+                let wheel = name.starts_with("wheel");
                 let side_stale = |r: &Row| {
-                    if name.starts_with("wheel") {
+                    if wheel {
                         r.wheel_health != "fresh"
                     } else {
                         r.axle_health != "fresh"
@@ -237,17 +236,20 @@ fn every_fault_class_is_detected_reacted_to_in_time_and_stays_in_the_envelope() 
                     .find(|r| r.tick >= at && side_stale(r))
                     .unwrap()
                     .tick;
-                assert!(
-                    hold - at <= 1,
-                    "{name}: stale only {} ticks after",
-                    hold - at
-                );
+                assert_eq!(hold, at, "{name}: stale from the fault's tick");
                 let f = fault_tick.unwrap_or_else(|| panic!("{name}: no fault"));
-                assert!(
-                    f - at <= LOST_AFTER + 1,
-                    "{name}: lost {} ticks after the injection",
-                    f - at
-                );
+                assert_eq!(f - at, lost, "{name}: lost ticks after the injection");
+                if wheel {
+                    // the hold: no step on a stale sample and the wheel's
+                    // command unchanged until the wheel is lost
+                    let held: Vec<&Row> =
+                        rows.iter().filter(|r| r.tick >= at && r.tick < f).collect();
+                    assert!(held.iter().all(|r| !r.stepped), "{name}: stepped");
+                    assert!(
+                        held.windows(2).all(|w| w[0].command == w[1].command),
+                        "{name}: the held command changed"
+                    );
+                }
                 (hold - at, f)
             }
         };
@@ -282,4 +284,69 @@ fn every_fault_class_is_detected_reacted_to_in_time_and_stays_in_the_envelope() 
             zero_at - at
         );
     }
+}
+
+#[test]
+fn sbw_sim_runs_the_same_file_and_ends_each_run_as_the_daemon_does() {
+    // the file's own [[expect]] entries bound the ticks from the injection
+    // to the fault; here each run's end must be the daemon's
+    let file = sbw_tests::cli::root().join("tests/faults/classes.toml");
+    let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
+        .args(["sim", "--json"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let expectations = doc["expectations"].as_array().unwrap();
+    assert_eq!(expectations.len(), CLASSES.len(), "one expectation a run");
+    for e in expectations {
+        assert_eq!(e["ok"], true, "{e}");
+    }
+    let runs = doc["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), CLASSES.len());
+    for (r, (name, want)) in runs.iter().zip(CLASSES) {
+        assert_eq!(r["name"], *name);
+        let reason = r["fault"]["reason"]["reason"].as_str();
+        match want {
+            Fault(why, _) | HoldThenFault(why, _) => assert_eq!(reason, Some(*why), "{name}: {r}"),
+            RunsOn => assert!(r["fault"].is_null(), "{name}: {}", r["fault"]),
+        }
+    }
+}
+
+#[test]
+fn injected_faults_run_on_the_real_clock_only_when_asked_and_always_say_so() {
+    let dir = scratch("faults-optin");
+    let cfg = dir.join("inject.toml");
+    std::fs::write(
+        &cfg,
+        "[telemetry]\nenabled = false\n\n[[inject]]\nkind = \"lost\"\ntarget = \"front_axle\"\nat_s = 0.5\n",
+    )
+    .unwrap();
+    let run = |extra: &[&str]| {
+        sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
+            .args(["daemon", "--for", "1", "--config"])
+            .arg(&cfg)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // the real clock without --inject-faults: refused before anything runs
+    let out = run(&[]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("inject") && err.contains("--inject-faults"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("Active") && !err.contains("active"),
+        "it ran: {err}"
+    );
+    // on the simulated clock: runs, says so, ends in the injected fault
+    let out = run(&["--sim-clock"]);
+    let err = text(&out.stderr);
+    assert!(err.contains("INJECTING 1 FAULT(S)"), "{err}");
+    assert_eq!(out.status.code(), Some(3), "{err}");
 }

@@ -1,26 +1,22 @@
 //! `sbw bench soak`, short: the daemon on the real clock under the
-//! command's own background load ends when its duration elapses, drops no
-//! record, and holds no more descriptors or threads at the end than at the
-//! start. The figures (overruns, latency, RSS) are printed, not asserted:
+//! command's own background load (two processes) ends when its duration
+//! elapses, drops no record, holds no more descriptors or threads at the
+//! end than at the start, and removes only the directory it made. The
+//! figures (overruns, latency, RSS) are printed, not asserted:
 //! docs/benchmarks.md has a 10-minute run.
 
 use sbw_tests::cli::{scratch, text};
 
 #[test]
-fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks() {
+fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_its_own_files() {
     let dir = scratch("soak");
+    // a file of the user's in --dir: the soak removes only its own
+    std::fs::write(dir.join("keep.txt"), "mine").unwrap();
     let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-        .args([
-            "bench",
-            "soak",
-            "--seconds",
-            "10",
-            "--load-threads",
-            "2",
-            "--json",
-            "--dir",
-        ])
-        .arg(dir.join("soak"))
+        .args(["bench", "soak", "--seconds", "10", "--load-threads", "2"])
+        .arg("--json")
+        .arg("--dir")
+        .arg(&*dir)
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
@@ -40,16 +36,28 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks() {
     assert_eq!(r["events_dropped"], 0);
     assert_eq!(r["log_error"], serde_json::Value::Null);
     assert_eq!(r["log_records"], r["ticks"]);
+    let (start, end) = (&r["start"], &r["end"]);
+    assert_eq!(r["fd_growth"], 0, "descriptors: {start} -> {end}");
+    assert_eq!(r["thread_growth"], 0, "threads: {start} -> {end}");
+    // the command removes its own directory and nothing else
+    let left: Vec<_> = std::fs::read_dir(&*dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, vec![std::ffi::OsString::from("keep.txt")]);
     assert_eq!(
-        r["fd_growth"], 0,
-        "descriptors: {} -> {}",
-        r["start"], r["end"]
+        std::fs::read_to_string(dir.join("keep.txt")).unwrap(),
+        "mine"
     );
-    assert_eq!(
-        r["thread_growth"], 0,
-        "threads: {} -> {}",
-        r["start"], r["end"]
-    );
-    // the command removes its directory
-    assert!(!dir.join("soak").exists());
+    // no load process is left (one is `sbw bench soak --load-worker FILE`
+    // with FILE under --dir)
+    let marker = dir.display().to_string();
+    for p in std::fs::read_dir("/proc").unwrap().filter_map(Result::ok) {
+        let cmd = std::fs::read(p.path().join("cmdline")).unwrap_or_default();
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        assert!(
+            !(cmd.contains("--load-worker") && cmd.contains(&marker)),
+            "left running: {cmd}"
+        );
+    }
 }

@@ -654,8 +654,9 @@ impl Controller {
 /// The virtual end stop's torque demand, Nm, motor sign, at the (clamped)
 /// steering angle `angle` and rate `rate`, rad and rad/s: zero until
 /// `max_torque / stiffness` before the lock; inside, a spring that reaches
-/// `max_torque` at the lock plus a damper on the rate (both pushing back
-/// towards centre). Finite for finite inputs; zero when disabled.
+/// `max_torque` at the lock plus a damper on the rate towards the lock
+/// (both push towards centre, never away from it). Finite for finite
+/// inputs; zero when disabled.
 pub fn end_stop(d: &Design, angle: f64, rate: f64) -> f64 {
     let e = &d.cfg.end_stop;
     if !e.enabled {
@@ -672,7 +673,13 @@ pub fn end_stop(d: &Design, angle: f64, rate: f64) -> f64 {
     // the spring as a fraction of the zone: exactly max_torque at the lock
     let spring = max * (excess / (lock - begin));
     let c = e.damping_nm_s_per_deg * deg;
-    let rate = if rate.is_finite() { rate } else { 0.0 };
+    // the damper resists motion towards the lock only: on the way back it
+    // would push away from centre (and the filtered rate lags a reversal)
+    let rate = if rate.is_finite() && rate * angle > 0.0 {
+        rate
+    } else {
+        0.0
+    };
     -libm::copysign(spring, angle) - c * rate
 }
 

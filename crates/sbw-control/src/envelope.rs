@@ -3,7 +3,8 @@
 //! tick, and a ramp to zero on request or on a fault.
 //!
 //! The output is always within `max_torque` and never moves by more than
-//! the slew step in a tick. A demand is clipped to the speed-dependent
+//! the slew step in a tick (after a retune that lowers `max_torque`, the
+//! output comes down to it at the slew rate). A demand is clipped to the speed-dependent
 //! limit; a hold torque (the virtual end stop) adds to it with authority up
 //! to `max_torque`. The speed-dependent limit is itself slewed: when
 //! the speed reading drops (a real car does not, a sensor can), the limit in
@@ -210,6 +211,7 @@ impl EnvelopeState {
         self.limit += (target - self.limit).clamp(-s, s);
         if ramp || !demand.is_finite() {
             rep.ramping = true;
+            let s_slew = s;
             let s = e.ramp_step();
             let next = if self.out.abs() <= s {
                 0.0
@@ -224,6 +226,10 @@ impl EnvelopeState {
             } else {
                 self.limit
             };
+            // never more than a slew step below the last output (a retune
+            // that lowers max_torque brings the output down at the slew
+            // rate, never in a jump)
+            let bound = bound.max(self.out.abs() - s_slew);
             self.out = next.clamp(-bound, bound);
             return (self.out, rep);
         }
@@ -256,8 +262,10 @@ impl EnvelopeState {
         } else {
             wanted
         };
-        // |out| <= old bound and the limit fell by at most s: clamping moves
-        // the output by at most s as well.
+        // never more than a slew step below the last output: the speed
+        // limit falls by at most s a tick, and a retune that lowers
+        // max_torque brings the output down at the slew rate, not in a jump
+        let bound = bound.max(self.out.abs() - s);
         self.out = next.clamp(-bound, bound);
         (self.out, rep)
     }

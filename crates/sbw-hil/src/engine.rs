@@ -1096,11 +1096,14 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         let wheel_fresh = wheel_health == Health::Fresh;
         let mut torque_now = self.controller.last().motor_torque;
         if wheel_fresh {
-            let angle = self.wheel_sample.position;
+            let mut angle = self.wheel_sample.position;
             if let Some(prev) = self.last_angle {
                 let span = self.s.max_wheel_rate * self.s.dt * self.pending_ticks as f64;
                 if angle.is_finite() && (angle - prev).abs() > span {
                     self.fault(Reason::AngleJump);
+                    // a jumped sample is not stepped on: the controller
+                    // sees the last good angle (as for a stale sample)
+                    angle = prev;
                 }
             }
             if angle.is_finite() {

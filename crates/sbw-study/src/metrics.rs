@@ -200,6 +200,9 @@ pub const NAMES: &[&str] = &[
     "road_wheel_tracking_overshoot_pct",
     "motor_angle_per_steering_angle",
     "road_wheel_per_steering_angle",
+    // a run with injected faults that ends in one (runner)
+    "fault_t_s",
+    "fault_after_injection_ticks",
 ];
 
 /// Computes the metrics. `release` is the hands-off time of a release

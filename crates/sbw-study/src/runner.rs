@@ -21,6 +21,18 @@ pub struct RunOutput {
     pub metrics: Metrics,
     /// The MCAP log ([`run_logged`]), when one was asked for.
     pub log: Option<sbw_hil::log::LogReport>,
+    /// The fault a run with injected faults ended in (its records stop
+    /// there); `None` for a run that ran to its end.
+    pub fault: Option<RunFault>,
+}
+
+/// The fault a run with injected faults ended in.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RunFault {
+    /// When the engine stopped, s.
+    pub t_s: f64,
+    /// Why (the engine's reason).
+    pub reason: sbw_hil::engine::Reason,
 }
 
 /// Why a run failed.
@@ -169,8 +181,37 @@ pub fn run_logged(
         }
         log_report = Some(l.finish());
     }
-    result.map_err(sim_err)?;
+    // a run with injected faults may end in a fault: that is its result
+    // (the records up to the stop, the fault and its timing as metrics);
+    // any other fault is the run's failure
+    let fault = match result {
+        Ok(()) => None,
+        Err(SimError::Fault { t, reason }) if !spec.inject.is_empty() => {
+            Some(RunFault { t_s: t, reason })
+        }
+        Err(e) => return Err(sim_err(e)),
+    };
     let mut metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
+    if let Some(f) = fault {
+        let first = spec
+            .inject
+            .iter()
+            .map(|i| i.at_s)
+            .fold(f64::INFINITY, f64::min);
+        metrics.insert("fault_t_s", f.t_s);
+        // from the first injected fault to the first tick the controller
+        // latched a fault or the engine left Active (the stop, when no
+        // record shows it first)
+        let active = sbw_hil::engine::State::Active as u8;
+        let reacted = records
+            .iter()
+            .find(|r| r.t > first && (r.state != active || !r.control.faults.is_empty()))
+            .map_or(f.t_s, |r| r.t);
+        metrics.insert(
+            "fault_after_injection_ticks",
+            ((reacted - first) / (spec.period_ms * 1e-3)).round(),
+        );
+    }
     if let sbw_hil::backend::sim::driver::Profile::Step { start_s, .. } = spec.input {
         // wheel synchronization: road wheels against their final target
         let t: Vec<f64> = records.iter().map(|r| r.t).collect();
@@ -211,6 +252,7 @@ pub fn run_logged(
         records,
         metrics,
         log: log_report,
+        fault,
     })
 }
 

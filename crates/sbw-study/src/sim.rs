@@ -187,13 +187,10 @@ impl Simulation {
             // from the first active tick
             fade_in_s: 0.0,
             max_wheel_rate: sbw_hil::config::DEFAULT_MAX_WHEEL_RATE_DEG_S.to_radians(),
-            // the simulated clock is never late
-            overrun: OverrunConfig {
-                budget_us: 1e6,
-                consecutive: 1_000_000,
-                window_ticks: 1,
-                max_in_window: 1,
-            },
+            // the daemon's policy: the simulated clock is never late unless
+            // a run injects a stall or overruns, and then it reacts as the
+            // daemon does
+            overrun: OverrunConfig::default(),
             health: HealthConfig::default(),
             wheel_thresholds: HealthConfig::default().thresholds(),
             axle_thresholds: HealthConfig::default().thresholds(),
