@@ -57,6 +57,13 @@ const CLASSES: &[(&str, Reaction)] = &[
     ("axle_nan_current", Fault("controller_fault", 0)),
     ("wheel_angle_jump", Fault("angle_jump", 0)),
     ("wheel_current_out_of_range", Fault("controller_fault", 0)),
+    ("axle_nan_angle", Fault("controller_fault", 0)),
+    // 100 rad is beyond any wheel travel and reached in one tick: a jump
+    ("wheel_angle_out_of_range", Fault("angle_jump", 0)),
+    // not an input of the controller
+    ("wheel_nan_velocity", RunsOn),
+    // a known gap (docs/safety.md): not detected
+    ("axle_angle_jump", RunsOn),
     (
         "wheel_frozen",
         HoldThenFault("steering_wheel_lost", LOST_AFTER),
