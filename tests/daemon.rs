@@ -2196,3 +2196,112 @@ fn a_wheel_pushed_past_the_lock_is_held_at_max_torque_not_let_go() {
         assert_eq!(x.outputs.motor_torque, -max, "tick {}", x.tick);
     }
 }
+
+#[test]
+fn an_overpowered_wheel_turning_past_the_lock_is_held_not_let_go() {
+    use sbw_hil::backend::sim::driver::Profile;
+    // issue 13, item 7's case: 30 Nm of hand torque, twice max_torque, at
+    // 40 km/h, for 0.25 s, then the hand lets go. The wheel turns past the
+    // lock faster than faults.max_wheel_rate_deg_s, smoothly: not a jump.
+    // The controller never lets go: beyond the lock it pushes back, with
+    // the whole max_torque once the slew has reached it.
+    let cfg = at_40_with(Profile::HandTorque {
+        points: vec![
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [1.01, 30.0],
+            [1.25, 30.0],
+            [1.26, 0.0],
+        ],
+    });
+    let lock = cfg.control.max_wheel_angle_deg.to_radians();
+    let max = cfg.control.envelope.max_torque;
+    let (mut e, mut c) = started(&cfg, Some(8.0));
+    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(
+        e.exit_reason(),
+        Some(Reason::DurationElapsed),
+        "{:?}",
+        path(&r.events)
+    );
+    let stop = event_to(&r.events, State::Stopping).tick;
+    let active: Vec<&TickRecord> = r
+        .records
+        .iter()
+        .filter(|x| x.stepped && x.tick < stop)
+        .collect();
+    // it was faster than the rate limit (the old check faulted at it)
+    let fastest = active
+        .windows(2)
+        .map(|w| (w[1].wheel.position - w[0].wheel.position).abs() / (cfg.period_ms * 1e-3))
+        .fold(0.0, f64::max);
+    assert!(
+        fastest > cfg.faults.max_wheel_rate_deg_s.to_radians(),
+        "{fastest} rad/s"
+    );
+    let beyond: Vec<&&TickRecord> = active
+        .iter()
+        .filter(|x| x.wheel.position.abs() > lock)
+        .collect();
+    assert!(!beyond.is_empty(), "it went past the lock");
+    for x in &beyond {
+        assert!(x.outputs.faults.is_empty(), "tick {}", x.tick);
+        assert!(
+            x.outputs.motor_torque * x.wheel.position < 0.0,
+            "tick {}: {} Nm at {} rad",
+            x.tick,
+            x.outputs.motor_torque,
+            x.wheel.position
+        );
+    }
+    let slew_ticks =
+        (max / (cfg.control.envelope.slew_rate * cfg.period_ms * 1e-3)).ceil() as usize;
+    let held = beyond
+        .iter()
+        .filter(|x| x.outputs.motor_torque.abs() == max)
+        .count();
+    assert!(
+        held + slew_ticks >= beyond.len(),
+        "{held} of {} ticks at max",
+        beyond.len()
+    );
+}
+
+#[test]
+fn a_jump_of_the_reading_while_the_wheel_spins_fast_is_still_a_jump() {
+    use sbw_hil::backend::sim::driver::Profile;
+    // the overpowered turn above, and at 1.2 s (the wheel turning faster
+    // than faults.max_wheel_rate_deg_s) one reading 0.5 rad off: that is
+    // a sensor's jump, and the engine faults on it
+    let cfg = at_40_with(Profile::HandTorque {
+        points: vec![
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [1.01, 30.0],
+            [1.25, 30.0],
+            [1.26, 0.0],
+        ],
+    });
+    let glitch = plan(
+        "[[inject]]\nkind = 'jump'\nsignal = 'position'\nby = 0.5\n\
+         target = 'steering_wheel'\nat_s = 1.2\nfor_s = 0.001",
+    );
+    let (w, a) = injected(&cfg, &glitch);
+    let (mut e, mut c) = engine_over(&cfg, Some(3.0), w, a);
+    e.start().unwrap();
+    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(
+        e.exit_reason(),
+        Some(Reason::AngleJump),
+        "{:?}",
+        path(&r.events)
+    );
+    let f = event_to(&r.events, State::Fault).tick as usize;
+    assert_eq!(f, 1200);
+    let rate = (r.records[f - 1].wheel.position - r.records[f - 2].wheel.position).abs()
+        / (cfg.period_ms * 1e-3);
+    assert!(
+        rate > cfg.faults.max_wheel_rate_deg_s.to_radians(),
+        "{rate} rad/s"
+    );
+}

@@ -99,6 +99,13 @@ pub enum Side {
     FrontAxle,
 }
 
+/// The largest torque a driver's hands put on the wheel, Nm: an
+/// assumption above the 40-60 Nm that strong drivers reach in an
+/// emergency. With the motor's `max_torque` it bounds the wheel's angular
+/// acceleration, which tells a sensor's jump from a fast, smooth turn
+/// (`Reason::AngleJump`).
+pub const MAX_HAND_TORQUE: f64 = 100.0;
+
 /// Why a transition happened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case", tag = "reason", content = "detail")]
@@ -117,8 +124,9 @@ pub enum Reason {
     ControllerFault(u16),
     /// Too many overruns.
     OverrunEscalation,
-    /// The steering-wheel angle jumped further than the wheel can turn in
-    /// the time since the last sample.
+    /// The steering-wheel angle jumped: further than the wheel can turn in
+    /// the time since the last sample, and away from where its last rate
+    /// would have taken it by more than it can accelerate.
     AngleJump,
     /// The steering-wheel drive was lost.
     SteeringWheelLost,
@@ -437,6 +445,11 @@ pub struct Engine<W: Drive, A: Drive> {
     active_since: u64,
     pending_ticks: u32,
     last_angle: Option<f64>,
+    /// The wheel's rate over the last accepted step, rad/s.
+    last_rate: f64,
+    /// The fastest the wheel can accelerate, rad/s^2:
+    /// `(MAX_HAND_TORQUE + max_torque) / J`.
+    max_wheel_accel: f64,
     wheel_seen: Option<Nanos>,
     axle_seen: Option<Nanos>,
     wheel_stale_run: u32,
@@ -553,6 +566,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             counters: Counters::default(),
         };
         let position_gains = Self::position_gains(&controller, settings.speed_kmh);
+        let max_wheel_accel = (MAX_HAND_TORQUE + controller.design().config().envelope.max_torque)
+            / controller.design().params().steering_wheel.inertia;
         Ok((
             Engine {
                 controller,
@@ -571,6 +586,8 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 active_since: 0,
                 pending_ticks: 0,
                 last_angle: None,
+                last_rate: 0.0,
+                max_wheel_accel,
                 wheel_seen: None,
                 axle_seen: None,
                 wheel_stale_run: 0,
@@ -1097,13 +1114,27 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         let mut torque_now = self.controller.last().motor_torque;
         if wheel_fresh {
             let mut angle = self.wheel_sample.position;
+            let n = self.pending_ticks.max(1) as f64;
+            let elapsed = self.s.dt * n;
             if let Some(prev) = self.last_angle {
-                let span = self.s.max_wheel_rate * self.s.dt * self.pending_ticks as f64;
-                if angle.is_finite() && (angle - prev).abs() > span {
+                // a jump: a step faster than the wheel can plausibly turn
+                // AND away from where its last rate would have taken it by
+                // more than the wheel can accelerate (plus one period at
+                // the rate limit, more than two counts of any encoder the
+                // configuration allows). A wheel turning fast but smoothly,
+                // overpowered past its lock, is not a sensor fault.
+                let step = angle - prev;
+                let predicted = self.last_rate * elapsed;
+                let span = self.s.max_wheel_rate * elapsed;
+                let accel_span =
+                    self.max_wheel_accel * elapsed * elapsed + self.s.max_wheel_rate * self.s.dt;
+                if angle.is_finite() && step.abs() > span && (step - predicted).abs() > accel_span {
                     self.fault(Reason::AngleJump);
                     // a jumped sample is not stepped on: the controller
                     // sees the last good angle (as for a stale sample)
                     angle = prev;
+                } else if angle.is_finite() {
+                    self.last_rate = step / elapsed;
                 }
             }
             if angle.is_finite() {
