@@ -62,8 +62,7 @@ const CLASSES: &[(&str, Reaction)] = &[
     ("wheel_angle_out_of_range", Fault("angle_jump", 0)),
     // not an input of the controller
     ("wheel_nan_velocity", RunsOn),
-    // a known gap (docs/safety.md): not detected
-    ("axle_angle_jump", RunsOn),
+    ("axle_angle_jump", Fault("axle_angle_jump", 0)),
     (
         "wheel_frozen",
         HoldThenFault("steering_wheel_lost", LOST_AFTER),
@@ -356,4 +355,35 @@ fn injected_faults_run_on_the_real_clock_only_when_asked_and_always_say_so() {
     let err = text(&out.stderr);
     assert!(err.contains("INJECTING 1 FAULT(S)"), "{err}");
     assert_eq!(out.status.code(), Some(3), "{err}");
+}
+
+#[test]
+fn a_front_axle_encoder_too_coarse_for_the_axle_jump_check_is_refused() {
+    // passenger preset: twice the no-load speed 12 V / 0.9 Nm/A is
+    // 26.7 rad/s, 1528 deg/s; one count at most half of 1.528 deg: at
+    // least ceil(720000 / 1528) = 472 counts per turn at 1 ms
+    let dir = scratch("faults-axle-encoder");
+    for (counts, code) in [(100u32, 2), (471, 2), (472, 0), (0, 0)] {
+        let cfg = dir.join(format!("ax{counts}.toml"));
+        std::fs::write(
+            &cfg,
+            format!("[telemetry]\nenabled = false\n[sim.front_axle]\nencoder_counts = {counts}\n"),
+        )
+        .unwrap();
+        let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
+            .args(["config", "check"])
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "{counts}: {err}");
+        if code != 0 {
+            assert!(
+                err.contains("sim.front_axle.encoder_counts")
+                    && err.contains(&format!("value {counts}"))
+                    && err.contains("[472, 1073741824]"),
+                "{err}"
+            );
+        }
+    }
 }

@@ -202,6 +202,28 @@ pub fn sim_drives(
     params: &sbw_model::Params,
 ) -> Result<(SimWheel, SimAxle), DaemonError> {
     let dt = cfg.period_ms * 1e-3;
+    // the axle-angle jump check (`Reason::AxleAngleJump`) at twice the
+    // motor's no-load speed: one count at most half a period's motion at
+    // it, as for the steering wheel (sensors::min_wheel_encoder_counts)
+    let m = &params.front_axle.motor;
+    let axle_rate_deg_s = (2.0 * m.voltage_limit / m.motor_constant).to_degrees();
+    let counts = cfg.sim.front_axle.sensors.encoder_counts;
+    let min =
+        crate::backend::sim::sensors::min_wheel_encoder_counts(axle_rate_deg_s, cfg.period_ms);
+    if counts != 0 && counts < min {
+        return Err(DaemonError::Config(crate::config::ConfigError {
+            source_name: "the configuration".to_string(),
+            key: "sim.front_axle.encoder_counts".to_string(),
+            message: format!(
+                "value {counts} is out of range: expected 0 (the exact angle) or a count per \
+                 turn in [{min}, {}] (one count may be at most half the axle-angle jump \
+                 threshold: twice the preset's no-load speed, {axle_rate_deg_s:.0} deg/s, over \
+                 period_ms = {} ms; docs/safety.md)",
+                crate::backend::sim::sensors::MAX_ENCODER_COUNTS,
+                cfg.period_ms
+            ),
+        }));
+    }
     let wheel = SimWheel::new(
         params,
         cfg.driver.input.clone(),

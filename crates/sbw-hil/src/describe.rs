@@ -61,6 +61,9 @@ impl fmt::Display for Reason {
             Reason::AngleJump => f.write_str(
                 "steering-wheel angle jump: faster than the wheel can turn (a sensor fault)",
             ),
+            Reason::AxleAngleJump => f.write_str(
+                "front-axle motor angle jump: faster than the motor can turn (a sensor fault)",
+            ),
             Reason::SteeringWheelLost => f.write_str("steering-wheel drive lost"),
             Reason::FrontAxleLost => f.write_str("front-axle drive lost"),
             Reason::DriveFault { side, code } => {

@@ -106,6 +106,23 @@ pub enum Side {
 /// (`Reason::AngleJump`).
 pub const MAX_HAND_TORQUE: f64 = 100.0;
 
+/// Whether a reading's `step` over `elapsed` s is a sensor's jump rather
+/// than motion: faster than `max_rate` (rad/s) AND away from the step the
+/// last rate predicts (`predicted`) by more than `max_accel` (rad/s^2)
+/// allows, plus one period `dt` at `max_rate` (more than two counts of any
+/// encoder whose count is at most half of that).
+fn is_jump(
+    step: f64,
+    predicted: f64,
+    max_rate: f64,
+    max_accel: f64,
+    elapsed: f64,
+    dt: f64,
+) -> bool {
+    step.abs() > max_rate * elapsed
+        && (step - predicted).abs() > max_accel * elapsed * elapsed + max_rate * dt
+}
+
 /// Why a transition happened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case", tag = "reason", content = "detail")]
@@ -128,6 +145,11 @@ pub enum Reason {
     /// the time since the last sample, and away from where its last rate
     /// would have taken it by more than it can accelerate.
     AngleJump,
+    /// The front-axle motor's angle jumped: further than the motor can
+    /// turn (twice its no-load speed) in the time since the last sample,
+    /// and away from its last rate by more than twice its stall torque can
+    /// accelerate it.
+    AxleAngleJump,
     /// The steering-wheel drive was lost.
     SteeringWheelLost,
     /// The front-axle drive was lost.
@@ -181,6 +203,7 @@ impl Reason {
             Reason::RampComplete => 13,
             Reason::ImmediateStop => 14,
             Reason::Retuned { .. } => 15,
+            Reason::AxleAngleJump => 16,
         }
     }
 
@@ -198,7 +221,7 @@ impl Reason {
 
     /// Every reason code with its name, for docs and subscribers
     /// (`Reason::NAMES[code]`; index 0 is "none").
-    pub const NAMES: [&'static str; 16] = [
+    pub const NAMES: [&'static str; 17] = [
         "none",
         "enable_requested",
         "started",
@@ -215,6 +238,7 @@ impl Reason {
         "ramp_complete",
         "immediate_stop",
         "retuned",
+        "axle_angle_jump",
     ];
 
     /// Whether this reason is a fault (as opposed to a requested stop).
@@ -224,6 +248,7 @@ impl Reason {
             Reason::ControllerFault(_)
                 | Reason::OverrunEscalation
                 | Reason::AngleJump
+                | Reason::AxleAngleJump
                 | Reason::SteeringWheelLost
                 | Reason::FrontAxleLost
                 | Reason::DriveFault { .. }
@@ -450,6 +475,17 @@ pub struct Engine<W: Drive, A: Drive> {
     /// The fastest the wheel can accelerate, rad/s^2:
     /// `(MAX_HAND_TORQUE + max_torque) / J`.
     max_wheel_accel: f64,
+    /// The last accepted front-axle motor angle, rad, and its tick.
+    axle_last: Option<(f64, u64)>,
+    /// The front-axle motor's rate over the last accepted step, rad/s.
+    axle_rate: f64,
+    /// The fastest plausible front-axle motor rate, rad/s: twice its
+    /// no-load speed `V / k`.
+    max_axle_rate: f64,
+    /// The fastest the front-axle motor can accelerate, rad/s^2: twice
+    /// its stall torque `k V / R` (its own, and as much again from the
+    /// road through the pinion) on its inertia.
+    max_axle_accel: f64,
     wheel_seen: Option<Nanos>,
     axle_seen: Option<Nanos>,
     wheel_stale_run: u32,
@@ -568,6 +604,9 @@ impl<W: Drive, A: Drive> Engine<W, A> {
         let position_gains = Self::position_gains(&controller, settings.speed_kmh);
         let max_wheel_accel = (MAX_HAND_TORQUE + controller.design().config().envelope.max_torque)
             / controller.design().params().steering_wheel.inertia;
+        let m = &controller.design().params().front_axle.motor;
+        let max_axle_rate = 2.0 * m.voltage_limit / m.motor_constant;
+        let max_axle_accel = 2.0 * m.motor_constant * m.voltage_limit / m.resistance / m.inertia;
         Ok((
             Engine {
                 controller,
@@ -588,6 +627,10 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 last_angle: None,
                 last_rate: 0.0,
                 max_wheel_accel,
+                axle_last: None,
+                axle_rate: 0.0,
+                max_axle_rate,
+                max_axle_accel,
                 wheel_seen: None,
                 axle_seen: None,
                 wheel_stale_run: 0,
@@ -1124,11 +1167,15 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 // configuration allows). A wheel turning fast but smoothly,
                 // overpowered past its lock, is not a sensor fault.
                 let step = angle - prev;
-                let predicted = self.last_rate * elapsed;
-                let span = self.s.max_wheel_rate * elapsed;
-                let accel_span =
-                    self.max_wheel_accel * elapsed * elapsed + self.s.max_wheel_rate * self.s.dt;
-                if angle.is_finite() && step.abs() > span && (step - predicted).abs() > accel_span {
+                let jump = is_jump(
+                    step,
+                    self.last_rate * elapsed,
+                    self.s.max_wheel_rate,
+                    self.max_wheel_accel,
+                    elapsed,
+                    self.s.dt,
+                );
+                if angle.is_finite() && jump {
                     self.fault(Reason::AngleJump);
                     // a jumped sample is not stepped on: the controller
                     // sees the last good angle (as for a stale sample)
@@ -1140,6 +1187,28 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             if angle.is_finite() {
                 self.last_angle = Some(angle);
             }
+            let mut axle_angle = self.axle_sample.position;
+            if axle_health == Health::Fresh && !self.axle_dead && axle_angle.is_finite() {
+                if let Some((prev, at)) = self.axle_last {
+                    let elapsed = self.s.dt * (self.tick - at).max(1) as f64;
+                    let step = axle_angle - prev;
+                    if is_jump(
+                        step,
+                        self.axle_rate * elapsed,
+                        self.max_axle_rate,
+                        self.max_axle_accel,
+                        elapsed,
+                        self.s.dt,
+                    ) {
+                        self.fault(Reason::AxleAngleJump);
+                        // not stepped on: the last good angle stands in
+                        axle_angle = prev;
+                    } else {
+                        self.axle_rate = step / elapsed;
+                    }
+                }
+                self.axle_last = Some((axle_angle, self.tick));
+            }
             let scale = if self.state == State::Active {
                 (((self.tick - self.active_since) as f64 + 1.0) / self.fade_ticks).min(1.0)
             } else {
@@ -1149,7 +1218,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                 steering_angle: angle,
                 steering_current: self.wheel_sample.current,
                 front_axle: AxleInputs {
-                    motor_angle: self.axle_sample.position,
+                    motor_angle: axle_angle,
                     motor_current: self.axle_sample.current,
                     status: match axle_health {
                         _ if self.axle_dead => AxleStatus::Lost,

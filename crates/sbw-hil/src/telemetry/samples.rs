@@ -256,6 +256,7 @@ mod tests {
                 generation: 1,
                 key: "schedule",
             },
+            Reason::AxleAngleJump,
         ];
         let mut codes: Vec<u32> = all.iter().map(|r| r.code()).collect();
         codes.sort_unstable();
@@ -266,6 +267,10 @@ mod tests {
         assert_eq!(
             Reason::NAMES[Reason::AngleJump.code() as usize],
             "angle_jump"
+        );
+        assert_eq!(
+            Reason::NAMES[Reason::AxleAngleJump.code() as usize],
+            "axle_angle_jump"
         );
         assert_eq!(Reason::ControllerFault(5).detail(), 5);
         let top = sbw_msg::event::FAULT_BASE + all.len();
