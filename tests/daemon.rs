@@ -2150,6 +2150,22 @@ fn a_hand_torque_in_the_fade_in_ends_held_at_the_end_stop_as_after_it() {
     }
 }
 
+/// Runs the default engine over `cfg` for `secs` on the simulated clock,
+/// asserts that it ends because its time elapsed (no fault), and returns
+/// the run and the tick it began stopping.
+fn run_to_the_end(cfg: &DaemonConfig, secs: f64) -> (Recorded, u64) {
+    let (mut e, mut c) = started(cfg, Some(secs));
+    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
+    assert_eq!(
+        e.exit_reason(),
+        Some(Reason::DurationElapsed),
+        "{:?}",
+        path(&r.events)
+    );
+    let stop = event_to(&r.events, State::Stopping).tick;
+    (r, stop)
+}
+
 #[test]
 fn a_wheel_pushed_past_the_lock_is_held_at_max_torque_not_let_go() {
     use sbw_hil::backend::sim::driver::Profile;
@@ -2165,15 +2181,7 @@ fn a_wheel_pushed_past_the_lock_is_held_at_max_torque_not_let_go() {
     });
     let lock = cfg.control.max_wheel_angle_deg.to_radians();
     let max = cfg.control.envelope.max_torque;
-    let (mut e, mut c) = started(&cfg, Some(4.5));
-    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
-    assert_eq!(
-        e.exit_reason(),
-        Some(Reason::DurationElapsed),
-        "{:?}",
-        path(&r.events)
-    );
-    let stop = event_to(&r.events, State::Stopping).tick;
+    let (r, stop) = run_to_the_end(&cfg, 4.5);
     let beyond: Vec<&TickRecord> = r
         .records
         .iter()
@@ -2216,15 +2224,7 @@ fn an_overpowered_wheel_turning_past_the_lock_is_held_not_let_go() {
     });
     let lock = cfg.control.max_wheel_angle_deg.to_radians();
     let max = cfg.control.envelope.max_torque;
-    let (mut e, mut c) = started(&cfg, Some(8.0));
-    let r = run_recorded(&mut e, &mut c, &mut SimClock::new(), &NoStop);
-    assert_eq!(
-        e.exit_reason(),
-        Some(Reason::DurationElapsed),
-        "{:?}",
-        path(&r.events)
-    );
-    let stop = event_to(&r.events, State::Stopping).tick;
+    let (r, stop) = run_to_the_end(&cfg, 8.0);
     let active: Vec<&TickRecord> = r
         .records
         .iter()
