@@ -2305,3 +2305,51 @@ fn a_jump_of_the_reading_while_the_wheel_spins_fast_is_still_a_jump() {
         "{rate} rad/s"
     );
 }
+
+#[test]
+fn a_stall_while_the_axle_turns_fast_is_no_axle_jump() {
+    use sbw_hil::backend::sim::driver::Profile;
+    // the wheel ramps at 400 deg/s (the axle motor about 7 rad/s) and the
+    // loop stalls for 15 ms: the axle moves 15 periods' worth between two
+    // samples. That is motion over the samples' own time, not a jump (the
+    // check once took the ticks between them for the time and faulted a
+    // real-clock soak at its first long wake-up).
+    let cfg = at_40_with(Profile::Ramp {
+        rate_deg_s: 400.0,
+        max_deg: 300.0,
+        start_s: 0.6,
+    });
+    let (mut e, mut c) = started(&cfg, Some(2.0));
+    let mut clock = sbw_tests::stall_at_tick(900, 15_000_000);
+    let r = run_recorded(&mut e, &mut c, &mut clock, &NoStop);
+    assert_eq!(
+        e.exit_reason(),
+        Some(Reason::DurationElapsed),
+        "{:?}",
+        path(&r.events)
+    );
+    assert!(
+        e.counters().skipped >= 14,
+        "the stall skipped {} deadlines",
+        e.counters().skipped
+    );
+    // the axle did move more in that gap than the per-tick bound allows
+    let (a, b) = r
+        .records
+        .windows(2)
+        .map(|w| (w[0].axle.position, w[1].axle.position))
+        .fold((0.0f64, 0.0f64), |m, (x, y)| {
+            if (y - x).abs() > (m.1 - m.0).abs() {
+                (x, y)
+            } else {
+                m
+            }
+        });
+    let m = &preset("passenger").front_axle.motor;
+    let per_tick = 2.0 * m.voltage_limit / m.motor_constant * cfg.period_ms * 1e-3;
+    assert!(
+        (b - a).abs() > per_tick,
+        "largest axle step {} rad",
+        (b - a).abs()
+    );
+}

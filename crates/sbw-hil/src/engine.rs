@@ -475,8 +475,9 @@ pub struct Engine<W: Drive, A: Drive> {
     /// The fastest the wheel can accelerate, rad/s^2:
     /// `(MAX_HAND_TORQUE + max_torque) / J`.
     max_wheel_accel: f64,
-    /// The last accepted front-axle motor angle, rad, and its tick.
-    axle_last: Option<(f64, u64)>,
+    /// The last accepted front-axle motor angle, rad, and when it was
+    /// measured (the sample's own time: skipped deadlines included).
+    axle_last: Option<(f64, Nanos)>,
     /// The front-axle motor's rate over the last accepted step, rad/s.
     axle_rate: f64,
     /// The fastest plausible front-axle motor rate, rad/s: twice its
@@ -1189,8 +1190,12 @@ impl<W: Drive, A: Drive> Engine<W, A> {
             }
             let mut axle_angle = self.axle_sample.position;
             if axle_health == Health::Fresh && !self.axle_dead && axle_angle.is_finite() {
-                if let Some((prev, at)) = self.axle_last {
-                    let elapsed = self.s.dt * (self.tick - at).max(1) as f64;
+                let at = self.axle_sample.measured_at;
+                if let Some((prev, prev_at)) = self.axle_last {
+                    // the time between the two measurements, never less
+                    // than a period (a stall or a late frame moves the
+                    // axle for longer than one tick)
+                    let elapsed = (at.saturating_sub(prev_at) as f64 * 1e-9).max(self.s.dt);
                     let step = axle_angle - prev;
                     if is_jump(
                         step,
@@ -1207,7 +1212,7 @@ impl<W: Drive, A: Drive> Engine<W, A> {
                         self.axle_rate = step / elapsed;
                     }
                 }
-                self.axle_last = Some((axle_angle, self.tick));
+                self.axle_last = Some((axle_angle, at));
             }
             let scale = if self.state == State::Active {
                 (((self.tick - self.active_since) as f64 + 1.0) / self.fade_ticks).min(1.0)
