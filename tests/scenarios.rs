@@ -202,7 +202,7 @@ input = { kind = "sine", amplitude_deg = 10.0, frequency_hz = 0.5 }
 #[test]
 fn bad_scenarios_are_rejected_with_file_key_and_range() {
     Study::parse(GOOD, "good.toml", Path::new(".")).unwrap();
-    let cases: [(&str, &str, &[&str]); 9] = [
+    let cases: [(&str, &str, &[&str]); 11] = [
         (
             "speed_kmh = 80.0",
             "speed_kmh = 130.0",
@@ -236,6 +236,16 @@ fn bad_scenarios_are_rejected_with_file_key_and_range() {
             &["run[0].input.amplitude_deg", "900", "405"],
         ),
         ("kind = \"sine\"", "kind = \"zigzag\"", &["zigzag"]),
+        (
+            "speed_kmh = 80.0",
+            "speed_kmh = 80.0\nk_feel_bands = [0.14, 1.5, 0.4]",
+            &["run[0].k_feel_bands[1]", "1.5", "[0.1, 1]"],
+        ),
+        (
+            "speed_kmh = 80.0",
+            "speed_kmh = 80.0\nk_feel = 0.5\nk_feel_bands = [0.14, 0.3, 0.4]",
+            &["run[0].k_feel_bands", "k_feel"],
+        ),
     ];
     for (from, to, needles) in cases {
         let text = GOOD.replacen(from, to, 1);
@@ -332,4 +342,43 @@ fn every_computed_metric_is_a_known_name() {
         }
     }
     assert!(seen > 100, "{seen}");
+}
+
+/// The calibrated k_feel of `kfeel_calibrated.toml` and of
+/// `configs/calibrated.toml` are what the calibration gives today, to the
+/// three decimals they are written with (a rounding of at most half a
+/// thousandth): a change of the plant, the law or the EPS reference that
+/// moves the calibration shows here, not as a silently stale schedule.
+#[test]
+fn the_shipped_calibrated_k_feel_is_what_the_calibration_gives() {
+    let bands = sbw_study::calibrate::calibrate_k_feel("passenger", 1.0).unwrap();
+    assert_eq!(bands.iter().map(|b| b.band).collect::<Vec<_>>(), [1, 2]);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let study = Study::load(&root.join("tests/scenarios/kfeel_calibrated.toml")).unwrap();
+    let daemon = sbw_hil::config::DaemonConfig::load(&root.join("configs/calibrated.toml"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let table4 = sbw_control::schedule::Schedule::default();
+    let mut shipped = vec![daemon.control.schedule.cells.map(|c| c.k_feel)];
+    for r in study
+        .runs
+        .iter()
+        .filter(|r| r.name.starts_with("calibrated"))
+    {
+        shipped.push(r.k_feel_bands.unwrap());
+    }
+    assert_eq!(shipped.len(), 3);
+    for k in shipped {
+        // band 0 is not calibrated: Table 4's value
+        assert_eq!(k[0], table4.cells[0].k_feel);
+        for b in &bands {
+            assert!((b.ratio - 1.0).abs() <= sbw_study::calibrate::RATIO_TOLERANCE);
+            assert!(
+                (k[b.band] - b.k_feel).abs() <= 0.0005,
+                "band {}: shipped k_feel {}, the calibration gives {}",
+                b.band,
+                k[b.band],
+                b.k_feel
+            );
+        }
+    }
 }

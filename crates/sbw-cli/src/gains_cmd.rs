@@ -16,6 +16,61 @@ pub(crate) struct GainsArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     json: bool,
+    /// Instead of the designs: calibrate the k_feel of Table 4's bands 1
+    /// and 2 against the EPS reference (equal RMS torque on a sine inside
+    /// each band; sbw_study::calibrate) and print the values, as a scenario
+    /// run's `k_feel_bands` and as a daemon configuration's
+    /// `[control.schedule]`
+    #[arg(long = "calibrate-k-feel")]
+    calibrate_k_feel: bool,
+}
+
+fn calibrate(a: &GainsArgs) -> Result<()> {
+    let bands = sbw_study::calibrate::calibrate_k_feel(&a.preset, a.period_ms)?;
+    if a.json {
+        return crate::emit(&(serde_json::to_string_pretty(&bands)? + "\n"));
+    }
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "k_feel calibrated against the EPS reference, preset {}, period {} ms:",
+        a.preset, a.period_ms
+    );
+    for b in &bands {
+        let _ = writeln!(
+            out,
+            "  band {} ({} km/h): Table 4 {} gives sbw/eps RMS {:.4}; k_feel {:.3} gives {:.4} ({} runs)",
+            b.band, b.speed_kmh, b.table4_k_feel, b.table4_ratio, b.k_feel, b.ratio, b.runs
+        );
+    }
+    let mut k = sbw_control::schedule::Schedule::default()
+        .cells
+        .map(|c| c.k_feel);
+    for b in &bands {
+        k[b.band] = (b.k_feel * 1000.0).round() / 1000.0;
+    }
+    let _ = writeln!(
+        out,
+        "scenario run key: k_feel_bands = [{}, {}, {}]",
+        k[0], k[1], k[2]
+    );
+    let _ = writeln!(
+        out,
+        "daemon configuration (Table 4 with these k_feel):\n[control.schedule]\ncells = ["
+    );
+    for (c, kf) in sbw_control::schedule::Schedule::default()
+        .cells
+        .iter()
+        .zip(k)
+    {
+        let _ = writeln!(
+            out,
+            "  {{ speed_kmh = {:?}, angle_deg = {:?}, k_feel = {kf:?}, max_torque_error = {:?}, paper_gains = {:?} }},",
+            c.speed_kmh, c.angle_deg, c.max_torque_error, c.paper_gains
+        );
+    }
+    let _ = writeln!(out, "]");
+    crate::emit(&out)
 }
 
 fn matrix(out: &mut String, name: &str, m: &Rows) {
@@ -44,6 +99,9 @@ fn lqr(out: &mut String, r: &LqrReport) {
 }
 
 pub(crate) fn run(a: &GainsArgs) -> Result<()> {
+    if a.calibrate_k_feel {
+        return calibrate(a);
+    }
     let params = sbw_hil::load_preset(&a.preset)?;
     let cfg = sbw_control::ControlConfig::default();
     let rep = gains_report(&a.preset, &params, &cfg, a.period_ms * 1e-3)?;

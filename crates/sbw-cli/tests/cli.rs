@@ -587,6 +587,45 @@ fn model_and_gains_json_have_the_documented_keys() {
     }
 }
 
+/// `sbw gains --calibrate-k-feel`: bands 1 and 2 at a ratio within the
+/// calibration's tolerance of 1, and the text gives the values as a
+/// scenario key and as a daemon configuration that `sbw config check`
+/// accepts.
+#[test]
+fn gains_calibrate_k_feel_prints_a_schedule_that_loads() {
+    let out = sbw()
+        .args(["gains", "--calibrate-k-feel", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let bands = v.as_array().unwrap();
+    assert_eq!(bands.len(), 2);
+    for b in bands {
+        let r = b["ratio"].as_f64().unwrap();
+        assert!(
+            (r - 1.0).abs() <= sbw_study::calibrate::RATIO_TOLERANCE,
+            "{b}"
+        );
+        assert!(b["table4_ratio"].as_f64().unwrap() > 1.0 + sbw_study::calibrate::RATIO_TOLERANCE);
+    }
+    let out = sbw()
+        .args(["gains", "--calibrate-k-feel"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let t = text(&out.stdout);
+    assert!(t.contains("k_feel_bands = [0.14, "), "{t}");
+    let cfg = &t[t
+        .find("[control.schedule]")
+        .expect("a [control.schedule] section")..];
+    let dir = scratch("cli-calibrate");
+    let path = dir.join("calibrated.toml");
+    std::fs::write(&path, cfg).unwrap();
+    let out = sbw().args(["config", "check"]).arg(&path).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+}
+
 #[test]
 fn under_systemd_the_daemon_notifies_ready_watchdog_and_stopping() {
     // A real notification socket, as systemd gives a Type=notify service:

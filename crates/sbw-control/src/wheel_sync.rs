@@ -37,10 +37,11 @@
 //!
 //! with `u` the voltage or the torque, `dt` the time since the previous
 //! step (a multiple of the period after skipped deadlines), and `d*` the
-//! target after a first-order reference filter
-//! (`reference_time`, 10 ms): a two-degree-of-freedom design that keeps the
-//! feedback stiff against the road while a fast steer does not ring the
-//! lightly damped wheel-on-linkage mode.
+//! target after an optional first-order reference filter
+//! (`reference_time`; default 0, no filter, `d* = d_target`): a
+//! two-degree-of-freedom design: with a filter set, the feedback stays
+//! stiff against the road while a fast steer excites the lightly damped
+//! wheel-on-linkage mode less.
 //!
 //! `u` is clamped to the command limit (the supply voltage, or the torque
 //! limit [`WheelSyncDesign::command_limit`]); the integrator holds while the

@@ -85,6 +85,11 @@ pub struct RunSpec {
     /// steering-feel gain sweep), within the paper's range 0.1-1.
     #[serde(default)]
     pub k_feel: Option<f64>,
+    /// Override of each Table 4 band's k_feel, cells 0, 1, 2 (a calibrated
+    /// schedule, `sbw gains --calibrate-k-feel`), each within 0.1-1; not
+    /// with `k_feel`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub k_feel_bands: Option<[f64; 3]>,
     /// Encoder counts per turn (0: ideal).
     #[serde(default = "default_encoder")]
     pub encoder_counts: u32,
@@ -260,6 +265,18 @@ impl RunSpec {
         if let Some(kf) = self.k_feel {
             check_range(source, k("k_feel"), kf, 0.1, 1.0)?;
         }
+        if let Some(bands) = self.k_feel_bands {
+            if self.k_feel.is_some() {
+                return Err(err(
+                    source,
+                    k("k_feel_bands"),
+                    "is given with k_feel: expected one of the two (k_feel sets every band)",
+                ));
+            }
+            for (j, kf) in bands.iter().enumerate() {
+                check_range(source, k(&format!("k_feel_bands[{j}]")), *kf, 0.1, 1.0)?;
+            }
+        }
         // the studies run the angle-jump check at the default rate
         sbw_hil::backend::sim::sensors::check_encoder_counts(
             source,
@@ -290,6 +307,11 @@ impl RunSpec {
                 c.k_feel = kf;
             }
             cfg.fixed.k_feel = kf;
+        }
+        if let Some(bands) = self.k_feel_bands {
+            for (c, kf) in cfg.schedule.cells.iter_mut().zip(bands) {
+                c.k_feel = kf;
+            }
         }
         cfg
     }
