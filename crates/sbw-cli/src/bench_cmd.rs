@@ -132,28 +132,45 @@ fn cyclictest_summary(text: &str) -> Option<serde_json::Value> {
     }))
 }
 
-fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
-    crate::model_cmd::flag_range("seconds", seconds, 1.0, 86_400.0, " s")?;
-    // SCHED_FIFO's priorities: without one the benchmark measures nothing
-    // real-time (and cyclictest would be run without it too)
-    crate::model_cmd::flag_range("priority", f64::from(priority), 1.0, 99.0, "")?;
-    use sbw_hil::config::DaemonConfig;
-    let mut cfg = DaemonConfig::builtin_default();
-    cfg.rt.priority = priority;
-    // measure, do not stop: the benchmark reports overruns instead
+/// The daemon's built-in configuration as the real-clock benchmarks run
+/// it (`bench loop`, `bench log`, `bench soak`): overruns are measured and
+/// reported, never escalated to a stop.
+pub(crate) fn measuring_config() -> sbw_hil::config::DaemonConfig {
+    let mut cfg = sbw_hil::config::DaemonConfig::builtin_default();
     cfg.overrun.consecutive = u32::MAX;
     cfg.overrun.max_in_window = cfg.overrun.window_ticks;
-    let report = sbw_hil::daemon::run(
-        &cfg,
+    cfg
+}
+
+/// `cfg` on the real clock for `seconds`, with nothing hooked in but the
+/// statistics callback `on_stats` (events, real-time status, trace,
+/// telemetry and log errors go to the run's report only).
+pub(crate) fn run_real_clock(
+    cfg: &sbw_hil::config::DaemonConfig,
+    seconds: f64,
+    on_stats: Option<(f64, sbw_hil::daemon::StatsCallback)>,
+) -> Result<sbw_hil::daemon::RunReport> {
+    Ok(sbw_hil::daemon::run(
+        cfg,
         Some(seconds),
         |_| {},
-        None,
+        on_stats,
         |_| Ok(()),
         None,
         |_| {},
         None,
         None,
-    )?;
+    )?)
+}
+
+fn bench_loop(seconds: f64, priority: i32, json: bool) -> Result<()> {
+    crate::model_cmd::flag_range("seconds", seconds, 1.0, 86_400.0, " s")?;
+    // SCHED_FIFO's priorities: without one the benchmark measures nothing
+    // real-time (and cyclictest would be run without it too)
+    crate::model_cmd::flag_range("priority", f64::from(priority), 1.0, 99.0, "")?;
+    let mut cfg = measuring_config();
+    cfg.rt.priority = priority;
+    let report = run_real_clock(&cfg, seconds, None)?;
     let cycles = (seconds * 1000.0 / cfg.period_ms).round() as u64;
     let interval_us = (cfg.period_ms * 1000.0).round() as u64;
     let ct = std::process::Command::new("cyclictest")
@@ -306,15 +323,11 @@ fn bench_log(
     json: bool,
 ) -> Result<()> {
     use sbw_hil::clock::Stopwatch;
-    use sbw_hil::config::DaemonConfig;
     for (name, v) in [("seconds", seconds), ("throughput-s", throughput_s)] {
         crate::model_cmd::flag_range(name, v, 1.0, 86_400.0, " s")?;
     }
     std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-    let mut cfg = DaemonConfig::builtin_default();
-    // measure, do not stop: overruns are reported instead
-    cfg.overrun.consecutive = u32::MAX;
-    cfg.overrun.max_in_window = cfg.overrun.window_ticks;
+    let mut cfg = measuring_config();
     cfg.telemetry.prefix = format!("sbw/bench-log-{}", std::process::id());
     // writer throughput: the same simulated-clock run with and without
     // the log (telemetry off in both): the difference is the writer's
@@ -365,17 +378,7 @@ fn bench_log(
     let mut live = cfg.clone();
     live.log.enabled = true;
     live.log.path = dir.join("live.mcap").display().to_string();
-    let r = sbw_hil::daemon::run(
-        &live,
-        Some(seconds),
-        |_| {},
-        None,
-        |_| Ok(()),
-        None,
-        |_| {},
-        None,
-        None,
-    )?;
+    let r = run_real_clock(&live, seconds, None)?;
     let lr = r.log.clone().unwrap_or_default();
     let live_bytes = log_bytes(&lr);
     let live_doc = serde_json::json!({

@@ -120,7 +120,6 @@ fn load_worker(file: &Path) -> Result<()> {
 }
 
 pub(crate) fn run(a: &SoakArgs) -> Result<()> {
-    use sbw_hil::config::DaemonConfig;
     if let Some(file) = &a.load_worker {
         return load_worker(file);
     }
@@ -141,10 +140,7 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     let work = a.dir.join(format!("sbw-soak-{}", std::process::id()));
     let load_dir = work.join("load");
     std::fs::create_dir_all(&load_dir).with_context(|| format!("create {}", load_dir.display()))?;
-    let mut cfg = DaemonConfig::builtin_default();
-    // measure, do not stop: overruns are reported instead
-    cfg.overrun.consecutive = u32::MAX;
-    cfg.overrun.max_in_window = cfg.overrun.window_ticks;
+    let mut cfg = crate::bench_cmd::measuring_config();
     cfg.telemetry.prefix = format!("sbw/bench-soak-{}", std::process::id());
     cfg.log.enabled = true;
     cfg.log.path = work.join("logs").display().to_string();
@@ -173,17 +169,8 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         }
     });
     let before = resources(0.0);
-    let report = sbw_hil::daemon::run(
-        &cfg,
-        Some(a.seconds),
-        |_| {},
-        Some((a.sample_every, on_stats)),
-        |_| Ok(()),
-        None,
-        |_| {},
-        None,
-        None,
-    );
+    let report =
+        crate::bench_cmd::run_real_clock(&cfg, a.seconds, Some((a.sample_every, on_stats)));
     let mut rounds = 0u64;
     for mut w in workers {
         // closing its stdin stops it; it prints its rounds
