@@ -475,6 +475,18 @@ pub mod cli {
         String::from_utf8_lossy(b).into_owned()
     }
 
+    /// Writes `text` to `dir/name` and returns the path.
+    pub fn write_file(dir: &Path, name: &str, text: &str) -> PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        p
+    }
+
+    /// A path as a command-line argument (the tests' paths are UTF-8).
+    pub fn path_str(p: &Path) -> &str {
+        p.to_str().expect("a UTF-8 path")
+    }
+
     /// A fresh, empty directory for one test's files:
     /// `<tmp>/sbw-<tag>-<pid>` (anything a previous process of the same
     /// pid left there is removed), removed again when the guard drops,

@@ -8,23 +8,13 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use sbw_tests::cli::{scratch, text};
+use sbw_tests::cli::{path_str as s, scratch, text, write_file as write};
 
 /// The bad-input exit code (`sbw --help`, docs/daemon.md).
 const BAD_INPUT: i32 = 2;
 
 fn sbw() -> Command {
     sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-}
-
-fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
-    let p = dir.join(name);
-    std::fs::write(&p, text).unwrap();
-    p
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
 }
 
 fn refused(out: &Output, needles: &[&str]) {
