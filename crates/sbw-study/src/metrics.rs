@@ -1,11 +1,25 @@
 //! Steering-feel metrics of one run, the way vehicle-dynamics engineers
-//! judge on-centre handling (Norman, SAE 840069; ISO 13674-1 weave test),
-//! computed from the steering-torque / lateral-acceleration / steering-angle
-//! cross plots, plus returnability, peak and RMS torque and the RMS error
+//! judge on-centre handling (Norman, SAE 840069; the ISO 13674-1:2010
+//! weave test), computed from the steering-torque / lateral-acceleration /
+//! steering-angle cross plots and from the first harmonic at the input
+//! frequency, plus returnability, peak and RMS torque and the RMS error
 //! against the EPS reference. Definitions: `docs/scenarios.md`.
+//!
+//! The feel metrics of a periodic input (a sine: the weave) are evaluated
+//! on its steady cycles only ([`steady_cycles`]): whole cycles after the
+//! first one and after the fade-in, as ISO 13674-1 evaluates the steady
+//! part of the weave. Other inputs have no cycles; their feel metrics, and
+//! every run-level metric (faults, saturation, the RMS of the law's terms),
+//! are evaluated after the first `settle` seconds.
+//!
+//! This module only reads records: it never runs a simulation.
 
 use crate::sim::TickRecord;
+use sbw_hil::backend::sim::driver::Profile;
 use std::collections::BTreeMap;
+
+#[cfg(test)]
+mod tests;
 
 /// 1 g, m/s^2.
 pub const G: f64 = 9.80665;
@@ -13,20 +27,137 @@ pub const G: f64 = 9.80665;
 /// Named metrics of one run (stable names, documented units).
 pub type Metrics = BTreeMap<&'static str, f64>;
 
+/// Declares the feel metrics once: the index type `Feel`, the SBW names,
+/// the EPS names (the same with `eps_`), and [`NAMES`], every metric a run
+/// can have, built from the same lists (no name written twice).
+macro_rules! metric_names {
+    (feel { $($id:ident = $name:literal,)* } other { $($other:literal,)* }) => {
+        /// One feel metric, the index of its name in `SBW_NAMES` and
+        /// `EPS_NAMES`.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        enum Feel { $($id,)* }
+        const SBW_NAMES: &[&str] = &[$($name,)*];
+        const EPS_NAMES: &[&str] = &[$(concat!("eps_", $name),)*];
+        /// Every metric a run can have (which ones a run has depends on
+        /// its input: the step and release metrics, the EPS comparisons,
+        /// the harmonic metrics of a periodic input), for checking a
+        /// study's expectations before anything runs (docs/scenarios.md
+        /// lists them).
+        pub const NAMES: &[&str] = &[
+            $($name,)*
+            $(concat!("eps_", $name),)*
+            $($other,)*
+        ];
+    };
+}
+
+metric_names! {
+    feel {
+        PeakTorque = "peak_torque_nm",
+        RmsTorque = "rms_torque_nm",
+        TorqueAngleSlope = "torque_angle_slope_nm_per_deg",
+        TorsionalStiffness0Deg = "torsional_stiffness_0deg_nm_per_deg",
+        TorqueAt0g = "torque_at_0g_nm",
+        TorqueGradient0g = "torque_gradient_0g_nm_per_g",
+        TorqueGradient0p1g = "torque_gradient_0p1g_nm_per_g",
+        TorqueAt0p1g = "torque_at_0p1g_nm",
+        TorqueDeadband = "torque_deadband_g",
+        AngleHysteresis = "angle_hysteresis_deg",
+        TorqueHysteresis0Deg = "torque_hysteresis_0deg_nm",
+        SteeringSensitivity0p1g = "steering_sensitivity_0p1g_g_per_100deg",
+        MinSteeringSensitivity = "min_steering_sensitivity_g_per_100deg",
+        SensitivityRatio = "sensitivity_ratio",
+        SteeringHysteresis = "steering_hysteresis_deg",
+        WorkSensitivity = "work_sensitivity_g2_per_100j",
+        LateralAccLag = "lateral_acc_lag_s",
+        YawRateLag = "yaw_rate_lag_s",
+        YawRateGain = "yaw_rate_gain_per_s",
+    }
+    other {
+        "steady_cycles",
+        "steady_from_s",
+        "steady_to_s",
+        "peak_lateral_acc_g",
+        "peak_angle_deg",
+        "rms_feedback_torque_nm",
+        "rms_tau_map_nm",
+        "rms_tau_fm_nm",
+        "rms_tau_sm_nm",
+        "rms_tau_damp_nm",
+        "rms_tau_inertia_nm",
+        "rms_road_wheel_error_deg",
+        "rms_aligning_torque_nm",
+        "wheel_sync_saturated_fraction",
+        "fault_ticks",
+        "rms_error_vs_eps_nm",
+        "sbw_over_eps_rms",
+        "gradient_sbw_minus_eps_nm_per_g",
+        "hysteresis_sbw_minus_eps_deg",
+        "angle_at_release_deg",
+        "returnability_overshoot_deg",
+        "returnability_residual_deg",
+        "returnability_fraction_left",
+        "road_wheel_rise_time_s",
+        "road_wheel_overshoot_pct",
+        "road_wheel_steady_state_error_pct",
+        "road_wheel_tracking_overshoot_pct",
+        "motor_angle_per_steering_angle",
+        "road_wheel_per_steering_angle",
+        // a run with injected faults that ends in one (runner)
+        "fault_t_s",
+        "fault_after_injection_ticks",
+    }
+}
+
 /// Zero crossings of `y` (linearly interpolated), returning the value of
 /// `x` at each. A crossing counts only after `y` has been beyond
 /// `threshold` (in magnitude) with the other sign since the last one, so
 /// quantization chatter around zero is not counted many times.
 pub fn crossings(y: &[f64], x: &[f64], threshold: f64) -> Vec<f64> {
+    crossings_in(y, x, threshold, false)
+}
+
+/// The order to walk `n` samples in: from the first, or, over whole
+/// cycles (`cyclic`), from `start` round to the sample before it, the last
+/// sample followed by the first (a whole number of periods apart, they
+/// are one sample step apart in phase), so that nothing is cut at the
+/// window's ends.
+fn walk(n: usize, cyclic: bool, start: usize) -> impl Iterator<Item = usize> {
+    let start = if cyclic { start } else { 0 };
+    (0..n).map(move |j| (start + j) % n.max(1))
+}
+
+/// The index of the largest `|v|` (0 if empty).
+fn argmax_abs(v: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, x) in v.iter().enumerate() {
+        if x.abs() > v[best].abs() {
+            best = i;
+        }
+    }
+    best
+}
+
+/// [`crossings`]; over whole cycles (`cyclic`) the walk starts at the
+/// largest `|y|` (armed) and closes the loop, so every crossing of every
+/// cycle counts once.
+fn crossings_in(y: &[f64], x: &[f64], threshold: f64, cyclic: bool) -> Vec<f64> {
     let mut out = Vec::new();
     let mut armed_sign = 0.0f64; // sign y must cross from
-    for i in 1..y.len() {
-        if y[i - 1].abs() >= threshold {
-            armed_sign = y[i - 1].signum();
+    let order: Vec<usize> = walk(y.len(), cyclic, argmax_abs(y)).collect();
+    let pairs = if cyclic {
+        order.len()
+    } else {
+        order.len().saturating_sub(1)
+    };
+    for j in 0..pairs {
+        let (p, i) = (order[j], order[(j + 1) % order.len()]);
+        if y[p].abs() >= threshold {
+            armed_sign = y[p].signum();
         }
-        if armed_sign != 0.0 && y[i].signum() == -armed_sign && y[i] != y[i - 1] {
-            let f = y[i - 1] / (y[i - 1] - y[i]);
-            out.push(x[i - 1] + f * (x[i] - x[i - 1]));
+        if armed_sign != 0.0 && y[i].signum() == -armed_sign && y[i] != y[p] {
+            let f = y[p] / (y[p] - y[i]);
+            out.push(x[p] + f * (x[i] - x[p]));
             armed_sign = 0.0;
         }
     }
@@ -54,6 +185,155 @@ pub fn slope(x: &[f64], y: &[f64], keep: impl Fn(usize) -> bool) -> Option<f64> 
     }
 }
 
+/// The local slope of `y` on `x` where `keep` holds: one least-squares
+/// slope common to every passage (a maximal run of consecutive kept
+/// samples: one traverse of the window along one branch of the loop),
+/// each passage with an intercept of its own. The two branches of a
+/// hysteresis loop are offset from each other; one line through both
+/// would take part of that offset for slope wherever the branches'
+/// samples do not sit at the same `x` (up to a sample step apart), a bias
+/// of up to `offset * step / (2 var(x))`. With an intercept per passage
+/// the offset drops out. `None` without at least 3 samples and some
+/// spread.
+pub fn passage_slope(x: &[f64], y: &[f64], keep: impl Fn(usize) -> bool) -> Option<f64> {
+    passage_slope_in(x, y, keep, false)
+}
+
+/// [`passage_slope`]; over whole cycles (`cyclic`) a passage cut by the
+/// window's ends is one passage, its end joined to its start.
+fn passage_slope_in(
+    x: &[f64],
+    y: &[f64],
+    keep: impl Fn(usize) -> bool,
+    cyclic: bool,
+) -> Option<f64> {
+    let first_out = (0..x.len()).find(|i| !keep(*i)).unwrap_or(0);
+    let order: Vec<usize> = walk(x.len(), cyclic, first_out).collect();
+    let (mut num, mut den, mut count) = (0.0, 0.0, 0usize);
+    let mut j = 0;
+    while j < order.len() {
+        if !keep(order[j]) {
+            j += 1;
+            continue;
+        }
+        let start = j;
+        while j < order.len() && keep(order[j]) {
+            j += 1;
+        }
+        let run = &order[start..j];
+        let n = run.len() as f64;
+        let mx = run.iter().map(|k| x[*k]).sum::<f64>() / n;
+        let my = run.iter().map(|k| y[*k]).sum::<f64>() / n;
+        for k in run {
+            num += (x[*k] - mx) * (y[*k] - my);
+            den += (x[*k] - mx) * (x[*k] - mx);
+        }
+        count += run.len();
+    }
+    if count < 3 || den <= 1e-300 {
+        None
+    } else {
+        Some(num / den)
+    }
+}
+
+/// The first harmonic of `x` at `w` rad/s over whole cycles:
+/// `x ~ M sin(w t + theta)`; returns `(M, theta)`. Over a whole number of
+/// cycles sampled evenly the sine and cosine are orthogonal, so the
+/// projection is exact for a sinusoid and blind to every other harmonic.
+pub fn harmonic(t: &[f64], x: &[f64], w: f64) -> Option<(f64, f64)> {
+    if t.is_empty() {
+        return None;
+    }
+    let (mut a, mut b) = (0.0, 0.0);
+    for (ti, xi) in t.iter().zip(x) {
+        let (s, c) = libm::sincos(w * ti);
+        a += xi * s;
+        b += xi * c;
+    }
+    let n = t.len() as f64;
+    let m = 2.0 * libm::sqrt(a * a + b * b) / n;
+    if m > 0.0 {
+        Some((m, libm::atan2(b, a)))
+    } else {
+        None
+    }
+}
+
+/// How long `y` lags `x` at `w` rad/s (s, in `(-T/2, T/2]` of the
+/// period `T`), and the gain `|y| / |x|` of the first harmonic.
+fn lag_and_gain(t: &[f64], x: &[f64], y: &[f64], w: f64) -> Option<(f64, f64)> {
+    let (mx, px) = harmonic(t, x, w)?;
+    let (my, py) = harmonic(t, y, w)?;
+    let pi = core::f64::consts::PI;
+    let mut d = px - py;
+    while d > pi {
+        d -= 2.0 * pi;
+    }
+    while d <= -pi {
+        d += 2.0 * pi;
+    }
+    Some((d / w, my / mx))
+}
+
+/// The steady cycles of a run: whole cycles of a periodic input after its
+/// first cycle and after its fade-in, the samples with nominal times in
+/// `[from_s, to_s)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SteadyCycles {
+    /// Start of the first steady cycle, s.
+    pub from_s: f64,
+    /// End of the last whole cycle the run holds, s.
+    pub to_s: f64,
+    /// How many cycles.
+    pub cycles: u64,
+    /// The input's frequency, Hz.
+    pub frequency_hz: f64,
+}
+
+impl SteadyCycles {
+    /// Whether the sample at time `t` is inside, with a tick period `dt`:
+    /// a record's time is `tick * dt` in floating point, so the bounds
+    /// are taken half a tick early (the sample at `from_s` is in, the one
+    /// at `to_s` is not, whatever the rounding of either).
+    pub fn contains(&self, t: f64, dt: f64) -> bool {
+        t >= self.from_s - 0.5 * dt && t < self.to_s - 0.5 * dt
+    }
+}
+
+/// The steady cycles of `input` in a run whose last sample is at `t_end`,
+/// sampled every `dt`: for a sine starting at `t0` with period `P` and a
+/// fade-in of `fade`, cycle `k` is `[t0 + k P, t0 + (k + 1) P)`; the
+/// steady ones are `k0 <= k < k1`, with `k0 = max(1, ceil(fade / P))`
+/// (never the first cycle, never one the fade-in reaches into) and `k1`
+/// the number of whole cycles the samples cover (a cycle's last sample is
+/// at its end minus `dt`). `None` for an input that is not periodic, or a
+/// run too short to hold one steady cycle.
+pub fn steady_cycles(input: &Profile, t_end: f64, dt: f64) -> Option<SteadyCycles> {
+    let Profile::Sine {
+        frequency_hz,
+        start_s,
+        fade_s,
+        ..
+    } = *input
+    else {
+        return None;
+    };
+    let period = 1.0 / frequency_hz;
+    let k0 = libm::ceil(fade_s * frequency_hz).max(1.0);
+    // the half tick absorbs the rounding of t_end
+    let k1 = libm::floor((t_end + 1.5 * dt - start_s) * frequency_hz);
+    if k1 <= k0 {
+        return None;
+    }
+    Some(SteadyCycles {
+        from_s: start_s + k0 * period,
+        to_s: start_s + k1 * period,
+        cycles: (k1 - k0) as u64,
+        frequency_hz,
+    })
+}
+
 fn mean_abs(v: &[f64]) -> Option<f64> {
     if v.is_empty() {
         None
@@ -75,139 +355,210 @@ fn rms(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-/// The on-centre and cross-plot metrics of one steering-torque signal,
-/// with the lateral acceleration (m/s^2) and steering angle (deg) it goes
-/// with; names get `prefix`.
-fn feel_metrics(
-    m: &mut Metrics,
-    prefix: &'static [&'static str; 9],
+/// The steering work (J) the driver does on each passage out of the
+/// centre, from `a_y = 0` to `|a_y| = to_g`: the integral of torque over
+/// the angle (rad), by trapezoids, the first and last steps cut where
+/// `a_y` crosses (linear interpolation). A passage starts at a zero
+/// crossing of `a_y` armed as in [`crossings`].
+fn outgoing_work(
+    ay_g: &[f64],
     tq: &[f64],
-    ay: &[f64],
-    ang: &[f64],
-) {
-    let peak_t = tq.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-    let peak_ay = ay.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-    let peak_ang = ang.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-    m.insert(prefix[0], peak_t);
-    m.insert(prefix[1], rms(tq.iter().copied()));
-    if let Some(s) = slope(ang, tq, |_| true) {
-        m.insert(prefix[2], s);
-    }
-    let ay_g: Vec<f64> = ay.iter().map(|a| a / G).collect();
-    if peak_ay / G >= 0.12 {
-        if let Some(s) = slope(&ay_g, tq, |i| ay_g[i].abs() <= 0.02) {
-            m.insert(prefix[3], s);
+    ang_rad: &[f64],
+    to_g: f64,
+    arm: f64,
+    cyclic: bool,
+) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut armed_sign = 0.0f64;
+    let mut work: Option<f64> = None;
+    let order: Vec<usize> = walk(ay_g.len(), cyclic, argmax_abs(ay_g)).collect();
+    let pairs = if cyclic {
+        order.len()
+    } else {
+        order.len().saturating_sub(1)
+    };
+    for j in 0..pairs {
+        let (p, i) = (order[j], order[(j + 1) % order.len()]);
+        let step = 0.5 * (tq[i] + tq[p]) * (ang_rad[i] - ang_rad[p]);
+        if let Some(w) = work.as_mut() {
+            let (a0, a1) = (ay_g[p].abs(), ay_g[i].abs());
+            if a1 >= to_g && a0 < to_g {
+                *w += step * (to_g - a0) / (a1 - a0);
+                out.push(*w);
+                work = None;
+            } else {
+                *w += step;
+            }
         }
-        // local slope at 0.1 g: fitted on each side (+0.1 g and -0.1 g)
+        if ay_g[p].abs() >= arm {
+            armed_sign = ay_g[p].signum();
+        }
+        if armed_sign != 0.0 && ay_g[i].signum() == -armed_sign && ay_g[i] != ay_g[p] {
+            let f = ay_g[p] / (ay_g[p] - ay_g[i]);
+            work = Some(step * (1.0 - f));
+            armed_sign = 0.0;
+        }
+    }
+    out
+}
+
+/// The signals one steering system's feel is judged on, over the feel
+/// window.
+struct Signals<'a> {
+    /// Sample times, s.
+    t: &'a [f64],
+    /// Steering torque, Nm.
+    tq: &'a [f64],
+    /// Lateral acceleration, m/s^2.
+    ay: &'a [f64],
+    /// Steering-wheel angle, deg.
+    ang: &'a [f64],
+    /// Yaw rate, rad/s, where the system reports it.
+    yaw: Option<&'a [f64]>,
+}
+
+/// The window of the on-centre gradient at 0 g, g (half-width).
+const GRADIENT_WINDOW_G: f64 = 0.02;
+/// The window of the torsional stiffness at 0 deg, deg (half-width).
+const STIFFNESS_WINDOW_DEG: f64 = 1.0;
+
+/// The on-centre and cross-plot metrics of one steering system; names
+/// from `names` (the SBW's or the EPS's). `frequency_hz` is the input's
+/// over steady cycles (the harmonic metrics need it).
+fn feel_metrics(m: &mut Metrics, names: &[&'static str], s: &Signals, frequency_hz: Option<f64>) {
+    // steady cycles are whole periods: their ends join (see `walk`)
+    let cyclic = frequency_hz.is_some();
+    let mut put = |f: Feel, v: f64| {
+        m.insert(names[f as usize], v);
+    };
+    let (tq, ang) = (s.tq, s.ang);
+    let peak_t = tq.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let peak_ay = s.ay.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let peak_ang = ang.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    put(Feel::PeakTorque, peak_t);
+    put(Feel::RmsTorque, rms(tq.iter().copied()));
+    if let Some(v) = slope(ang, tq, |_| true) {
+        put(Feel::TorqueAngleSlope, v);
+    }
+    let ay_g: Vec<f64> = s.ay.iter().map(|a| a / G).collect();
+    let w = GRADIENT_WINDOW_G;
+    if peak_ay / G >= 0.12 {
+        if let Some(v) = passage_slope_in(&ay_g, tq, |i| ay_g[i].abs() <= w, cyclic) {
+            put(Feel::TorqueGradient0g, v);
+        }
+        // local slopes at 0.1 g: fitted on each side (+0.1 g and -0.1 g)
         // separately and averaged; one fit over both sides would be the
         // secant between them, not the local gradient
-        let pos = slope(&ay_g, tq, |i| (ay_g[i] - 0.1).abs() <= 0.02);
-        let neg = slope(&ay_g, tq, |i| (ay_g[i] + 0.1).abs() <= 0.02);
-        if let (Some(a), Some(b)) = (pos, neg) {
-            m.insert(prefix[4], 0.5 * (a + b));
+        let at =
+            |c: f64, y: &[f64]| passage_slope_in(&ay_g, y, |i| (ay_g[i] - c).abs() <= w, cyclic);
+        if let (Some(a), Some(b)) = (at(0.1, tq), at(-0.1, tq)) {
+            put(Feel::TorqueGradient0p1g, 0.5 * (a + b));
+        }
+        // sensitivity: the slope of angle on a_y, inverted (the window is
+        // on a_y, the regressor, so the loop's offset in angle between
+        // its branches drops out with the per-passage intercepts)
+        let sensitivity = |c: f64| at(c, ang).filter(|d| *d > 0.0).map(|d| 100.0 / d);
+        let s01 = match (sensitivity(0.1), sensitivity(-0.1)) {
+            (Some(a), Some(b)) => Some(0.5 * (a + b)),
+            _ => None,
+        };
+        if let Some(v) = s01 {
+            put(Feel::SteeringSensitivity0p1g, v);
+        }
+        // the least local sensitivity at centres -0.10, -0.09 ... 0.10 g
+        let min = (-10..=10)
+            .filter_map(|k| sensitivity(f64::from(k) * 0.01))
+            .fold(f64::INFINITY, f64::min);
+        if min.is_finite() {
+            put(Feel::MinSteeringSensitivity, min);
+            if let Some(v) = s01 {
+                put(Feel::SensitivityRatio, min / v);
+            }
         }
         let shifted: Vec<f64> = ay_g.iter().map(|a| a.abs() - 0.1).collect();
         let tq_abs: Vec<f64> = tq.iter().map(|t| t.abs()).collect();
-        if let Some(t) = mean_abs(&crossings(&shifted, &tq_abs, 0.005)) {
-            m.insert(prefix[5], t);
+        if let Some(v) = mean_abs(&crossings_in(&shifted, &tq_abs, 0.005, cyclic)) {
+            put(Feel::TorqueAt0p1g, v);
+        }
+        let ang_rad: Vec<f64> = ang.iter().map(|a| a.to_radians()).collect();
+        let work = outgoing_work(&ay_g, tq, &ang_rad, 0.1, 0.05 * peak_ay / G, cyclic);
+        if !work.is_empty() {
+            let wk = work.iter().sum::<f64>() / work.len() as f64;
+            if wk > 0.0 {
+                put(Feel::WorkSensitivity, 100.0 * 0.1 * 0.1 / wk);
+            }
+        }
+    }
+    if peak_ay > 0.0 {
+        let thr = 0.05 * peak_ay / G;
+        if let Some(v) = mean_abs(&crossings_in(&ay_g, tq, thr, cyclic)) {
+            put(Feel::TorqueAt0g, v);
+        }
+        if let Some(v) = mean_abs(&crossings_in(&ay_g, ang, thr, cyclic)) {
+            put(Feel::SteeringHysteresis, 2.0 * v);
         }
     }
     if peak_t > 0.0 {
         let thr = 0.05 * peak_t;
-        if let Some(a) = mean_abs(&crossings(tq, &ay_g, thr)) {
-            m.insert(prefix[6], a);
+        if let Some(v) = mean_abs(&crossings_in(tq, &ay_g, thr, cyclic)) {
+            put(Feel::TorqueDeadband, 2.0 * v);
         }
-        if let Some(a) = mean_abs(&crossings(tq, ang, thr)) {
-            m.insert(prefix[7], 2.0 * a);
+        if let Some(v) = mean_abs(&crossings_in(tq, ang, thr, cyclic)) {
+            put(Feel::AngleHysteresis, 2.0 * v);
         }
     }
     if peak_ang > 0.0 {
-        if let Some(t) = mean_abs(&crossings(ang, tq, 0.05 * peak_ang)) {
-            m.insert(prefix[8], t);
+        if let Some(v) = mean_abs(&crossings_in(ang, tq, 0.05 * peak_ang, cyclic)) {
+            put(Feel::TorqueHysteresis0Deg, 2.0 * v);
+        }
+        if peak_ang >= 2.0 * STIFFNESS_WINDOW_DEG {
+            if let Some(v) =
+                passage_slope_in(ang, tq, |i| ang[i].abs() <= STIFFNESS_WINDOW_DEG, cyclic)
+            {
+                put(Feel::TorsionalStiffness0Deg, v);
+            }
+        }
+    }
+    if let Some(f) = frequency_hz {
+        let w = 2.0 * core::f64::consts::PI * f;
+        if let Some((lag, _)) = lag_and_gain(s.t, ang, s.ay, w) {
+            put(Feel::LateralAccLag, lag);
+        }
+        if let Some(yaw) = s.yaw {
+            let yaw_deg: Vec<f64> = yaw.iter().map(|r| r.to_degrees()).collect();
+            if let Some((lag, gain)) = lag_and_gain(s.t, ang, &yaw_deg, w) {
+                put(Feel::YawRateLag, lag);
+                put(Feel::YawRateGain, gain);
+            }
         }
     }
 }
 
-const SBW_NAMES: [&str; 9] = [
-    "peak_torque_nm",
-    "rms_torque_nm",
-    "steering_stiffness_nm_per_deg",
-    "torque_gradient_0g_nm_per_g",
-    "torque_gradient_0p1g_nm_per_g",
-    "torque_at_0p1g_nm",
-    "lateral_acc_at_zero_torque_g",
-    "angle_hysteresis_deg",
-    "torque_at_zero_angle_nm",
-];
+/// Computes the metrics of a run of `input`. The feel metrics are
+/// evaluated over the run's steady cycles ([`steady_cycles`]) where the
+/// input is periodic and the run holds one, else after the first `settle`
+/// seconds (start-up); every other metric after `settle`.
+pub fn compute(recs: &[TickRecord], input: &Profile, settle: f64) -> Metrics {
+    let dt = match recs {
+        [a, b, ..] => b.t - a.t,
+        _ => 0.0,
+    };
+    let steady = recs
+        .last()
+        .and_then(|last| steady_cycles(input, last.t, dt));
+    compute_over(recs, steady, input.release_time(), settle, dt)
+}
 
-const EPS_NAMES: [&str; 9] = [
-    "eps_peak_torque_nm",
-    "eps_rms_torque_nm",
-    "eps_steering_stiffness_nm_per_deg",
-    "eps_torque_gradient_0g_nm_per_g",
-    "eps_torque_gradient_0p1g_nm_per_g",
-    "eps_torque_at_0p1g_nm",
-    "eps_lateral_acc_at_zero_torque_g",
-    "eps_angle_hysteresis_deg",
-    "eps_torque_at_zero_angle_nm",
-];
-
-/// Every metric a run can have (which ones a run has depends on its input:
-/// the step and release metrics, the EPS comparisons), for checking a
-/// study's expectations before anything runs (docs/scenarios.md lists them).
-pub const NAMES: &[&str] = &[
-    "peak_torque_nm",
-    "rms_torque_nm",
-    "steering_stiffness_nm_per_deg",
-    "torque_gradient_0g_nm_per_g",
-    "torque_gradient_0p1g_nm_per_g",
-    "torque_at_0p1g_nm",
-    "lateral_acc_at_zero_torque_g",
-    "angle_hysteresis_deg",
-    "torque_at_zero_angle_nm",
-    "eps_peak_torque_nm",
-    "eps_rms_torque_nm",
-    "eps_steering_stiffness_nm_per_deg",
-    "eps_torque_gradient_0g_nm_per_g",
-    "eps_torque_gradient_0p1g_nm_per_g",
-    "eps_torque_at_0p1g_nm",
-    "eps_lateral_acc_at_zero_torque_g",
-    "eps_angle_hysteresis_deg",
-    "eps_torque_at_zero_angle_nm",
-    "peak_lateral_acc_g",
-    "peak_angle_deg",
-    "rms_feedback_torque_nm",
-    "rms_tau_map_nm",
-    "rms_tau_fm_nm",
-    "rms_tau_sm_nm",
-    "rms_tau_damp_nm",
-    "rms_tau_inertia_nm",
-    "rms_road_wheel_error_deg",
-    "rms_aligning_torque_nm",
-    "wheel_sync_saturated_fraction",
-    "fault_ticks",
-    "rms_error_vs_eps_nm",
-    "sbw_over_eps_rms",
-    "gradient_sbw_minus_eps_nm_per_g",
-    "hysteresis_sbw_minus_eps_deg",
-    "angle_at_release_deg",
-    "returnability_overshoot_deg",
-    "returnability_residual_deg",
-    "returnability_fraction_left",
-    "road_wheel_rise_time_s",
-    "road_wheel_overshoot_pct",
-    "road_wheel_steady_state_error_pct",
-    "road_wheel_tracking_overshoot_pct",
-    "motor_angle_per_steering_angle",
-    "road_wheel_per_steering_angle",
-    // a run with injected faults that ends in one (runner)
-    "fault_t_s",
-    "fault_after_injection_ticks",
-];
-
-/// Computes the metrics. `release` is the hands-off time of a release
-/// profile; `settle` skips the first `settle` seconds (start-up).
-pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metrics {
+/// [`compute`] with the feel window given: `steady` (`None`: after
+/// `settle`, as for an input without cycles). `release` is the hands-off
+/// time of a release profile; `dt` the tick period.
+pub fn compute_over(
+    recs: &[TickRecord],
+    steady: Option<SteadyCycles>,
+    release: Option<f64>,
+    settle: f64,
+    dt: f64,
+) -> Metrics {
     let mut m = Metrics::new();
     let recs: Vec<&TickRecord> = recs.iter().filter(|r| r.t >= settle).collect();
     if recs.len() < 3 {
@@ -217,15 +568,11 @@ pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metric
     // through memory) gathers the columns and the sums; each sum adds its
     // terms in record order, as separate passes would
     let n = recs.len();
-    let (mut tq, mut ay, mut ang) = (
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-    );
+    let mut ang = Vec::with_capacity(n);
+    let mut ay = Vec::with_capacity(n);
     let mut sq = [0.0f64; 8];
     let (mut saturated, mut faulted, mut has_eps) = (0usize, 0usize, false);
     for r in &recs {
-        tq.push(r.hand_torque);
         ay.push(r.road.lateral_acceleration);
         ang.push(r.steering_angle.to_degrees());
         let c = &r.control;
@@ -248,7 +595,6 @@ pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metric
     }
     // `rms` over the same values: the count as f64 is exact
     let rms_of = |s: f64| (s / n as f64).sqrt();
-    feel_metrics(&mut m, &SBW_NAMES, &tq, &ay, &ang);
     m.insert(
         "peak_lateral_acc_g",
         ay.iter().fold(0.0f64, |a, b| a.max(b.abs())) / G,
@@ -274,28 +620,58 @@ pub fn compute(recs: &[TickRecord], release: Option<f64>, settle: f64) -> Metric
     }
     m.insert("wheel_sync_saturated_fraction", saturated as f64 / n as f64);
     m.insert("fault_ticks", faulted as f64);
+
+    // the feel window: the steady cycles, else the same records
+    let feel: Vec<&TickRecord> = match steady {
+        Some(sc) => {
+            m.insert("steady_cycles", sc.cycles as f64);
+            m.insert("steady_from_s", sc.from_s);
+            m.insert("steady_to_s", sc.to_s);
+            recs.iter()
+                .copied()
+                .filter(|r| sc.contains(r.t, dt))
+                .collect()
+        }
+        None => recs.clone(),
+    };
+    let frequency_hz = steady.map(|s| s.frequency_hz);
+    let col = |f: fn(&TickRecord) -> f64| feel.iter().map(|r| f(r)).collect::<Vec<f64>>();
+    let t = col(|r| r.t);
+    let ang = col(|r| r.steering_angle.to_degrees());
+    let tq = col(|r| r.hand_torque);
+    let ay = col(|r| r.road.lateral_acceleration);
+    let yaw = col(|r| r.road.yaw_rate);
+    let sbw = Signals {
+        t: &t,
+        tq: &tq,
+        ay: &ay,
+        ang: &ang,
+        yaw: Some(&yaw),
+    };
+    feel_metrics(&mut m, SBW_NAMES, &sbw, frequency_hz);
     if has_eps {
-        let etq: Vec<f64> = recs.iter().map(|r| r.eps.driver_torque).collect();
-        let eay: Vec<f64> = recs.iter().map(|r| r.eps.lateral_acceleration).collect();
-        feel_metrics(&mut m, &EPS_NAMES, &etq, &eay, &ang);
+        let etq = col(|r| r.eps.driver_torque);
+        let eay = col(|r| r.eps.lateral_acceleration);
+        // the EPS model reports no yaw rate: no yaw metrics for it
+        let eps = Signals {
+            t: &t,
+            tq: &etq,
+            ay: &eay,
+            ang: &ang,
+            yaw: None,
+        };
+        feel_metrics(&mut m, EPS_NAMES, &eps, frequency_hz);
         m.insert(
             "rms_error_vs_eps_nm",
-            rms(recs.iter().map(|r| r.hand_torque - r.eps.driver_torque)),
+            rms(feel.iter().map(|r| r.hand_torque - r.eps.driver_torque)),
         );
-        let pairs: [(&str, &str, &str); 3] = [
-            ("sbw_over_eps_rms", "rms_torque_nm", "eps_rms_torque_nm"),
-            (
-                "gradient_sbw_minus_eps_nm_per_g",
-                "torque_gradient_0g_nm_per_g",
-                "eps_torque_gradient_0g_nm_per_g",
-            ),
-            (
-                "hysteresis_sbw_minus_eps_deg",
-                "angle_hysteresis_deg",
-                "eps_angle_hysteresis_deg",
-            ),
+        let pairs: [(&str, Feel); 3] = [
+            ("sbw_over_eps_rms", Feel::RmsTorque),
+            ("gradient_sbw_minus_eps_nm_per_g", Feel::TorqueGradient0g),
+            ("hysteresis_sbw_minus_eps_deg", Feel::AngleHysteresis),
         ];
-        for (i, (name, a, b)) in pairs.iter().enumerate() {
+        for (i, (name, f)) in pairs.iter().enumerate() {
+            let (a, b) = (SBW_NAMES[*f as usize], EPS_NAMES[*f as usize]);
             if let (Some(x), Some(y)) = (m.get(a).copied(), m.get(b).copied()) {
                 m.insert(name, if i == 0 { x / y } else { x - y });
             }
@@ -343,48 +719,4 @@ pub fn step_response(t: &[f64], y: &[f64], target: f64, t0: f64) -> Option<(f64,
     let peak = norm.iter().fold(f64::MIN, |a, b| a.max(*b));
     let last = *norm.last()?;
     Some((rise, (peak - 1.0).max(0.0) * 100.0, (1.0 - last) * 100.0))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn crossings_and_slope_on_known_signals() {
-        // y = sin(t), x = t: zero crossings at k pi
-        let t: Vec<f64> = (0..10_000).map(|i| i as f64 * 1e-3).collect();
-        let y: Vec<f64> = t.iter().map(|v| libm::sin(*v)).collect();
-        let c = crossings(&y, &t, 0.1);
-        assert_eq!(c.len(), 3);
-        for (k, v) in c.iter().enumerate() {
-            assert!((v - (k + 1) as f64 * core::f64::consts::PI).abs() < 1e-6);
-        }
-        let s = slope(
-            &t,
-            &t.iter().map(|v| 3.0 * v + 1.0).collect::<Vec<_>>(),
-            |_| true,
-        );
-        assert!((s.unwrap() - 3.0).abs() < 1e-9);
-        // an ellipse y = sin, x = sin(t + phi): x at y = 0 is +/- sin(phi)
-        let phi = 0.3f64;
-        let x: Vec<f64> = t.iter().map(|v| libm::sin(v + phi)).collect();
-        let c = crossings(&y, &x, 0.1);
-        assert!(c.iter().all(|v| (v.abs() - libm::sin(phi)).abs() < 1e-5));
-    }
-
-    #[test]
-    fn step_response_of_a_first_order_lag() {
-        // 1 - exp(-t/tau): rise 10-90 % = tau ln 9, no overshoot; after
-        // 10 tau the residual is exp(-10) = 0.0045 %
-        let tau = 0.1;
-        let t: Vec<f64> = (0..=10_000).map(|i| i as f64 * 1e-4).collect();
-        let y: Vec<f64> = t
-            .iter()
-            .map(|v| 2.0 * (1.0 - libm::exp(-v / tau)))
-            .collect();
-        let (rise, os, ess) = step_response(&t, &y, 2.0, 0.0).unwrap();
-        assert!((rise - tau * libm::log(9.0)).abs() < 2e-4);
-        assert_eq!(os, 0.0);
-        assert!(ess.abs() < 0.01);
-    }
 }

@@ -191,7 +191,7 @@ pub fn run_logged(
         }
         Err(e) => return Err(sim_err(e)),
     };
-    let mut metrics = metrics::compute(&records, spec.input.release_time(), 0.2);
+    let mut metrics = metrics::compute(&records, &spec.input, 0.2);
     if let Some(f) = fault {
         let first = spec
             .inject
