@@ -290,7 +290,10 @@ const CASES: [Weave; 3] = [
         r: 0.05,
         phi_r: 0.05,
     },
-    // no hysteresis at all, a lagging vehicle
+    // no hysteresis at all, a lagging vehicle; its steady window starts
+    // at a_y = a sin(-0.5) = -0.086 g, inside the -0.1 g windows, so a
+    // passage is cut at the window's ends and must be joined round (the
+    // two halves fitted apart gave 17.93 against 18.28 Nm/g)
     Weave {
         a_deg: 15.0,
         ay_g: 0.18,
@@ -408,4 +411,21 @@ fn one_line_through_both_branches_takes_the_loop_offset_for_slope() {
     );
 }
 
-
+#[test]
+fn a_sine_too_short_for_a_steady_cycle_is_read_after_settle_without_harmonics() {
+    // 4 s of the 0.2 Hz weave hold no cycle after the first: the feel
+    // window falls back to t >= 0.2 s, and there is no input frequency to
+    // read lags at
+    let recs: Vec<TickRecord> = CASES[0]
+        .records()
+        .into_iter()
+        .filter(|r| r.t <= 4.0)
+        .collect();
+    let m = compute(&recs, &sine(T0, F, 0.5), 0.2);
+    let whole = compute_over(&recs, None, None, 0.2, DT);
+    assert_eq!(m, whole);
+    for name in ["steady_cycles", "lateral_acc_lag_s", "yaw_rate_gain_per_s"] {
+        assert!(!m.contains_key(name), "{name}");
+    }
+    assert!(m.contains_key("torque_gradient_0g_nm_per_g"));
+}
