@@ -119,8 +119,10 @@ fn steady_cycles_are_whole_cycles_after_the_first_and_after_the_fade() {
 /// A synthetic weave with closed-form metrics. Angle, lateral acceleration
 /// and torque are ellipses in each other's planes:
 /// `delta = A sin(th)` (deg), `a_y = a sin(th - phi)` (g),
-/// `T = s A sin(th) + h cos(th)` (Nm), `r = R sin(th - phi_r)` (rad/s),
-/// `th = w (t - t0)`, plus a start-up torque pulse in the first cycle.
+/// `T = T0 + s A sin(th) + h cos(th)` (Nm), `r = R sin(th - phi_r)`
+/// (rad/s), `th = w (t - t0)`, plus a start-up torque pulse in the first
+/// cycle. The torque offset `T0` (`offset`, smaller than every half-width
+/// of the loop) checks that the widths and values at zero do not take it.
 #[derive(Debug, Clone, Copy)]
 struct Weave {
     a_deg: f64,
@@ -128,6 +130,7 @@ struct Weave {
     phi: f64,
     s: f64,
     h: f64,
+    offset: f64,
     r: f64,
     phi_r: f64,
 }
@@ -152,7 +155,8 @@ impl Weave {
                 };
                 if t >= T0 {
                     let delta = self.a_deg * libm::sin(th);
-                    let mut tq = self.s * self.a_deg * libm::sin(th) + self.h * libm::cos(th);
+                    let mut tq =
+                        self.offset + self.s * self.a_deg * libm::sin(th) + self.h * libm::cos(th);
                     if t < T0 + 1.0 / F {
                         let p = libm::sin(PI * (t - T0) * F);
                         tq += PULSE * p * p;
@@ -180,6 +184,7 @@ impl Weave {
             phi,
             s,
             h,
+            offset: t0,
             r,
             phi_r,
         } = *self;
@@ -210,48 +215,46 @@ impl Weave {
                 + hh * (sc * (psi1 / 2.0 + libm::sin(2.0 * psi1) / 4.0)
                     - ss * libm::sin(psi1) * libm::sin(psi1) / 2.0));
         let sens = 100.0 * a / (a_ang * sc);
+        // where u sin(x) + v cos(x) = -T0: x = -b - asin(T0 / R) and
+        // x = pi - b + asin(T0 / R), R = sqrt(u^2 + v^2), b = atan2(v, u);
+        // the mean |sin x| over the two
+        let zero = |u: f64, v: f64| {
+            let (rr, b) = (libm::sqrt(u * u + v * v), libm::atan2(v, u));
+            let e = libm::asin(t0 / rr);
+            0.5 * (libm::sin(-b - e).abs() + libm::sin(PI - b + e).abs())
+        };
+        // T at a_y = +/-0.1 g: T0 + (+/-K 0.1/a) +/- H cos(psi1)
+        let c1 = hh * libm::cos(psi1);
+        let at_0p1g = 0.25
+            * [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)]
+                .iter()
+                .map(|(side, branch)| (t0 + side * k * 0.1 / a + branch * c1).abs())
+                .sum::<f64>();
+        let r_t = libm::sqrt(s * s * a_ang * a_ang + h * h);
         vec![
-            // the ellipse T = sA sin + h cos over whole cycles
-            (
-                "peak_torque_nm",
-                libm::sqrt(s * s * a_ang * a_ang + h * h),
-                1e-5,
-            ),
-            (
-                "rms_torque_nm",
-                libm::sqrt((s * s * a_ang * a_ang + h * h) / 2.0),
-                1e-9,
-            ),
+            // the ellipse T = T0 + sA sin + h cos over whole cycles
+            ("peak_torque_nm", t0.abs() + r_t, 1e-5),
+            ("rms_torque_nm", libm::sqrt(t0 * t0 + r_t * r_t / 2.0), 1e-9),
             ("torque_angle_slope_nm_per_deg", s, 1e-9),
             // T against delta: local slope s at 0 deg on both branches
             ("torsional_stiffness_0deg_nm_per_deg", s, 5e-3),
-            // T at delta = 0 (th = 0, pi): +/- h; width 2h
+            // T at delta = 0 (th = 0, pi): T0 +/- h, mean |.| = h; width 2h
             ("torque_hysteresis_0deg_nm", 2.0 * h, 1e-5),
-            // delta at T = 0: |sin th| = h / sqrt(h^2 + (sA)^2)
+            // delta = A sin(th) where sA sin(th) + h cos(th) = -T0
             (
                 "angle_hysteresis_deg",
-                2.0 * a_ang * h / libm::sqrt(h * h + s * s * a_ang * a_ang),
+                2.0 * a_ang * zero(s * a_ang, h),
                 1e-5,
             ),
             // T against a_y: the branch mean's slope is K / a everywhere
             ("torque_gradient_0g_nm_per_g", k / a, 5e-3),
             ("torque_gradient_0p1g_nm_per_g", k / a, 5e-3),
-            // T at a_y = 0 (psi = 0, pi): +/- H
+            // T at a_y = 0 (psi = 0, pi): T0 +/- H, mean |.| = |H|
             ("torque_at_0g_nm", hh.abs(), 1e-5),
-            // T at |a_y| = 0.1 g: K 0.1/a +/- H cos(psi1) on the two
-            // branches; the mean of their magnitudes
-            (
-                "torque_at_0p1g_nm",
-                0.5 * ((k * 0.1 / a + hh * libm::cos(psi1)).abs()
-                    + (k * 0.1 / a - hh * libm::cos(psi1)).abs()),
-                1e-5,
-            ),
-            // a_y at T = 0: |sin psi| = |H| / sqrt(K^2 + H^2)
-            (
-                "torque_deadband_g",
-                2.0 * a * hh.abs() / libm::sqrt(k * k + hh * hh),
-                1e-5,
-            ),
+            // the mean |T| of the four crossings of |a_y| = 0.1 g
+            ("torque_at_0p1g_nm", at_0p1g, 1e-5),
+            // a_y = a sin(psi) where K sin(psi) + H cos(psi) = -T0
+            ("torque_deadband_g", 2.0 * a * zero(k, hh), 1e-5),
             // delta against a_y: the branch mean's slope is A cos(phi) / a
             // everywhere, so the least sensitivity is the same and the
             // ratio 1
@@ -260,7 +263,9 @@ impl Weave {
             ("sensitivity_ratio", 1.0, 1e-2),
             // delta at a_y = 0 (psi = 0, pi): A sin(phi)
             ("steering_hysteresis_deg", 2.0 * a_ang * ss, 1e-5),
-            // W from psi = 0 to asin(0.1 / a), by hand above
+            // W from psi = 0 to asin(0.1 / a), by hand above (T0 adds
+            // T0 x the angle swept on a passage out to +0.1 g and takes it
+            // off on one out to -0.1 g: nothing to the mean)
             ("work_sensitivity_g2_per_100j", 100.0 * 0.01 / work, 1e-4),
             ("lateral_acc_lag_s", phi / w, 1e-9),
             ("yaw_rate_lag_s", phi_r / w, 1e-9),
@@ -277,6 +282,7 @@ const CASES: [Weave; 3] = [
         phi: 0.3,
         s: 0.2,
         h: 0.4,
+        offset: 0.1,
         r: 0.035,
         phi_r: 0.2,
     },
@@ -287,6 +293,7 @@ const CASES: [Weave; 3] = [
         phi: 0.1,
         s: 0.15,
         h: 0.8,
+        offset: -0.2,
         r: 0.05,
         phi_r: 0.05,
     },
@@ -300,6 +307,7 @@ const CASES: [Weave; 3] = [
         phi: 0.5,
         s: 0.25,
         h: 0.0,
+        offset: 0.0,
         r: 0.03,
         phi_r: 0.35,
     },
@@ -351,10 +359,11 @@ fn the_start_up_transient_biases_the_metrics_unless_the_window_is_steady_cycles(
     // Nm/g on 10.9 (asserted within a factor of two of that), where the
     // steady cycles give the closed form within 5e-3 relative (0.05 Nm/g);
     // and its RMS torque takes the pulse in: mean P^2 = 3 B^2 / 8 = 1.5
-    // and 2 mean(P T) = -B h / 2 = -0.4 Nm^2 over the first of 3.16 cycles,
-    // and the 0.3 s before the start at zero: 2.96 x 15.5 / 15.8 + 1.1 x
-    // 5 / 15.8 = 3.25 Nm^2, an RMS of 1.80 against 1.72 Nm: about +0.08 Nm
-    // (asserted within a factor of two).
+    // and 2 mean(P T) = 2 B (T0 / 2 - h / 4) = -0.2 Nm^2 over the first of
+    // 3.16 cycles, and the 0.3 s before the start at zero: 2.97 x 15.5 /
+    // 15.8 + 1.3 x 5 / 15.8 = 3.33 Nm^2, an RMS of 1.82 against 1.72 Nm:
+    // about +0.1 Nm (asserted within a factor of two: 0.04 to 0.16 was
+    // written for the case without the offset, +0.08, and still holds).
     let case = CASES[0];
     let recs = case.records();
     let steady = compute(&recs, &sine(T0, F, 0.5), 0.2);
