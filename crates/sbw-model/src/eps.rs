@@ -16,18 +16,36 @@
 //! tau_driver = tau_tb + J_sw a_sw + B_sw w_sw
 //! ```
 //!
+//! Two optional additions, both off in the shipped presets (so every
+//! preset steps bit for bit as before them):
+//!
+//! - the dead band may grow with speed (`assist_deadband_speed_rise`,
+//!   `d`): `tau_0(V) = tau_0 + d (V/V_ref) / (1 + V/V_ref)`, so a highway
+//!   on-centre feel gets little assist below 1-2 Nm;
+//! - LuGre friction at the column (`[eps.friction]`, the column's, the
+//!   pinion's and the rack's lumped at the pinion, Nm): `- F` in the column
+//!   equation, with `F` from [`crate::friction`] for the column rate at the
+//!   start of each sub-step, held over it.
+//!
+//! Hands off ([`EpsReference::let_go`]): from then on the driver's angle is
+//! not prescribed, the driver's torque is 0 and the steering wheel is a
+//! body of its own, `J_sw a_sw = -tau_tb - B_sw w_sw`; the state grows by
+//! `[th_sw, w_sw]` and the wheel returns by itself.
+//!
 //! The boost curve is nonlinear, so this model is integrated with
 //! fourth-order Runge-Kutta on sub-steps of at most 0.5 ms, with the
 //! driver's angle moving linearly inside a period (tested against a
 //! fine-step reference).
 
 use crate::{
+    friction::{LuGreParams, LuGreState, ROTARY_BOUNDS},
+    friction_fields,
     params::Bound,
     tire::{self, TireParams},
     vehicle::VehicleParams,
     ParamError, StepError,
 };
-use nalgebra::Vector4;
+use nalgebra::{SVector, Vector4};
 
 /// Parameters of the EPS reference model.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,13 +79,23 @@ pub struct EpsParams {
     pub assist_deadband: f64,
     /// Largest assist torque at the column T_max, Nm.
     pub assist_limit: f64,
+    /// Growth d of the assist dead band with speed, Nm: the dead band is
+    /// `tau_0 + d (V/V_ref) / (1 + V/V_ref)` (`d` at infinite speed, `d/2`
+    /// at `V_ref`). 0 (the default): the dead band is `tau_0` at every
+    /// speed.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub assist_deadband_speed_rise: f64,
+    /// Friction of the column, the pinion and the rack lumped at the
+    /// pinion (`[eps.friction]`), Nm and rad/s of the column. Absent: none.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub friction: LuGreParams,
 }
 
 impl EpsParams {
     /// Plausibility ranges, in field order, for a column EPS of a
     /// passenger car (the presets: the values of `configs/presets/*.toml`
     /// `[eps]`, the same in all three).
-    pub const BOUNDS: [Bound; 11] = [
+    pub const BOUNDS: [Bound; 12] = [
         // As the SBW ratio (`crate::params::STEERING_RATIO`).
         Bound::new(
             "eps.steering_ratio",
@@ -98,7 +126,24 @@ impl EpsParams {
         // 0 to 1000 Nm at the column: 10 times a column EPS's 60-100 Nm
         // (the presets: 60).
         Bound::new("eps.assist_limit", 0.0, 1000.0),
+        // 0 (a dead band independent of speed) to 10 Nm, as the dead band
+        // itself; 1-2 Nm makes the highway on-centre feel of a production
+        // boost curve.
+        Bound::new("eps.assist_deadband_speed_rise", 0.0, 10.0),
     ];
+
+    /// Every plausibility range, the column friction's
+    /// (`eps.friction.*`, [`ROTARY_BOUNDS`]) included.
+    pub fn bounds() -> impl Iterator<Item = Bound> {
+        let names = friction_fields!("eps.friction");
+        Self::BOUNDS.into_iter().chain(
+            names
+                .all()
+                .into_iter()
+                .zip(ROTARY_BOUNDS)
+                .map(|(field, b)| Bound { field, ..b }),
+        )
+    }
 
     /// Checks every field against [`EpsParams::BOUNDS`], naming it as
     /// `eps.<field>`.
@@ -115,11 +160,20 @@ impl EpsParams {
             self.assist_speed_ref_kmh,
             self.assist_deadband,
             self.assist_limit,
+            self.assist_deadband_speed_rise,
         ];
         for (b, v) in Self::BOUNDS.iter().zip(v) {
             b.check(v)?;
         }
-        Ok(())
+        self.friction
+            .validate(&friction_fields!("eps.friction"), &ROTARY_BOUNDS)
+    }
+
+    /// The assist dead band at speed `v` (m/s), Nm:
+    /// `tau_0 + d (V/V_ref) / (1 + V/V_ref)`.
+    pub fn assist_deadband_at(&self, v: f64) -> f64 {
+        let r = v * 3.6 / self.assist_speed_ref_kmh;
+        self.assist_deadband + self.assist_deadband_speed_rise * (r / (1.0 + r))
     }
 
     /// Assist gain K(V) at speed `v` (m/s).
@@ -141,8 +195,10 @@ impl EpsParams {
     pub fn assist_torque(&self, torsion_bar_torque: f64, v: f64) -> f64 {
         let s = |u: f64| u / libm::sqrt(1.0 + u * u);
         let tau = torsion_bar_torque;
-        let excess = if self.assist_deadband > 0.0 {
-            tau - self.assist_deadband * s(tau / self.assist_deadband)
+        // with no speed rise this is `assist_deadband` exactly (x + 0 = x)
+        let deadband = self.assist_deadband_at(v);
+        let excess = if deadband > 0.0 {
+            tau - deadband * s(tau / deadband)
         } else {
             tau
         };
@@ -184,6 +240,15 @@ pub struct EpsOutputs {
     pub aligning_torque: f64,
     /// Lateral acceleration, m/s^2.
     pub lateral_acceleration: f64,
+    /// Steering-wheel angle, rad: the driver's (prescribed), or hands off
+    /// the model's own.
+    pub wheel_angle: f64,
+    /// Steering-wheel rate, rad/s (as `wheel_angle`).
+    pub wheel_rate: f64,
+    /// Column friction held over the last sub-step, Nm (0 without).
+    pub friction_torque: f64,
+    /// Whether the driver has let go ([`EpsReference::let_go`]).
+    pub hands_off: bool,
 }
 
 /// Sub-step length bound for the RK4 integration, s.
@@ -205,6 +270,13 @@ pub struct EpsReference {
     c_align: f64,
     x: Vector4<f64>,
     last: EpsOutputs,
+    /// The column friction's bristle state.
+    bristle: LuGreState,
+    /// Hands off: the steering wheel's `[angle, rate]`, a state of the
+    /// model; `None` while the driver's angle is prescribed.
+    wheel: Option<[f64; 2]>,
+    /// The friction held over the last sub-step, Nm.
+    friction_torque: f64,
 }
 
 impl EpsReference {
@@ -222,6 +294,11 @@ impl EpsReference {
         op.validate()?;
         ParamError::range("period", dt, 1e-6, 0.1)?;
         let substeps = libm::ceil(dt / MAX_SUBSTEP) as u32;
+        p.friction.check_coupling(
+            &friction_fields!("eps.friction"),
+            p.column_inertia,
+            dt / substeps.max(1) as f64,
+        )?;
         Ok(EpsReference {
             p,
             vehicle,
@@ -234,7 +311,29 @@ impl EpsReference {
             c_align: vehicle.c_f * tire.total_trail() * op.mu,
             x: Vector4::zeros(),
             last: EpsOutputs::default(),
+            bristle: LuGreState::default(),
+            wheel: None,
+            friction_torque: 0.0,
         })
+    }
+
+    /// The driver lets go with the wheel at `angle` (rad) turning at
+    /// `rate` (rad/s): from the next step on the wheel is a state of the
+    /// model, the driver's torque is 0 and [`EpsReference::step_hands_off`]
+    /// steps it. The angle and rate are those the last prescribed step
+    /// ended with, for a continuous hand-over.
+    pub fn let_go(&mut self, angle: f64, rate: f64) {
+        self.wheel = Some([angle, rate]);
+    }
+
+    /// Whether the driver has let go.
+    pub fn hands_off(&self) -> bool {
+        self.wheel.is_some()
+    }
+
+    /// The column friction's bristle state.
+    pub fn friction_state(&self) -> LuGreState {
+        self.bristle
     }
 
     /// Raw state `[column angle, column rate, r, beta]`.
@@ -248,14 +347,16 @@ impl EpsReference {
     }
 
     /// Derivative of the state for a driver wheel angle and rate.
-    fn derivative(&self, x: &Vector4<f64>, th_sw: f64, w_sw: f64) -> Vector4<f64> {
+    fn derivative(&self, x: &Vector4<f64>, th_sw: f64, w_sw: f64, friction: f64) -> Vector4<f64> {
         let p = &self.p;
         let tb = p.torsion_bar_stiffness * (th_sw - x[0]) + p.torsion_bar_damping * (w_sw - x[1]);
         let ta = p.assist_torque(tb, self.speed);
         let delta = x[0] / p.steering_ratio;
         let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
         let sat = self.c_align * alpha;
-        let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio) / p.column_inertia;
+        // `- friction` is `- 0.0` without friction: the same bits
+        let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio - friction)
+            / p.column_inertia;
         let a = &self.vm.a;
         let b = &self.vm.b;
         Vector4::new(
@@ -264,6 +365,28 @@ impl EpsReference {
             a[(0, 0)] * x[2] + a[(0, 1)] * x[3] + b[0] * delta,
             a[(1, 0)] * x[2] + a[(1, 1)] * x[3] + b[1] * delta,
         )
+    }
+
+    /// Derivative of the hands-off state `[column angle, column rate, r,
+    /// beta, wheel angle, wheel rate]` (driver's torque 0).
+    fn derivative_hands_off(&self, x: &SVector<f64, 6>, friction: f64) -> SVector<f64, 6> {
+        let p = &self.p;
+        let c = Vector4::new(x[0], x[1], x[2], x[3]);
+        let d = self.derivative(&c, x[4], x[5], friction);
+        let tb = p.torsion_bar_stiffness * (x[4] - x[0]) + p.torsion_bar_damping * (x[5] - x[1]);
+        let wheel_acc = (-tb - p.wheel_damping * x[5]) / p.wheel_inertia;
+        SVector::<f64, 6>::from([d[0], d[1], d[2], d[3], x[5], wheel_acc])
+    }
+
+    /// The column friction for the sub-step that starts at column rate
+    /// `w_c`, advancing the bristle copy `b` (0 and untouched without
+    /// friction).
+    fn column_friction(&self, b: &mut LuGreState, w_c: f64, h: f64) -> f64 {
+        if self.p.friction.is_active() {
+            b.step(&self.p.friction, w_c, h)
+        } else {
+            0.0
+        }
     }
 
     fn outputs(&self, th_sw: f64, m: &WheelMotion) -> EpsOutputs {
@@ -287,6 +410,10 @@ impl EpsReference {
             lateral_acceleration: self
                 .vehicle
                 .lateral_acceleration(self.speed, x[2], x[3], delta),
+            wheel_angle: th_sw,
+            wheel_rate: m.rate,
+            friction_torque: self.friction_torque,
+            hands_off: self.wheel.is_some(),
         }
     }
 
@@ -297,36 +424,119 @@ impl EpsReference {
 
     /// Advances one period from driver motion `m` (the angle moves at
     /// `m.rate` through the period). Returns the outputs at the end.
+    ///
+    /// Hands off ([`EpsReference::let_go`]) the motion is ignored and the
+    /// step is [`EpsReference::step_hands_off`]'s.
     pub fn step(&mut self, m: WheelMotion) -> Result<EpsOutputs, StepError> {
+        if self.wheel.is_some() {
+            return self.step_hands_off();
+        }
         if !(m.angle.is_finite() && m.rate.is_finite() && m.acceleration.is_finite()) {
             return Err(StepError::NonFiniteInput);
         }
         let h = self.dt / self.substeps as f64;
         let mut x = self.x;
+        let mut bristle = self.bristle;
+        let mut friction = 0.0;
         for k in 0..self.substeps {
             let t0 = k as f64 * h;
+            friction = self.column_friction(&mut bristle, x[1], h);
             // The derivative closure sees the angle at the start of the sub-step
             // plus the rate times the RK4 stage offset: evaluate stages explicitly.
             let th0 = m.angle + m.rate * t0;
-            let k1 = self.derivative(&x, th0, m.rate);
-            let k2 = self.derivative(&(x + k1 * (h / 2.0)), th0 + m.rate * h / 2.0, m.rate);
-            let k3 = self.derivative(&(x + k2 * (h / 2.0)), th0 + m.rate * h / 2.0, m.rate);
-            let k4 = self.derivative(&(x + k3 * h), th0 + m.rate * h, m.rate);
+            let k1 = self.derivative(&x, th0, m.rate, friction);
+            let k2 = self.derivative(
+                &(x + k1 * (h / 2.0)),
+                th0 + m.rate * h / 2.0,
+                m.rate,
+                friction,
+            );
+            let k3 = self.derivative(
+                &(x + k2 * (h / 2.0)),
+                th0 + m.rate * h / 2.0,
+                m.rate,
+                friction,
+            );
+            let k4 = self.derivative(&(x + k3 * h), th0 + m.rate * h, m.rate, friction);
             x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
         }
-        if !x
+        if !(x
             .iter()
             .all(|s| s.is_finite() && s.abs() < crate::motor::STATE_BOUND)
+            && bristle.z.is_finite())
         {
             return Err(StepError::Diverged);
         }
         self.x = x;
+        self.bristle = bristle;
+        self.friction_torque = friction;
         let end = WheelMotion {
             angle: m.angle + m.rate * self.dt,
             ..m
         };
         self.last = self.outputs(end.angle, &end);
         Ok(self.last)
+    }
+
+    /// Advances one period hands off: the driver's torque is 0 and the
+    /// steering wheel `[angle, rate]` is integrated with the rest (RK4 on
+    /// the same sub-steps). Before [`EpsReference::let_go`] it lets go
+    /// with the wheel where the last step left it.
+    pub fn step_hands_off(&mut self) -> Result<EpsOutputs, StepError> {
+        let [th, w] = self
+            .wheel
+            .unwrap_or([self.last.wheel_angle, self.last.wheel_rate]);
+        let h = self.dt / self.substeps as f64;
+        let mut x = SVector::<f64, 6>::from([self.x[0], self.x[1], self.x[2], self.x[3], th, w]);
+        let mut bristle = self.bristle;
+        let mut friction = 0.0;
+        for _ in 0..self.substeps {
+            friction = self.column_friction(&mut bristle, x[1], h);
+            x = crate::linear::rk4_step(&x, h, |s| self.derivative_hands_off(s, friction));
+        }
+        if !(x
+            .iter()
+            .all(|s| s.is_finite() && s.abs() < crate::motor::STATE_BOUND)
+            && bristle.z.is_finite())
+        {
+            return Err(StepError::Diverged);
+        }
+        self.x = Vector4::new(x[0], x[1], x[2], x[3]);
+        self.wheel = Some([x[4], x[5]]);
+        self.bristle = bristle;
+        self.friction_torque = friction;
+        let m = WheelMotion {
+            angle: x[4],
+            rate: x[5],
+            acceleration: 0.0,
+        };
+        let mut out = self.outputs(x[4], &m);
+        // nobody holds the wheel
+        out.driver_torque = 0.0;
+        self.last = out;
+        Ok(out)
+    }
+
+    /// Small-signal hands-off model with assist gain `k` and no friction:
+    /// state `[column angle, column rate, r, beta, wheel angle, wheel
+    /// rate]`, no input (the driver's torque is 0).
+    pub fn linearized_hands_off(&self, k: f64) -> crate::StateSpace<6, 1> {
+        let p = &self.p;
+        let held = self.linearized_with_assist(k);
+        let mut a = nalgebra::SMatrix::<f64, 6, 6>::zeros();
+        a.fixed_view_mut::<4, 4>(0, 0).copy_from(&held.a);
+        // the wheel angle and rate were the held model's inputs
+        a.fixed_view_mut::<4, 2>(0, 4).copy_from(&held.b);
+        a[(4, 5)] = 1.0;
+        let (ktb, ctb, j) = (p.torsion_bar_stiffness, p.torsion_bar_damping, p.wheel_inertia);
+        a[(5, 0)] = ktb / j;
+        a[(5, 1)] = ctb / j;
+        a[(5, 4)] = -ktb / j;
+        a[(5, 5)] = (-ctb - p.wheel_damping) / j;
+        crate::StateSpace {
+            a,
+            b: nalgebra::SMatrix::<f64, 6, 1>::zeros(),
+        }
     }
 
     /// Small-signal model with the assist at its asymptotic gain `K(V)`

@@ -7,7 +7,8 @@
 //! ([`front_axle`]), the linear single-track vehicle ([`vehicle`]), the
 //! self-aligning torque ([`tire`]), the road-wheel plant that couples the three
 //! ([`plant`]), and a column-type electric power steering reference
-//! ([`eps`]). Parameters live in [`params`]; exact zero-order-hold
+//! ([`eps`]), with LuGre friction ([`friction`]) for the steering
+//! wheel, the rack and the EPS column. Parameters live in [`params`]; exact zero-order-hold
 //! discretization in [`linear`].
 //!
 //! What it must never do: allocate (the crate never links the `alloc` crate, so code
@@ -24,6 +25,7 @@ extern crate std;
 
 pub mod eps;
 mod error;
+pub mod friction;
 pub mod front_axle;
 pub mod linear;
 pub mod motor;

@@ -16,7 +16,13 @@
 //! sign and its (1) uses the "lumped torque stiffness" as torque constant;
 //! see `docs/model.md`.
 
-use crate::{linear::StateSpace, params::Bound, ParamError, StepError};
+use crate::{
+    friction::{LuGreParams, LuGreState, ROTARY_BOUNDS},
+    friction_fields,
+    linear::StateSpace,
+    params::Bound,
+    ParamError, StepError,
+};
 use nalgebra::{Matrix3, Matrix3x2, SVector, Vector2, Vector3};
 
 /// Parameters of a DC motor with its rigidly attached load, referred to the
@@ -244,13 +250,21 @@ pub const HAND_TORQUE_LIMIT: f64 = 200.0;
 pub const STATE_BOUND: f64 = 1.0e12;
 
 /// Discrete steering-wheel motor (the driver's wheel and its feedback motor
-/// as one rigid body), stepped by exact ZOH at a fixed period.
+/// as one rigid body), stepped by exact ZOH at a fixed period, with
+/// optional LuGre friction on the wheel's shaft ([`crate::friction`]): the
+/// friction for the wheel's rate at the start of a period, averaged over
+/// the period with the exact bristle update, is held as a torque against
+/// the hand torque over that period.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SteeringWheel {
     params: DcMotorParams,
     ss: StateSpace<3, 2>,
     disc: crate::linear::Discrete<3, 2>,
     x: Vector3<f64>,
+    friction: LuGreParams,
+    bristle: LuGreState,
+    dt: f64,
+    friction_torque: f64,
 }
 
 /// Snapshot of the steering-wheel motor state.
@@ -265,8 +279,20 @@ pub struct MotorState {
 }
 
 impl SteeringWheel {
-    /// Builds the stepper at period `dt`; validates the parameters.
+    /// Builds the stepper at period `dt`; validates the parameters. No
+    /// friction.
     pub fn new(params: DcMotorParams, dt: f64) -> Result<Self, ParamError> {
+        Self::with_friction(params, LuGreParams::NONE, dt)
+    }
+
+    /// Builds the stepper at period `dt` with `friction` on the wheel's
+    /// shaft (validated as `friction.steering_wheel`, its coupling at this
+    /// period and inertia checked by [`LuGreParams::check_coupling`]).
+    pub fn with_friction(
+        params: DcMotorParams,
+        friction: LuGreParams,
+        dt: f64,
+    ) -> Result<Self, ParamError> {
         let names = motor_fields!("steering_wheel");
         params.validate(&names)?;
         ParamError::positive("period", dt)?;
@@ -274,12 +300,40 @@ impl SteeringWheel {
         // a valid period and a model that does not discretize: a parameter
         // so extreme (1e308, 1e-30) that the model overflows; it is named
         let disc = ss.discretize(dt).map_err(|_| params.most_extreme(&names))?;
+        let fnames = friction_fields!("friction.steering_wheel");
+        friction.validate(&fnames, &ROTARY_BOUNDS)?;
+        friction.check_coupling(&fnames, params.inertia, dt)?;
         Ok(SteeringWheel {
             params,
             ss,
             disc,
             x: Vector3::zeros(),
+            friction,
+            bristle: LuGreState::default(),
+            dt,
+            friction_torque: 0.0,
         })
+    }
+
+    /// The friction in use ([`LuGreParams::NONE`] without).
+    pub fn friction(&self) -> &LuGreParams {
+        &self.friction
+    }
+
+    /// The bristle state of the friction.
+    pub fn friction_state(&self) -> LuGreState {
+        self.bristle
+    }
+
+    /// Sets the bristle state (initial conditions, tests).
+    pub fn set_friction_state(&mut self, s: LuGreState) {
+        self.bristle = s;
+    }
+
+    /// The friction torque held over the last period (opposing the rate;
+    /// 0 without friction), Nm.
+    pub fn friction_torque(&self) -> f64 {
+        self.friction_torque
     }
 
     /// The parameters in use.
@@ -316,10 +370,13 @@ impl SteeringWheel {
         self.x = Vector3::new(s.angle, s.rate, s.current);
     }
 
-    /// Acceleration `rate'` for the present state and inputs, rad/s^2.
+    /// Acceleration `rate'` for the present state and inputs, rad/s^2
+    /// (with the friction torque of the last period).
     pub fn acceleration(&self, hand_torque: f64) -> f64 {
         let p = &self.params;
-        (p.motor_constant * self.x[2] - p.damping * self.x[1] + hand_torque) / p.inertia
+        (p.motor_constant * self.x[2] - p.damping * self.x[1] + hand_torque
+            - self.friction_torque)
+            / p.inertia
     }
 
     /// Advances one period with `voltage` (clamped to the supply limit) and
@@ -332,9 +389,23 @@ impl SteeringWheel {
         }
         let v = voltage.clamp(-self.params.voltage_limit, self.params.voltage_limit);
         let t = hand_torque.clamp(-HAND_TORQUE_LIMIT, HAND_TORQUE_LIMIT);
+        // friction off: the torque goes in untouched, bit for bit as
+        // before friction existed
+        let (t, bristle, f) = if self.friction.is_active() {
+            let mut b = self.bristle;
+            let f = b.step(&self.friction, self.x[1], self.dt);
+            (t - f, b, f)
+        } else {
+            (t, self.bristle, 0.0)
+        };
         let next = self.disc.step(&self.x, &Vector2::new(v, t));
-        if next.iter().all(|s| s.is_finite() && s.abs() < STATE_BOUND) {
+        if f.is_finite()
+            && bristle.z.is_finite()
+            && next.iter().all(|s| s.is_finite() && s.abs() < STATE_BOUND)
+        {
             self.x = next;
+            self.bristle = bristle;
+            self.friction_torque = f;
             Ok(self.state())
         } else {
             Err(StepError::Diverged)

@@ -13,7 +13,7 @@
 //! [`Params::bounds`].
 
 use crate::{
-    eps::EpsParams, front_axle::FrontAxleParams, motor::DcMotorParams, motor_fields,
+    eps::EpsParams, friction::FrictionParams, front_axle::FrontAxleParams, motor::DcMotorParams, motor_fields,
     tire::TireParams, vehicle::VehicleParams, ParamError,
 };
 
@@ -69,6 +69,10 @@ pub struct Params {
     pub tire: TireParams,
     /// Column EPS reference model (not in the paper; its ref. [15]).
     pub eps: EpsParams,
+    /// Friction of the SBW plant (not in the paper): the steering wheel's
+    /// shaft and the rack. Absent from a preset: none.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub friction: FrictionParams,
 }
 
 impl Params {
@@ -83,6 +87,7 @@ impl Params {
         self.vehicle.validate()?;
         self.tire.validate()?;
         self.eps.validate()?;
+        self.friction.validate()?;
         Ok(())
     }
 
@@ -103,7 +108,8 @@ impl Params {
             .chain(FrontAxleParams::BOUNDS)
             .chain(VehicleParams::BOUNDS)
             .chain(TireParams::BOUNDS)
-            .chain(EpsParams::BOUNDS)
+            .chain(EpsParams::bounds())
+            .chain(FrictionParams::bounds())
     }
 
     /// The steering-wheel motor parameters.
@@ -129,7 +135,9 @@ mod tests {
             }
             n += 1;
         }
-        // 1 ratio, 2 motors of 6, 8 front axle, 6 vehicle, 2 tire, 11 EPS
-        assert_eq!(n, 1 + 2 * 6 + 8 + 6 + 2 + 11);
+        // 1 ratio, 2 motors of 6, 8 front axle, 6 vehicle, 2 tire, 12 EPS
+        // and its column friction of 6, the steering wheel's and the
+        // rack's friction of 6
+        assert_eq!(n, 1 + 2 * 6 + 8 + 6 + 2 + 12 + 6 + 2 * 6);
     }
 }

@@ -1,7 +1,9 @@
 //! A simulated run for studies: the daemon's own [`Engine`] and periodic
 //! loop ([`sbw_hil::daemon::run_loop`]) on the simulated clock, over the
 //! simulated drives (plant models, realistic sensors, the virtual driver),
-//! with the EPS reference driven by the same driver motion alongside. There
+//! with the EPS reference driven by the same driver motion alongside (and,
+//! after a `release` profile lets go, hands off: the EPS wheel returns by
+//! itself, its angle in [`TickRecord::eps`]`.wheel_angle`). There
 //! is no second closed loop: what a scenario shows is what the daemon does,
 //! state machine, handshake and fade-in included.
 //!
@@ -100,7 +102,9 @@ pub struct TickRecord {
     pub road: RoadWheelOutputs,
     /// True road-wheel rate, rad/s.
     pub road_wheel_rate: f64,
-    /// EPS reference outputs (zero when disabled).
+    /// EPS reference outputs (zero when disabled); `eps.wheel_angle` is
+    /// the EPS steering-wheel angle (the driver's, or its own after a
+    /// release).
     pub eps: EpsOutputs,
     /// Engine state (`State as u8`).
     pub state: u8,
@@ -259,8 +263,14 @@ impl Simulation {
                 let w = e.wheel().inner().truth();
                 let a = e.axle().inner().truth();
                 let t = (rec.tick + 1) as f64 * dt;
+                // after a release the EPS reference runs hands off too:
+                // its wheel is then a state of its own (`eps.wheel_angle`)
                 let eps_out = match eps.as_mut() {
-                    Some(r) => match r.step(w.motion) {
+                    Some(r) => match if w.released {
+                        r.step_hands_off()
+                    } else {
+                        r.step(w.motion)
+                    } {
                         Ok(o) => o,
                         Err(error) => {
                             eps_err.get_or_insert(SimError::Step { t, error });

@@ -18,6 +18,18 @@
 //! has moved through every period the stall swallowed, and the read after
 //! the wake-up measures that, as a real drive's would.
 //!
+//! Friction (`[friction]` of the preset, [`sbw_model::friction`]): the
+//! steering wheel's is the stepper's own
+//! ([`SteeringWheel::with_friction`]); the rack's is applied here, to the
+//! road-wheel plant's external torque input, as a torque about the
+//! kingpins: the rack friction force for the rack-equivalent velocity of
+//! the road wheels (road-wheel rate times the steering arm), times the
+//! steering arm. Lumping it on the road wheels instead of the rack ignores
+//! the linkage's compliance between them (its mode is far above the
+//! friction's bandwidth), and makes the friction act on the body whose
+//! velocity it is computed from, so it only ever dissipates. All levels 0:
+//! the plants step bit for bit as without friction.
+//!
 //! A plant step that fails (a diverged or non-finite state) is a drive
 //! fault ([`DriveState::Fault`], code [`SIM_ERROR_PLANT`]), never ignored.
 //!
@@ -32,6 +44,7 @@ use crate::clock::Nanos;
 use driver::{DriverCommand, DriverParams, Profile};
 use sbw_model::{
     eps::WheelMotion,
+    friction::{LuGreParams, LuGreState},
     motor::{DcMotorParams, SteeringWheel},
     plant::{Operating, RoadWheelOutputs, RoadWheelPlant},
     ParamError, Params,
@@ -302,6 +315,11 @@ pub struct WheelTruth {
     /// The motion the driver's profile asked for (the EPS reference's
     /// input): the profile's, or the wheel's own in hand-torque mode.
     pub motion: WheelMotion,
+    /// Whether the driver has let go of the wheel (a `release` profile
+    /// past its release time): the EPS reference then runs hands off.
+    pub released: bool,
+    /// The wheel's friction torque over the last period, Nm (0 without).
+    pub friction_torque: f64,
 }
 
 /// Simulated steering wheel: the DC-motor model with the wheel rigidly on
@@ -336,7 +354,11 @@ impl SimWheel {
         let w = 2.0 * core::f64::consts::PI * driver.bandwidth_hz;
         let j = params.steering_wheel.inertia;
         Ok(SimWheel {
-            model: SteeringWheel::new(params.steering_wheel, dt)?,
+            model: SteeringWheel::with_friction(
+                params.steering_wheel,
+                params.friction.steering_wheel,
+                dt,
+            )?,
             profile,
             kp: j * w * w,
             kd: 2.0 * driver.zeta * j * w,
@@ -385,6 +407,7 @@ impl SimWheel {
         for _ in 0..n {
             let t = self.core.steps as f64 * dt;
             let s = self.model.state();
+            let released = self.profile.release_time().is_some_and(|r| t >= r);
             let (hand, angle_ref, motion) = match self.profile.at(t) {
                 DriverCommand::Angle(m) => (
                     self.kp * (m.angle - s.angle)
@@ -422,6 +445,8 @@ impl SimWheel {
                         hand_torque: hand,
                         angle_ref,
                         motion,
+                        released,
+                        friction_torque: self.model.friction_torque(),
                     };
                 }
                 Err(_) => {
@@ -442,12 +467,18 @@ pub struct AxleTruth {
     pub road_wheel_rate: f64,
     /// Rack velocity, m/s.
     pub rack_velocity: f64,
+    /// The rack friction's torque about the kingpins over the last
+    /// period (opposing the road-wheel rate), Nm; 0 without.
+    pub rack_friction_torque: f64,
 }
 
 /// Simulated front axle: the coupled road-wheel plant (front axle, vehicle,
 /// tyre) at a fixed speed and friction.
 pub struct SimAxle {
     plant: RoadWheelPlant,
+    rack_friction: LuGreParams,
+    rack_bristle: LuGreState,
+    rack_friction_torque: f64,
     sensor: Sensor,
     core: DriveCore,
     /// Accept torque commands.
@@ -468,7 +499,17 @@ impl SimAxle {
         cfg: SimDriveConfig,
         dt: f64,
     ) -> Result<Self, ParamError> {
+        let names = sbw_model::friction_fields!("friction.rack");
+        let rack = params.friction.rack;
+        rack.validate(&names, &sbw_model::friction::RACK_BOUNDS)?;
+        let arm = params.front_axle.steering_arm;
+        // the road wheels' inertia in rack units (kg): the body the
+        // friction acts on
+        rack.check_coupling(&names, params.front_axle.wheel_inertia / (arm * arm), dt)?;
         Ok(SimAxle {
+            rack_friction: rack,
+            rack_bristle: LuGreState::default(),
+            rack_friction_torque: 0.0,
             plant: RoadWheelPlant::new(
                 params.front_axle,
                 params.vehicle,
@@ -499,6 +540,7 @@ impl SimAxle {
             road: self.plant.outputs(),
             road_wheel_rate: x[sbw_model::plant::idx::ROAD_WHEEL_RATE],
             rack_velocity: x[sbw_model::plant::idx::RACK_VELOCITY],
+            rack_friction_torque: self.rack_friction_torque,
         }
     }
 }
@@ -534,7 +576,10 @@ impl SimAxle {
     fn advance(&mut self, n: u64, run: Command) {
         let m = self.plant.axle().motor;
         let dt = self.core.dt;
-        use sbw_model::plant::idx::{MOTOR_ANGLE, MOTOR_CURRENT, MOTOR_RATE, ROAD_WHEEL_ANGLE};
+        use sbw_model::plant::idx::{
+            MOTOR_ANGLE, MOTOR_CURRENT, MOTOR_RATE, ROAD_WHEEL_ANGLE, ROAD_WHEEL_RATE,
+        };
+        let arm = self.plant.axle().steering_arm;
         for _ in 0..n {
             let x = *self.plant.state();
             let (i, w) = (x[MOTOR_CURRENT], x[MOTOR_RATE]);
@@ -543,8 +588,18 @@ impl SimAxle {
                 Command::Voltage(v) => v,
                 _ => voltage_for_current(&m, 0.0, i, w, dt),
             };
-            match self.plant.step(v, 0.0) {
+            // rack friction about the kingpins (module doc); off: the
+            // plant's input is 0.0 as before friction existed
+            let mut bristle = self.rack_bristle;
+            let torque = if self.rack_friction.is_active() {
+                -arm * bristle.step(&self.rack_friction, x[ROAD_WHEEL_RATE] * arm, dt)
+            } else {
+                0.0
+            };
+            match self.plant.step(v, torque) {
                 Ok(_) => {
+                    self.rack_bristle = bristle;
+                    self.rack_friction_torque = torque;
                     self.core.steps += 1;
                     let at = self.core.t0.unwrap_or(0) + self.core.steps * self.core.period;
                     let x = self.plant.state();
