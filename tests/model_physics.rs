@@ -589,3 +589,485 @@ mod properties {
         }
     }
 }
+
+// ---------------------------------------------------------------- friction
+
+mod friction {
+    //! LuGre friction (`sbw_model::friction`) and its use in the
+    //! steering-wheel stepper, the simulated rack and the EPS reference,
+    //! against closed forms and a fine explicit integration.
+
+    use super::DT;
+    use sbw_model::{
+        eps::{EpsReference, WheelMotion},
+        friction::{LuGreParams, LuGreState},
+        kmh_to_ms,
+        motor::{DcMotorParams, MotorState, SteeringWheel},
+        plant::Operating,
+    };
+    use sbw_tests::preset;
+
+    /// A steering-wheel friction of the order a column EPS shows at the
+    /// wheel: 1 Nm sliding, 1.5 Nm breakaway, the Stribeck dip over 0.02
+    /// rad/s, 2000 Nm/rad of bristle (0.75 mrad of presliding at 1.5 Nm),
+    /// bristle damping near sqrt(sigma0 J) on a 0.045 kg m^2 wheel.
+    const WHEEL: LuGreParams = LuGreParams {
+        coulomb: 1.0,
+        stiction: 1.5,
+        stribeck_velocity: 0.02,
+        bristle_stiffness: 2000.0,
+        bristle_damping: 10.0,
+        viscous: 0.0,
+    };
+
+    /// The Stribeck curve written out here (not taken from the crate).
+    fn stribeck(p: &LuGreParams, v: f64) -> f64 {
+        p.coulomb + (p.stiction - p.coulomb) * (-(v / p.stribeck_velocity).powi(2)).exp()
+    }
+
+    #[test]
+    fn lugre_steady_state_is_the_stribeck_curve() {
+        // Held velocity v: z -> sgn(v) g(v) / sigma0 at the rate a = sigma0
+        // |v| / g(v), so after t the transient is exp(-a t) of the start
+        // (z0 = 0). Holding for t = 40 / a leaves e^-40 = 4e-18 of it; the
+        // rest is rounding of a handful of operations: 1e-12 relative.
+        let p = LuGreParams {
+            viscous: 0.3,
+            ..WHEEL
+        };
+        for v in [
+            -2.0, -0.3, -0.05, -0.02, -0.004, 0.001, 0.01, 0.02, 0.035, 0.3, 5.0,
+        ] {
+            let g = stribeck(&p, v);
+            let want = v.signum() * g + p.viscous * v;
+            let a = p.bristle_stiffness * v.abs() / g;
+            let n = (40.0 / (a * DT)).ceil() as usize;
+            let mut s = LuGreState::default();
+            let mut f = 0.0;
+            for _ in 0..n {
+                f = s.step(&p, v, DT);
+            }
+            assert!(
+                (f - want).abs() <= 1e-12 * want.abs(),
+                "v = {v}: F = {f}, Stribeck {want}"
+            );
+            assert!((p.steady_state(v) - want).abs() <= 1e-14 * want.abs());
+        }
+    }
+
+    #[test]
+    fn lugre_exact_bristle_update_matches_a_fine_explicit_reference() {
+        // A velocity sequence held per 1 ms step (through zero, into
+        // sliding and back), stepped exactly and, independently, with RK4
+        // on 1000 sub-steps of 1 us of z' = v - sigma0 |v| / g(v) z; the
+        // mean friction of the step by Simpson's rule on that grid. The
+        // fastest bristle rate here is a = sigma0 |v| / g = 2000 * 0.5 /
+        // 1.0 = 1000 1/s, a h_f = 1e-3: RK4's local error (a h_f)^5 / 120
+        // ~ 1e-17 relative, Simpson's (h_f^4 z'''') likewise; over 400
+        // steps of 1000 sub-steps the reference is good to about 1e-12 of
+        // the deflection (<= 7.5e-4 rad). Tolerances: 1e-12 rad on z,
+        // sigma0 * 1e-12 + sigma1 * 1e-12 / 1e-6 ~ 1e-8 Nm on F (the mean
+        // of z' divides the deflection error by the sub-step).
+        let p = WHEEL;
+        let g = |v: f64| stribeck(&p, v);
+        let zdot = |z: f64, v: f64| v - p.bristle_stiffness * v.abs() / g(v) * z;
+        let mut s = LuGreState::default();
+        let mut z = 0.0f64;
+        let nf = 1000;
+        let hf = DT / nf as f64;
+        for k in 0..400 {
+            let t = k as f64 * DT;
+            let v = 0.5 * (2.0 * std::f64::consts::PI * 2.5 * t).sin() * (1.0 + t);
+            let f = s.step(&p, v, DT);
+            // reference
+            let z0 = z;
+            let mut zs = Vec::with_capacity(nf + 1);
+            zs.push(z);
+            for _ in 0..nf {
+                let k1 = zdot(z, v);
+                let k2 = zdot(z + k1 * hf / 2.0, v);
+                let k3 = zdot(z + k2 * hf / 2.0, v);
+                let k4 = zdot(z + k3 * hf, v);
+                z += (k1 + 2.0 * k2 + 2.0 * k3 + k4) * hf / 6.0;
+                zs.push(z);
+            }
+            let simpson: f64 = (0..nf / 2)
+                .map(|i| zs[2 * i] + 4.0 * zs[2 * i + 1] + zs[2 * i + 2])
+                .sum::<f64>()
+                * hf
+                / 3.0;
+            let z_mean = simpson / DT;
+            let f_ref =
+                p.bristle_stiffness * z_mean + p.bristle_damping * (z - z0) / DT + p.viscous * v;
+            assert!((s.z - z).abs() < 1e-12, "step {k}: z {} ref {z}", s.z);
+            assert!((f - f_ref).abs() < 1e-8, "step {k}: F {f} ref {f_ref}");
+        }
+    }
+
+    #[test]
+    fn lugre_friction_dissipates_over_every_cycle() {
+        // Without bristle damping the discrete scheme dissipates exactly:
+        // with v held, z1 - z0 = v h - a h z_mean, so the step's work is
+        // F v h = sigma0 z_mean (z1 - z0) + sigma0 a h z_mean^2 + sigma2 v^2
+        // h, and z moves monotonically towards its target over a step, so
+        // z_mean lies on the far side of the midpoint and sigma0 z_mean
+        // (z1 - z0) >= sigma0 (z1^2 - z0^2) / 2: the work of every step is
+        // at least the change of the bristle energy sigma0 z^2 / 2 (checked
+        // per step, up to rounding of 1e-15 J). With bristle damping the
+        // work over each whole cycle of a periodic velocity is checked
+        // positive (the hysteresis loop), at amplitudes inside presliding
+        // and well into sliding.
+        for sigma1 in [0.0, WHEEL.bristle_damping] {
+            let p = LuGreParams {
+                bristle_damping: sigma1,
+                ..WHEEL
+            };
+            for amp in [1e-4, 0.005, 0.05, 1.0] {
+                let f_hz = 1.5;
+                let per_cycle = (1.0 / (f_hz * DT)).round() as usize;
+                let mut s = LuGreState::default();
+                for cycle in 0..6 {
+                    let mut work = 0.0;
+                    for k in 0..per_cycle {
+                        let t = (cycle * per_cycle + k) as f64 * DT;
+                        let v = amp * (2.0 * std::f64::consts::PI * f_hz * t).sin();
+                        let e0 = 0.5 * p.bristle_stiffness * s.z * s.z;
+                        let f = s.step(&p, v, DT);
+                        let e1 = 0.5 * p.bristle_stiffness * s.z * s.z;
+                        let w = f * v * DT;
+                        if sigma1 == 0.0 {
+                            assert!(w >= e1 - e0 - 1e-15, "amp {amp}: {w} < {}", e1 - e0);
+                        }
+                        work += w;
+                    }
+                    assert!(
+                        work >= 0.0,
+                        "sigma1 {sigma1} amp {amp} cycle {cycle}: {work}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// A bare wheel: the passenger preset's inertia, no damping, and a
+    /// motor too weak to matter (1 mNm/A: with the winding shorted its
+    /// electrical damping k^2 / R is 4e-6 Nm s/rad).
+    fn bare_wheel(friction: LuGreParams) -> SteeringWheel {
+        let m = DcMotorParams {
+            motor_constant: 1e-3,
+            damping: 0.0,
+            ..preset("passenger").steering_wheel
+        };
+        SteeringWheel::with_friction(m, friction, DT).unwrap()
+    }
+
+    #[test]
+    fn breakaway_under_a_slow_torque_ramp_is_near_the_static_level() {
+        // A hand torque ramp at r = 0.1 Nm/s. Quasi-statically (inertia
+        // and sigma1 z' ~ sigma1 r / sigma0 = 5e-4 Nm negligible) sigma0 z
+        // = tau, and the bristle law z' = v (1 - tau / g(v)) with z' = r /
+        // sigma0 has a creep solution only while r / sigma0 is below the
+        // peak of v (1 - tau / g(v)). With tau = F_s (1 - eps) and g =
+        // F_s (1 - c (v/v_s)^2), c = 1 - F_c / F_s, that peak is (2/3) eps
+        // v_s sqrt(eps / (3c)); creep ends, and the wheel breaks away,
+        // at eps = (1.5 (r / (sigma0 v_s)) sqrt(3c))^(2/3). Breakaway is
+        // taken as the rate first passing v_s; creep stays below v_s
+        // sqrt(eps / (3c)) < v_s, and after it the wheel needs J v_s /
+        // (tau - F_c) ~ 2 ms to reach v_s, in which the ramp adds 2e-4 Nm.
+        // So the torque at breakaway lies in [F_s (1 - eps), F_s + 0.01].
+        let p = WHEEL;
+        let r = 0.1;
+        let c = 1.0 - p.coulomb / p.stiction;
+        let eps = (1.5 * (r / (p.bristle_stiffness * p.stribeck_velocity)) * (3.0 * c).sqrt())
+            .powf(2.0 / 3.0);
+        let mut w = bare_wheel(p);
+        let mut breakaway = None;
+        for k in 0..40_000 {
+            let tau = r * k as f64 * DT;
+            let s = w.step(0.0, tau).unwrap();
+            if s.rate > p.stribeck_velocity {
+                breakaway = Some(tau);
+                break;
+            }
+        }
+        let tau_b = breakaway.expect("the wheel breaks away");
+        let lo = p.stiction * (1.0 - eps);
+        eprintln!(
+            "breakaway at {tau_b:.4} Nm; band [{lo:.4}, {:.4}]",
+            p.stiction + 0.01
+        );
+        assert!(
+            tau_b >= lo && tau_b <= p.stiction + 0.01,
+            "breakaway at {tau_b} Nm, want [{lo}, {}] (F_s {})",
+            p.stiction + 0.01,
+            p.stiction
+        );
+    }
+
+    #[test]
+    fn a_torque_below_the_coulomb_level_moves_the_wheel_only_by_the_bristle_deflection() {
+        // Ramp the hand torque to tau = F_c / 2 over 1 s and hold it 2 s.
+        // Quasi-statically sigma0 z = tau and d(angle) = dz / (1 - sigma0
+        // z / g), with g = F_s to within (v / v_s)^2 ~ 1e-3 (the creep is v
+        // ~ (tau' / sigma0) / (1 - tau / F_s) = 4e-4 rad/s): the angle
+        // moved is -(F_s / sigma0) ln(1 - tau / F_s), 0.304 mrad, a
+        // presliding deflection (a frictionless wheel would have turned
+        // 0.5 * tau / J * t^2 / ... hundreds of radians). Tolerance 1 %:
+        // the (v/v_s)^2 term and the hold's decaying bristle transient.
+        let p = WHEEL;
+        let tau = 0.5 * p.coulomb;
+        let mut w = bare_wheel(p);
+        let mut s = MotorState::default();
+        for k in 0..3000 {
+            let t = k as f64 * DT;
+            s = w.step(0.0, tau * t.min(1.0)).unwrap();
+        }
+        let want = -(p.stiction / p.bristle_stiffness) * (1.0 - tau / p.stiction).ln();
+        eprintln!("stuck at {:.6e} rad, closed form {want:.6e} rad", s.angle);
+        assert!(
+            (s.angle - want).abs() < 0.01 * want,
+            "angle {} rad, presliding closed form {want}",
+            s.angle
+        );
+        assert!(s.rate.abs() < 1e-6, "the wheel sticks: rate {}", s.rate);
+    }
+
+    #[test]
+    fn friction_off_steps_bit_for_bit_as_without_friction() {
+        // Levels 0 (with bristle values that would matter if any level were
+        // not): the stepper takes exactly the path it took before friction
+        // existed. Every preset, random-ish voltage and hand torque.
+        let off = LuGreParams {
+            coulomb: 0.0,
+            stiction: 0.0,
+            viscous: 0.0,
+            ..WHEEL
+        };
+        for name in sbw_tests::preset_names() {
+            let m = preset(name).steering_wheel;
+            let mut a = SteeringWheel::new(m, DT).unwrap();
+            let mut b = SteeringWheel::with_friction(m, off, DT).unwrap();
+            for k in 0..5000 {
+                let t = k as f64 * DT;
+                let v = 6.0 * (7.0 * t).sin() + 3.0 * (31.0 * t).cos();
+                let h = 4.0 * (3.0 * t).sin();
+                let (sa, sb) = (a.step(v, h).unwrap(), b.step(v, h).unwrap());
+                assert_eq!(sa.angle.to_bits(), sb.angle.to_bits(), "{name} {k}");
+                assert_eq!(sa.rate.to_bits(), sb.rate.to_bits(), "{name} {k}");
+                assert_eq!(sa.current.to_bits(), sb.current.to_bits(), "{name} {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn friction_that_the_period_cannot_couple_is_refused_by_name() {
+        // kappa + 2 gamma <= 2 (friction.rs): at 1 ms on 0.045 kg m^2,
+        // sigma0 <= 2 J / h^2 = 9e4 Nm/rad without bristle damping.
+        let m = preset("passenger").steering_wheel;
+        let stiff = LuGreParams {
+            bristle_stiffness: 1e5,
+            bristle_damping: 0.0,
+            ..WHEEL
+        };
+        let e = SteeringWheel::with_friction(m, stiff, DT).unwrap_err();
+        assert_eq!(e.field, "friction.steering_wheel.bristle_stiffness");
+        let bad = LuGreParams {
+            stiction: 0.5,
+            ..WHEEL
+        };
+        let e = SteeringWheel::with_friction(m, bad, DT).unwrap_err();
+        assert_eq!(e.field, "friction.steering_wheel.stiction");
+        assert_eq!(
+            e.requirement,
+            sbw_model::Requirement::Range {
+                min: 1.0,
+                max: 20.0
+            }
+        );
+    }
+
+    // ------------------------------------------------------------ EPS
+
+    fn eps_at(kmh: f64, eps: sbw_model::eps::EpsParams) -> EpsReference {
+        let p = preset("passenger");
+        EpsReference::new(
+            eps,
+            p.vehicle,
+            p.tire,
+            Operating {
+                speed: kmh_to_ms(kmh),
+                mu: 1.0,
+            },
+            DT,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn eps_hands_off_matches_its_linearisation_and_ends_at_centre() {
+        // Unassisted (the model is then linear, the tyre at 0.06 deg of
+        // road-wheel angle too), no friction, let go at 1 deg. The hands-off
+        // trajectory (RK4 on 0.5 ms sub-steps) against the exact solution
+        // of the linearised hands-off model, exp(A t) x0 by the exact ZOH
+        // of `linear.rs`: RK4's error per sub-step is (lambda h)^5 / 120
+        // of the state for the fastest mode, |lambda| h < 0.1 here (checked
+        // below), i.e. < 1e-7, accumulated over 8000 sub-steps of decaying
+        // modes: 1e-4 of the initial angle bounds it. And the slowest
+        // eigenvalue's real part sigma bounds the end: after 4 s the angle
+        // left is below 10 exp(4 sigma) of the start (10: the modal
+        // amplitudes of a 6-state system started from one state).
+        for kmh in [40.0, 80.0, 120.0] {
+            let mut e = eps_at(
+                kmh,
+                sbw_model::eps::EpsParams {
+                    assist_gain: 0.0,
+                    ..preset("passenger").eps
+                },
+            );
+            let lin = e.linearized_hands_off(0.0);
+            let ev = lin.eigenvalues().unwrap();
+            let fastest = ev.iter().map(|&(re, im)| re.hypot(im)).fold(0.0, f64::max);
+            assert!(fastest * 0.5e-3 < 0.1, "{kmh}: {ev:?}");
+            let slowest = ev
+                .iter()
+                .map(|&(re, _)| re)
+                .fold(f64::NEG_INFINITY, f64::max);
+            assert!(slowest < 0.0, "{kmh} km/h: {ev:?}");
+            let th0 = 1f64.to_radians();
+            e.let_go(th0, 0.0);
+            let d = lin.discretize(DT).unwrap();
+            let mut x = nalgebra::SVector::<f64, 6>::zeros();
+            x[4] = th0;
+            let mut worst: f64 = 0.0;
+            let mut last = None;
+            for _ in 0..4000 {
+                let o = e.step_hands_off().unwrap();
+                x = d.step(&x, &nalgebra::Vector1::new(0.0));
+                worst = worst.max((o.wheel_angle - x[4]).abs());
+                assert!(o.hands_off && o.driver_torque == 0.0);
+                last = Some(o);
+            }
+            assert!(
+                worst < 1e-4 * th0,
+                "{kmh} km/h: {worst} rad off the linear model"
+            );
+            let end = last.unwrap().wheel_angle.abs();
+            let bound = 10.0 * (4.0 * slowest).exp() * th0;
+            eprintln!(
+                "{kmh} km/h hands off: {worst:.3e} rad off the linear model, {end:.3e} rad left \
+                 after 4 s (bound {bound:.3e}); slowest eigenvalue {slowest:.3}, {ev:?}"
+            );
+            assert!(
+                end < bound,
+                "{kmh} km/h: {end} rad left, bound {bound} ({ev:?})"
+            );
+        }
+    }
+
+    #[test]
+    fn eps_on_centre_assist_below_1_nm_is_small_at_100_kmh_with_a_speed_rising_dead_band() {
+        // The boost curve written out: T = T_max s(K(V) (tau - tau_0(V)
+        // s(tau / tau_0(V))) / T_max), s(u) = u / sqrt(1 + u^2), the same
+        // operations as the code's, so to 1e-12 (rounding); K(V) = 8 / (1 +
+        // 100/40) = 2.29, tau_0(V) = 0.3 + d (2.5 / 3.5). With d = 2.5 Nm
+        // (the feel preset's value) tau_0 = 2.09 Nm and at tau = 1 Nm the
+        // assist is 2.29 * (1 - 1 / sqrt(1 + 0.478^2)) = 0.224 Nm; the
+        // presets' d = 0 gives today's 0.3 Nm dead band and 1.63 Nm of
+        // assist at 1 Nm, 7 times as much.
+        let base = preset("passenger").eps;
+        let v = kmh_to_ms(100.0);
+        let curve = |d: f64, tau: f64| {
+            let k = base.assist_gain / (1.0 + 100.0 / base.assist_speed_ref_kmh);
+            let t0 = base.assist_deadband + d * (2.5 / 3.5);
+            let sig = |u: f64| u / (1.0 + u * u).sqrt();
+            base.assist_limit * sig(k * (tau - t0 * sig(tau / t0)) / base.assist_limit)
+        };
+        let feel = sbw_model::eps::EpsParams {
+            assist_deadband_speed_rise: 2.5,
+            ..base
+        };
+        for i in 1..=20 {
+            let tau = i as f64 * 0.05;
+            for (p, d) in [(&feel, 2.5), (&base, 0.0)] {
+                let got = p.assist_torque(tau, v);
+                let want = curve(d, tau);
+                assert!(
+                    (got - want).abs() <= 1e-12 * want.abs(),
+                    "d {d} tau {tau}: {got} {want}"
+                );
+            }
+        }
+        let at_1 = feel.assist_torque(1.0, v);
+        eprintln!(
+            "100 km/h, 1 Nm of torsion bar: assist {at_1:.4} Nm (d = 2.5 Nm), {:.4} Nm (d = 0)",
+            base.assist_torque(1.0, v)
+        );
+        assert!(at_1 < 0.23, "{at_1}");
+        assert!(base.assist_torque(1.0, v) > 7.0 * at_1);
+    }
+
+    #[test]
+    fn eps_hands_off_with_column_friction_stops_where_friction_holds_it() {
+        // Let go at 30 deg at 80 km/h with 1 Nm of column friction (F_s =
+        // 1.2 Nm). The wheel comes back and sticks where the column's
+        // restoring torque, the aligning torque through the ratio and the
+        // torsion bar (the wheel's own torque is 0 at rest), is within
+        // the static level: |stiffness_c * th_c| <= F_s, stiffness_c = C_f
+        // (t_p + t_m) mu / G^2 (a road-wheel angle th_c / G with the car
+        // near straight: the yaw rate and sideslip die out) -- a band of
+        // F_s / stiffness_c of column angle. And it is not at centre: a
+        // wheel with friction does not return fully.
+        let p = preset("passenger");
+        let fr = LuGreParams {
+            coulomb: 1.0,
+            stiction: 1.2,
+            stribeck_velocity: 0.02,
+            bristle_stiffness: 2000.0,
+            bristle_damping: 5.0,
+            viscous: 0.0,
+        };
+        let mut e = eps_at(
+            80.0,
+            sbw_model::eps::EpsParams {
+                friction: fr,
+                ..p.eps
+            },
+        );
+        // steer to 30 deg and hold 2 s (prescribed), then let go
+        let th = 30f64.to_radians();
+        for k in 0..2000 {
+            let t = k as f64 * DT;
+            let s = (t / 0.5).min(1.0);
+            let ang = th * 0.5 * (1.0 - (std::f64::consts::PI * s).cos());
+            e.step(WheelMotion {
+                angle: ang,
+                rate: 0.0,
+                acceleration: 0.0,
+            })
+            .unwrap();
+        }
+        e.let_go(e.last().wheel_angle, 0.0);
+        let mut o = e.last();
+        for _ in 0..6000 {
+            o = e.step_hands_off().unwrap();
+        }
+        let g = p.eps.steering_ratio;
+        let stiff = p.vehicle.c_f * p.tire.total_trail() / (g * g);
+        let band = fr.stiction / stiff;
+        eprintln!(
+            "EPS with friction let go at 30 deg: stops at wheel {:.3} deg, column {:.4} rad (band {band:.4})",
+            o.wheel_angle.to_degrees(),
+            o.column_angle
+        );
+        assert!(o.wheel_rate.abs() < 1e-3, "still moving: {}", o.wheel_rate);
+        assert!(
+            o.column_angle.abs() <= band * 1.05,
+            "column at {} rad, friction band {band}",
+            o.column_angle
+        );
+        assert!(
+            o.wheel_angle.abs() > 1e-3,
+            "a wheel with friction does not return fully"
+        );
+    }
+}

@@ -528,7 +528,11 @@ impl EpsReference {
         // the wheel angle and rate were the held model's inputs
         a.fixed_view_mut::<4, 2>(0, 4).copy_from(&held.b);
         a[(4, 5)] = 1.0;
-        let (ktb, ctb, j) = (p.torsion_bar_stiffness, p.torsion_bar_damping, p.wheel_inertia);
+        let (ktb, ctb, j) = (
+            p.torsion_bar_stiffness,
+            p.torsion_bar_damping,
+            p.wheel_inertia,
+        );
         a[(5, 0)] = ktb / j;
         a[(5, 1)] = ctb / j;
         a[(5, 4)] = -ktb / j;

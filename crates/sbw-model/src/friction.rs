@@ -209,7 +209,12 @@ impl LuGreParams {
         if self.has_bristles() {
             // F_c > 0: without it the bristle rate sigma0 |v| / g grows
             // without bound at speed (g -> 0)
-            ParamError::range(names.coulomb, self.coulomb, f64::MIN_POSITIVE, bounds[0].max)?;
+            ParamError::range(
+                names.coulomb,
+                self.coulomb,
+                f64::MIN_POSITIVE,
+                bounds[0].max,
+            )?;
             ParamError::range(names.stiction, self.stiction, self.coulomb, bounds[1].max)?;
             ParamError::range(
                 names.stribeck_velocity,
@@ -246,7 +251,12 @@ impl LuGreParams {
         let budget = 2.0 - damping;
         if self.has_bristles() {
             let max = budget * inertia / (h * h);
-            ParamError::range(names.bristle_stiffness, self.bristle_stiffness, 0.0, max.max(0.0))
+            ParamError::range(
+                names.bristle_stiffness,
+                self.bristle_stiffness,
+                0.0,
+                max.max(0.0),
+            )
         } else {
             let max = inertia / h - self.bristle_damping;
             ParamError::range(names.viscous, self.viscous, 0.0, max.max(0.0))
@@ -313,8 +323,11 @@ impl FrictionParams {
                 .zip(bounds)
                 .map(|(field, b)| Bound { field, ..b })
         };
-        named(crate::friction_fields!("friction.steering_wheel"), ROTARY_BOUNDS)
-            .chain(named(crate::friction_fields!("friction.rack"), RACK_BOUNDS))
+        named(
+            crate::friction_fields!("friction.steering_wheel"),
+            ROTARY_BOUNDS,
+        )
+        .chain(named(crate::friction_fields!("friction.rack"), RACK_BOUNDS))
     }
 
     /// Checks both elements (the bounds and the relations of

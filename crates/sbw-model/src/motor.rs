@@ -374,8 +374,7 @@ impl SteeringWheel {
     /// (with the friction torque of the last period).
     pub fn acceleration(&self, hand_torque: f64) -> f64 {
         let p = &self.params;
-        (p.motor_constant * self.x[2] - p.damping * self.x[1] + hand_torque
-            - self.friction_torque)
+        (p.motor_constant * self.x[2] - p.damping * self.x[1] + hand_torque - self.friction_torque)
             / p.inertia
     }
 

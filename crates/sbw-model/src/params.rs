@@ -13,8 +13,8 @@
 //! [`Params::bounds`].
 
 use crate::{
-    eps::EpsParams, friction::FrictionParams, front_axle::FrontAxleParams, motor::DcMotorParams, motor_fields,
-    tire::TireParams, vehicle::VehicleParams, ParamError,
+    eps::EpsParams, friction::FrictionParams, front_axle::FrontAxleParams, motor::DcMotorParams,
+    motor_fields, tire::TireParams, vehicle::VehicleParams, ParamError,
 };
 
 /// The plausibility range of one parameter: a finite value in
