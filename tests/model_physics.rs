@@ -1071,3 +1071,181 @@ mod friction {
         );
     }
 }
+
+mod eps_release {
+    //! The release scenario's EPS return: the study's simulation steps the
+    //! EPS reference hands off after a `release` profile lets go.
+
+    use sbw_control::ControlConfig;
+    use sbw_hil::backend::sim::driver::Profile;
+    use sbw_model::{eps::EpsReference, kmh_to_ms, plant::Operating};
+    use sbw_study::sim::{SimOptions, Simulation};
+    use sbw_tests::preset;
+
+    #[test]
+    fn the_release_scenarios_eps_wheel_returns_to_centre_by_itself() {
+        // tests/scenarios/release.toml's run: 90 deg at 40 km/h, rise 0.5
+        // s, let go at 2 s, 6 s in all. Until the release the EPS wheel is
+        // the driver's (prescribed) angle; from it the wheel is the model's
+        // own, starting where the driver left it (continuous), and nobody
+        // holds it (driver torque 0). Where it ends: the linearised
+        // hands-off model's slowest eigenvalue, with the assist at 0 (on
+        // centre) and at K(V) (past the dead band), has a real part sigma
+        // <= -1.8 1/s (printed below), so after 4 s a linear return leaves
+        // exp(4 sigma) < 1e-3 of the angle; with the nonlinear boost curve
+        // in between and the modal amplitudes of a 6-state system, under
+        // 2 % of 90 deg is asserted -- "ends at centre".
+        let p = preset("passenger");
+        let profile = Profile::Release {
+            angle_deg: 90.0,
+            rise_s: 0.5,
+            release_s: 2.0,
+        };
+        let mut opts = SimOptions::new(40.0, 1.0, 1e-3);
+        opts.eps = true;
+        let mut sim = Simulation::new(&p, &ControlConfig::default(), profile, opts).unwrap();
+        let recs = sim.run(6000).unwrap();
+        let eps = EpsReference::new(
+            p.eps,
+            p.vehicle,
+            p.tire,
+            Operating {
+                speed: kmh_to_ms(40.0),
+                mu: 1.0,
+            },
+            1e-3,
+        )
+        .unwrap();
+        let k = p.eps.assist_gain_at(kmh_to_ms(40.0));
+        let sigma = [0.0, k].map(|k| {
+            eps.linearized_hands_off(k)
+                .eigenvalues()
+                .unwrap()
+                .iter()
+                .map(|&(re, _)| re)
+                .fold(f64::NEG_INFINITY, f64::max)
+        });
+        let a0 = 90f64.to_radians();
+        let mut before = None;
+        let mut peak_past: f64 = 0.0;
+        for (i, r) in recs.iter().enumerate() {
+            // the period that starts at t - dt is hands off from 2 s on
+            let released = r.t - 1e-3 >= 2.0 - 1e-9;
+            assert_eq!(r.eps.hands_off, released, "t = {}", r.t);
+            if released {
+                assert_eq!(r.eps.driver_torque, 0.0);
+                if before.is_none() {
+                    let prev = &recs[i - 1].eps;
+                    // one period at the rate it had (0 at a hold)
+                    assert!(
+                        (r.eps.wheel_angle - prev.wheel_angle).abs() < 1e-3,
+                        "jump at the release: {} -> {}",
+                        prev.wheel_angle,
+                        r.eps.wheel_angle
+                    );
+                    before = Some(prev.wheel_angle);
+                }
+                peak_past = peak_past.max(-r.eps.wheel_angle);
+            }
+        }
+        let held = before.unwrap();
+        assert!((held - a0).abs() < 1e-9, "held {held}");
+        let end = recs.last().unwrap().eps.wheel_angle;
+        eprintln!(
+            "EPS released from {:.1} deg at 40 km/h: {:.3} deg after 4 s ({:.4} of it), \
+             {:.2} deg past centre at most; slowest eigenvalues {sigma:?}",
+            held.to_degrees(),
+            end.to_degrees(),
+            end / held,
+            peak_past.to_degrees()
+        );
+        assert!(sigma.iter().all(|&s| s <= -1.8), "{sigma:?}");
+        assert!((end / held).abs() < 0.02, "{end} of {held} left");
+    }
+}
+
+mod rack_friction {
+    //! The simulated front axle's rack friction (applied about the
+    //! kingpins), through the drive as the daemon drives it.
+
+    use sbw_hil::{
+        backend::{sim::SimAxle, Command, CommandKind, Drive},
+        config::SimConfig,
+    };
+    use sbw_model::friction::LuGreParams;
+    use sbw_tests::preset;
+
+    /// Rack friction of a passenger car's rack and pinion: 300 N
+    /// sliding, 400 N breakaway, the dip over 2 mm/s, 2e6 N/m of bristle
+    /// (0.2 mm of presliding at 400 N), bristle damping near sqrt(sigma0
+    /// m) for the road wheels' 83 kg at the rack.
+    const RACK: LuGreParams = LuGreParams {
+        coulomb: 300.0,
+        stiction: 400.0,
+        stribeck_velocity: 0.002,
+        bristle_stiffness: 2e6,
+        bristle_damping: 1e4,
+        viscous: 0.0,
+    };
+
+    /// Road-wheel angle after 3 s of a motor torque ramped over 1 s to
+    /// `torque` and held, at 40 km/h.
+    fn held(rack: LuGreParams, torque: f64) -> (f64, f64) {
+        let mut p = preset("passenger");
+        p.friction.rack = rack;
+        let dt = 1e-3;
+        let mut a =
+            SimAxle::new(&p, 40.0, 1.0, SimConfig::default().front_axle.drive(), dt).unwrap();
+        a.request_enable(CommandKind::Torque).unwrap();
+        let period = 1_000_000;
+        for k in 0..3000u64 {
+            let now = (k + 1) * period;
+            a.read(now).unwrap();
+            let t = k as f64 * dt;
+            a.write(now, Command::Torque(torque * t.min(1.0))).unwrap();
+        }
+        let tr = a.truth();
+        (tr.road.road_wheel_angle, tr.road_wheel_rate)
+    }
+
+    #[test]
+    fn a_rack_force_below_the_coulomb_level_moves_the_road_wheels_only_by_presliding() {
+        // A motor torque T on the pinion is a rack force T / r_p at rest
+        // (the pinion spring and the rack carry it unchanged). Below the
+        // Coulomb level the friction holds the road wheels, which move by
+        // the bristle deflection only: quasi-statically (as for the
+        // steering wheel) z = -(F_s / sigma0) ln(1 - F / F_s) at the rack,
+        // z / r_L of road-wheel angle -- an upper bound, since the aligning
+        // torque takes part of the load. Without friction the same torque
+        // turns them to where the aligning torque balances it, several
+        // times further (printed).
+        let p = preset("passenger").front_axle;
+        let t = 1.6; // Nm: 200 N of rack force
+        let f = t / p.pinion_radius;
+        assert!(f < RACK.coulomb);
+        let bound = -(RACK.stiction / RACK.bristle_stiffness) * (1.0 - f / RACK.stiction).ln()
+            / p.steering_arm;
+        let (stuck, rate) = held(RACK, t);
+        let (free, _) = held(LuGreParams::NONE, t);
+        eprintln!(
+            "200 N of rack force: road wheels at {stuck:.3e} rad with rack friction (presliding \
+             bound {bound:.3e}), {free:.3e} rad without"
+        );
+        assert!(stuck.abs() <= bound, "{stuck} > {bound}");
+        assert!(rate.abs() < 1e-4, "{rate}");
+        assert!(free > 3.0 * bound, "the test can tell: {free}");
+        // Twice the static level breaks the wheels away: they turn by far
+        // more than presliding, and less than without friction. At rest
+        // the friction is sigma0 z with |z| <= F_s / sigma0, so the wheels
+        // carry at least F - F_s of the rack force, and the plant being
+        // linear they stand at least (1 - F_s / F) of the frictionless
+        // angle (1e-3 for the transient left after 2 s of hold).
+        let t2 = 2.0 * RACK.stiction * p.pinion_radius;
+        let (slid, _) = held(RACK, t2);
+        let (free2, _) = held(LuGreParams::NONE, t2);
+        eprintln!("800 N: {slid:.3e} rad with friction, {free2:.3e} rad without");
+        assert!(slid > 3.0 * bound && slid < free2, "{slid} {free2}");
+        let lo = free2 * (1.0 - RACK.stiction / (t2 / p.pinion_radius)) * (1.0 - 1e-3);
+        assert!(slid >= lo, "{slid} < {lo}");
+    }
+}
