@@ -622,7 +622,9 @@ mod friction {
 
     /// The Stribeck curve written out here (not taken from the crate).
     fn stribeck(p: &LuGreParams, v: f64) -> f64 {
-        p.coulomb + (p.stiction - p.coulomb) * (-(v / p.stribeck_velocity).powi(2)).exp()
+        p.coulomb
+            + (p.stiction - p.coulomb)
+                * libm::exp(-(v / p.stribeck_velocity) * (v / p.stribeck_velocity))
     }
 
     #[test]
@@ -677,7 +679,7 @@ mod friction {
         let hf = DT / nf as f64;
         for k in 0..400 {
             let t = k as f64 * DT;
-            let v = 0.5 * (2.0 * std::f64::consts::PI * 2.5 * t).sin() * (1.0 + t);
+            let v = 0.5 * libm::sin(2.0 * core::f64::consts::PI * 2.5 * t) * (1.0 + t);
             let f = s.step(&p, v, DT);
             // reference
             let z0 = z;
@@ -730,7 +732,7 @@ mod friction {
                     let mut work = 0.0;
                     for k in 0..per_cycle {
                         let t = (cycle * per_cycle + k) as f64 * DT;
-                        let v = amp * (2.0 * std::f64::consts::PI * f_hz * t).sin();
+                        let v = amp * libm::sin(2.0 * core::f64::consts::PI * f_hz * t);
                         let e0 = 0.5 * p.bristle_stiffness * s.z * s.z;
                         let f = s.step(&p, v, DT);
                         let e1 = 0.5 * p.bristle_stiffness * s.z * s.z;
@@ -778,8 +780,10 @@ mod friction {
         let p = WHEEL;
         let r = 0.1;
         let c = 1.0 - p.coulomb / p.stiction;
-        let eps = (1.5 * (r / (p.bristle_stiffness * p.stribeck_velocity)) * (3.0 * c).sqrt())
-            .powf(2.0 / 3.0);
+        let eps = libm::pow(
+            1.5 * (r / (p.bristle_stiffness * p.stribeck_velocity)) * libm::sqrt(3.0 * c),
+            2.0 / 3.0,
+        );
         let mut w = bare_wheel(p);
         let mut breakaway = None;
         for k in 0..40_000 {
@@ -822,7 +826,7 @@ mod friction {
             let t = k as f64 * DT;
             s = w.step(0.0, tau * t.min(1.0)).unwrap();
         }
-        let want = -(p.stiction / p.bristle_stiffness) * (1.0 - tau / p.stiction).ln();
+        let want = -(p.stiction / p.bristle_stiffness) * libm::log(1.0 - tau / p.stiction);
         eprintln!("stuck at {:.6e} rad, closed form {want:.6e} rad", s.angle);
         assert!(
             (s.angle - want).abs() < 0.01 * want,
@@ -849,8 +853,8 @@ mod friction {
             let mut b = SteeringWheel::with_friction(m, off, DT).unwrap();
             for k in 0..5000 {
                 let t = k as f64 * DT;
-                let v = 6.0 * (7.0 * t).sin() + 3.0 * (31.0 * t).cos();
-                let h = 4.0 * (3.0 * t).sin();
+                let v = 6.0 * libm::sin(7.0 * t) + 3.0 * libm::cos(31.0 * t);
+                let h = 4.0 * libm::sin(3.0 * t);
                 let (sa, sb) = (a.step(v, h).unwrap(), b.step(v, h).unwrap());
                 assert_eq!(sa.angle.to_bits(), sb.angle.to_bits(), "{name} {k}");
                 assert_eq!(sa.rate.to_bits(), sb.rate.to_bits(), "{name} {k}");
@@ -926,7 +930,10 @@ mod friction {
             );
             let lin = e.linearized_hands_off(0.0);
             let ev = lin.eigenvalues().unwrap();
-            let fastest = ev.iter().map(|&(re, im)| re.hypot(im)).fold(0.0, f64::max);
+            let fastest = ev
+                .iter()
+                .map(|&(re, im)| libm::hypot(re, im))
+                .fold(0.0, f64::max);
             assert!(fastest * 0.5e-3 < 0.1, "{kmh}: {ev:?}");
             let slowest = ev
                 .iter()
@@ -952,7 +959,7 @@ mod friction {
                 "{kmh} km/h: {worst} rad off the linear model"
             );
             let end = last.unwrap().wheel_angle.abs();
-            let bound = 10.0 * (4.0 * slowest).exp() * th0;
+            let bound = 10.0 * libm::exp(4.0 * slowest) * th0;
             eprintln!(
                 "{kmh} km/h hands off: {worst:.3e} rad off the linear model, {end:.3e} rad left \
                  after 4 s (bound {bound:.3e}); slowest eigenvalue {slowest:.3}, {ev:?}"
@@ -979,7 +986,7 @@ mod friction {
         let curve = |d: f64, tau: f64| {
             let k = base.assist_gain / (1.0 + 100.0 / base.assist_speed_ref_kmh);
             let t0 = base.assist_deadband + d * (2.5 / 3.5);
-            let sig = |u: f64| u / (1.0 + u * u).sqrt();
+            let sig = |u: f64| u / libm::sqrt(1.0 + u * u);
             base.assist_limit * sig(k * (tau - t0 * sig(tau / t0)) / base.assist_limit)
         };
         let feel = sbw_model::eps::EpsParams {
@@ -1038,7 +1045,7 @@ mod friction {
         for k in 0..2000 {
             let t = k as f64 * DT;
             let s = (t / 0.5).min(1.0);
-            let ang = th * 0.5 * (1.0 - (std::f64::consts::PI * s).cos());
+            let ang = th * 0.5 * (1.0 - libm::cos(core::f64::consts::PI * s));
             e.step(WheelMotion {
                 angle: ang,
                 rate: 0.0,
@@ -1223,7 +1230,7 @@ mod rack_friction {
         let t = 1.6; // Nm: 200 N of rack force
         let f = t / p.pinion_radius;
         assert!(f < RACK.coulomb);
-        let bound = -(RACK.stiction / RACK.bristle_stiffness) * (1.0 - f / RACK.stiction).ln()
+        let bound = -(RACK.stiction / RACK.bristle_stiffness) * libm::log(1.0 - f / RACK.stiction)
             / p.steering_arm;
         let (stuck, rate) = held(RACK, t);
         let (free, _) = held(LuGreParams::NONE, t);
