@@ -366,8 +366,17 @@ impl LuGreState {
         }
         let s0 = p.bristle_stiffness;
         let z0 = self.z;
-        let a = s0 * libm::fabs(v) / p.stribeck(v);
+        let g = p.stribeck(v);
+        let a = s0 * libm::fabs(v) / g;
         let ah = a * h;
+        if !ah.is_finite() {
+            // a rate beyond f64 (a tiny Coulomb level at a huge speed):
+            // the limit a -> inf of the exact update, z at its steady
+            // state for the whole step
+            let z1 = if v > 0.0 { g / s0 } else { -g / s0 };
+            self.z = z1;
+            return s0 * z1 + p.bristle_damping * ((z1 - z0) / h) + p.viscous * v;
+        }
         // phi(h) = (1 - e^{-ah}) / a and its mean over the step
         // psi = (1/h) int_0^h phi = (h - phi(h)) / (a h)
         let (phi, psi) = if ah < SERIES_BELOW {
@@ -394,11 +403,41 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_series_and_the_closed_form_meet_at_the_switch() {
-        // at ah just below and just above the switch the two forms give
-        // phi and psi within 1e-12 relative (the series' truncation is
-        // (ah)^4 / 120 = 8e-15; the closed form's cancellation eps / ah =
-        // 2e-13)
+    fn any_finite_input_gives_a_finite_friction_and_state() {
+        // the extremes of the bounds, and beyond what a plant reaches
+        let p = LuGreParams {
+            coulomb: f64::MIN_POSITIVE,
+            stiction: 20.0,
+            stribeck_velocity: 1e-300,
+            bristle_stiffness: 1e6,
+            bristle_damping: 1e3,
+            viscous: 10.0,
+        };
+        for v in [0.0, -0.0, 1e-300, -1e-12, 1.0, -1e6, 1e12, -1e12] {
+            for z in [0.0, 1e-3, -20.0] {
+                for h in [1e-6, 1e-3, 0.1] {
+                    let mut s = LuGreState { z };
+                    let f = s.step(&p, v, h);
+                    assert!(
+                        f.is_finite() && s.z.is_finite(),
+                        "v {v} z {z} h {h}: {f} {}",
+                        s.z
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_series_and_the_closed_form_agree_with_the_exponential_on_both_sides_of_the_switch() {
+        // sigma0 = 1, g = 1: a = |v|, so a h = 1e-3 at v = 1 (h = 1 ms).
+        // Just below and just above the switch each form against the
+        // solution written directly, z = z_ss + (z0 - z_ss) e^{-a h} and
+        // mean z = z_ss + (z0 - z_ss) (1 - e^{-a h}) / (a h), z_ss = 1: the
+        // series' truncation is (ah)^4 / 120 ~ 1e-14 relative, the
+        // reference's own cancellation in 1 - e^{-ah} eps / (ah) ~ 2e-13
+        // of |z0 - z_ss| = 0.7; so 1e-13 on z (no cancellation) and 5e-13
+        // on the mean friction.
         let p = LuGreParams {
             coulomb: 1.0,
             stiction: 1.0,
@@ -408,14 +447,20 @@ mod tests {
             viscous: 0.0,
         };
         let h = 1e-3;
-        // a = sigma0 |v| / g = |v|, so ah = 1e-3 at v = 1
-        let below = 1.0 - 1e-9;
-        let above = 1.0 + 1e-9;
-        let mut s1 = LuGreState { z: 0.3 };
-        let mut s2 = LuGreState { z: 0.3 };
-        let f1 = s1.step(&p, below, h);
-        let f2 = s2.step(&p, above, h);
-        assert!((f1 - f2).abs() < 1e-11, "{f1} {f2}");
-        assert!((s1.z - s2.z).abs() < 1e-12, "{} {}", s1.z, s2.z);
+        let z0 = 0.3;
+        for v in [1.0 - 1e-9, 1.0 + 1e-9, 0.5, 2.0] {
+            let mut st = LuGreState { z: z0 };
+            let f = st.step(&p, v, h);
+            let ah = v * h;
+            let e = libm::exp(-ah);
+            let z_ref = 1.0 + (z0 - 1.0) * e;
+            let mean_ref = 1.0 + (z0 - 1.0) * (1.0 - e) / ah;
+            assert!(
+                (st.z - z_ref).abs() < 1e-13,
+                "v {v}: z {} ref {z_ref}",
+                st.z
+            );
+            assert!((f - mean_ref).abs() < 5e-13, "v {v}: F {f} ref {mean_ref}");
+        }
     }
 }
