@@ -1013,17 +1013,32 @@ mod friction {
         assert!(base.assist_torque(1.0, v) > 7.0 * at_1);
     }
 
+    /// Steady cornering's front slip angle per road-wheel angle, `q = m
+    /// l_r V^2 / (L C_f (L + K V^2))`, written out from the passenger
+    /// preset's vehicle.
+    pub(super) fn steady_slip_per_steer(kmh: f64) -> f64 {
+        let p = preset("passenger").vehicle;
+        let l = p.l_f + p.l_r;
+        let k = p.mass * (p.l_r * p.c_r - p.l_f * p.c_f) / (l * p.c_f * p.c_r);
+        let v = kmh_to_ms(kmh);
+        p.mass * p.l_r * v * v / (l * p.c_f * (l + k * v * v))
+    }
+
     #[test]
     fn eps_hands_off_with_column_friction_stops_where_friction_holds_it() {
         // Let go at 30 deg at 80 km/h with 1 Nm of column friction (F_s =
         // 1.2 Nm). The wheel comes back and sticks where the column's
-        // restoring torque, the aligning torque through the ratio and the
-        // torsion bar (the wheel's own torque is 0 at rest), is within
-        // the static level: |stiffness_c * th_c| <= F_s, stiffness_c = C_f
-        // (t_p + t_m) mu / G^2 (a road-wheel angle th_c / G with the car
-        // near straight: the yaw rate and sideslip die out) -- a band of
-        // F_s / stiffness_c of column angle. And it is not at centre: a
-        // wheel with friction does not return fully.
+        // restoring torque, the aligning torque through the ratio (the
+        // torsion bar carries nothing once nobody holds a wheel at rest,
+        // and the assist is then 0), is within the static level:
+        // |stiffness_c * th_c| <= F_s. With the road wheels held at
+        // delta = th_c / G the car settles into steady cornering, whose
+        // front slip angle is alpha_f = q delta, q = m l_r V^2 / (L C_f (L
+        // + K V^2)) (the front axle's share of m a_y, a_y = V^2 delta / (L
+        // + K V^2), K the understeer gradient), so stiffness_c = C_f (t_p
+        // + t_m) mu q / G^2 -- a band of F_s / stiffness_c of column
+        // angle (5 % for the car not quite settled). And it is not at
+        // centre: a wheel with friction does not return fully.
         let p = preset("passenger");
         let fr = LuGreParams {
             coulomb: 1.0,
@@ -1059,7 +1074,7 @@ mod friction {
             o = e.step_hands_off().unwrap();
         }
         let g = p.eps.steering_ratio;
-        let stiff = p.vehicle.c_f * p.tire.total_trail() / (g * g);
+        let stiff = p.vehicle.c_f * p.tire.total_trail() * steady_slip_per_steer(80.0) / (g * g);
         let band = fr.stiction / stiff;
         eprintln!(
             "EPS with friction let go at 30 deg: stops at wheel {:.3} deg, column {:.4} rad (band {band:.4})",
@@ -1168,6 +1183,58 @@ mod eps_release {
         );
         assert!(sigma.iter().all(|&s| s <= -1.8), "{sigma:?}");
         assert!((end / held).abs() < 0.02, "{end} of {held} left");
+
+        // With the feel preset's column friction (FEEL_PRESET_FRAGMENT.toml:
+        // 1.5 / 1.9 Nm) the wheel comes to rest off centre, where the
+        // restoring torque at the column is within the static level: at
+        // rest the torsion bar carries nothing (nobody holds the wheel, so
+        // wheel and column angles agree) and the assist is 0, so |th| <=
+        // F_s G^2 / (C_f (t_p + t_m) mu q), q the steady-cornering front
+        // slip per steer (as in the column-friction test above; the car
+        // settles into the turn its stuck wheels hold): 11.7 deg at 40
+        // km/h; 5 % for the yaw and sideslip not quite settled.
+        let mut pf = p;
+        pf.eps.friction = sbw_model::friction::LuGreParams {
+            coulomb: 1.5,
+            stiction: 1.9,
+            stribeck_velocity: 0.02,
+            bristle_stiffness: 2000.0,
+            bristle_damping: 10.0,
+            viscous: 0.0,
+        };
+        let mut sim =
+            Simulation::new(&pf, &ControlConfig::default(), profile_again(), opts).unwrap();
+        let recs = sim.run(6000).unwrap();
+        let last = recs.last().unwrap().eps;
+        let past = recs
+            .iter()
+            .filter(|r| r.eps.hands_off)
+            .map(|r| -r.eps.wheel_angle)
+            .fold(0.0, f64::max);
+        let g = p.eps.steering_ratio;
+        let band = pf.eps.friction.stiction * g * g
+            / (p.vehicle.c_f * p.tire.total_trail() * super::friction::steady_slip_per_steer(40.0));
+        eprintln!(
+            "EPS with column friction 1.5/1.9 Nm: {:.2} deg past centre at most, at rest at {:.3} \
+             deg after 4 s (friction band {:.3} deg)",
+            past.to_degrees(),
+            last.wheel_angle.to_degrees(),
+            band.to_degrees()
+        );
+        assert!(last.wheel_rate.abs() < 1e-3, "{}", last.wheel_rate);
+        assert!(
+            last.wheel_angle.abs() <= 1.05 * band,
+            "{} > {band}",
+            last.wheel_angle
+        );
+    }
+
+    fn profile_again() -> Profile {
+        Profile::Release {
+            angle_deg: 90.0,
+            rise_s: 0.5,
+            release_s: 2.0,
+        }
     }
 }
 
