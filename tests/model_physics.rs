@@ -1323,3 +1323,69 @@ mod rack_friction {
         assert!(slid >= lo, "{slid} < {lo}");
     }
 }
+
+mod wheel_friction {
+    //! The simulated steering wheel's friction, through the drive.
+
+    use sbw_hil::{
+        backend::{sim::driver::DriverParams, sim::driver::Profile, sim::SimWheel, Command, Drive},
+        config::SimConfig,
+    };
+    use sbw_model::friction::LuGreParams;
+    use sbw_tests::preset;
+
+    /// The feel preset's hand-wheel actuator friction
+    /// (FEEL_PRESET_FRAGMENT.toml).
+    const WHEEL: LuGreParams = LuGreParams {
+        coulomb: 0.3,
+        stiction: 0.4,
+        stribeck_velocity: 0.02,
+        bristle_stiffness: 2000.0,
+        bristle_damping: 5.0,
+        viscous: 0.0,
+    };
+
+    fn run(friction: LuGreParams, hand: f64) -> (f64, f64) {
+        let mut p = preset("passenger");
+        p.friction.steering_wheel = friction;
+        let profile = Profile::HandTorque {
+            points: vec![[0.0, 0.0], [1.0, hand]],
+        };
+        let mut w = SimWheel::new(
+            &p,
+            profile,
+            DriverParams::default(),
+            SimConfig::default().steering_wheel.drive(),
+            1e-3,
+        )
+        .unwrap();
+        // never enabled: the bridge is open (no current), as a drive
+        // that is off
+        for k in 0..3000u64 {
+            let now = (k + 1) * 1_000_000;
+            w.read(now).unwrap();
+            w.write(now, Command::Idle).unwrap();
+        }
+        let t = w.truth();
+        (t.angle, t.rate)
+    }
+
+    #[test]
+    fn a_hand_torque_below_the_coulomb_level_turns_the_simulated_wheel_only_by_presliding() {
+        // The open bridge carries no current, so the hand torque meets
+        // only the wheel's viscous damping (0 at rest) and its friction:
+        // ramped to 0.15 Nm (half the Coulomb level) over 1 s and held,
+        // the wheel moves by the presliding closed form -(F_s / sigma0)
+        // ln(1 - tau / F_s) (as for the bare stepper; 1 %), and without
+        // friction it turns away (radians).
+        let tau = 0.15;
+        let (angle, rate) = run(WHEEL, tau);
+        let want =
+            -(WHEEL.stiction / WHEEL.bristle_stiffness) * libm::log(1.0 - tau / WHEEL.stiction);
+        let (free, _) = run(LuGreParams::NONE, tau);
+        eprintln!("0.15 Nm by hand: wheel at {angle:.4e} rad (presliding {want:.4e}), {free:.3} rad without friction");
+        assert!((angle - want).abs() < 0.01 * want, "{angle} vs {want}");
+        assert!(rate.abs() < 1e-6, "{rate}");
+        assert!(free > 1.0, "{free}");
+    }
+}
