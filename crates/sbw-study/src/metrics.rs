@@ -97,6 +97,14 @@ metric_names! {
         "returnability_overshoot_deg",
         "returnability_residual_deg",
         "returnability_fraction_left",
+        "returnability_overshoot_pct",
+        "returnability_settling_s",
+        "eps_angle_at_release_deg",
+        "eps_returnability_overshoot_deg",
+        "eps_returnability_residual_deg",
+        "eps_returnability_fraction_left",
+        "eps_returnability_overshoot_pct",
+        "eps_returnability_settling_s",
         "road_wheel_rise_time_s",
         "road_wheel_overshoot_pct",
         "road_wheel_steady_state_error_pct",
@@ -678,29 +686,77 @@ pub fn compute_over(
         }
     }
     if let Some(tr) = release {
-        let at = recs
-            .iter()
-            .rev()
-            .find(|r| r.t <= tr)
-            .map(|r| r.steering_angle);
-        let end = recs.last().map(|r| r.steering_angle);
-        if let (Some(a0), Some(a1)) = (at, end) {
-            m.insert("angle_at_release_deg", a0.to_degrees());
-            // how far the wheel swings past the centre after release
-            let past = recs
-                .iter()
-                .filter(|r| r.t > tr)
-                .map(|r| -r.steering_angle * a0.signum())
-                .fold(0.0f64, f64::max);
-            m.insert("returnability_overshoot_deg", past.to_degrees());
-            m.insert("returnability_residual_deg", a1.to_degrees());
-            if a0 != 0.0 {
-                m.insert("returnability_fraction_left", a1 / a0);
-            }
+        returnability(&mut m, &recs, tr, &RETURN_NAMES, |r| r.steering_angle);
+        // the EPS reference's wheel, hands off after the same release
+        // (`TickRecord::eps.wheel_angle`); absent without the reference
+        if recs.iter().any(|r| r.eps.hands_off) {
+            returnability(&mut m, &recs, tr, &EPS_RETURN_NAMES, |r| r.eps.wheel_angle);
         }
     }
     m
 }
+
+/// The names of [`returnability`]'s metrics, in its order.
+const RETURN_NAMES: [&str; 6] = [
+    "angle_at_release_deg",
+    "returnability_overshoot_deg",
+    "returnability_residual_deg",
+    "returnability_fraction_left",
+    "returnability_overshoot_pct",
+    "returnability_settling_s",
+];
+
+const EPS_RETURN_NAMES: [&str; 6] = [
+    "eps_angle_at_release_deg",
+    "eps_returnability_overshoot_deg",
+    "eps_returnability_residual_deg",
+    "eps_returnability_fraction_left",
+    "eps_returnability_overshoot_pct",
+    "eps_returnability_settling_s",
+];
+
+/// Returnability of the wheel angle `angle` released at `tr`: its angle at
+/// release, how far it swings past the centre afterwards (deg and % of the
+/// release angle), where it ends (deg and fraction of the release angle),
+/// and its settling time: from the release to the last time it is farther
+/// than [`SETTLE_BAND`] of the release angle from where it ends (a wheel
+/// that friction holds off centre is settled where it rests).
+fn returnability(
+    m: &mut Metrics,
+    recs: &[&TickRecord],
+    tr: f64,
+    names: &[&'static str; 6],
+    angle: impl Fn(&TickRecord) -> f64,
+) {
+    let at = recs.iter().rev().find(|r| r.t <= tr).map(|r| angle(r));
+    let end = recs.last().map(|r| angle(r));
+    let (Some(a0), Some(a1)) = (at, end) else {
+        return;
+    };
+    m.insert(names[0], a0.to_degrees());
+    let past = recs
+        .iter()
+        .filter(|r| r.t > tr)
+        .map(|r| -angle(r) * a0.signum())
+        .fold(0.0f64, f64::max);
+    m.insert(names[1], past.to_degrees());
+    m.insert(names[2], a1.to_degrees());
+    if a0 != 0.0 {
+        m.insert(names[3], a1 / a0);
+        m.insert(names[4], 100.0 * past / a0.abs());
+        let band = SETTLE_BAND * a0.abs();
+        let last_out = recs
+            .iter()
+            .filter(|r| r.t > tr && (angle(r) - a1).abs() > band)
+            .map(|r| r.t)
+            .fold(tr, f64::max);
+        m.insert(names[5], last_out - tr);
+    }
+}
+
+/// The band of [`returnability`]'s settling time: 5 % of the release
+/// angle, the usual settling criterion of a step response.
+pub const SETTLE_BAND: f64 = 0.05;
 
 /// Rise time (10-90 %), overshoot (%) and steady-state error (% of the
 /// final target) of `y` following a step to `target` (last value).
