@@ -20,6 +20,10 @@ pub const BUILTIN_PRESETS: &[(&str, &str)] = &[
         "paper-printed",
         include_str!("../../../configs/presets/paper-printed.toml"),
     ),
+    (
+        "passenger-feel",
+        include_str!("../../../configs/presets/passenger-feel.toml"),
+    ),
 ];
 
 /// The preset used when none is named.
@@ -190,6 +194,8 @@ mod tests {
             };
             match v {
                 toml::Value::Table(sub) => leaves(&key, sub, out),
+                // a selector (`tire.model`), not a number with a range
+                toml::Value::String(_) => {}
                 _ => out.push(key),
             }
         }

@@ -23,7 +23,7 @@
 
 use crate::{
     params::Bound,
-    tire::{self, TireParams},
+    tire::{self, TireParams, Tires},
     vehicle::VehicleParams,
     ParamError, StepError,
 };
@@ -203,6 +203,9 @@ pub struct EpsReference {
     vm: crate::StateSpace<2, 1>,
     /// Aligning stiffness `C_f (t_p + t_m) mu`, Nm/rad.
     c_align: f64,
+    /// The tyres; used instead of `vm` and `c_align` when
+    /// [`TireParams::has_nonlinear_forces`] (brush tyre, jacking torque).
+    tires: Tires,
     x: Vector4<f64>,
     last: EpsOutputs,
 }
@@ -232,6 +235,7 @@ impl EpsReference {
             substeps: substeps.max(1),
             vm: vehicle.state_space(op.speed),
             c_align: vehicle.c_f * tire.total_trail() * op.mu,
+            tires: Tires::new(&tire, &vehicle, op.mu),
             x: Vector4::zeros(),
             last: EpsOutputs::default(),
         })
@@ -254,6 +258,12 @@ impl EpsReference {
         let ta = p.assist_torque(tb, self.speed);
         let delta = x[0] / p.steering_ratio;
         let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
+        if self.tire.has_nonlinear_forces() {
+            let (sat, r_dot, beta_dot) = self.nonlinear_vehicle(x, alpha, delta);
+            let wdot =
+                (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio) / p.column_inertia;
+            return Vector4::new(x[1], wdot, r_dot, beta_dot);
+        }
         let sat = self.c_align * alpha;
         let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio) / p.column_inertia;
         let a = &self.vm.a;
@@ -266,27 +276,46 @@ impl EpsReference {
         )
     }
 
+    /// The tyres' road torque on the wheels (aligning and jacking torque),
+    /// `r'` and `beta'` from the tyre forces: `I r' = l_f F_yf - l_r F_yr`,
+    /// `m V (beta' + r) = F_yf + F_yr`. No relaxation length here: the
+    /// reference's tyre is the relaxed one (`docs/model.md`).
+    fn nonlinear_vehicle(&self, x: &Vector4<f64>, alpha_f: f64, delta: f64) -> (f64, f64, f64) {
+        let veh = &self.vehicle;
+        let alpha_r = tire::rear_slip_angle(x[3], x[2], veh.l_r, self.speed);
+        let f = self.tires.forces(alpha_f, alpha_r, delta);
+        (
+            f.aligning + f.jacking,
+            (veh.l_f * f.front_force - veh.l_r * f.rear_force) / veh.yaw_inertia,
+            f.lateral_acceleration / self.speed - x[2],
+        )
+    }
+
     fn outputs(&self, th_sw: f64, m: &WheelMotion) -> EpsOutputs {
         let p = &self.p;
         let x = &self.x;
         let tb = p.torsion_bar_stiffness * (th_sw - x[0]) + p.torsion_bar_damping * (m.rate - x[1]);
         let delta = x[0] / p.steering_ratio;
         let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
+        let (aligning_torque, lateral_acceleration) = if self.tire.has_nonlinear_forces() {
+            let alpha_r = tire::rear_slip_angle(x[3], x[2], self.vehicle.l_r, self.speed);
+            let f = self.tires.forces(alpha, alpha_r, delta);
+            (f.aligning + f.jacking, f.lateral_acceleration)
+        } else {
+            (
+                tire::aligning_torque(self.vehicle.c_f, self.tire.total_trail(), self.mu, alpha),
+                self.vehicle
+                    .lateral_acceleration(self.speed, x[2], x[3], delta),
+            )
+        };
         EpsOutputs {
             driver_torque: tb + p.wheel_inertia * m.acceleration + p.wheel_damping * m.rate,
             torsion_bar_torque: tb,
             assist_torque: p.assist_torque(tb, self.speed),
             column_angle: x[0],
             road_wheel_angle: delta,
-            aligning_torque: tire::aligning_torque(
-                self.vehicle.c_f,
-                self.tire.total_trail(),
-                self.mu,
-                alpha,
-            ),
-            lateral_acceleration: self
-                .vehicle
-                .lateral_acceleration(self.speed, x[2], x[3], delta),
+            aligning_torque,
+            lateral_acceleration,
         }
     }
 
@@ -349,7 +378,8 @@ impl EpsReference {
         );
         let veh = &self.vehicle;
         let v = self.speed;
-        let cs = veh.c_f * self.tire.total_trail() * self.mu; // aligning stiffness
+        // aligning stiffness at zero slip (the jacking torque is not linearized)
+        let cs = self.tires.aligning_stiffness();
         let vm = veh.state_space(v);
         let mut a = nalgebra::SMatrix::<f64, 4, 4>::zeros();
         a[(0, 1)] = 1.0;

@@ -65,7 +65,8 @@ pub struct Params {
     pub front_axle: FrontAxleParams,
     /// Single-track vehicle (Table 3).
     pub vehicle: VehicleParams,
-    /// Trail for the aligning torque (not in the paper).
+    /// Tyre model, trails, relaxation and kingpin geometry (not in the
+    /// paper).
     pub tire: TireParams,
     /// Column EPS reference model (not in the paper; its ref. [15]).
     pub eps: EpsParams,
@@ -129,7 +130,7 @@ mod tests {
             }
             n += 1;
         }
-        // 1 ratio, 2 motors of 6, 8 front axle, 6 vehicle, 2 tire, 11 EPS
-        assert_eq!(n, 1 + 2 * 6 + 8 + 6 + 2 + 11);
+        // 1 ratio, 2 motors of 6, 8 front axle, 6 vehicle, 8 tire, 11 EPS
+        assert_eq!(n, 1 + 2 * 6 + 8 + 6 + 8 + 11);
     }
 }

@@ -1,6 +1,8 @@
 //! The road-wheel plant: front axle ([`crate::front_axle`]), single-track
 //! vehicle ([`crate::vehicle`]) and self-aligning torque ([`crate::tire`])
-//! coupled into one linear system, stepped by exact ZOH.
+//! coupled into one linear system, stepped by exact ZOH; with a nonlinear
+//! tyre, a relaxation length or a jacking torque, plus the nonlinear part
+//! as forces held over the period.
 //!
 //! State (9): `[motor angle, motor rate, motor current, rack position, rack
 //! velocity, road-wheel angle, road-wheel rate, yaw rate, sideslip]`.
@@ -9,16 +11,37 @@
 //! linear in `(delta_f, r, beta)`, loads the road wheels. Speed and friction
 //! are constant for a plant (the paper's assumption); a new speed means a
 //! new plant, built outside the real-time path.
+//!
+//! Beyond the paper's linear tyre ([`TireParams::is_paper_linear`] false),
+//! a step is
+//!
+//! ```text
+//! x[k+1] = Ad x[k] + Bd u[k] + Bn (F_nl(alpha[k]) - F_lin(x[k]))
+//! ```
+//!
+//! where `Ad`, `Bd` are the linear plant's exact ZOH (the same bits as the
+//! linear plant's), `F = [tau_road, F_yf, F_yr]` (road torque on the
+//! wheels, front and rear lateral force), `F_lin` the linear tyre the
+//! matrix `A` holds, `F_nl` the chosen tyre at the tyre slips `alpha[k]`
+//! plus the jacking torque, and `Bn = integral_0^dt exp(A s) ds [e_wheel /
+//! I_f, (e_r l_f / I + e_beta / (m V)), (-e_r l_r / I + e_beta / (m V))]`
+//! the ZOH input columns of those three, discretized once at construction
+//! apart from `Bd`. The difference is held over the period (a first-order
+//! method for the nonlinear part only: its error is that of delaying the
+//! difference by half a period; `tests/model_physics.rs` checks it against
+//! RK4 of the full nonlinear model). The tyre slips follow the kinematic
+//! slips through the relaxation lag, integrated exactly for a kinematic
+//! slip moving linearly across the period.
 
 use crate::{
     front_axle::FrontAxleParams,
     linear::Discrete,
     motor::STATE_BOUND,
-    tire::{self, TireParams},
+    tire::{self, TireParams, Tires},
     vehicle::{VehicleParams, MAX_SPEED, MIN_SPEED},
     ParamError, StateSpace, StepError,
 };
-use nalgebra::{SMatrix, SVector, Vector2};
+use nalgebra::{SMatrix, SVector, Vector2, Vector3};
 
 /// Number of plant states.
 pub const N: usize = 9;
@@ -105,9 +128,11 @@ pub struct RoadWheelOutputs {
     pub yaw_rate: f64,
     /// Sideslip beta, rad.
     pub sideslip: f64,
-    /// Front slip angle alpha_f, rad.
+    /// Front slip angle alpha_f the tyre acts at (after the relaxation
+    /// lag, if any), rad.
     pub front_slip: f64,
-    /// Self-aligning torque tau_a on the road wheels, Nm.
+    /// Road torque on the road wheels about the kingpins, Nm: the
+    /// self-aligning torque tau_a plus the jacking torque (if any).
     pub aligning_torque: f64,
     /// Lateral acceleration a_y = V (beta' + r), m/s^2.
     pub lateral_acceleration: f64,
@@ -127,6 +152,41 @@ pub struct RoadWheelPlant {
     ss: StateSpace<N, 2>,
     disc: Discrete<N, 2>,
     x: SVector<f64, N>,
+    nl: Nonlinear,
+}
+
+/// What a plant beyond the paper's linear tyre adds: the tyres, the held
+/// force columns and the relaxation states.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Nonlinear {
+    /// False: the paper's linear tyre, stepped by `disc` alone.
+    on: bool,
+    tires: Tires,
+    /// ZOH columns of `[road torque, F_yf, F_yr]`.
+    bn: SMatrix<f64, N, 3>,
+    /// Tyre slips `[alpha_f, alpha_r]` after the relaxation lag, rad.
+    slip: [f64; 2],
+    /// `exp(-V dt / sigma)` (0 without relaxation).
+    decay: f64,
+    /// `(sigma / (V dt)) (1 - decay)`, the ramp term of the exact lag.
+    ramp: f64,
+}
+
+/// The held-force input columns `[road torque on the wheels, F_yf, F_yr]`
+/// of the coupled continuous model.
+pub fn force_columns(
+    axle: &FrontAxleParams,
+    vehicle: &VehicleParams,
+    op: Operating,
+) -> SMatrix<f64, N, 3> {
+    let mut b = SMatrix::<f64, N, 3>::zeros();
+    let mv = vehicle.mass * op.speed;
+    b[(idx::ROAD_WHEEL_RATE, 0)] = 1.0 / axle.wheel_inertia;
+    b[(idx::YAW_RATE, 1)] = vehicle.l_f / vehicle.yaw_inertia;
+    b[(idx::SIDESLIP, 1)] = 1.0 / mv;
+    b[(idx::YAW_RATE, 2)] = -vehicle.l_r / vehicle.yaw_inertia;
+    b[(idx::SIDESLIP, 2)] = 1.0 / mv;
+    b
 }
 
 impl RoadWheelPlant {
@@ -144,11 +204,32 @@ impl RoadWheelPlant {
         op.validate()?;
         ParamError::positive("period", dt)?;
         let ss = coupled_state_space(&axle, &vehicle, &tire, op);
-        let disc = ss.discretize(dt).map_err(|_| ParamError {
+        let bad_period = |_| ParamError {
             field: "period",
             value: dt,
             requirement: crate::Requirement::Positive,
-        })?;
+        };
+        let disc = ss.discretize(dt).map_err(bad_period)?;
+        let on = !tire.is_paper_linear();
+        // a separate discretization, so that `disc` keeps its bits
+        let bn = if on {
+            StateSpace {
+                a: ss.a,
+                b: force_columns(&axle, &vehicle, op),
+            }
+            .discretize(dt)
+            .map_err(bad_period)?
+            .bd
+        } else {
+            SMatrix::zeros()
+        };
+        let (decay, ramp) = if tire.relaxation_length > 0.0 {
+            let tau = tire.relaxation_length / op.speed;
+            let e = libm::exp(-dt / tau);
+            (e, -libm::expm1(-dt / tau) * tau / dt)
+        } else {
+            (0.0, 0.0)
+        };
         Ok(RoadWheelPlant {
             axle,
             vehicle,
@@ -157,7 +238,52 @@ impl RoadWheelPlant {
             ss,
             disc,
             x: SVector::zeros(),
+            nl: Nonlinear {
+                on,
+                tires: Tires::new(&tire, &vehicle, op.mu),
+                bn,
+                slip: [0.0; 2],
+                decay,
+                ramp,
+            },
         })
+    }
+
+    /// The tyres of this plant.
+    pub fn tires(&self) -> &Tires {
+        &self.nl.tires
+    }
+
+    /// Tyre parameters.
+    pub fn tire(&self) -> &TireParams {
+        &self.tire
+    }
+
+    /// The tyre slips `[alpha_f, alpha_r]` the forces act at (the kinematic
+    /// slips through the relaxation lag; the kinematic ones without it),
+    /// rad.
+    pub fn tire_slip(&self) -> [f64; 2] {
+        if self.nl.on {
+            self.nl.slip
+        } else {
+            self.kinematic_slip(&self.x)
+        }
+    }
+
+    /// The kinematic slips `[alpha_f, alpha_r]` of a state, rad.
+    pub fn kinematic_slip(&self, x: &SVector<f64, N>) -> [f64; 2] {
+        let v = self.op.speed;
+        let (r, beta) = (x[idx::YAW_RATE], x[idx::SIDESLIP]);
+        [
+            tire::front_slip_angle(beta, r, self.vehicle.l_f, v, x[idx::ROAD_WHEEL_ANGLE]),
+            tire::rear_slip_angle(beta, r, self.vehicle.l_r, v),
+        ]
+    }
+
+    /// The held-force input columns after discretization (zero for the
+    /// paper's linear tyre).
+    pub fn force_columns_discrete(&self) -> &SMatrix<f64, N, 3> {
+        &self.nl.bn
     }
 
     /// The continuous coupled model.
@@ -190,13 +316,18 @@ impl RoadWheelPlant {
         &self.x
     }
 
-    /// Sets the raw state (initial conditions, tests).
+    /// Sets the raw state (initial conditions, tests); the tyre slips are
+    /// set to the state's kinematic slips (a relaxed tyre).
     pub fn set_state(&mut self, x: SVector<f64, N>) {
         self.x = x;
+        self.nl.slip = self.kinematic_slip(&x);
     }
 
     /// Outputs of the present state.
     pub fn outputs(&self) -> RoadWheelOutputs {
+        if self.nl.on {
+            return self.nonlinear_outputs();
+        }
         let x = &self.x;
         let v = self.op.speed;
         let d = x[idx::ROAD_WHEEL_ANGLE];
@@ -240,12 +371,80 @@ impl RoadWheelPlant {
             voltage.clamp(-lim, lim),
             wheel_torque.clamp(-WHEEL_TORQUE_LIMIT, WHEEL_TORQUE_LIMIT),
         );
+        if self.nl.on {
+            return self.nonlinear_step(&u);
+        }
         let next = self.disc.step(&self.x, &u);
         if next.iter().all(|s| s.is_finite() && s.abs() < STATE_BOUND) {
             self.x = next;
             Ok(self.outputs())
         } else {
             Err(StepError::Diverged)
+        }
+    }
+
+    /// The tyre forces of the present state at the tyre slips.
+    pub fn tire_forces(&self) -> tire::TireForces {
+        let s = self.tire_slip();
+        self.nl
+            .tires
+            .forces(s[0], s[1], self.x[idx::ROAD_WHEEL_ANGLE])
+    }
+
+    /// The difference `F_nl - F_lin` of `[road torque, F_yf, F_yr]` between
+    /// the tyre (at the tyre slips, with the jacking torque) and the linear
+    /// tyre the matrix `A` holds (at the kinematic slips).
+    fn held_difference(&self) -> Vector3<f64> {
+        let [af, ar] = self.kinematic_slip(&self.x);
+        let f = self.tire_forces();
+        let v = &self.vehicle;
+        let lin_torque = tire::aligning_torque(v.c_f, self.tire.total_trail(), self.op.mu, af);
+        Vector3::new(
+            f.aligning + f.jacking - lin_torque,
+            f.front_force + v.c_f * af,
+            f.rear_force + v.c_r * ar,
+        )
+    }
+
+    fn nonlinear_step(&mut self, u: &Vector2<f64>) -> Result<RoadWheelOutputs, StepError> {
+        let held = self.held_difference();
+        let next = self.disc.step(&self.x, u) + self.nl.bn * held;
+        let k0 = self.kinematic_slip(&self.x);
+        let k1 = self.kinematic_slip(&next);
+        let (e, g) = (self.nl.decay, self.nl.ramp);
+        let mut slip = [0.0; 2];
+        for ((s, &s0), (&a0, &a1)) in slip
+            .iter_mut()
+            .zip(&self.nl.slip)
+            .zip(k0.iter().zip(&k1))
+        {
+            // exact lag of a kinematic slip moving linearly from a0 to a1
+            *s = a1 + (s0 - a0) * e - (a1 - a0) * g;
+        }
+        let ok = |s: &f64| s.is_finite() && s.abs() < STATE_BOUND;
+        if next.iter().all(ok) && slip.iter().all(ok) {
+            self.x = next;
+            self.nl.slip = slip;
+            Ok(self.outputs())
+        } else {
+            Err(StepError::Diverged)
+        }
+    }
+
+    fn nonlinear_outputs(&self) -> RoadWheelOutputs {
+        let x = &self.x;
+        let f = self.tire_forces();
+        RoadWheelOutputs {
+            motor_angle: x[idx::MOTOR_ANGLE],
+            motor_rate: x[idx::MOTOR_RATE],
+            motor_current: x[idx::MOTOR_CURRENT],
+            rack_position: x[idx::RACK_POSITION],
+            road_wheel_angle: x[idx::ROAD_WHEEL_ANGLE],
+            yaw_rate: x[idx::YAW_RATE],
+            sideslip: x[idx::SIDESLIP],
+            front_slip: self.nl.slip[0],
+            aligning_torque: f.aligning + f.jacking,
+            lateral_acceleration: f.lateral_acceleration,
         }
     }
 
@@ -257,10 +456,7 @@ impl RoadWheelPlant {
         let ss = if loaded {
             self.ss
         } else {
-            let tire0 = TireParams {
-                pneumatic_trail: 0.0,
-                mechanical_trail: 0.0,
-            };
+            let tire0 = TireParams::linear(0.0, 0.0);
             coupled_state_space(&self.axle, &self.vehicle, &tire0, self.op)
         };
         // States 3..9 at equilibrium with motor angle = 1, rate = 0.
