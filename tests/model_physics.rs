@@ -589,3 +589,599 @@ mod properties {
         }
     }
 }
+
+// ------------------------------------------------ nonlinear tyre, kingpin
+//
+// The brush tyre's closed forms (Pacejka, "Tire and Vehicle Dynamics",
+// ch. 3.2), written out here from the parameters, against the crate's
+// functions; then the plant's held-force stepper against a fine RK4 of the
+// full nonlinear model written out here.
+
+use sbw_model::{
+    front_axle::FrontAxleParams,
+    plant::idx,
+    tire::{self, Relaxation, TireModel, TireParams, Tires},
+    GRAVITY,
+};
+
+/// The passenger car's static front and rear axle loads, N, by hand.
+fn axle_loads(v: &VehicleParams) -> (f64, f64) {
+    let l = v.l_f + v.l_r;
+    (v.mass * GRAVITY * v.l_r / l, v.mass * GRAVITY * v.l_f / l)
+}
+
+/// The `passenger` tyre made a brush tyre, nothing else changed.
+fn brush_only() -> TireParams {
+    TireParams {
+        model: TireModel::Brush,
+        ..preset("passenger").tire
+    }
+}
+
+#[test]
+fn brush_force_has_slope_c_at_small_slip_and_saturates_at_mu_fz() {
+    let veh = preset("passenger").vehicle;
+    let (fzf, fzr) = axle_loads(&veh);
+    for (c, fz) in [(veh.c_f, fzf), (veh.c_r, fzr)] {
+        for mu in [0.3, 1.0, 1.7] {
+            let mfz = mu * fz;
+            // F / alpha = -C (1 - lambda + lambda^2 / 3) with lambda =
+            // C |alpha| / (3 mu F_z): the slope tends to C with the first
+            // correction exactly -lambda; at lambda ~ 1e-5 the remainder
+            // lambda^2 / 3 is 3e-11, so the relative defect must lie within
+            // lambda (1 +/- 1e-4).
+            for alpha in [1e-6, -1e-6] {
+                let f = tire::brush_lateral_force(c, mfz, alpha);
+                let lambda = c * 1e-6 / (3.0 * mfz);
+                let defect = 1.0 - f / (-c * alpha);
+                assert!(
+                    (defect / lambda - 1.0).abs() < 1e-4,
+                    "C {c} mu {mu}: defect {defect}, lambda {lambda}"
+                );
+            }
+            // at and beyond full sliding, alpha_sl = 3 mu F_z / C, the force is
+            // the friction limit exactly, with the sign opposing the slip
+            let a_sl = 3.0 * mfz / c;
+            for k in [1.0, 1.5, 10.0] {
+                assert_eq!(tire::brush_lateral_force(c, mfz, k * a_sl), -mfz);
+                assert_eq!(tire::brush_lateral_force(c, mfz, -k * a_sl), mfz);
+            }
+            // below it: odd, monotone and never beyond the limit
+            let mut prev = 0.0;
+            for i in 1..=2000 {
+                let a = a_sl * i as f64 / 1000.0;
+                let f = tire::brush_lateral_force(c, mfz, a);
+                assert_eq!(tire::brush_lateral_force(c, mfz, -a), -f);
+                assert!(-f >= prev && -f <= mfz, "{a}: {f}");
+                prev = -f;
+            }
+        }
+    }
+}
+
+#[test]
+fn brush_trail_and_aligning_moment_collapse_to_zero_at_full_sliding() {
+    let veh = preset("passenger").vehicle;
+    let t_p0 = preset("passenger").tire.pneumatic_trail;
+    let (fzf, _) = axle_loads(&veh);
+    for mu in [0.3, 1.0, 1.7] {
+        let mfz = mu * fzf;
+        let a_sl = 3.0 * mfz / veh.c_f;
+        assert_eq!(tire::brush_pneumatic_trail(veh.c_f, mfz, t_p0, 0.0), t_p0);
+        for k in [1.0, 1.2, 5.0] {
+            assert_eq!(
+                tire::brush_pneumatic_trail(veh.c_f, mfz, t_p0, k * a_sl),
+                0.0
+            );
+            assert_eq!(
+                tire::brush_pneumatic_moment(veh.c_f, mfz, t_p0, k * a_sl),
+                0.0
+            );
+        }
+        // the trail is the moment over the force (two closed forms written
+        // differently: agreement to rounding, 1e-12), and falls
+        // monotonically from t_p0 to 0
+        let mut prev = t_p0;
+        for i in 1..1000 {
+            let a = a_sl * i as f64 / 1000.0;
+            let t = tire::brush_pneumatic_trail(veh.c_f, mfz, t_p0, a);
+            let m = tire::brush_pneumatic_moment(veh.c_f, mfz, t_p0, a);
+            let f = tire::brush_lateral_force(veh.c_f, mfz, a);
+            assert!(
+                (t - m / f.abs()).abs() <= 1e-12 * t_p0,
+                "{a}: {t} vs {}",
+                m / f.abs()
+            );
+            assert!(t <= prev && t >= 0.0);
+            prev = t;
+        }
+    }
+}
+
+#[test]
+fn peak_aligning_torque_and_its_slip_match_the_closed_form() {
+    // tau / (mu F_z) = 3 t_p lambda (1 - lambda)^3 + t_m (1 - (1 - lambda)^3);
+    // d/dlambda = 3 (1 - lambda)^2 (t_p (1 - 4 lambda) + t_m) = 0 gives
+    // lambda* = (1 + t_m / t_p) / 4 (1/4 without caster trail, where the
+    // peak is (81/256) mu F_z t_p). A scan of 2e5 points over [0, alpha_sl]
+    // finds the peak to (h/2)^2 |f''| / 2 ~ 1e-10 relative and its slip to
+    // one grid step.
+    let p = preset("passenger");
+    let veh = p.vehicle;
+    let (fzf, _) = axle_loads(&veh);
+    for t_m in [0.0, p.tire.mechanical_trail] {
+        for mu in [0.5, 1.0] {
+            let tp = TireParams {
+                mechanical_trail: t_m,
+                ..brush_only()
+            };
+            let tires = Tires::new(&tp, &veh, mu);
+            let (t_p, mfz) = (tp.pneumatic_trail, mu * fzf);
+            let a_sl = 3.0 * mfz / veh.c_f;
+            let n = 200_000;
+            let (mut best, mut at) = (0.0f64, 0.0);
+            for i in 0..=n {
+                let a = a_sl * i as f64 / n as f64;
+                let tau = tires.aligning(a);
+                if tau > best {
+                    (best, at) = (tau, a);
+                }
+            }
+            let ls = (1.0 + t_m / t_p) / 4.0;
+            let s = 1.0 - ls;
+            let want = mfz * (3.0 * t_p * ls * s * s * s + t_m * (1.0 - s * s * s));
+            assert!(
+                (best - want).abs() < 1e-9 * want,
+                "{t_m} {mu}: {best} vs {want}"
+            );
+            assert!(
+                (at - ls * a_sl).abs() <= a_sl / n as f64,
+                "{at} vs {}",
+                ls * a_sl
+            );
+            if t_m == 0.0 {
+                assert!((want - 81.0 / 256.0 * mfz * t_p).abs() < 1e-12 * want);
+            }
+            if t_m > 0.0 && mu == 1.0 {
+                // the figure: about 217 Nm, near 0.8 g of front force
+                assert!((best - 217.0).abs() < 1.0, "{best}");
+                let g_front = -tires.front_force(at) / fzf;
+                assert!((g_front - 0.78).abs() < 0.01, "{g_front}");
+            }
+        }
+    }
+}
+
+#[test]
+fn brush_aligning_torque_hardly_depends_on_mu_in_the_linear_range() {
+    // To first order in lambda the brush torque is
+    // C (t_p + t_m) alpha (1 - lambda (3 t_p + t_m) / (t_p + t_m)), so its
+    // relative distance from C (t_p + t_m) alpha is below 3 lambda; the
+    // paper's linear tyre scales it by mu instead.
+    let p = preset("passenger");
+    let veh = p.vehicle;
+    let (fzf, _) = axle_loads(&veh);
+    let trail = p.tire.total_trail();
+    let alpha = -0.05f64.to_radians();
+    let lin = veh.c_f * trail * alpha;
+    for mu in [0.3, 0.5, 1.0, 1.4, 1.7] {
+        let lambda = veh.c_f * alpha.abs() / (3.0 * mu * fzf);
+        let brush = Tires::new(&brush_only(), &veh, mu).aligning(alpha);
+        assert!(
+            ((brush - lin) / lin).abs() < 3.0 * lambda,
+            "mu {mu}: {brush} vs {lin}"
+        );
+        let paper = Tires::new(&p.tire, &veh, mu).aligning(alpha);
+        assert_eq!(paper, tire::aligning_torque(veh.c_f, trail, mu, alpha));
+    }
+}
+
+/// Runs two plants side by side under the same voltage sequence for `n`
+/// ticks; returns the largest difference of the lateral acceleration and of
+/// the aligning torque, each over its peak in the first, and the largest
+/// `lambda = C_f |alpha_f| / (3 mu F_zf)` the first saw.
+fn side_by_side(
+    a: &mut RoadWheelPlant,
+    b: &mut RoadWheelPlant,
+    volts: impl Fn(usize) -> f64,
+    n: usize,
+) -> (f64, f64, f64) {
+    let (mut e_ay, mut e_ta, mut p_ay, mut p_ta, mut a_max) =
+        (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for k in 0..n {
+        let oa = a.step(volts(k), 0.0).unwrap();
+        let ob = b.step(volts(k), 0.0).unwrap();
+        p_ay = p_ay.max(oa.lateral_acceleration.abs());
+        p_ta = p_ta.max(oa.aligning_torque.abs());
+        e_ay = e_ay.max((oa.lateral_acceleration - ob.lateral_acceleration).abs());
+        e_ta = e_ta.max((oa.aligning_torque - ob.aligning_torque).abs());
+        a_max = a_max.max(oa.front_slip.abs());
+    }
+    let veh = a.vehicle();
+    let mu = a.operating().mu;
+    let lambda = veh.c_f * a_max / (3.0 * mu * axle_loads(veh).0);
+    (e_ay / p_ay, e_ta / p_ta, lambda)
+}
+
+#[test]
+fn brush_plant_at_a_small_steer_is_the_linear_plant() {
+    // At slips with lambda <= lambda_max the brush forces differ from the
+    // linear ones by at most 3 lambda_max of themselves (previous tests);
+    // the plant's response to that relative force error, through its
+    // well-damped wheel and vehicle modes, is of the same relative size, and
+    // the held-force scheme's own error is a further fraction (dt times a
+    // mode's rate, ~0.05) of that. So: both outputs within 3 lambda_max of
+    // their peak, and the difference must shrink with the steer (it is the
+    // tyre's curvature, not an offset).
+    let p = preset("passenger");
+    for kmh in [40.0, 80.0, 120.0] {
+        let op = Operating {
+            speed: kmh_to_ms(kmh),
+            mu: 1.0,
+        };
+        let mut prev = f64::INFINITY;
+        for amp in [0.2, 0.05] {
+            let mut brush =
+                RoadWheelPlant::new(p.front_axle, p.vehicle, brush_only(), op, DT).unwrap();
+            let mut lin = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+            let (e_ay, e_ta, lambda) =
+                side_by_side(&mut brush, &mut lin, |k| square_wave(k, 1500, amp), 6000);
+            assert!(
+                lambda > 0.0 && lambda < 0.05,
+                "{kmh} {amp}: lambda {lambda}"
+            );
+            assert!(
+                e_ay < 3.0 * lambda && e_ta < 3.0 * lambda,
+                "{kmh} km/h, {amp} V: a_y {e_ay}, tau_a {e_ta}, 3 lambda {}",
+                3.0 * lambda
+            );
+            assert!(e_ta < prev, "{kmh} {amp}: {e_ta} not below {prev}");
+            prev = e_ta;
+        }
+    }
+}
+
+#[test]
+fn brush_cornering_never_exceeds_mu_g() {
+    // |F_yf + F_yr| <= mu (F_zf + F_zr) = mu m g for the brush tyre, whose
+    // force is monotone up to its sliding limit (no peak above it): its
+    // shape allows nothing beyond mu g. A voltage ramp that steers the
+    // uncontrolled wheels far into sliding must reach close to mu g (the
+    // test would otherwise prove nothing) and never beyond; the linear tyre
+    // on the same ramp goes beyond.
+    let p = preset("passenger-feel");
+    for (kmh, mu) in [(80.0, 1.0), (80.0, 0.5), (120.0, 0.3)] {
+        let op = Operating {
+            speed: kmh_to_ms(kmh),
+            mu,
+        };
+        let mut brush = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+        let mut lin = RoadWheelPlant::new(
+            p.front_axle,
+            p.vehicle,
+            TireParams::linear(p.tire.pneumatic_trail, p.tire.mechanical_trail),
+            op,
+            DT,
+        )
+        .unwrap();
+        let (mut peak, mut peak_lin) = (0.0f64, 0.0f64);
+        for k in 0..8000 {
+            let v = 6.0 * (k as f64 / 8000.0);
+            peak = peak.max(brush.step(v, 0.0).unwrap().lateral_acceleration.abs());
+            peak_lin = peak_lin.max(lin.step(v, 0.0).unwrap().lateral_acceleration.abs());
+        }
+        let g = peak / GRAVITY;
+        assert!(g <= mu * (1.0 + 1e-12), "{kmh} {mu}: {g} g");
+        assert!(
+            g > 0.95 * mu,
+            "{kmh} {mu}: only {g} g: the ramp did not reach the limit"
+        );
+        assert!(
+            peak_lin / GRAVITY > mu,
+            "{kmh} {mu}: linear {}",
+            peak_lin / GRAVITY
+        );
+    }
+}
+
+#[test]
+fn jacking_torque_is_gillespies_formula() {
+    // M_V = -(F_zl + F_zr) d sin(lambda) sin(delta) + (F_zl - F_zr) d sin(nu) cos(delta),
+    // with the front axle's lateral load transfer by its share of the
+    // static load: F_zr - F_zl = 2 m_f a_y h / t_f (a_y to the left loads
+    // the right wheel). Written out here; agreement to rounding (1e-12).
+    let p = preset("passenger-feel");
+    let (veh, t) = (p.vehicle, p.tire);
+    assert!(t.kingpin_offset != 0.0 && t.cg_height > 0.0);
+    let tires = Tires::new(&t, &veh, 1.0);
+    let (fzf, _) = axle_loads(&veh);
+    let m_f = fzf / GRAVITY;
+    let (kpi, cas) = (
+        t.kingpin_inclination_deg.to_radians(),
+        t.caster_angle_deg.to_radians(),
+    );
+    for delta in [-0.3, -0.05, 0.0, 0.02, 0.2] {
+        for a_y in [-8.0, -1.0, 0.0, 3.0, 9.0] {
+            let dz = m_f * a_y * t.cg_height / t.front_track;
+            let (fzl, fzr) = (fzf / 2.0 - dz, fzf / 2.0 + dz);
+            let d = t.kingpin_offset;
+            let want = -(fzl + fzr) * d * kpi.sin() * libm::sin(delta)
+                + (fzl - fzr) * d * cas.sin() * libm::cos(delta);
+            let got = tires.jacking(delta, a_y);
+            assert!(
+                (got - want).abs() <= 1e-12 * (fzf * d),
+                "{delta} {a_y}: {got} vs {want}"
+            );
+            // restoring: against the steer, and against the turn
+            if delta != 0.0 && a_y == 0.0 {
+                assert!(got * delta < 0.0);
+            }
+        }
+    }
+    // none by default: the three linear presets
+    for name in ["passenger", "paper", "paper-printed"] {
+        let q = preset(name);
+        assert!(q.tire.is_paper_linear(), "{name}");
+        assert_eq!(Tires::new(&q.tire, &q.vehicle, 1.0).jacking(0.3, 5.0), 0.0);
+    }
+}
+
+#[test]
+fn relaxation_lag_has_time_constant_sigma_over_v() {
+    // A held kinematic slip a: alpha(t) = a (1 - exp(-t V / sigma)); a
+    // ramp a(t) = s t: alpha(t) = s (t - tau (1 - exp(-t / tau))). The
+    // discrete lag is exact for both, so the closed forms hold to rounding
+    // (1e-12 of the input) at every period boundary, for any period.
+    for (sigma, kmh) in [(0.4, 10.0), (0.4, 120.0), (0.3, 50.0), (1.0, 80.0)] {
+        let v = kmh_to_ms(kmh);
+        let tau = sigma / v;
+        for dt in [1e-3, 4e-3] {
+            let lag = Relaxation::new(sigma, v, dt);
+            let (mut step, mut ramp) = (0.0, 0.0);
+            for k in 1..=2000 {
+                let t = k as f64 * dt;
+                step = lag.step(step, 0.01, 0.01);
+                let want = 0.01 * (1.0 - (-t / tau).exp());
+                assert!((step - want).abs() < 1e-12 * 0.01, "{sigma} {kmh} {t}");
+                let s = 0.02;
+                ramp = lag.step(ramp, s * (t - dt), s * t);
+                let want = s * (t - tau * (1.0 - (-t / tau).exp()));
+                assert!((ramp - want).abs() < 1e-12 * (s * t), "{sigma} {kmh} {t}");
+            }
+            // at t = tau the step response is 1 - 1/e
+            let n = (tau / dt).round() as usize;
+            let mut x = 0.0;
+            for _ in 0..n {
+                x = lag.step(x, 1.0, 1.0);
+            }
+            let want = 1.0 - (-(n as f64 * dt) / tau).exp();
+            assert!((x - want).abs() < 1e-12);
+        }
+    }
+    // sigma = 0: no lag
+    assert_eq!(Relaxation::new(0.0, 10.0, DT).step(0.3, 0.1, 0.2), 0.2);
+}
+
+#[test]
+fn relaxed_plant_force_follows_a_slip_step_with_sigma_over_v() {
+    // A plant whose tyre slip is set to 0 while its kinematic slip is a:
+    // after a period the tyre slip has moved by (1 - exp(-dt V / sigma)) of
+    // the way, the rest of the state barely moving in one period (its
+    // change of kinematic slip enters at second order through the ramp
+    // term: below 1e-3 of a).
+    let p = preset("passenger-feel");
+    for kmh in [10.0, 80.0] {
+        let v = kmh_to_ms(kmh);
+        let op = Operating { speed: v, mu: 1.0 };
+        let mut plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+        let mut x = SVector::<f64, 9>::zeros();
+        x[idx::SIDESLIP] = 0.01;
+        plant.set_state(x);
+        let a = plant.kinematic_slip(&x);
+        plant.set_tire_slip([0.0, 0.0]);
+        plant.step(0.0, 0.0).unwrap();
+        let frac = 1.0 - (-DT * v / p.tire.relaxation_length).exp();
+        for i in 0..2 {
+            let got = plant.tire_slip()[i] / a[i];
+            assert!(
+                (got - frac).abs() < 1e-3 * frac + 1e-3 * DT * v,
+                "{kmh} {i}: {got} vs {frac}"
+            );
+        }
+    }
+}
+
+/// The full nonlinear road-wheel plant written out for the RK4 reference:
+/// state `[9 plant states, alpha_f, alpha_r]` (tyre slips), inputs voltage
+/// and external wheel torque; the front axle from its own linear model, the
+/// vehicle from Newton's laws with the tyre's forces.
+fn nonlinear_derivative(
+    fa: &StateSpace<7, 2>,
+    axle: &FrontAxleParams,
+    veh: &VehicleParams,
+    tp: &TireParams,
+    tires: &Tires,
+    v: f64,
+    x: &SVector<f64, 11>,
+    volts: f64,
+) -> SVector<f64, 11> {
+    let (delta, r, beta) = (x[idx::ROAD_WHEEL_ANGLE], x[idx::YAW_RATE], x[idx::SIDESLIP]);
+    let (af, ar) = (x[9], x[10]);
+    let ff = tires.front_force(af);
+    let fr = tires.rear_force(ar);
+    let ay = (ff + fr) / veh.mass;
+    let road = tires.aligning(af) + tires.jacking(delta, ay);
+    let xa = x.fixed_rows::<7>(0).into_owned();
+    let dxa = fa.a * xa + fa.b * Vector2::new(volts, road);
+    let _ = axle;
+    let mut d = SVector::<f64, 11>::zeros();
+    d.fixed_rows_mut::<7>(0).copy_from(&dxa);
+    d[idx::YAW_RATE] = (veh.l_f * ff - veh.l_r * fr) / veh.yaw_inertia;
+    d[idx::SIDESLIP] = (ff + fr) / (veh.mass * v) - r;
+    let kin_f = beta + veh.l_f * r / v - delta;
+    let kin_r = beta - veh.l_r * r / v;
+    let s = tp.relaxation_length;
+    if s > 0.0 {
+        d[9] = v / s * (kin_f - af);
+        d[10] = v / s * (kin_r - ar);
+    }
+    d
+}
+
+/// Runs the plant and the fine RK4 reference side by side and returns, per
+/// state (9 plant states and 2 tyre slips), the largest error and the
+/// largest one-period change of the reference.
+fn held_force_vs_rk4(
+    tp: TireParams,
+    kmh: f64,
+    mu: f64,
+    dt: f64,
+    volts: impl Fn(f64) -> f64,
+    seconds: f64,
+) -> ([f64; 11], [f64; 11]) {
+    let p = preset("passenger");
+    let v = kmh_to_ms(kmh);
+    let op = Operating { speed: v, mu };
+    let mut plant = RoadWheelPlant::new(p.front_axle, p.vehicle, tp, op, dt).unwrap();
+    let fa = p.front_axle.state_space();
+    let tires = Tires::new(&tp, &p.vehicle, mu);
+    let sub = 100;
+    let h = dt / sub as f64;
+    let mut xr = SVector::<f64, 11>::zeros();
+    let (mut err, mut rate) = ([0.0f64; 11], [0.0f64; 11]);
+    let n = (seconds / dt).round() as usize;
+    for k in 0..n {
+        let u = volts(k as f64 * dt);
+        plant.step(u, 0.0).unwrap();
+        let before = xr;
+        for _ in 0..sub {
+            xr = sbw_model::linear::rk4_step(&xr, h, |x| {
+                nonlinear_derivative(&fa, &p.front_axle, &p.vehicle, &tp, &tires, v, x, u)
+            });
+            if tp.relaxation_length == 0.0 {
+                // no lag: the tyre slips are the kinematic ones
+                xr[9] = xr[idx::SIDESLIP] + p.vehicle.l_f * xr[idx::YAW_RATE] / v
+                    - xr[idx::ROAD_WHEEL_ANGLE];
+                xr[10] = xr[idx::SIDESLIP] - p.vehicle.l_r * xr[idx::YAW_RATE] / v;
+            }
+        }
+        let x = plant.state();
+        let slip = plant.tire_slip();
+        for i in 0..11 {
+            let xi = if i < 9 { x[i] } else { slip[i - 9] };
+            err[i] = err[i].max((xi - xr[i]).abs());
+            rate[i] = rate[i].max((xr[i] - before[i]).abs());
+        }
+    }
+    (err, rate)
+}
+
+#[test]
+fn held_force_stepper_matches_fine_rk4_of_the_nonlinear_plant() {
+    // Derivation of the tolerance, before any run: the stepper is exact for
+    // the linear part and for a held difference D = F_nl - F_lin; a
+    // difference held at its start-of-period value is, on average over a
+    // period, the difference delayed by dt/2, so each state's error is
+    // about dt/2 times the rate at which D moves it, which we took to be at
+    // most the state's own rate. Allowing a factor 2 for the error fed back
+    // through the loop: each state within its largest one-period change of
+    // the reference (dt times its largest rate); RK4 (100 sub-steps, |lambda
+    // h| <= 0.01, error ~1e-10 of a state) and rounding are far below.
+    //
+    // What happened (said so the reader can judge it): the first stepper
+    // held D at its start value and failed this by 1.5x in the sideslip at
+    // mu = 1 (first-order convergence, error ratio 1.99 for dt/2). The
+    // assumption was wrong, not the tolerance: in sliding the linear force
+    // -C alpha is several times mu F_z and D nearly cancels it, so D moves
+    // a state much faster than the state's net rate. We changed the scheme,
+    // not the tolerance: D is now held at the mean of its start value and
+    // its value at a predicted end (Heun, second order for smooth D), which
+    // passes it with room (errors 1-50 % of it, the worst at mu = 0.5 deep
+    // in sliding). Its convergence is between first and second order, as a
+    // second-order scheme's is on forces that are only C1 at zero slip and
+    // C2 at full sliding: so halving dt must divide the error of the
+    // road-wheel angle and the sideslip by more than 1.8 (a wrong column,
+    // a force at the wrong time, a missing jacking torque would not
+    // converge at all).
+    let feel = preset("passenger-feel").tire;
+    let cases = [
+        ("brush", brush_only(), 80.0, 1.0),
+        ("brush mu 0.5", brush_only(), 80.0, 0.5),
+        ("feel", feel, 80.0, 1.0),
+        ("feel 10 km/h", feel, 10.0, 1.0),
+        ("feel 120 km/h", feel, 120.0, 0.8),
+    ];
+    // a voltage sine that steers well into sliding (lambda near and above 1
+    // at its peak) and back
+    let volts = |t: f64| 4.0 * libm::sin(2.0 * core::f64::consts::PI * 0.5 * t);
+    for (name, tp, kmh, mu) in cases {
+        let (err, rate) = held_force_vs_rk4(tp, kmh, mu, DT, volts, 4.0);
+        for i in 0..11 {
+            assert!(
+                err[i] <= rate[i] + 1e-9 * rate[i].max(1e-12) * 1e3,
+                "{name}: state {i}: error {} above dt max|x'| {}",
+                err[i],
+                rate[i]
+            );
+        }
+        let (err2, _) = held_force_vs_rk4(tp, kmh, mu, DT / 2.0, volts, 4.0);
+        for i in [idx::ROAD_WHEEL_ANGLE, idx::SIDESLIP] {
+            let ratio = err[i] / err2[i];
+            assert!(
+                ratio > 1.8,
+                "{name}: state {i}: error {} at dt, {} at dt/2 (ratio {ratio})",
+                err[i],
+                err2[i]
+            );
+        }
+    }
+}
+
+#[test]
+fn eps_reference_with_the_brush_tyre_matches_fine_step_reference() {
+    // As `eps_rk4_matches_fine_step_reference` (the same 1e-6), with the
+    // brush tyre and the jacking torque of `passenger-feel` (its forces are
+    // C1 at zero slip and C2 at full sliding, smooth elsewhere: RK4 keeps
+    // its order between the few crossings), on the scenarios' +/-100 deg
+    // weave, which at 80 km/h reaches the sliding range (checked). Larger
+    // inputs spin the car (both axles sliding, sideslip growing without
+    // bound at 120 km/h), where trajectories separate whatever the
+    // integrator.
+    for (kmh, min_g) in [(10.0, 0.0), (80.0, 0.8), (120.0, 0.8)] {
+        let p = preset("passenger-feel");
+        let op = Operating {
+            speed: kmh_to_ms(kmh),
+            mu: 1.0,
+        };
+        let mut coarse = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT).unwrap();
+        let mut fine = EpsReference::new(p.eps, p.vehicle, p.tire, op, DT / 64.0).unwrap();
+        let (mut worst, mut peak, mut peak_ay) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..10_000 {
+            let t = k as f64 * DT;
+            let w = 2.0 * core::f64::consts::PI * 0.5;
+            let amp = 100.0f64.to_radians();
+            let m = WheelMotion {
+                angle: amp * libm::sin(w * t),
+                rate: amp * w * libm::cos(w * t),
+                acceleration: -amp * w * w * libm::sin(w * t),
+            };
+            let c = coarse.step(m).unwrap();
+            peak_ay = peak_ay.max(c.lateral_acceleration.abs());
+            let mut f = Default::default();
+            for j in 0..64 {
+                let tj = j as f64 * DT / 64.0;
+                f = fine
+                    .step(WheelMotion {
+                        angle: m.angle + m.rate * tj,
+                        ..m
+                    })
+                    .unwrap();
+            }
+            let f: sbw_model::eps::EpsOutputs = f;
+            peak = peak.max(f.driver_torque.abs());
+            worst = worst.max((c.driver_torque - f.driver_torque).abs());
+        }
+        assert!(worst < 1e-6 * peak, "{kmh} km/h: {worst} of {peak}");
+        assert!(peak_ay / GRAVITY >= min_g, "{kmh}: {} g", peak_ay / GRAVITY);
+    }
+}

@@ -37,7 +37,7 @@ use crate::{
     front_axle::FrontAxleParams,
     linear::Discrete,
     motor::STATE_BOUND,
-    tire::{self, TireParams, Tires},
+    tire::{self, Relaxation, TireParams, Tires},
     vehicle::{VehicleParams, MAX_SPEED, MIN_SPEED},
     ParamError, StateSpace, StepError,
 };
@@ -166,10 +166,8 @@ struct Nonlinear {
     bn: SMatrix<f64, N, 3>,
     /// Tyre slips `[alpha_f, alpha_r]` after the relaxation lag, rad.
     slip: [f64; 2],
-    /// `exp(-V dt / sigma)` (0 without relaxation).
-    decay: f64,
-    /// `(sigma / (V dt)) (1 - decay)`, the ramp term of the exact lag.
-    ramp: f64,
+    /// The exact relaxation lag.
+    lag: Relaxation,
 }
 
 /// The held-force input columns `[road torque on the wheels, F_yf, F_yr]`
@@ -223,13 +221,6 @@ impl RoadWheelPlant {
         } else {
             SMatrix::zeros()
         };
-        let (decay, ramp) = if tire.relaxation_length > 0.0 {
-            let tau = tire.relaxation_length / op.speed;
-            let e = libm::exp(-dt / tau);
-            (e, -libm::expm1(-dt / tau) * tau / dt)
-        } else {
-            (0.0, 0.0)
-        };
         Ok(RoadWheelPlant {
             axle,
             vehicle,
@@ -243,8 +234,7 @@ impl RoadWheelPlant {
                 tires: Tires::new(&tire, &vehicle, op.mu),
                 bn,
                 slip: [0.0; 2],
-                decay,
-                ramp,
+                lag: Relaxation::new(tire.relaxation_length, op.speed, dt),
             },
         })
     }
@@ -323,6 +313,14 @@ impl RoadWheelPlant {
         self.nl.slip = self.kinematic_slip(&x);
     }
 
+    /// Sets the tyre slips `[alpha_f, alpha_r]` (rad) the forces act at, a
+    /// tyre not yet relaxed to its kinematic slip (tests). Without a
+    /// relaxation length the next step replaces them by the kinematic ones;
+    /// the paper's linear tyre has none.
+    pub fn set_tire_slip(&mut self, slip: [f64; 2]) {
+        self.nl.slip = slip;
+    }
+
     /// Outputs of the present state.
     pub fn outputs(&self) -> RoadWheelOutputs {
         if self.nl.on {
@@ -392,11 +390,14 @@ impl RoadWheelPlant {
     }
 
     /// The difference `F_nl - F_lin` of `[road torque, F_yf, F_yr]` between
-    /// the tyre (at the tyre slips, with the jacking torque) and the linear
-    /// tyre the matrix `A` holds (at the kinematic slips).
-    fn held_difference(&self) -> Vector3<f64> {
-        let [af, ar] = self.kinematic_slip(&self.x);
-        let f = self.tire_forces();
+    /// the tyre (at the tyre slips `slip`, with the jacking torque) and the
+    /// linear tyre the matrix `A` holds (at the kinematic slips of `x`).
+    fn held_difference(&self, x: &SVector<f64, N>, slip: &[f64; 2]) -> Vector3<f64> {
+        let [af, ar] = self.kinematic_slip(x);
+        let f = self
+            .nl
+            .tires
+            .forces(slip[0], slip[1], x[idx::ROAD_WHEEL_ANGLE]);
         let v = &self.vehicle;
         let lin_torque = tire::aligning_torque(v.c_f, self.tire.total_trail(), self.op.mu, af);
         Vector3::new(
@@ -406,21 +407,23 @@ impl RoadWheelPlant {
         )
     }
 
+    /// The tyre slips at the end of a period from `x0` to `x1`.
+    fn lagged_slip(&self, x0: &SVector<f64, N>, x1: &SVector<f64, N>) -> [f64; 2] {
+        let (k0, k1) = (self.kinematic_slip(x0), self.kinematic_slip(x1));
+        let (lag, s) = (&self.nl.lag, &self.nl.slip);
+        [lag.step(s[0], k0[0], k1[0]), lag.step(s[1], k0[1], k1[1])]
+    }
+
+    /// One period: the linear ZOH plus the held difference, trapezoidal
+    /// (Heun): predicted with the difference at the start, then held at the
+    /// mean of the start's and the prediction's.
     fn nonlinear_step(&mut self, u: &Vector2<f64>) -> Result<RoadWheelOutputs, StepError> {
-        let held = self.held_difference();
-        let next = self.disc.step(&self.x, u) + self.nl.bn * held;
-        let k0 = self.kinematic_slip(&self.x);
-        let k1 = self.kinematic_slip(&next);
-        let (e, g) = (self.nl.decay, self.nl.ramp);
-        let mut slip = [0.0; 2];
-        for ((s, &s0), (&a0, &a1)) in slip
-            .iter_mut()
-            .zip(&self.nl.slip)
-            .zip(k0.iter().zip(&k1))
-        {
-            // exact lag of a kinematic slip moving linearly from a0 to a1
-            *s = a1 + (s0 - a0) * e - (a1 - a0) * g;
-        }
+        let base = self.disc.step(&self.x, u);
+        let d0 = self.held_difference(&self.x, &self.nl.slip);
+        let predicted = base + self.nl.bn * d0;
+        let d1 = self.held_difference(&predicted, &self.lagged_slip(&self.x, &predicted));
+        let next = base + self.nl.bn * ((d0 + d1) * 0.5);
+        let slip = self.lagged_slip(&self.x, &next);
         let ok = |s: &f64| s.is_finite() && s.abs() < STATE_BOUND;
         if next.iter().all(ok) && slip.iter().all(ok) {
             self.x = next;

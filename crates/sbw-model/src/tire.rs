@@ -311,6 +311,49 @@ pub fn static_axle_loads(vehicle: &VehicleParams) -> (f64, f64) {
     (m_f * GRAVITY, m_r * GRAVITY)
 }
 
+/// The exact discrete relaxation lag `(sigma / V) alpha' = alpha_kin -
+/// alpha` at one speed and period, for a kinematic slip moving linearly from
+/// `a0` to `a1` across the period:
+///
+/// ```text
+/// alpha[k+1] = a1 + (alpha[k] - a0) e - (a1 - a0) (tau / dt) (1 - e),   tau = sigma / V,  e = exp(-dt / tau)
+/// ```
+///
+/// Without relaxation (`sigma = 0`) `alpha[k+1] = a1`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Relaxation {
+    /// `exp(-dt / tau)`.
+    decay: f64,
+    /// `(tau / dt) (1 - exp(-dt / tau))`.
+    ramp: f64,
+}
+
+impl Relaxation {
+    /// The lag of relaxation length `sigma` (m, 0: none) at speed `v`
+    /// (m/s, positive) and period `dt` (s, positive).
+    pub fn new(sigma: f64, v: f64, dt: f64) -> Self {
+        if sigma > 0.0 {
+            let tau = sigma / v;
+            Relaxation {
+                decay: libm::exp(-dt / tau),
+                ramp: -libm::expm1(-dt / tau) * tau / dt,
+            }
+        } else {
+            Relaxation {
+                decay: 0.0,
+                ramp: 0.0,
+            }
+        }
+    }
+
+    /// The tyre slip at the end of a period that started at `slip`, the
+    /// kinematic slip moving from `a0` to `a1`.
+    #[inline]
+    pub fn step(&self, slip: f64, a0: f64, a1: f64) -> f64 {
+        a1 + (slip - a0) * self.decay - (a1 - a0) * self.ramp
+    }
+}
+
 /// The tyre forces of one instant: both axles' lateral force, the front
 /// aligning torque, the jacking torque and the lateral acceleration they
 /// give.
