@@ -598,7 +598,6 @@ mod properties {
 // full nonlinear model written out here.
 
 use sbw_model::{
-    front_axle::FrontAxleParams,
     plant::idx,
     tire::{self, Relaxation, TireModel, TireParams, Tires},
     GRAVITY,
@@ -905,8 +904,8 @@ fn jacking_torque_is_gillespies_formula() {
             let dz = m_f * a_y * t.cg_height / t.front_track;
             let (fzl, fzr) = (fzf / 2.0 - dz, fzf / 2.0 + dz);
             let d = t.kingpin_offset;
-            let want = -(fzl + fzr) * d * kpi.sin() * libm::sin(delta)
-                + (fzl - fzr) * d * cas.sin() * libm::cos(delta);
+            let want = -(fzl + fzr) * d * libm::sin(kpi) * libm::sin(delta)
+                + (fzl - fzr) * d * libm::sin(cas) * libm::cos(delta);
             let got = tires.jacking(delta, a_y);
             assert!(
                 (got - want).abs() <= 1e-12 * (fzf * d),
@@ -941,11 +940,11 @@ fn relaxation_lag_has_time_constant_sigma_over_v() {
             for k in 1..=2000 {
                 let t = k as f64 * dt;
                 step = lag.step(step, 0.01, 0.01);
-                let want = 0.01 * (1.0 - (-t / tau).exp());
+                let want = 0.01 * (1.0 - libm::exp(-t / tau));
                 assert!((step - want).abs() < 1e-12 * 0.01, "{sigma} {kmh} {t}");
                 let s = 0.02;
                 ramp = lag.step(ramp, s * (t - dt), s * t);
-                let want = s * (t - tau * (1.0 - (-t / tau).exp()));
+                let want = s * (t - tau * (1.0 - libm::exp(-t / tau)));
                 assert!((ramp - want).abs() < 1e-12 * (s * t), "{sigma} {kmh} {t}");
             }
             // at t = tau the step response is 1 - 1/e
@@ -954,7 +953,7 @@ fn relaxation_lag_has_time_constant_sigma_over_v() {
             for _ in 0..n {
                 x = lag.step(x, 1.0, 1.0);
             }
-            let want = 1.0 - (-(n as f64 * dt) / tau).exp();
+            let want = 1.0 - libm::exp(-(n as f64 * dt) / tau);
             assert!((x - want).abs() < 1e-12);
         }
     }
@@ -980,9 +979,9 @@ fn relaxed_plant_force_follows_a_slip_step_with_sigma_over_v() {
         let a = plant.kinematic_slip(&x);
         plant.set_tire_slip([0.0, 0.0]);
         plant.step(0.0, 0.0).unwrap();
-        let frac = 1.0 - (-DT * v / p.tire.relaxation_length).exp();
-        for i in 0..2 {
-            let got = plant.tire_slip()[i] / a[i];
+        let frac = 1.0 - libm::exp(-DT * v / p.tire.relaxation_length);
+        for (i, ai) in a.iter().enumerate() {
+            let got = plant.tire_slip()[i] / ai;
             assert!(
                 (got - frac).abs() < 1e-3 * frac + 1e-3 * DT * v,
                 "{kmh} {i}: {got} vs {frac}"
@@ -997,7 +996,6 @@ fn relaxed_plant_force_follows_a_slip_step_with_sigma_over_v() {
 /// vehicle from Newton's laws with the tyre's forces.
 fn nonlinear_derivative(
     fa: &StateSpace<7, 2>,
-    axle: &FrontAxleParams,
     veh: &VehicleParams,
     tp: &TireParams,
     tires: &Tires,
@@ -1013,7 +1011,6 @@ fn nonlinear_derivative(
     let road = tires.aligning(af) + tires.jacking(delta, ay);
     let xa = x.fixed_rows::<7>(0).into_owned();
     let dxa = fa.a * xa + fa.b * Vector2::new(volts, road);
-    let _ = axle;
     let mut d = SVector::<f64, 11>::zeros();
     d.fixed_rows_mut::<7>(0).copy_from(&dxa);
     d[idx::YAW_RATE] = (veh.l_f * ff - veh.l_r * fr) / veh.yaw_inertia;
@@ -1056,7 +1053,7 @@ fn held_force_vs_rk4(
         let before = xr;
         for _ in 0..sub {
             xr = sbw_model::linear::rk4_step(&xr, h, |x| {
-                nonlinear_derivative(&fa, &p.front_axle, &p.vehicle, &tp, &tires, v, x, u)
+                nonlinear_derivative(&fa, &p.vehicle, &tp, &tires, v, x, u)
             });
             if tp.relaxation_length == 0.0 {
                 // no lag: the tyre slips are the kinematic ones
