@@ -1096,7 +1096,9 @@ fn held_force_stepper_matches_fine_rk4_of_the_nonlinear_plant() {
     // passes it with room (errors 1-50 % of it, the worst at mu = 0.5 deep
     // in sliding). Its convergence is between first and second order, as a
     // second-order scheme's is on forces that are only C1 at zero slip and
-    // C2 at full sliding: so halving dt must divide the error of the
+    // C2 at full sliding (measured: error ratios 2.3-3.1 for dt/2 with the
+    // brush tyre alone, 3.6-4.3 with the relaxation length, which smooths
+    // the forces): so halving dt must divide the error of the
     // road-wheel angle and the sideslip by more than 1.8 (a wrong column,
     // a force at the wrong time, a missing jacking torque would not
     // converge at all).

@@ -16,22 +16,30 @@
 //! a step is
 //!
 //! ```text
-//! x[k+1] = Ad x[k] + Bd u[k] + Bn (F_nl(alpha[k]) - F_lin(x[k]))
+//! base    = Ad x[k] + Bd u[k]
+//! x~      = base + Bn D(x[k], alpha[k])                      (predicted)
+//! x[k+1]  = base + Bn (D(x[k], alpha[k]) + D(x~, alpha~)) / 2
 //! ```
 //!
 //! where `Ad`, `Bd` are the linear plant's exact ZOH (the same bits as the
-//! linear plant's), `F = [tau_road, F_yf, F_yr]` (road torque on the
-//! wheels, front and rear lateral force), `F_lin` the linear tyre the
-//! matrix `A` holds, `F_nl` the chosen tyre at the tyre slips `alpha[k]`
-//! plus the jacking torque, and `Bn = integral_0^dt exp(A s) ds [e_wheel /
-//! I_f, (e_r l_f / I + e_beta / (m V)), (-e_r l_r / I + e_beta / (m V))]`
-//! the ZOH input columns of those three, discretized once at construction
-//! apart from `Bd`. The difference is held over the period (a first-order
-//! method for the nonlinear part only: its error is that of delaying the
-//! difference by half a period; `tests/model_physics.rs` checks it against
-//! RK4 of the full nonlinear model). The tyre slips follow the kinematic
-//! slips through the relaxation lag, integrated exactly for a kinematic
-//! slip moving linearly across the period.
+//! linear plant's), `D = F_nl - F_lin` the difference of `[tau_road, F_yf,
+//! F_yr]` (road torque on the wheels, front and rear lateral force) between
+//! the chosen tyre at the tyre slips `alpha` plus the jacking torque and the
+//! linear tyre the matrix `A` holds at the kinematic slips, and `Bn =
+//! integral_0^dt exp(A s) ds [e_wheel / I_f, (e_r l_f / I + e_beta / (m V)),
+//! (-e_r l_r / I + e_beta / (m V))]` the ZOH input columns of those three,
+//! discretized once at construction apart from `Bd`. The difference is held
+//! over the period at the mean of its value at the start and at the
+//! predicted end (Heun's trapezoid, second order for a smooth tyre; the
+//! brush forces are only C1 at zero slip, and `tests/model_physics.rs`
+//! measures between first and second order against RK4 of the full
+//! nonlinear model). Holding the start value alone was tried first and was
+//! too coarse in sliding, where `D` nearly cancels the linear force
+//! (`docs/model.md`, section 5). The tyre slips follow the kinematic slips
+//! through the relaxation lag ([`tire::Relaxation`]), exact for a kinematic
+//! slip moving linearly across the period. A step costs two tyre
+//! evaluations and a 9x3 product more than the linear one; it allocates
+//! nothing.
 
 use crate::{
     front_axle::FrontAxleParams,
