@@ -567,9 +567,9 @@ mod properties {
             torques in proptest::collection::vec(-1e300f64..1e300, 1..400),
             kmh in 2.0f64..200.0,
             mu in 0.1f64..1.9,
-            preset_ix in 0usize..2,
+            preset_ix in 0usize..3,
         ) {
-            let p = preset(["passenger", "paper"][preset_ix]);
+            let p = preset(["passenger", "paper", "passenger-feel"][preset_ix]);
             let mut sw = SteeringWheel::new(p.steering_wheel, DT).unwrap();
             let op = Operating { speed: kmh_to_ms(kmh), mu };
             let mut plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
