@@ -240,9 +240,11 @@ pub fn model_report(
 
     // Coupled road-wheel plant
     let plant = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, dt)?;
+    // the tyre's small-slip aligning stiffness: C_f (t_p + t_m) mu for the
+    // paper's linear tyre, C_f (t_p + t_m) for the brush tyre
     let mut pg = vec![(
         "aligning_stiffness_nm_per_rad",
-        p.vehicle.c_f * p.tire.total_trail() * mu,
+        plant.tires().aligning_stiffness(),
     )];
     if let Some(g) = plant.held_motor_gain(true) {
         pg.push(("road_wheel_per_motor_angle_loaded", g));
