@@ -1184,3 +1184,31 @@ fn eps_reference_with_the_brush_tyre_matches_fine_step_reference() {
         assert!(peak_ay / GRAVITY >= min_g, "{kmh}: {} g", peak_ay / GRAVITY);
     }
 }
+
+#[test]
+fn the_nonlinear_plant_keeps_the_linear_zoh_bits_and_the_linear_presets_step_by_it_alone() {
+    // The held-force columns are a separate discretization: the brush
+    // plant's `Discrete` is the linear plant's to the bit, and a linear
+    // preset's step is `Ad x + Bd u` to the bit (no held difference).
+    let p = preset("passenger-feel");
+    let linear = TireParams::linear(p.tire.pneumatic_trail, p.tire.mechanical_trail);
+    for (kmh, mu) in [(10.0, 1.0), (80.0, 0.5), (120.0, 1.4)] {
+        let op = Operating {
+            speed: kmh_to_ms(kmh),
+            mu,
+        };
+        let feel = RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT).unwrap();
+        let mut lin = RoadWheelPlant::new(p.front_axle, p.vehicle, linear, op, DT).unwrap();
+        assert_eq!(feel.discrete(), lin.discrete());
+        assert!(feel.force_columns_discrete().iter().any(|&v| v != 0.0));
+        assert!(lin.force_columns_discrete().iter().all(|&v| v == 0.0));
+        let d = *lin.discrete();
+        let mut x = *lin.state();
+        for k in 0..2000 {
+            let u = Vector2::new(square_wave(k, 300, 2.0), square_wave(k, 700, 5.0));
+            lin.step(u[0], u[1]).unwrap();
+            x = d.step(&x, &u);
+            assert_eq!(*lin.state(), x, "{kmh} {k}");
+        }
+    }
+}

@@ -279,7 +279,8 @@ impl EpsReference {
     /// The tyres' road torque on the wheels (aligning and jacking torque),
     /// `r'` and `beta'` from the tyre forces: `I r' = l_f F_yf - l_r F_yr`,
     /// `m V (beta' + r) = F_yf + F_yr`. No relaxation length here: the
-    /// reference's tyre is the relaxed one (`docs/model.md`).
+    /// reference's tyres act at the kinematic slips (`docs/model.md`,
+    /// section 4.3).
     fn nonlinear_vehicle(&self, x: &Vector4<f64>, alpha_f: f64, delta: f64) -> (f64, f64, f64) {
         let veh = &self.vehicle;
         let alpha_r = tire::rear_slip_angle(x[3], x[2], veh.l_r, self.speed);
