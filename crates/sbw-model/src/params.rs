@@ -65,7 +65,8 @@ pub struct Params {
     pub front_axle: FrontAxleParams,
     /// Single-track vehicle (Table 3).
     pub vehicle: VehicleParams,
-    /// Trail for the aligning torque (not in the paper).
+    /// Tyre model, trails, relaxation and kingpin geometry (not in the
+    /// paper).
     pub tire: TireParams,
     /// Column EPS reference model (not in the paper; its ref. [15]).
     pub eps: EpsParams,
@@ -135,9 +136,9 @@ mod tests {
             }
             n += 1;
         }
-        // 1 ratio, 2 motors of 6, 8 front axle, 6 vehicle, 2 tire, 12 EPS
+        // 1 ratio, 2 motors of 6, 8 front axle, 6 vehicle, 8 tire, 12 EPS
         // and its column friction of 6, the steering wheel's and the
         // rack's friction of 6
-        assert_eq!(n, 1 + 2 * 6 + 8 + 6 + 2 + 12 + 6 + 2 * 6);
+        assert_eq!(n, 1 + 2 * 6 + 8 + 6 + 8 + 12 + 6 + 2 * 6);
     }
 }

@@ -472,7 +472,11 @@ fn returnability_of_a_damped_release_has_its_closed_forms() {
             };
             r.steering_angle = angle(t);
             // the EPS wheel returns half as fast, hands off after tr
-            r.eps.wheel_angle = if t <= tr { a0 } else { angle(tr + 0.5 * (t - tr)) };
+            r.eps.wheel_angle = if t <= tr {
+                a0
+            } else {
+                angle(tr + 0.5 * (t - tr))
+            };
             r.eps.hands_off = t > tr;
             r
         })
