@@ -202,7 +202,7 @@ input = { kind = "sine", amplitude_deg = 10.0, frequency_hz = 0.5 }
 #[test]
 fn bad_scenarios_are_rejected_with_file_key_and_range() {
     Study::parse(GOOD, "good.toml", Path::new(".")).unwrap();
-    let cases: [(&str, &str, &[&str]); 11] = [
+    let cases: [(&str, &str, &[&str]); 12] = [
         (
             "speed_kmh = 80.0",
             "speed_kmh = 130.0",
@@ -245,6 +245,11 @@ fn bad_scenarios_are_rejected_with_file_key_and_range() {
             "speed_kmh = 80.0",
             "speed_kmh = 80.0\nk_feel = 0.5\nk_feel_bands = [0.14, 0.3, 0.4]",
             &["run[0].k_feel_bands", "k_feel"],
+        ),
+        (
+            "speed_kmh = 80.0",
+            "speed_kmh = 80.0\nconfig = \"no-such-config.toml\"",
+            &["run[0].config", "no-such-config.toml", "does not load"],
         ),
     ];
     for (from, to, needles) in cases {

@@ -101,6 +101,15 @@ pub struct RunSpec {
     /// Faults injected into the run (docs/safety.md); none unless given.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub inject: Vec<sbw_hil::inject::InjectSpec>,
+    /// A daemon configuration file (relative to the study file) whose
+    /// `[control]` the run starts from: the law, its gains, the envelope
+    /// (`controller`, `compensation`, `k_feel` and `k_feel_bands` apply on
+    /// top; its other sections are not used).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<String>,
+    /// The `[control]` of `config`, loaded when the study is.
+    #[serde(skip)]
+    pub control_base: Option<ControlConfig>,
 }
 
 /// A trend or bound a study must show.
@@ -299,7 +308,7 @@ impl RunSpec {
                 Variant::Lqr => sbw_control::config::Scheduling::Fixed,
                 Variant::LqrGs => sbw_control::config::Scheduling::Table4,
             },
-            ..Default::default()
+            ..self.control_base.unwrap_or_default()
         };
         cfg.compensation.enabled = self.compensation;
         if let Some(kf) = self.k_feel {
@@ -392,12 +401,24 @@ impl Study {
                             None => err(source, format!("run[{i}]"), lines.join("; ")),
                         }
                     })?;
+            let mut spec = spec;
             spec.validate(source, i).map_err(|mut e| {
                 if let Some(path) = e.key.strip_prefix(&format!("run[{i}].")) {
                     e.key = at(path);
                 }
                 e
             })?;
+            if let Some(file) = &spec.config {
+                let path = dir.join(file);
+                let cfg = sbw_hil::config::DaemonConfig::load(&path).map_err(|e| {
+                    err(
+                        source,
+                        at("config"),
+                        format!("value `{file}` does not load: {e}"),
+                    )
+                })?;
+                spec.control_base = Some(cfg.control);
+            }
             if runs.iter().any(|o| o.name == spec.name) {
                 return Err(err(
                     source,
