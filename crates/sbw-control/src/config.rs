@@ -3,8 +3,9 @@
 //! the field.
 
 use crate::{
-    envelope::EnvelopeParams, feedback::CompensationParams, observer::ObserverTuning,
-    schedule::Schedule, torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
+    envelope::EnvelopeParams, feedback::CompensationParams, hand_torque::HandTorqueTuning,
+    observer::ObserverTuning, rack_force::RackForceParams, schedule::Schedule,
+    torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
 };
 use sbw_model::ParamError;
 
@@ -21,6 +22,23 @@ pub enum Actuation {
     Voltage,
     /// The drive closes its own current loop; we send the torque.
     Torque,
+}
+
+/// Which feedback-torque law makes the steering-wheel torque.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(rename_all = "snake_case")
+)]
+pub enum Law {
+    /// The paper's eq. (24) with Table 4 (the default: today's behaviour).
+    #[default]
+    Paper,
+    /// The rack-force law ([`crate::rack_force`]): the front-axle
+    /// observer's road-torque estimate, a linear-on-centre map, damping,
+    /// friction and active return.
+    RackForce,
 }
 
 /// Which gains the controller uses.
@@ -124,6 +142,8 @@ impl Default for EndStop {
     serde(deny_unknown_fields, default)
 )]
 pub struct ControlConfig {
+    /// Which feedback law (default `paper`).
+    pub law: Law,
     /// How the steering-wheel motor is commanded.
     pub actuation: Actuation,
     /// Table 4 scheduling or fixed gains.
@@ -160,6 +180,10 @@ pub struct ControlConfig {
     pub max_wheel_angle_deg: f64,
     /// Largest plausible motor current magnitude, A; beyond it a fault.
     pub max_current: f64,
+    /// The driver's hand-torque observer and hands-off detection.
+    pub hand_torque: HandTorqueTuning,
+    /// The `rack_force` law's parameters (unused by the `paper` law).
+    pub rack_force: RackForceParams,
 }
 
 /// The largest `max_current` a configuration may set, A: a plausibility
@@ -170,6 +194,7 @@ pub const MAX_PLAUSIBLE_CURRENT: f64 = 1000.0;
 impl Default for ControlConfig {
     fn default() -> Self {
         ControlConfig {
+            law: Law::Paper,
             actuation: Actuation::Voltage,
             scheduling: Scheduling::Table4,
             fixed: FixedGains::default(),
@@ -186,6 +211,8 @@ impl Default for ControlConfig {
             end_stop: EndStop::default(),
             max_wheel_angle_deg: 450.0,
             max_current: 500.0,
+            hand_torque: HandTorqueTuning::default(),
+            rack_force: RackForceParams::default(),
         }
     }
 }
@@ -230,6 +257,8 @@ impl ControlConfig {
             1.0,
         )?;
         ParamError::range("max_current", self.max_current, 1.0, MAX_PLAUSIBLE_CURRENT)?;
+        self.hand_torque.validate()?;
+        self.rack_force.validate()?;
         Ok(())
     }
 }

@@ -23,11 +23,13 @@
 //! stepped with the recorded inputs, gives the recorded outputs to the bit.
 
 use crate::{
-    config::{Actuation, ControlConfig, Scheduling},
+    config::{Actuation, ControlConfig, Law, Scheduling},
     envelope::{Envelope, EnvelopeReport, EnvelopeState, Faults},
     feedback::{FeedbackDesign, FeedbackState, Terms},
+    hand_torque::{self, HandTorque, HandTorqueDesign, HandTorqueError, HandTorqueObserver},
     lqr::LqrError,
     observer::{self, Estimate, Observer, ObserverDesign, ObserverError},
+    rack_force::{RackForceDesign, RackForceState, RackForceTerms},
     schedule::CELLS,
     torque_loop::{self, TorqueLoop, TorqueLoopGains},
     wheel_sync::{self, WheelSync, WheelSyncDesign, WheelSyncError, NX},
@@ -52,6 +54,8 @@ pub enum DesignError {
     SingularEquilibrium,
     /// The front-axle observer could not be designed.
     Observer(ObserverError),
+    /// The hand-torque observer could not be designed.
+    HandTorque(HandTorqueError),
     /// A new design differs from the running one in something that cannot
     /// change while running (named: `period`, `actuation`,
     /// `front_axle_actuation`).
@@ -67,6 +71,7 @@ impl fmt::Display for DesignError {
                 f.write_str("wheel-sync design model has a singular equilibrium")
             }
             DesignError::Observer(e) => write!(f, "front-axle observer design failed: {e}"),
+            DesignError::HandTorque(e) => write!(f, "hand-torque observer design failed: {e}"),
             DesignError::Incompatible(what) => write!(
                 f,
                 "the new design changes `{what}`, which cannot change while running"
@@ -195,6 +200,15 @@ pub struct Outputs {
     /// from the lock); included in `motor_torque`.
     #[cfg_attr(feature = "serde", serde(default))]
     pub end_stop: f64,
+    /// The driver's estimated hand torque and the hands-off state (every
+    /// law; the `paper` law does not read them).
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub hand_torque: HandTorque,
+    /// The `rack_force` law's terms (zero under the `paper` law); its
+    /// `tau_total` is the demand then, and `terms` the paper law's, not
+    /// used.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub rack_force: RackForceTerms,
 }
 
 /// Everything designed from the parameters and the configuration.
@@ -209,6 +223,8 @@ pub struct Design {
     sync: WheelSyncDesign,
     observer: ObserverDesign,
     envelope: Envelope,
+    hand: HandTorqueDesign,
+    rack: RackForceDesign,
 }
 
 fn lqr_err(stage: &'static str) -> impl Fn(LqrError) -> DesignError {
@@ -268,6 +284,11 @@ impl Design {
             cfg.signed_rms_time,
             dt,
         )?;
+        let hand = hand_torque::design(sw, &cfg.hand_torque, dt).map_err(|e| match e {
+            HandTorqueError::Param(p) => DesignError::Param(p),
+            e => DesignError::HandTorque(e),
+        })?;
+        let rack = RackForceDesign::new(cfg.rack_force, params.steering_ratio, dt)?;
         Ok(Design {
             cfg: *cfg,
             params: *params,
@@ -278,7 +299,19 @@ impl Design {
             sync,
             observer,
             envelope: Envelope::new(cfg.envelope, dt)?,
+            hand,
+            rack,
         })
+    }
+
+    /// The hand-torque observer design.
+    pub fn hand_torque_design(&self) -> &HandTorqueDesign {
+        &self.hand
+    }
+
+    /// The `rack_force` law's design.
+    pub fn rack_force_design(&self) -> &RackForceDesign {
+        &self.rack
     }
 
     /// The configuration.
@@ -342,6 +375,10 @@ pub struct ControllerState {
     last_good: Inputs,
     stepped: bool,
     axle_command: f64,
+    #[cfg_attr(feature = "serde", serde(default))]
+    hand: HandTorqueObserver,
+    #[cfg_attr(feature = "serde", serde(default))]
+    rack: RackForceState,
 }
 
 impl ControllerState {
@@ -358,6 +395,8 @@ impl ControllerState {
             last_good: Inputs::default(),
             stepped: false,
             axle_command: 0.0,
+            hand: HandTorqueObserver::default(),
+            rack: RackForceState::default(),
         }
     }
 
@@ -369,6 +408,11 @@ impl ControllerState {
     /// The observer's present estimate.
     pub fn estimate(&self) -> Estimate {
         self.observer.estimate()
+    }
+
+    /// The hand-torque observer's present output.
+    pub fn hand_torque(&self) -> HandTorque {
+        self.hand.output()
     }
 
     /// The envelope's present output, Nm.
@@ -492,6 +536,8 @@ impl Controller {
         s.sync.reset();
         s.observer.reset();
         s.envelope.reset();
+        s.hand.reset();
+        s.rack.reset();
     }
 
     /// One period. O(1) (at most [`MAX_GAP_TICKS`] filter sub-steps),
@@ -506,6 +552,8 @@ impl Controller {
         if restarted {
             s.law.reset();
             s.observer.reset();
+            s.hand.reset();
+            s.rack.reset();
         }
         // sub-steps that bridge a gap (none on a first step or a restart)
         let sub = if !s.stepped || restarted { 1 } else { n };
@@ -547,47 +595,19 @@ impl Controller {
                 k_feel,
             );
         }
-        let dr = s.law.derivatives(&d.law, inp.steering_angle);
-        let mut terms = s.law.step(
-            &d.law,
-            &dr,
-            inp.steering_angle,
-            v,
-            inp.steering_current,
-            inp.front_axle.motor_current,
-            k_feel,
-        );
-        if !terms.tau_total.is_finite() {
-            s.faults.insert(Faults::NON_FINITE);
-            terms.tau_total = 0.0;
+        // the driver's hand torque: the steering-wheel sample's current and
+        // angle; the periods of a gap predicted with the current
+        // interpolated as for the law's filters
+        for k in 1..sub {
+            let w = k as f64 / sub as f64;
+            let i = prev.steering_current + w * (inp.steering_current - prev.steering_current);
+            s.hand.step(&d.hand, i, inp.steering_angle, false);
         }
-        if inp.ramp_down {
-            s.faults.insert(Faults::RAMP_REQUESTED);
-        }
-        let ramp = !s.faults.is_empty();
-        let scale = if raw.torque_scale.is_finite() {
-            raw.torque_scale.clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        // the end stop is not faded in: it holds from the first tick
-        let stop = end_stop(d, inp.steering_angle, dr.rate);
-        let (motor_torque, env) =
-            s.envelope
-                .step_with_hold(&d.envelope, -terms.tau_total * scale, stop, v, ramp);
-        let sw = &d.params.steering_wheel;
-        let (steering_voltage, tl_sat) = match d.cfg.actuation {
-            Actuation::Voltage => s.torque_loop.step(
-                &gains,
-                sw,
-                elapsed,
-                motor_torque,
-                inp.steering_current,
-                dr.rate,
-            ),
-            Actuation::Torque => (0.0, false),
-        };
-        // front axle: the observer turns the motor encoder and current into
+        let hand = s
+            .hand
+            .step(&d.hand, inp.steering_current, inp.steering_angle, true);
+        // front axle (before the law: the rack_force law reads its road
+        // torque; nothing here depends on the law): the observer turns the motor encoder and current into
         // the full mechanical state and the road torque
         let k2 = d.params.front_axle.motor.motor_constant;
         let torque_now = k2 * inp.front_axle.motor_current;
@@ -622,6 +642,64 @@ impl Controller {
             }
             _ => (s.observer.estimate(), false),
         };
+        let dr = s.law.derivatives(&d.law, inp.steering_angle);
+        let mut terms = s.law.step(
+            &d.law,
+            &dr,
+            inp.steering_angle,
+            v,
+            inp.steering_current,
+            inp.front_axle.motor_current,
+            k_feel,
+        );
+        if !terms.tau_total.is_finite() {
+            s.faults.insert(Faults::NON_FINITE);
+            terms.tau_total = 0.0;
+        }
+        let mut rack = RackForceTerms::default();
+        let mut demand = terms.tau_total;
+        if d.cfg.law == Law::RackForce {
+            rack = s.rack.step(
+                &d.rack,
+                estimate.road_torque,
+                inp.steering_angle,
+                dr.rate,
+                v,
+                hand.hands_off,
+                sub,
+            );
+            if !rack.tau_total.is_finite() {
+                s.faults.insert(Faults::NON_FINITE);
+                rack.tau_total = 0.0;
+            }
+            demand = rack.tau_total;
+        }
+        if inp.ramp_down {
+            s.faults.insert(Faults::RAMP_REQUESTED);
+        }
+        let ramp = !s.faults.is_empty();
+        let scale = if raw.torque_scale.is_finite() {
+            raw.torque_scale.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        // the end stop is not faded in: it holds from the first tick
+        let stop = end_stop(d, inp.steering_angle, dr.rate);
+        let (motor_torque, env) =
+            s.envelope
+                .step_with_hold(&d.envelope, -demand * scale, stop, v, ramp);
+        let sw = &d.params.steering_wheel;
+        let (steering_voltage, tl_sat) = match d.cfg.actuation {
+            Actuation::Voltage => s.torque_loop.step(
+                &gains,
+                sw,
+                elapsed,
+                motor_torque,
+                inp.steering_current,
+                dr.rate,
+            ),
+            Actuation::Torque => (0.0, false),
+        };
         let target = inp.steering_angle / d.params.steering_ratio;
         let (fa_cmd, ws_sat) = if usable {
             let x: SVector<f64, NX> = estimate.front_axle_state(inp.front_axle.motor_current);
@@ -646,6 +724,8 @@ impl Controller {
             wheel_sync_saturated: ws_sat,
             restarted,
             end_stop: stop,
+            hand_torque: hand,
+            rack_force: rack,
         };
         self.last
     }

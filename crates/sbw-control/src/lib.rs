@@ -6,6 +6,8 @@
 //! solver ([`lqr`]); the 5 Hz current filter and the filtered differentiator
 //! ([`filter`]); the torque map ([`torque_map`]); the Table 4 gain schedule
 //! ([`schedule`]); the force-feedback torque law of eq. (24) ([`feedback`]);
+//! the `rack_force` law beyond the paper ([`rack_force`]); the driver's
+//! hand-torque observer and hands-off detection ([`hand_torque`]);
 //! the steering-wheel torque (current) loop ([`torque_loop`]); wheel
 //! synchronization of the front axle ([`wheel_sync`]); the output safety
 //! envelope ([`envelope`]); and the per-tick [`Controller`] that runs them in
@@ -27,16 +29,19 @@ pub mod controller;
 pub mod envelope;
 pub mod feedback;
 pub mod filter;
+pub mod hand_torque;
 pub mod lqr;
 pub mod observer;
+pub mod rack_force;
 pub mod schedule;
 pub mod torque_loop;
 pub mod torque_map;
 pub mod wheel_sync;
 
-pub use config::ControlConfig;
+pub use config::{ControlConfig, Law};
 pub use controller::{
     AxleInputs, AxleStatus, Controller, ControllerState, Design, DesignError, Inputs, Outputs,
 };
 pub use envelope::Faults;
+pub use hand_torque::{HandTorque, HandTorqueDesign, HandTorqueObserver, HandTorqueTuning};
 pub use observer::{Estimate, Observer, ObserverDesign, ObserverError, ObserverTuning};
