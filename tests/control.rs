@@ -778,3 +778,113 @@ proptest! {
         }
     }
 }
+
+// ---- the driver's hand torque and the rack_force law (issue 12, "Laws")
+
+/// Runs `spec` (a shipped scenario's run) as `sbw sim` does (its preset,
+/// speed, friction, sensors, steering-wheel encoder and profile) with the
+/// control configuration `cfg`.
+fn run_spec(
+    spec: &sbw_study::scenario::RunSpec,
+    cfg: &ControlConfig,
+) -> Vec<sbw_study::sim::TickRecord> {
+    let p = preset(&spec.preset);
+    let mut o = SimOptions::new(spec.speed_kmh, spec.mu, spec.period_ms * 1e-3);
+    o.sensors.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
+    let mut sim = Simulation::new(&p, cfg, spec.input.clone(), o).unwrap();
+    sim.run(spec.ticks()).unwrap()
+}
+
+fn shipped(file: &str, run: usize) -> sbw_study::scenario::RunSpec {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(file);
+    sbw_study::scenario::Study::load(&path).unwrap().runs[run].clone()
+}
+
+#[test]
+fn explore_hand() {
+    for (file, run) in [
+        ("sine_45.toml", 0),
+        ("weave_100.toml", 0),
+        ("step_15.toml", 0),
+        ("release.toml", 0),
+    ] {
+        let spec = shipped(file, run);
+        for rate in [0.5, 1.0, 2.0, 5.0, 20.0] {
+            let mut cfg = spec.control_config();
+            cfg.hand_torque.encoder_counts = spec.encoder_counts.max(16);
+            cfg.hand_torque.hand_rate_nm_sqrt_s = rate;
+            let d = sbw_control::Design::new(&preset(&spec.preset), &cfg, 1e-3).unwrap();
+            let recs = run_spec(&spec, &cfg);
+            let a = sbw_study::hand_torque::accuracy(&recs, 0.5);
+            println!("{file} counts {} rate {rate}: std {:.4} tc {:.4} | rms err {:.4} max {:.4} bias {:.4} truth {:.3}", spec.encoder_counts, d.hand_torque_design().std_dev(), d.hand_torque_design().time_constant(), a.rms_error_nm, a.max_error_nm, a.mean_error_nm, a.rms_truth_nm);
+        }
+    }
+}
+
+#[test]
+fn explore_release() {
+    let spec = shipped("release.toml", 0);
+    let base = {
+        let mut c = spec.control_config();
+        c.law = sbw_control::Law::RackForce;
+        c
+    };
+    let variants: Vec<(&str, ControlConfig)> = vec![
+        ("paper", spec.control_config()),
+        ("rack default", base),
+        ("rack no return", {
+            let mut c = base;
+            c.rack_force.return_nm = [[0.0, 0.0], [20.0, 0.0], [40.0, 0.0], [60.0, 0.0]];
+            c
+        }),
+        ("rack no fric", {
+            let mut c = base;
+            c.rack_force.friction_nm = 0.0;
+            c
+        }),
+        ("rack damp 0.3", {
+            let mut c = base;
+            c.rack_force.damping_nm_s_per_rad[1][1] = 0.3;
+            c
+        }),
+        ("rack damp 0.5", {
+            let mut c = base;
+            c.rack_force.damping_nm_s_per_rad[1][1] = 0.5;
+            c
+        }),
+    ];
+    for (name, cfg) in variants {
+        let recs = run_spec(&spec, &cfg);
+        let rel = 2.0;
+        let a0 = recs
+            .iter()
+            .find(|r| r.t >= rel)
+            .unwrap()
+            .steering_angle
+            .to_degrees();
+        let after: Vec<_> = recs.iter().filter(|r| r.t >= rel).collect();
+        let over = after
+            .iter()
+            .map(|r| -r.steering_angle.to_degrees())
+            .fold(f64::MIN, f64::max);
+        let settle = |band: f64| {
+            after
+                .iter()
+                .rev()
+                .find(|r| r.steering_angle.to_degrees().abs() > band * a0)
+                .map(|r| r.t - rel)
+                .unwrap_or(0.0)
+        };
+        let first0 = after
+            .iter()
+            .find(|r| r.steering_angle <= 0.0)
+            .map(|r| r.t - rel);
+        let off = after
+            .iter()
+            .find(|r| r.control.hand_torque.hands_off)
+            .map(|r| r.t - rel);
+        println!("{name}: a0 {a0:.2} overshoot {over:.2} deg ({:.1} %), settle5 {:.3} settle2 {:.3} zero at {first0:?} hands off at {off:?} final {:.3}", 100.0*over/a0, settle(0.05), settle(0.02), after.last().unwrap().steering_angle.to_degrees());
+    }
+}

@@ -96,23 +96,25 @@ pub struct HandsOffParams {
 }
 
 impl Default for HandsOffParams {
-    /// - `off_below_nm` 0.3: a hand resting on a wheel that the feel law
-    ///   loads by 1-3 Nm (a curve, a crown) holds it with more; 0.3 Nm is
-    ///   over 4 times the default design's estimate noise (0.06 Nm rms with
-    ///   the `passenger` preset's wheel and the simulated sensors,
-    ///   docs/control.md), so a released wheel reads hands off, not noise.
-    /// - `on_above_nm` 0.6: twice the lower threshold, beyond the noise's
-    ///   reach (10 standard deviations), below the 1-2 Nm of a deliberate
+    /// - `off_below_nm` 0.5: over 3 times the default design's estimate
+    ///   noise (0.15 Nm standard deviation with the `passenger` wheel and
+    ///   the simulated sensors), so a released wheel reads hands off and
+    ///   noise does not hold it on; a hand holding a wheel that the feel
+    ///   law loads by 1-3 Nm (a curve, a crown) applies more. A hand
+    ///   resting on a straight-running wheel may apply less: from torque
+    ///   alone that is hands off (docs/control.md).
+    /// - `on_above_nm` 1.0: twice the lower threshold, beyond the noise's
+    ///   reach (6 standard deviations), the size of a deliberate
     ///   correction.
     /// - `off_after_s` 0.5: longer than the zero crossings of the hand
-    ///   torque in a steering reversal (a 0.5 Hz weave crosses 0.3 Nm in
-    ///   well under 0.1 s), short enough that the active return acts within
-    ///   the first half second of a release. (Lane-keeping warnings use
-    ///   seconds; they would set a longer time.)
+    ///   torque in a steering reversal (the shipped 0.2 Hz weave's 2.9 Nm
+    ///   peak spends 0.28 s within +/-0.5 Nm), short enough that the
+    ///   active return acts within the first second of a release.
+    ///   (Lane-keeping warnings wait seconds; they would set a longer time.)
     fn default() -> Self {
         HandsOffParams {
-            off_below_nm: 0.3,
-            on_above_nm: 0.6,
+            off_below_nm: 0.5,
+            on_above_nm: 1.0,
             off_after_s: 0.5,
         }
     }
@@ -145,20 +147,21 @@ impl Default for HandTorqueTuning {
     ///   steering-wheel drive's sensors (the paper's 500-line encoder in
     ///   quadrature; a drive's Iq noise at 1 kHz), `sim.steering_wheel`.
     /// - `angle_noise_rad` 0: the quantization is the encoder's noise.
-    /// - `hand_rate_nm_sqrt_s` 20: a driver's hand torque moves by a few Nm
-    ///   within a second (a 0.5 Hz weave of 3 Nm changes at up to 9 Nm/s);
-    ///   a walk of 20 Nm/sqrt(s) moves 0.63 Nm rms in 1 ms... per 1 s: 20
-    ///   Nm rms, per 10 ms 2 Nm, so the filter follows such changes within
-    ///   its 10-20 ms time scale. With the `passenger` wheel and these
-    ///   sensors it gives an error time constant of about 13 ms and an
-    ///   estimate noise of about 0.06 Nm rms (docs/control.md: the
-    ///   figures and the command that prints them).
+    /// - `hand_rate_nm_sqrt_s` 1: the trade between lag and noise with a
+    ///   2000-count encoder, whose quantization (0.9 mrad rms) twice
+    ///   differentiated through the 0.045 kg m^2 wheel is the dominant
+    ///   noise. With the `passenger` wheel: an error time constant of 22 ms
+    ///   (the slowest mode) and a steady-state standard deviation of 0.15
+    ///   Nm (the model's figure, walk included). Measured on the shipped
+    ///   scenarios (docs/control.md, "Hand-torque observer"), 1 gives the
+    ///   smallest RMS error on the weave (0.12 Nm) and within 0.05 Nm of
+    ///   the smallest on the others (rates 0.5 to 20 tried).
     fn default() -> Self {
         HandTorqueTuning {
             encoder_counts: 2000,
             angle_noise_rad: 0.0,
             current_noise_a: 0.1,
-            hand_rate_nm_sqrt_s: 20.0,
+            hand_rate_nm_sqrt_s: 1.0,
             hands_off: HandsOffParams::default(),
         }
     }

@@ -7,6 +7,7 @@
 //! runtime (engine, loop, clock, backends) compiles without any study code,
 //! and CI checks that `sbw-hil` does not depend on this crate.
 
+pub mod hand_torque;
 pub mod inspect;
 pub mod metrics;
 pub mod observer_study;
