@@ -402,12 +402,15 @@ proptest! {
         preset_ix in 0usize..2,
         wheel_mode in 0usize..2,
         axle_mode in 0usize..2,
+        law_ix in 0usize..2,
     ) {
         let p = preset(["passenger", "paper"][preset_ix]);
         let modes = [Actuation::Voltage, Actuation::Torque];
         let cfg = ControlConfig {
             actuation: modes[wheel_mode],
             front_axle_actuation: modes[axle_mode],
+            // both laws through the same envelope
+            law: [sbw_control::Law::Paper, sbw_control::Law::RackForce][law_ix],
             ..Default::default()
         };
         let mut c = Controller::new(&p, &cfg, DT).unwrap();
@@ -419,7 +422,14 @@ proptest! {
             i.elapsed_ticks = elapsed;
             i.front_axle.status = [AxleStatus::Fresh, AxleStatus::Stale, AxleStatus::Lost][status];
             let o = c.step(&i);
-            for v in [o.motor_torque, o.steering_voltage, o.front_axle_command, o.terms.tau_total] {
+            for v in [
+                o.motor_torque,
+                o.steering_voltage,
+                o.front_axle_command,
+                o.terms.tau_total,
+                o.rack_force.tau_total,
+                o.hand_torque.torque,
+            ] {
                 prop_assert!(v.is_finite());
             }
             let env = c.envelope();
@@ -802,89 +812,391 @@ fn shipped(file: &str, run: usize) -> sbw_study::scenario::RunSpec {
     sbw_study::scenario::Study::load(&path).unwrap().runs[run].clone()
 }
 
+/// The design's bound on the hand-torque estimate's RMS error over a run
+/// whose true hand torque changes by at most `max_step` Nm per tick,
+/// `duration` s long.
+///
+/// Two parts, added (the RMS of a sum is at most the sum of the RMS):
+/// - noise: the steady-state standard deviation `sigma` of the design
+///   (`P` after the update), which counts the encoder's quantization as
+///   white noise of variance q^2/12 and the current noise as the sensors
+///   make it (0.1 A rms per sample). It is the error under the model's own
+///   random walk as well, so an upper figure for the noise alone. The RMS
+///   over a run estimates it from about `duration / (2 tc)` independent
+///   samples (`tc` the slowest error mode's time constant): three of its
+///   standard errors, `sigma 3 sqrt(tc / duration)`, are added.
+/// - lag: with `Phi = (I - M C) Ad`, the hand torque's change `D_k` over a
+///   tick enters the error as `e_k+1 = Phi e_k + (I - M C) e_h D_k`; the
+///   error's hand-torque component is then at most `L1 max|D|`, `L1` the
+///   sum of the magnitudes of that impulse response (any signal; exact
+///   for the worst one).
+///
+/// Neglected: the trapezoid rule's error on the motor torque (second order
+/// in the period: the current's curvature over 1 ms).
+fn hand_torque_bound(d: &sbw_control::HandTorqueDesign, max_step: f64, duration: f64) -> f64 {
+    let phi = d.error_dynamics();
+    // (I - M C) e_h = e_h: C picks the angle, e_h has none
+    let mut v = nalgebra::Vector3::<f64>::new(0.0, 0.0, 1.0);
+    let mut l1 = 0.0f64;
+    for _ in 0..100_000 {
+        l1 += v[2].abs();
+        v = phi * v;
+        if v.norm() < 1e-15 {
+            break;
+        }
+    }
+    let sigma = d.std_dev();
+    sigma * (1.0 + 3.0 * (d.time_constant() / duration).sqrt()) + l1 * max_step
+}
+
 #[test]
-fn explore_hand() {
-    for (file, run) in [
-        ("sine_45.toml", 0),
-        ("weave_100.toml", 0),
-        ("step_15.toml", 0),
-        ("release.toml", 0),
+fn the_hand_torque_estimate_is_within_its_designs_bound_of_the_drivers_true_torque() {
+    // The virtual driver's true hand torque against the estimate, on a
+    // hand-torque programme (slow ramps between holds: the driver's torque
+    // itself, the wheel free) and on two shipped scenarios, with the
+    // realistic sensors (2000-count encoder, 0.1 A current noise). The
+    // bound: `hand_torque_bound`, from the design alone.
+    let torque_programme = sbw_study::scenario::RunSpec {
+        name: "hand_programme".into(),
+        input: Profile::HandTorque {
+            points: vec![
+                [0.0, 0.0],
+                [1.0, 0.0],
+                [2.0, 2.0],
+                [3.0, 2.0],
+                [4.5, -2.0],
+                [5.5, -2.0],
+                [6.0, 0.0],
+            ],
+        },
+        duration_s: 7.0,
+        ..shipped("sine_45.toml", 0)
+    };
+    let from_s = 0.5;
+    for spec in [
+        torque_programme,
+        shipped("sine_45.toml", 0),
+        shipped("weave_100.toml", 0),
     ] {
+        let mut cfg = spec.control_config();
+        cfg.hand_torque.encoder_counts = spec.encoder_counts;
+        let d = *sbw_control::Design::new(&preset(&spec.preset), &cfg, DT)
+            .unwrap()
+            .hand_torque_design();
+        let recs = run_spec(&spec, &cfg);
+        let a = sbw_study::hand_torque::accuracy(&recs, from_s);
+        let max_step = recs
+            .windows(2)
+            .filter(|w| w[1].t >= from_s - DT)
+            .map(|w| (w[1].hand_torque - w[0].hand_torque).abs())
+            .fold(0.0, f64::max);
+        let bound = hand_torque_bound(&d, max_step, spec.duration_s - from_s);
+        println!(
+            "{}: hand torque rms {:.3} Nm, estimate error rms {:.3} max {:.3} mean {:.4} Nm \
+             (bound {bound:.3}; design sigma {:.3} Nm, tc {:.1} ms)",
+            spec.name,
+            a.rms_truth_nm,
+            a.rms_error_nm,
+            a.max_error_nm,
+            a.mean_error_nm,
+            d.std_dev(),
+            d.time_constant() * 1e3
+        );
+        assert!(a.samples > 1000);
+        assert!(a.rms_truth_nm > 0.5, "{}: the driver does work", spec.name);
+        assert!(
+            a.rms_error_nm <= bound,
+            "{}: rms error {} above the design's bound {bound}",
+            spec.name,
+            a.rms_error_nm
+        );
+    }
+}
+
+#[test]
+fn hands_off_is_detected_after_a_release_and_never_while_steering() {
+    // Release at 40 km/h (tests/scenarios/release.toml): hands on until
+    // the release; off not before `off_after_s` has passed and at most
+    // `off_after_s` after the estimate can have fallen below the lower
+    // threshold. That fall: the error left by the torque's jump `T0` decays
+    // as ||Phi^k|| T0 (see the closed-form test in hand_torque.rs) and the
+    // noise stays within 3 sigma (sigma the design's steady-state figure,
+    // an upper one for the noise alone, see `hand_torque_bound`); the
+    // first k at which their sum is under
+    // the threshold bounds the detection's lag.
+    for law in [sbw_control::Law::Paper, sbw_control::Law::RackForce] {
+        let spec = shipped("release.toml", 0);
+        let mut cfg = spec.control_config();
+        cfg.law = law;
+        let d = *sbw_control::Design::new(&preset(&spec.preset), &cfg, DT)
+            .unwrap()
+            .hand_torque_design();
+        let h = d.hands_off;
+        let recs = run_spec(&spec, &cfg);
+        let Profile::Release { release_s, .. } = spec.input else {
+            panic!("a release")
+        };
+        let t0 = recs
+            .iter()
+            .rev()
+            .find(|r| r.t < release_s)
+            .unwrap()
+            .hand_torque;
+        assert!(t0.abs() > h.on_above_nm, "held with {t0} Nm");
+        let phi = d.error_dynamics();
+        let mut power = phi;
+        let mut k = 1;
+        while power.norm() * t0.abs() + 3.0 * d.std_dev() >= h.off_below_nm {
+            power = phi * power;
+            k += 1;
+            assert!(k < 10_000, "the noise alone reaches the threshold");
+        }
+        let latest = release_s + k as f64 * DT + h.off_after_s + 2.0 * DT;
+        let first_off = recs
+            .iter()
+            .find(|r| r.control.hand_torque.hands_off)
+            .unwrap()
+            .t;
+        println!(
+            "{law:?}: released at {release_s} s holding {t0:.2} Nm; hands off at {first_off:.3} s \
+             (window {:.3}-{latest:.3} s)",
+            release_s + h.off_after_s
+        );
+        assert!(first_off >= release_s + h.off_after_s, "{first_off}");
+        assert!(first_off <= latest, "{first_off} after {latest}");
+        assert!(recs
+            .iter()
+            .filter(|r| r.t >= first_off)
+            .all(|r| r.control.hand_torque.hands_off));
+    }
+    // steering: the hand torque's zero crossings are short against 0.5 s
+    // (sine_45's 6 Nm peak crosses +/-0.5 Nm in 53 ms, the weave's 2.9 Nm
+    // in 0.28 s)
+    for (file, run) in [("sine_45.toml", 0), ("weave_100.toml", 0)] {
         let spec = shipped(file, run);
-        for rate in [0.5, 1.0, 2.0, 5.0, 20.0] {
-            let mut cfg = spec.control_config();
-            cfg.hand_torque.encoder_counts = spec.encoder_counts.max(16);
-            cfg.hand_torque.hand_rate_nm_sqrt_s = rate;
-            let d = sbw_control::Design::new(&preset(&spec.preset), &cfg, 1e-3).unwrap();
-            let recs = run_spec(&spec, &cfg);
-            let a = sbw_study::hand_torque::accuracy(&recs, 0.5);
-            println!("{file} counts {} rate {rate}: std {:.4} tc {:.4} | rms err {:.4} max {:.4} bias {:.4} truth {:.3}", spec.encoder_counts, d.hand_torque_design().std_dev(), d.hand_torque_design().time_constant(), a.rms_error_nm, a.max_error_nm, a.mean_error_nm, a.rms_truth_nm);
+        let recs = run_spec(&spec, &spec.control_config());
+        let off: Vec<f64> = recs
+            .iter()
+            .filter(|r| r.control.hand_torque.hands_off)
+            .map(|r| r.t)
+            .collect();
+        // before the driver's torque builds up (the weave starts at 0.5 s
+        // from zero) the wheel is as good as let go; from the first time
+        // the true torque is twice the upper threshold (the estimate's
+        // error is well under 1 Nm there: the accuracy test's bound) the
+        // hands are on, for good
+        let on_above = sbw_control::HandTorqueTuning::default()
+            .hands_off
+            .on_above_nm;
+        let t_on = recs
+            .iter()
+            .find(|r| r.hand_torque.abs() > 2.0 * on_above)
+            .unwrap()
+            .t;
+        println!(
+            "{file}: hands off for {} ticks, the last at {:?} s; the driver's torque over {} Nm from {t_on} s",
+            off.len(),
+            off.last(),
+            2.0 * on_above
+        );
+        assert!(off.iter().all(|&t| t < t_on), "{file}");
+    }
+}
+
+#[test]
+fn the_paper_law_gives_the_same_torque_whatever_the_hand_torque_observer() {
+    // The estimate and the hands-off state are outputs only under the
+    // paper law: a different hand-torque tuning changes them and no torque.
+    let spec = shipped("sine_45.toml", 0);
+    let a = spec.control_config();
+    let mut b = a;
+    b.hand_torque.hand_rate_nm_sqrt_s = 20.0;
+    b.hand_torque.hands_off.off_after_s = 0.05;
+    b.hand_torque.hands_off.off_below_nm = 5.0;
+    b.hand_torque.hands_off.on_above_nm = 6.0;
+    let (ra, rb) = (run_spec(&spec, &a), run_spec(&spec, &b));
+    assert!(ra
+        .iter()
+        .zip(&rb)
+        .any(|(x, y)| x.control.hand_torque != y.control.hand_torque));
+    for (x, y) in ra.iter().zip(&rb) {
+        assert_eq!(
+            x.control.motor_torque.to_bits(),
+            y.control.motor_torque.to_bits()
+        );
+        assert_eq!(
+            x.control.steering_voltage.to_bits(),
+            y.control.steering_voltage.to_bits()
+        );
+    }
+}
+
+fn rack_cfg() -> ControlConfig {
+    ControlConfig {
+        law: sbw_control::Law::RackForce,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn the_rack_force_map_has_its_configured_on_centre_stiffness_at_every_speed() {
+    // Held at 0.5 deg, axle at rest: the map's slope at centre is k_c(V)
+    // (distinct values per speed point here, and midway the linear blend).
+    // tanh(x) = x (1 - x^2/3 + ...), so tau_map / delta = k_c (1 - eps)
+    // with eps <= (k_c delta / T_s)^2 / 3: the tolerance.
+    let p = preset("passenger");
+    let mut cfg = rack_cfg();
+    cfg.rack_force.stiffness_nm_per_deg = [[0.0, 0.02], [30.0, 0.05], [70.0, 0.08], [120.0, 0.11]];
+    let delta = 0.5f64.to_radians();
+    for (kmh, kc_deg) in [
+        (0.0f64, 0.02f64),
+        (15.0, 0.035),
+        (30.0, 0.05),
+        (70.0, 0.08),
+        (95.0, 0.095),
+        (120.0, 0.11),
+        (200.0, 0.11),
+    ] {
+        let mut c = Controller::new(&p, &cfg, DT).unwrap();
+        let mut o = c.step(&inputs(delta, kmh, 0.0, 0.0));
+        for _ in 0..200 {
+            o = c.step(&inputs(delta, kmh, 0.0, 0.0));
+        }
+        let kc = f64::to_degrees(kc_deg);
+        let x = kc * delta / cfg.rack_force.map_saturation_nm;
+        let tol = x * x / 3.0 + 1e-12;
+        let slope = o.rack_force.tau_map / delta;
+        assert!(
+            (slope / kc - 1.0).abs() <= tol,
+            "{kmh} km/h: {slope} Nm/rad against {kc}"
+        );
+    }
+}
+
+#[test]
+fn the_rack_force_damping_and_friction_resist_the_rate_by_their_size() {
+    // A ramp of the wheel at w: the differentiator's rate is w exactly in
+    // steady state (its period-average rate of a sampled ramp; the start
+    // transient of the 15 Hz, zeta 1 filter decays as e^-94t, below 1e-30
+    // after 0.8 s). So tau_damp = c(V) w and tau_friction = F_c
+    // tanh(w / w_s) to roundoff, both with the sign of w (reaction sense:
+    // the motor pushes against the motion).
+    let p = preset("passenger");
+    let cfg = rack_cfg();
+    let r = &cfg.rack_force;
+    for (kmh, c_v) in [(0.0, 0.30), (40.0, 0.40), (60.0, 0.425), (120.0, 0.50)] {
+        for w in [0.5, -2.0] {
+            let mut c = Controller::new(&p, &cfg, DT).unwrap();
+            let mut o = c.step(&inputs(0.0, kmh, 0.0, 0.0));
+            for k in 1..=800 {
+                let a = w * k as f64 * DT;
+                o = c.step(&inputs(a, kmh, 0.0, 0.0));
+            }
+            let t = o.rack_force;
+            assert!(
+                (t.tau_damp - c_v * w).abs() <= 1e-9 * (c_v * w).abs(),
+                "{kmh} {w}: {t:?}"
+            );
+            let f = r.friction_nm * libm::tanh(w / r.friction_rate_rad_s);
+            assert!((t.tau_friction - f).abs() <= 1e-9, "{kmh} {w}: {t:?}");
+            assert!(t.tau_damp * w > 0.0 && t.tau_friction * w > 0.0);
         }
     }
 }
 
 #[test]
-fn explore_release() {
+fn active_return_acts_with_the_hands_off_at_low_speed_and_fades_with_speed_and_hands() {
+    // Held at 20 deg with no motor current: the hand-torque estimate is 0,
+    // hands off after off_after_s; the return's weight then rises by
+    // dt / return_fade_s a tick to 1, and the return is r(V) tanh(delta /
+    // delta_r): 1.5, 1.0, 0.4 Nm x tanh(20/30) at 0, 20, 40 km/h, 0 from 60.
+    // With a held current of 2 A the estimate is -1.2 Nm (|.| > 1 Nm: hands
+    // on) and the return stays at return_hands_on = 0.
+    let p = preset("passenger");
+    let cfg = rack_cfg();
+    let r = cfg.rack_force;
+    let delta = 20f64.to_radians();
+    let shape = libm::tanh(20.0 / 30.0);
+    let step = DT / r.return_fade_s;
+    for (kmh, level) in [
+        (0.0, 1.5),
+        (20.0, 1.0),
+        (40.0, 0.4),
+        (60.0, 0.0),
+        (100.0, 0.0),
+    ] {
+        for current in [0.0, 2.0] {
+            let mut c = Controller::new(&p, &cfg, DT).unwrap();
+            let mut w = 0.0;
+            let mut off_at = None;
+            for k in 0..1500 {
+                let o = c.step(&inputs(delta, kmh, current, 0.0));
+                let t = o.rack_force;
+                assert!(
+                    (t.return_weight - w).abs() <= step * (1.0 + 1e-9),
+                    "tick {k}"
+                );
+                w = t.return_weight;
+                if o.hand_torque.hands_off && off_at.is_none() {
+                    off_at = Some(k);
+                }
+                let want = t.return_weight * level * shape;
+                assert!((t.tau_return - want).abs() <= 1e-12, "{kmh}: {t:?}");
+            }
+            let o = *c.last();
+            if current == 0.0 {
+                assert!(o.hand_torque.hands_off);
+                // the priming tick counts: the 500th tick (index 499)
+                // completes 0.5 s below the threshold
+                assert_eq!(off_at, Some(499), "0.5 s of ticks below the threshold");
+                assert_eq!(o.rack_force.return_weight, 1.0);
+                assert!((o.rack_force.tau_return - level * shape).abs() <= 1e-12);
+            } else {
+                assert!(!o.hand_torque.hands_off && off_at.is_none());
+                assert_eq!(o.rack_force.tau_return, 0.0);
+            }
+        }
+    }
+}
+
+#[test]
+fn a_released_wheel_returns_within_the_issue_targets_under_the_rack_force_law() {
+    // tests/scenarios/release.toml's case (90 deg at 40 km/h, let go at 2 s)
+    // with the rack_force law. Issue 12's targets: overshoot past centre at
+    // most 10 % of the release angle, settled (within 5 % of it, and for
+    // good) within 1 s. The defaults were not tuned to this run: the
+    // damping of 0.40 Nm s/rad at 40 km/h is the issue's 0.3-0.5 order
+    // (docs/control.md, "Returnability", gives the damping ratio).
     let spec = shipped("release.toml", 0);
-    let base = {
-        let mut c = spec.control_config();
-        c.law = sbw_control::Law::RackForce;
-        c
+    let Profile::Release { release_s, .. } = spec.input else {
+        panic!("a release")
     };
-    let variants: Vec<(&str, ControlConfig)> = vec![
-        ("paper", spec.control_config()),
-        ("rack default", base),
-        ("rack no return", {
-            let mut c = base;
-            c.rack_force.return_nm = [[0.0, 0.0], [20.0, 0.0], [40.0, 0.0], [60.0, 0.0]];
-            c
-        }),
-        ("rack no fric", {
-            let mut c = base;
-            c.rack_force.friction_nm = 0.0;
-            c
-        }),
-        ("rack damp 0.3", {
-            let mut c = base;
-            c.rack_force.damping_nm_s_per_rad[1][1] = 0.3;
-            c
-        }),
-        ("rack damp 0.5", {
-            let mut c = base;
-            c.rack_force.damping_nm_s_per_rad[1][1] = 0.5;
-            c
-        }),
-    ];
-    for (name, cfg) in variants {
+    for (law, must) in [
+        (sbw_control::Law::Paper, false),
+        (sbw_control::Law::RackForce, true),
+    ] {
+        let mut cfg = spec.control_config();
+        cfg.law = law;
         let recs = run_spec(&spec, &cfg);
-        let rel = 2.0;
-        let a0 = recs
-            .iter()
-            .find(|r| r.t >= rel)
-            .unwrap()
-            .steering_angle
-            .to_degrees();
-        let after: Vec<_> = recs.iter().filter(|r| r.t >= rel).collect();
-        let over = after
+        let after: Vec<_> = recs.iter().filter(|r| r.t >= release_s).collect();
+        let a0 = after[0].steering_angle.to_degrees();
+        let overshoot = after
             .iter()
             .map(|r| -r.steering_angle.to_degrees())
-            .fold(f64::MIN, f64::max);
-        let settle = |band: f64| {
-            after
-                .iter()
-                .rev()
-                .find(|r| r.steering_angle.to_degrees().abs() > band * a0)
-                .map(|r| r.t - rel)
-                .unwrap_or(0.0)
-        };
-        let first0 = after
+            .fold(0.0, f64::max);
+        let settled = after
             .iter()
-            .find(|r| r.steering_angle <= 0.0)
-            .map(|r| r.t - rel);
-        let off = after
-            .iter()
-            .find(|r| r.control.hand_torque.hands_off)
-            .map(|r| r.t - rel);
-        println!("{name}: a0 {a0:.2} overshoot {over:.2} deg ({:.1} %), settle5 {:.3} settle2 {:.3} zero at {first0:?} hands off at {off:?} final {:.3}", 100.0*over/a0, settle(0.05), settle(0.02), after.last().unwrap().steering_angle.to_degrees());
+            .rev()
+            .find(|r| r.steering_angle.to_degrees().abs() > 0.05 * a0)
+            .map_or(0.0, |r| r.t - release_s);
+        println!(
+            "{law:?}: released at {a0:.1} deg; overshoot {overshoot:.2} deg ({:.1} %), \
+             settled within 5 % after {settled:.3} s",
+            100.0 * overshoot / a0
+        );
+        if must {
+            assert!(overshoot <= 0.10 * a0, "overshoot {overshoot} deg");
+            assert!(settled <= 1.0, "settled after {settled} s");
+        }
     }
 }

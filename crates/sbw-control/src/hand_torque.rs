@@ -589,6 +589,42 @@ mod tests {
     }
 
     #[test]
+    fn a_constant_hand_torque_is_estimated_exactly_within_the_decay_of_its_error_modes() {
+        // Closed form: from rest at angle 0 with no motor torque, a
+        // constant hand torque T turns the wheel by
+        //   theta(t) = (T / b) (t - (J / b) (1 - exp(-b t / J))).
+        // The exact discretization is exact for a constant input, so with
+        // exact angles the estimation error obeys e_k = Phi^k e_0 (Phi =
+        // (I - M C) Ad, e_0 = [0, 0, T] after priming at rest), and
+        // |est_k - T| <= ||Phi^k||_F T (Frobenius, >= the 2-norm): the bound from the design's own
+        // error dynamics, whose decay is set by its eigenvalues (spectral
+        // radius rho, time constant -dt / ln rho). Roundoff: the angle is
+        // ~1e3 rad at most here, f64 rounding ~1e-13 rad, amplified by M's
+        // hand-torque gain (~30 Nm/rad with the default design) over the
+        // filter's memory: well under 1e-9 T, the allowance added.
+        let sw = wheel();
+        let d = design(&sw, &HandTorqueTuning::default(), 1e-3).unwrap();
+        let (j, b, t_h) = (sw.inertia, sw.damping, 2.5);
+        let theta = |t: f64| (t_h / b) * (t - (j / b) * (1.0 - libm::exp(-b * t / j)));
+        let phi = d.error_dynamics();
+        let mut o = HandTorqueObserver::new();
+        assert_eq!(o.step(&d, 0.0, theta(0.0), true).torque, 0.0);
+        let mut power = SMatrix::<f64, NH, NH>::identity();
+        // 40 time constants: rho^n < e^-40, the error below 1e-17 T
+        let n = (40.0 * d.time_constant() / d.dt).ceil() as usize;
+        for k in 1..=n {
+            power = phi * power;
+            let e = o.step(&d, 0.0, theta(k as f64 * d.dt), true).torque - t_h;
+            let bound = power.norm() * t_h + 1e-9 * t_h;
+            assert!(e.abs() <= bound, "tick {k}: error {e} above {bound}");
+        }
+        let last = o.output().torque;
+        assert!((last - t_h).abs() <= 1e-9 * t_h, "{last}");
+        // the design's time constant is the slowest mode's: rho^(tc/dt) = 1/e
+        assert!((libm::pow(d.rho, d.time_constant() / d.dt) - libm::exp(-1.0)).abs() < 1e-12);
+    }
+
+    #[test]
     fn non_finite_inputs_keep_the_state() {
         let d = design(&wheel(), &HandTorqueTuning::default(), 1e-3).unwrap();
         let mut o = HandTorqueObserver::new();
