@@ -812,9 +812,10 @@ fn shipped(file: &str, run: usize) -> sbw_study::scenario::RunSpec {
     sbw_study::scenario::Study::load(&path).unwrap().runs[run].clone()
 }
 
-/// The design's bound on the hand-torque estimate's RMS error over a run
-/// whose true hand torque changes by at most `max_step` Nm per tick,
-/// `duration` s long.
+/// The design's bound on the hand-torque estimate's RMS error over a
+/// window of a run, `duration` s long, whose true hand torque changes by
+/// `rms_step` Nm per tick in RMS (the changes from the run's start, over
+/// the window's number of ticks).
 ///
 /// Two parts, added (the RMS of a sum is at most the sum of the RMS):
 /// - noise: the steady-state standard deviation `sigma` of the design
@@ -822,18 +823,20 @@ fn shipped(file: &str, run: usize) -> sbw_study::scenario::RunSpec {
 ///   white noise of variance q^2/12 and the current noise as the sensors
 ///   make it (0.1 A rms per sample). It is the error under the model's own
 ///   random walk as well, so an upper figure for the noise alone. The RMS
-///   over a run estimates it from about `duration / (2 tc)` independent
-///   samples (`tc` the slowest error mode's time constant): three of its
-///   standard errors, `sigma 3 sqrt(tc / duration)`, are added.
+///   over the window estimates it from about `duration / (2 tc)`
+///   independent samples (`tc` the slowest error mode's time constant):
+///   three of its standard errors, `sigma 3 sqrt(tc / duration)`, are
+///   added.
 /// - lag: with `Phi = (I - M C) Ad`, the hand torque's change `D_k` over a
-///   tick enters the error as `e_k+1 = Phi e_k + (I - M C) e_h D_k`; the
-///   error's hand-torque component is then at most `L1 max|D|`, `L1` the
-///   sum of the magnitudes of that impulse response (any signal; exact
-///   for the worst one).
+///   tick enters the error as `e_k+1 = Phi e_k + (I - M C) e_h D_k`, so the
+///   error's hand-torque component is the convolution of `D` with that
+///   impulse response `g`; by Young's inequality its l2 norm is at most
+///   `||g||_1 ||D||_2`, i.e. its RMS over the window at most `L1 rms_step`.
 ///
 /// Neglected: the trapezoid rule's error on the motor torque (second order
-/// in the period: the current's curvature over 1 ms).
-fn hand_torque_bound(d: &sbw_control::HandTorqueDesign, max_step: f64, duration: f64) -> f64 {
+/// in the period: the current's curvature over 1 ms), and what is left of
+/// the priming error (the window starts 23 time constants later).
+fn hand_torque_bound(d: &sbw_control::HandTorqueDesign, rms_step: f64, duration: f64) -> f64 {
     let phi = d.error_dynamics();
     // (I - M C) e_h = e_h: C picks the angle, e_h has none
     let mut v = nalgebra::Vector3::<f64>::new(0.0, 0.0, 1.0);
@@ -846,7 +849,7 @@ fn hand_torque_bound(d: &sbw_control::HandTorqueDesign, max_step: f64, duration:
         }
     }
     let sigma = d.std_dev();
-    sigma * (1.0 + 3.0 * (d.time_constant() / duration).sqrt()) + l1 * max_step
+    sigma * (1.0 + 3.0 * (d.time_constant() / duration).sqrt()) + l1 * rms_step
 }
 
 #[test]
@@ -885,12 +888,15 @@ fn the_hand_torque_estimate_is_within_its_designs_bound_of_the_drivers_true_torq
             .hand_torque_design();
         let recs = run_spec(&spec, &cfg);
         let a = sbw_study::hand_torque::accuracy(&recs, from_s);
-        let max_step = recs
+        let sum_sq: f64 = recs
             .windows(2)
-            .filter(|w| w[1].t >= from_s - DT)
-            .map(|w| (w[1].hand_torque - w[0].hand_torque).abs())
-            .fold(0.0, f64::max);
-        let bound = hand_torque_bound(&d, max_step, spec.duration_s - from_s);
+            .map(|w| {
+                let d = w[1].hand_torque - w[0].hand_torque;
+                d * d
+            })
+            .sum();
+        let rms_step = (sum_sq / a.samples as f64).sqrt();
+        let bound = hand_torque_bound(&d, rms_step, spec.duration_s - from_s);
         println!(
             "{}: hand torque rms {:.3} Nm, estimate error rms {:.3} max {:.3} mean {:.4} Nm \
              (bound {bound:.3}; design sigma {:.3} Nm, tc {:.1} ms)",

@@ -8,7 +8,7 @@ together, and bump VERSION (and the type names' .vN) with any change.
 
 import ctypes
 
-VERSION = 2
+VERSION = 3
 
 # <prefix>/<suffix>
 TORQUE = "torque"
@@ -41,6 +41,7 @@ MEASURED_BY_DRIVE = 1 << 1
 SATURATED = 1 << 2
 SLEW_LIMITED = 1 << 3
 RAMPING = 1 << 4
+HANDS_OFF = 1 << 5
 # bits of AngleSample.flags
 PLANT_TRUTH = 1 << 0
 ROAD_WHEEL_SENSOR = 1 << 1
@@ -48,10 +49,11 @@ AXLE_FRESH = 1 << 2
 # bits of StatusSample.flags
 LOGGING = 1 << 0
 LOG_STOPPED = 1 << 1
+STATUS_HANDS_OFF = 1 << 2  # status_flags::HANDS_OFF
 
 
 class TorqueSample(ctypes.Structure):
-    """`sbw_msg::TorqueSample` on `<prefix>/torque` (128 bytes)."""
+    """`sbw_msg::TorqueSample` on `<prefix>/torque` (136 bytes)."""
 
     _fields_ = [
         ("version", ctypes.c_uint32),
@@ -71,12 +73,13 @@ class TorqueSample(ctypes.Structure):
         ("tau_measured", ctypes.c_double),
         ("wheel_current", ctypes.c_double),
         ("wheel_voltage", ctypes.c_double),
+        ("hand_torque", ctypes.c_double),
     ]
 
     @staticmethod
     def type_name() -> str:
         """The Rust type name iceoryx2 matches (`TYPE_NAME`)."""
-        return "sbw::TorqueSample.v2"
+        return "sbw::TorqueSample.v3"
 
 
 class AngleSample(ctypes.Structure):
@@ -105,7 +108,7 @@ class AngleSample(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """The Rust type name iceoryx2 matches (`TYPE_NAME`)."""
-        return "sbw::AngleSample.v2"
+        return "sbw::AngleSample.v3"
 
 
 class StatusSample(ctypes.Structure):
@@ -145,7 +148,7 @@ class StatusSample(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """The Rust type name iceoryx2 matches (`TYPE_NAME`)."""
-        return "sbw::StatusSample.v2"
+        return "sbw::StatusSample.v3"
 
 
 STREAMS = {TORQUE: TorqueSample, ANGLE: AngleSample, STATUS: StatusSample}

@@ -49,6 +49,7 @@ fn torque(tick: u64, session: u32) -> TorqueSample {
         tau_measured: v(tick, 9),
         wheel_current: v(tick, 10),
         wheel_voltage: -0.0,
+        hand_torque: v(tick, 11),
         ..TorqueSample::default()
     }
 }
@@ -219,10 +220,11 @@ fn a_websocket_client_decodes_the_published_values_across_a_publisher_restart() 
                         ("tau_measured", fx(s.tau_measured)),
                         ("wheel_current", fx(s.wheel_current)),
                         ("wheel_voltage", fx(s.wheel_voltage)),
+                        ("hand_torque", fx(s.hand_torque)),
                     ],
                     topic,
                 );
-                assert_eq!(f.as_object().unwrap().len(), 17);
+                assert_eq!(f.as_object().unwrap().len(), 18);
             }
             1 => {
                 let s = angle(tick, session);

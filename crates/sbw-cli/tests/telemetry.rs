@@ -171,7 +171,7 @@ for suffix, cls in m.STREAMS.items():
 for k in ["VERSION", "SUBSCRIBER_BUFFER", "HISTORY", "MAX_SUBSCRIBERS", "MAX_PUBLISHERS", "MAX_NODES",
           "MAX_LISTENERS", "MAX_NOTIFIERS", "EVENT_ID_MAX", "STATE_BASE", "FAULT_BASE", "NEW_SAMPLES",
           "STEPPED", "MEASURED_BY_DRIVE", "SATURATED", "SLEW_LIMITED", "RAMPING", "PLANT_TRUTH",
-          "ROAD_WHEEL_SENSOR", "AXLE_FRESH", "LOGGING", "LOG_STOPPED"]:
+          "ROAD_WHEEL_SENSOR", "AXLE_FRESH", "LOGGING", "LOG_STOPPED", "HANDS_OFF", "STATUS_HANDS_OFF"]:
     out["consts"][k] = getattr(m, k)
 out["names"] = {"state": m.STATE_NAMES, "health": m.HEALTH_NAMES,
                 "suffix": [m.TORQUE, m.ANGLE, m.STATUS, m.EVENTS, m.SAMPLES]}
@@ -224,6 +224,8 @@ print(json.dumps(out))
         ("AXLE_FRESH", a::AXLE_FRESH as usize),
         ("LOGGING", f::LOGGING as usize),
         ("LOG_STOPPED", f::LOG_STOPPED as usize),
+        ("HANDS_OFF", t::HANDS_OFF as usize),
+        ("STATUS_HANDS_OFF", f::HANDS_OFF as usize),
     ] {
         assert_eq!(c[k], want, "{k}");
     }

@@ -28,7 +28,7 @@ pub mod schema;
 /// The layout version carried in every sample's `version` field. Bumped on
 /// any change to a layout below (and the type names carry it, so an old
 /// subscriber fails to open the service instead of misreading it).
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 
 /// A scalar field's type, for the layout tables.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -150,6 +150,9 @@ pub mod torque_flags {
     pub const SLEW_LIMITED: u32 = 1 << 3;
     /// The envelope is ramping the torque to zero.
     pub const RAMPING: u32 = 1 << 4;
+    /// The hand-torque observer reads the driver's hands off the wheel
+    /// (`sbw_control::hand_torque`).
+    pub const HANDS_OFF: u32 = 1 << 5;
 }
 
 /// Bits of [`AngleSample::flags`].
@@ -167,7 +170,7 @@ pub mod angle_flags {
 message! {
     /// The torque stream, every tick: every term of eq. (24), the envelope's
     /// output, what was sent and what the motor measured.
-    pub struct TorqueSample : "sbw::TorqueSample.v2" {
+    pub struct TorqueSample : "sbw::TorqueSample.v3" {
         /// [`VERSION`].
         pub version: u32,
         /// [`torque_flags`].
@@ -203,12 +206,15 @@ message! {
         pub wheel_current: f64,
         /// Steering-wheel motor voltage (voltage actuation; 0 otherwise), V.
         pub wheel_voltage: f64,
+        /// The driver's hand torque, the hand-torque observer's estimate,
+        /// Nm (positive turns the wheel positive; see `HANDS_OFF`).
+        pub hand_torque: f64,
     }
 }
 
 message! {
     /// The angle stream, every tick.
-    pub struct AngleSample : "sbw::AngleSample.v2" {
+    pub struct AngleSample : "sbw::AngleSample.v3" {
         /// [`VERSION`].
         pub version: u32,
         /// [`angle_flags`].
@@ -255,6 +261,9 @@ pub mod status_flags {
     /// Logging was asked for and stopped on an error (an unwritable
     /// directory, a full disk): control goes on without a log.
     pub const LOG_STOPPED: u32 = 1 << 1;
+    /// The hand-torque observer reads the driver's hands off the wheel
+    /// (at the status sample's tick).
+    pub const HANDS_OFF: u32 = 1 << 2;
 }
 
 /// Engine states, as numbers in [`StatusSample::state`] (the names are
@@ -267,7 +276,7 @@ pub const HEALTH_NAMES: [&str; 4] = ["fresh", "stale", "lost", "drive_fault"];
 message! {
     /// The status stream: at a lower rate (`[telemetry] status_every_ms`)
     /// and at every state change.
-    pub struct StatusSample : "sbw::StatusSample.v2" {
+    pub struct StatusSample : "sbw::StatusSample.v3" {
         /// [`VERSION`].
         pub version: u32,
         /// Engine state ([`STATE_NAMES`]).
@@ -293,7 +302,7 @@ message! {
         pub design_generation: u32,
         /// The controller's latched fault bits.
         pub faults: u32,
-        /// [`status_flags`]: the MCAP log's state.
+        /// [`status_flags`]: the MCAP log's state and the hands-off state.
         pub flags: u32,
         /// Log files opened so far (1 at start, +1 per rotation; 0 without
         /// a log).
@@ -464,6 +473,7 @@ impl TorqueSample {
         tau_measured: 0.0,
         wheel_current: 0.0,
         wheel_voltage: 0.0,
+        hand_torque: 0.0,
     };
 }
 
@@ -559,7 +569,7 @@ mod tests {
             let v = name.rsplit_once(".v").map(|(_, v)| v);
             assert_eq!(
                 v,
-                Some("2"),
+                Some("3"),
                 "{name}: bump the type names' .vN with VERSION"
             );
             assert_eq!(

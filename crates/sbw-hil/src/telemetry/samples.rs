@@ -89,6 +89,9 @@ impl Converter {
         if o.envelope.ramping {
             flags |= torque_flags::RAMPING;
         }
+        if o.hand_torque.hands_off {
+            flags |= torque_flags::HANDS_OFF;
+        }
         let tau_measured = match r.wheel.torque {
             Some(tau) => {
                 flags |= torque_flags::MEASURED_BY_DRIVE;
@@ -114,6 +117,7 @@ impl Converter {
             tau_measured,
             wheel_current: r.wheel.current,
             wheel_voltage: o.steering_voltage,
+            hand_torque: o.hand_torque.torque,
         }
     }
 
@@ -185,7 +189,12 @@ impl Converter {
             axle_health: health_code(r.axle_health),
             design_generation: r.design_generation,
             faults: u32::from(self.last.faults.0),
-            flags: log_flags,
+            flags: log_flags
+                | if self.last.hand_torque.hands_off {
+                    sbw_msg::status_flags::HANDS_OFF
+                } else {
+                    0
+                },
             log_files,
             ticks: c.ticks,
             steps: c.steps,
