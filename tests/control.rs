@@ -1206,3 +1206,36 @@ fn a_released_wheel_returns_within_the_issue_targets_under_the_rack_force_law() 
         }
     }
 }
+
+#[test]
+fn the_torque_and_status_streams_carry_the_hand_torque_and_the_hands_off_flag() {
+    // The release run through the daemon's record-to-sample converter (the
+    // publisher's and the MCAP logger's): every torque sample's
+    // `hand_torque` is its record's estimate, to the bit, and the HANDS_OFF
+    // bits of both streams follow the record's hands-off state (which the
+    // release turns on).
+    use sbw_hil::telemetry::samples::Converter;
+    let spec = shipped("release.toml", 0);
+    let p = preset(&spec.preset);
+    let mut o = SimOptions::new(spec.speed_kmh, spec.mu, spec.period_ms * 1e-3);
+    o.sensors.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
+    let mut sim = Simulation::new(&p, &spec.control_config(), spec.input.clone(), o).unwrap();
+    let mut conv = Converter::new(p.steering_wheel.motor_constant, spec.speed_kmh);
+    let (mut stepped, mut off) = (0, 0);
+    sim.run_with(spec.ticks(), |_, r| {
+        conv.note(r);
+        if !r.stepped {
+            return;
+        }
+        stepped += 1;
+        let t = conv.torque(r, 0);
+        let s = conv.status(r, &Default::default(), 0, 0, (0, 0));
+        let h = r.outputs.hand_torque;
+        assert_eq!(t.hand_torque.to_bits(), h.torque.to_bits());
+        assert_eq!(t.flags & sbw_msg::torque_flags::HANDS_OFF != 0, h.hands_off);
+        assert_eq!(s.flags & sbw_msg::status_flags::HANDS_OFF != 0, h.hands_off);
+        off += usize::from(h.hands_off);
+    })
+    .unwrap();
+    assert!(stepped > 5000 && off > 1000, "{stepped} {off}");
+}
