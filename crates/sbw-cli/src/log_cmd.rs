@@ -928,7 +928,8 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("layout version 1") && e.contains("reads version 2"),
+            e.contains("layout version 1")
+                && e.contains(&format!("reads version {}", sbw_msg::VERSION)),
             "{e}"
         );
         let mut cells = String::new();
