@@ -485,11 +485,14 @@ exit $rc"#;
         .iter()
         .position(|s| *s == "active")
         .unwrap() as u32;
-    let logging: Vec<_> = rows.iter().filter(|r| r.2 == LOGGING).collect();
-    let stopped: Vec<_> = rows.iter().filter(|r| r.2 == LOG_STOPPED).collect();
+    // the log's bits (the flags also carry HANDS_OFF, the driver's state)
+    let log_bits = |r: &(u64, u32, u32, u32)| r.2 & (LOGGING | LOG_STOPPED);
+    let logging: Vec<_> = rows.iter().filter(|r| log_bits(r) == LOGGING).collect();
+    let stopped: Vec<_> = rows.iter().filter(|r| log_bits(r) == LOG_STOPPED).collect();
     assert!(!logging.is_empty() && !stopped.is_empty(), "{rows:?}");
     assert!(
-        rows.iter().all(|r| r.2 == LOGGING || r.2 == LOG_STOPPED),
+        rows.iter()
+            .all(|r| log_bits(r) == LOGGING || log_bits(r) == LOG_STOPPED),
         "{rows:?}"
     );
     assert!(rows.iter().all(|r| r.3 == 1), "one file: {rows:?}");
