@@ -1239,3 +1239,46 @@ fn the_torque_and_status_streams_carry_the_hand_torque_and_the_hands_off_flag() 
     .unwrap();
     assert!(stepped > 5000 && off > 1000, "{stepped} {off}");
 }
+
+#[test]
+fn a_daemon_configuration_selects_the_law_and_names_a_bad_key() {
+    // `[control] law` and the new sections as a daemon file gives them
+    let cfg = sbw_tests::config_with(
+        "[control]\nlaw = \"rack_force\"\n[control.rack_force]\nfriction_nm = 0.1\n\
+         [control.hand_torque.hands_off]\noff_after_s = 1.0\n",
+    );
+    assert_eq!(cfg.control.law, sbw_control::Law::RackForce);
+    assert_eq!(cfg.control.rack_force.friction_nm, 0.1);
+    assert_eq!(cfg.control.hand_torque.hands_off.off_after_s, 1.0);
+    assert_eq!(
+        sbw_tests::config_with("").control.law,
+        sbw_control::Law::Paper,
+        "the default"
+    );
+    let text = |extra: &str| format!("{}\n{extra}\n", sbw_hil::config::DEFAULT_CONFIG);
+    let here = std::path::Path::new(".");
+    for (extra, key) in [
+        (
+            "[control.rack_force]\nfriction_rate_rad_s = 0.0\n",
+            "control.rack_force.friction_rate_rad_s",
+        ),
+        (
+            "[control.hand_torque.hands_off]\non_above_nm = 0.2\n",
+            "control.hand_torque.hands_off.on_above_nm",
+        ),
+        (
+            "[control.rack_force]\ngain = [[0.0, 0.3], [40.0, 3.0], [80.0, 0.3], [120.0, 0.3]]\n",
+            "control.rack_force.gain[].value",
+        ),
+    ] {
+        let e = sbw_hil::config::DaemonConfig::parse(&text(extra), "t.toml", here).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains(key), "{extra}: {msg}");
+    }
+    assert!(sbw_hil::config::DaemonConfig::parse(
+        &text("[control]\nlaw = \"eps\"\n"),
+        "t.toml",
+        here
+    )
+    .is_err());
+}
