@@ -1282,3 +1282,33 @@ fn a_daemon_configuration_selects_the_law_and_names_a_bad_key() {
     )
     .is_err());
 }
+
+#[test]
+fn a_rack_force_run_replays_bit_for_bit_from_its_tick_records() {
+    // The replay invariant with the new state (the hand-torque observer,
+    // the rack_force filter and return weight): every stepped record's
+    // `before` and `inputs` give its `outputs` to the bit, on the release
+    // (hands off, the return fading in) at 20 km/h.
+    let spec = shipped("release.toml", 0);
+    let p = preset(&spec.preset);
+    let mut o = SimOptions::new(20.0, spec.mu, spec.period_ms * 1e-3);
+    o.sensors.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
+    let mut sim = Simulation::new(&p, &rack_cfg(), spec.input.clone(), o).unwrap();
+    let design = *sim.engine().controller().design();
+    let mut recs = Vec::new();
+    sim.run_with(spec.ticks(), |_, r| recs.push(*r)).unwrap();
+    let mut n = 0;
+    let mut returned = false;
+    for r in recs.iter().filter(|r| r.stepped) {
+        let out = Controller::from_parts(design, r.before).step(&r.inputs);
+        assert_eq!(
+            format!("{out:?}"),
+            format!("{:?}", r.outputs),
+            "tick {}",
+            r.tick
+        );
+        returned |= r.outputs.rack_force.tau_return.abs() > 0.1;
+        n += 1;
+    }
+    assert!(n > 5000 && returned, "{n} {returned}");
+}
