@@ -153,9 +153,10 @@ impl Default for HandTorqueTuning {
     ///   noise. With the `passenger` wheel: an error time constant of 22 ms
     ///   (the slowest mode) and a steady-state standard deviation of 0.15
     ///   Nm (the model's figure, walk included). Measured on the shipped
-    ///   scenarios (docs/control.md, "Hand-torque observer"), 1 gives the
-    ///   smallest RMS error on the weave (0.12 Nm) and within 0.05 Nm of
-    ///   the smallest on the others (rates 0.5 to 20 tried).
+    ///   scenarios (docs/control.md, "Hand-torque observer"), 1 is within
+    ///   0.05 Nm of the smallest RMS error on each of `sine_45`, the weave
+    ///   and the release (rates 0.5 to 20 tried; the best is 2-5 on
+    ///   `sine_45` and the release, 0.5 on the weave).
     fn default() -> Self {
         HandTorqueTuning {
             encoder_counts: 2000,
