@@ -10,6 +10,7 @@
 //! and CI checks that `sbw-hil` does not depend on this crate.
 
 pub mod calibrate;
+pub mod hand_torque;
 pub mod inspect;
 pub mod metrics;
 pub mod observer_study;
