@@ -111,6 +111,8 @@ metric_names! {
         "road_wheel_tracking_overshoot_pct",
         "motor_angle_per_steering_angle",
         "road_wheel_per_steering_angle",
+        "hand_torque_rms_error_nm",
+        "hand_torque_max_error_nm",
         // a run with injected faults that ends in one (runner)
         "fault_t_s",
         "fault_after_injection_ticks",
@@ -554,7 +556,14 @@ pub fn compute(recs: &[TickRecord], input: &Profile, settle: f64) -> Metrics {
     let steady = recs
         .last()
         .and_then(|last| steady_cycles(input, last.t, dt));
-    compute_over(recs, steady, input.release_time(), settle, dt)
+    let mut m = compute_over(recs, steady, input.release_time(), settle, dt);
+    // the hand-torque observer against the virtual driver's true torque
+    let h = crate::hand_torque::accuracy(recs, settle);
+    if h.samples > 0 {
+        m.insert("hand_torque_rms_error_nm", h.rms_error_nm);
+        m.insert("hand_torque_max_error_nm", h.max_error_nm);
+    }
+    m
 }
 
 /// [`compute`] with the feel window given: `steady` (`None`: after

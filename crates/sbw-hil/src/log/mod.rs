@@ -53,7 +53,7 @@ pub mod metadata {
 }
 
 /// The format's version (in `sbw.run`, `log_format`).
-pub const LOG_FORMAT: u32 = 2;
+pub const LOG_FORMAT: u32 = 3;
 
 /// One controller step: `Controller::from_parts(design(generation),
 /// state).step(&inputs) == outputs`, to the bit.
