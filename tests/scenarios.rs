@@ -349,41 +349,69 @@ fn every_computed_metric_is_a_known_name() {
     assert!(seen > 100, "{seen}");
 }
 
-/// The calibrated k_feel of `kfeel_calibrated.toml` and of
-/// `configs/calibrated.toml` are what the calibration gives today, to the
-/// three decimals they are written with (a rounding of at most half a
-/// thousandth): a change of the plant, the law or the EPS reference that
-/// moves the calibration shows here, not as a silently stale schedule.
+/// The calibrated k_feel shipped in fixtures (every run with
+/// `k_feel_bands`) and in `configs/calibrated.toml` (passenger) and
+/// `configs/calibrated-feel.toml` (passenger-feel) are what the calibration
+/// gives today, to the three decimals they are written with (a rounding of
+/// at most half a thousandth): a change of the plant, the law or the EPS
+/// reference that moves the calibration shows here, not as a silently
+/// stale schedule. A fixture with `k_feel_bands` on another preset fails
+/// (nothing would check it).
 #[test]
 fn the_shipped_calibrated_k_feel_is_what_the_calibration_gives() {
-    let bands = sbw_study::calibrate::calibrate_k_feel("passenger", 1.0).unwrap();
-    assert_eq!(bands.iter().map(|b| b.band).collect::<Vec<_>>(), [1, 2]);
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let study = Study::load(&root.join("tests/scenarios/kfeel_calibrated.toml")).unwrap();
-    let daemon = sbw_hil::config::DaemonConfig::load(&root.join("configs/calibrated.toml"))
-        .unwrap_or_else(|e| panic!("{e}"));
     let table4 = sbw_control::schedule::Schedule::default();
-    let mut shipped = vec![daemon.control.schedule.cells.map(|c| c.k_feel)];
-    for r in study
-        .runs
-        .iter()
-        .filter(|r| r.name.starts_with("calibrated"))
-    {
-        shipped.push(r.k_feel_bands.unwrap());
+    let presets = [
+        ("passenger", "configs/calibrated.toml"),
+        ("passenger-feel", "configs/calibrated-feel.toml"),
+    ];
+    let mut shipped: Vec<(String, String, [f64; 3])> = Vec::new();
+    for (preset, config) in presets {
+        let daemon = sbw_hil::config::DaemonConfig::load(&root.join(config))
+            .unwrap_or_else(|e| panic!("{e}"));
+        shipped.push((
+            config.to_string(),
+            preset.to_string(),
+            daemon.control.schedule.cells.map(|c| c.k_feel),
+        ));
     }
-    assert_eq!(shipped.len(), 3);
-    for k in shipped {
-        // band 0 is not calibrated: Table 4's value
-        assert_eq!(k[0], table4.cells[0].k_feel);
+    for f in fixtures() {
+        let study = Study::load(&f).unwrap();
+        for r in study.runs.iter().filter(|r| r.k_feel_bands.is_some()) {
+            shipped.push((
+                format!("{} {}", f.display(), r.name),
+                r.preset.clone(),
+                r.k_feel_bands.unwrap(),
+            ));
+        }
+    }
+    for (preset, _) in presets {
+        let bands = sbw_study::calibrate::calibrate_k_feel(preset, 1.0).unwrap();
+        assert_eq!(bands.iter().map(|b| b.band).collect::<Vec<_>>(), [1, 2]);
         for b in &bands {
             assert!((b.ratio - 1.0).abs() <= sbw_study::calibrate::RATIO_TOLERANCE);
-            assert!(
-                (k[b.band] - b.k_feel).abs() <= 0.0005,
-                "band {}: shipped k_feel {}, the calibration gives {}",
-                b.band,
-                k[b.band],
-                b.k_feel
-            );
         }
+        let mut n = 0;
+        for (what, _, k) in shipped.iter().filter(|s| s.1 == preset) {
+            n += 1;
+            // band 0 is not calibrated: Table 4's value
+            assert_eq!(k[0], table4.cells[0].k_feel, "{what}");
+            for b in &bands {
+                assert!(
+                    (k[b.band] - b.k_feel).abs() <= 0.0005,
+                    "{what}: band {}: shipped k_feel {}, the calibration on {preset} gives {}",
+                    b.band,
+                    k[b.band],
+                    b.k_feel
+                );
+            }
+        }
+        assert!(n >= 2, "{preset}: {n} shipped calibrations");
+    }
+    for (what, preset, _) in &shipped {
+        assert!(
+            presets.iter().any(|(p, _)| p == preset),
+            "{what}: k_feel_bands on preset {preset}, which this test does not calibrate"
+        );
     }
 }

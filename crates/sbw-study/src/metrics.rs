@@ -91,6 +91,7 @@ metric_names! {
         "fault_ticks",
         "rms_error_vs_eps_nm",
         "sbw_over_eps_rms",
+        "gradient_0g_sbw_over_eps",
         "gradient_sbw_minus_eps_nm_per_g",
         "hysteresis_sbw_minus_eps_deg",
         "angle_at_release_deg",
@@ -682,15 +683,26 @@ pub fn compute_over(
             "rms_error_vs_eps_nm",
             rms(feel.iter().map(|r| r.hand_torque - r.eps.driver_torque)),
         );
-        let pairs: [(&str, Feel); 3] = [
-            ("sbw_over_eps_rms", Feel::RmsTorque),
-            ("gradient_sbw_minus_eps_nm_per_g", Feel::TorqueGradient0g),
-            ("hysteresis_sbw_minus_eps_deg", Feel::AngleHysteresis),
+        // (name, metric, ratio: SBW over EPS, else SBW minus EPS)
+        let pairs: [(&str, Feel, bool); 4] = [
+            ("sbw_over_eps_rms", Feel::RmsTorque, true),
+            ("gradient_0g_sbw_over_eps", Feel::TorqueGradient0g, true),
+            (
+                "gradient_sbw_minus_eps_nm_per_g",
+                Feel::TorqueGradient0g,
+                false,
+            ),
+            ("hysteresis_sbw_minus_eps_deg", Feel::AngleHysteresis, false),
         ];
-        for (i, (name, f)) in pairs.iter().enumerate() {
-            let (a, b) = (SBW_NAMES[*f as usize], EPS_NAMES[*f as usize]);
+        for (name, f, ratio) in pairs {
+            let (a, b) = (SBW_NAMES[f as usize], EPS_NAMES[f as usize]);
             if let (Some(x), Some(y)) = (m.get(a).copied(), m.get(b).copied()) {
-                m.insert(name, if i == 0 { x / y } else { x - y });
+                let v = if ratio { x / y } else { x - y };
+                // a ratio over a reference of 0 (a gradient of a hands-off
+                // run) is not a number: left out
+                if v.is_finite() {
+                    m.insert(name, v);
+                }
             }
         }
     }
