@@ -90,6 +90,22 @@ fn the_loop_allocates_nothing_on_any_path() {
         "queue-full path exercised"
     );
 
+    // 1b. the same clean run with the rack_force law and the hand-torque
+    //     observer on passenger-feel (brush tyre, relaxation, jacking
+    //     torque, LuGre friction on the wheel, the rack and the EPS column)
+    let mut feel = cfg.clone();
+    feel.preset = "passenger-feel".to_string();
+    feel.control.law = sbw_control::config::Law::RackForce;
+    let (w, a) = injected(&feel, &sbw_hil::inject::Plan::default());
+    let (mut e, _c) = engine_over(&feel, Some(run), w, a);
+    e.start().unwrap();
+    assert_eq!(
+        counted(&mut e, &mut SimClock::new(), &NoStop),
+        0,
+        "clean run, rack_force law on passenger-feel"
+    );
+    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+
     // 2. compute over budget every tick (0.5 ms per clock read: latency
     //    plus compute 1 ms > 0.9 ms): overrun escalation, fault, ramp; and
     //    a 19.5 ms stall, 19 skipped deadlines escalating at once; and 2 ms
