@@ -253,16 +253,27 @@ fn passage_slope_in(
 /// cycles sampled evenly the sine and cosine are orthogonal, so the
 /// projection is exact for a sinusoid and blind to every other harmonic.
 pub fn harmonic(t: &[f64], x: &[f64], w: f64) -> Option<(f64, f64)> {
-    if t.is_empty() {
+    harmonic_on(&basis(t, w), x)
+}
+
+/// `(sin, cos)` of `w t` at every sample time: [`harmonic_on`]'s basis,
+/// computed once per run and shared by every signal of it.
+fn basis(t: &[f64], w: f64) -> Vec<(f64, f64)> {
+    t.iter().map(|ti| libm::sincos(w * ti)).collect()
+}
+
+/// [`harmonic`] on a precomputed [`basis`] (the same sums in the same
+/// order, so the same bits).
+fn harmonic_on(basis: &[(f64, f64)], x: &[f64]) -> Option<(f64, f64)> {
+    if basis.is_empty() {
         return None;
     }
     let (mut a, mut b) = (0.0, 0.0);
-    for (ti, xi) in t.iter().zip(x) {
-        let (s, c) = libm::sincos(w * ti);
+    for ((s, c), xi) in basis.iter().zip(x) {
         a += xi * s;
         b += xi * c;
     }
-    let n = t.len() as f64;
+    let n = basis.len() as f64;
     let m = 2.0 * libm::sqrt(a * a + b * b) / n;
     if m > 0.0 {
         Some((m, libm::atan2(b, a)))
@@ -271,11 +282,17 @@ pub fn harmonic(t: &[f64], x: &[f64], w: f64) -> Option<(f64, f64)> {
     }
 }
 
-/// How long `y` lags `x` at `w` rad/s (s, in `(-T/2, T/2]` of the
+/// How long `y` lags the signal whose first harmonic is `x` (`(M,
+/// theta)`, [`harmonic_on`]) at `w` rad/s (s, in `(-T/2, T/2]` of the
 /// period `T`), and the gain `|y| / |x|` of the first harmonic.
-fn lag_and_gain(t: &[f64], x: &[f64], y: &[f64], w: f64) -> Option<(f64, f64)> {
-    let (mx, px) = harmonic(t, x, w)?;
-    let (my, py) = harmonic(t, y, w)?;
+fn lag_and_gain(
+    x: Option<(f64, f64)>,
+    basis: &[(f64, f64)],
+    y: &[f64],
+    w: f64,
+) -> Option<(f64, f64)> {
+    let (mx, px) = x?;
+    let (my, py) = harmonic_on(basis, y)?;
     let pi = core::f64::consts::PI;
     let mut d = px - py;
     while d > pi {
@@ -416,8 +433,6 @@ fn outgoing_work(
 /// The signals one steering system's feel is judged on, over the feel
 /// window.
 struct Signals<'a> {
-    /// Sample times, s.
-    t: &'a [f64],
     /// Steering torque, Nm.
     tq: &'a [f64],
     /// Lateral acceleration, m/s^2.
@@ -426,7 +441,13 @@ struct Signals<'a> {
     ang: &'a [f64],
     /// Yaw rate, rad/s, where the system reports it.
     yaw: Option<&'a [f64]>,
+    /// For a periodic input (shared by the SBW and the EPS signals).
+    periodic: Option<Periodic<'a>>,
 }
+
+/// A periodic input's angular frequency, rad/s, the [`basis`] of the
+/// sample times, and the steering angle's first harmonic ([`harmonic_on`]).
+type Periodic<'a> = (f64, &'a [(f64, f64)], Option<(f64, f64)>);
 
 /// The window of the on-centre gradient at 0 g, g (half-width).
 const GRADIENT_WINDOW_G: f64 = 0.02;
@@ -530,14 +551,13 @@ fn feel_metrics(m: &mut Metrics, names: &[&'static str], s: &Signals, frequency_
             }
         }
     }
-    if let Some(f) = frequency_hz {
-        let w = 2.0 * core::f64::consts::PI * f;
-        if let Some((lag, _)) = lag_and_gain(s.t, ang, s.ay, w) {
+    if let Some((w, basis, ang_h)) = s.periodic {
+        if let Some((lag, _)) = lag_and_gain(ang_h, basis, s.ay, w) {
             put(Feel::LateralAccLag, lag);
         }
         if let Some(yaw) = s.yaw {
             let yaw_deg: Vec<f64> = yaw.iter().map(|r| r.to_degrees()).collect();
-            if let Some((lag, gain)) = lag_and_gain(s.t, ang, &yaw_deg, w) {
+            if let Some((lag, gain)) = lag_and_gain(ang_h, basis, &yaw_deg, w) {
                 put(Feel::YawRateLag, lag);
                 put(Feel::YawRateGain, gain);
             }
@@ -659,12 +679,15 @@ pub fn compute_over(
     let tq = col(|r| r.hand_torque);
     let ay = col(|r| r.road.lateral_acceleration);
     let yaw = col(|r| r.road.yaw_rate);
+    let w = frequency_hz.map(|f| 2.0 * core::f64::consts::PI * f);
+    let b = w.map(|w| basis(&t, w)).unwrap_or_default();
+    let periodic = w.map(|w| (w, b.as_slice(), harmonic_on(&b, &ang)));
     let sbw = Signals {
-        t: &t,
         tq: &tq,
         ay: &ay,
         ang: &ang,
         yaw: Some(&yaw),
+        periodic,
     };
     feel_metrics(&mut m, SBW_NAMES, &sbw, frequency_hz);
     if has_eps {
@@ -672,11 +695,11 @@ pub fn compute_over(
         let eay = col(|r| r.eps.lateral_acceleration);
         // the EPS model reports no yaw rate: no yaw metrics for it
         let eps = Signals {
-            t: &t,
             tq: &etq,
             ay: &eay,
             ang: &ang,
             yaw: None,
+            periodic,
         };
         feel_metrics(&mut m, EPS_NAMES, &eps, frequency_hz);
         m.insert(
