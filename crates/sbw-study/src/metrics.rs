@@ -134,8 +134,16 @@ pub fn crossings(y: &[f64], x: &[f64], threshold: f64) -> Vec<f64> {
 /// are one sample step apart in phase), so that nothing is cut at the
 /// window's ends.
 fn walk(n: usize, cyclic: bool, start: usize) -> impl Iterator<Item = usize> {
-    let start = if cyclic { start } else { 0 };
-    (0..n).map(move |j| (start + j) % n.max(1))
+    // `start < n`: one subtraction instead of a division per sample
+    let start = if cyclic && start < n { start } else { 0 };
+    (0..n).map(move |j| {
+        let k = start + j;
+        if k >= n {
+            k - n
+        } else {
+            k
+        }
+    })
 }
 
 /// The index of the largest `|v|` (0 if empty).
@@ -162,7 +170,8 @@ fn crossings_in(y: &[f64], x: &[f64], threshold: f64, cyclic: bool) -> Vec<f64> 
         order.len().saturating_sub(1)
     };
     for j in 0..pairs {
-        let (p, i) = (order[j], order[(j + 1) % order.len()]);
+        let next = if j + 1 == order.len() { 0 } else { j + 1 };
+        let (p, i) = (order[j], order[next]);
         if y[p].abs() >= threshold {
             armed_sign = y[p].signum();
         }
@@ -406,7 +415,8 @@ fn outgoing_work(
         order.len().saturating_sub(1)
     };
     for j in 0..pairs {
-        let (p, i) = (order[j], order[(j + 1) % order.len()]);
+        let next = if j + 1 == order.len() { 0 } else { j + 1 };
+        let (p, i) = (order[j], order[next]);
         let step = 0.5 * (tq[i] + tq[p]) * (ang_rad[i] - ang_rad[p]);
         if let Some(w) = work.as_mut() {
             let (a0, a1) = (ay_g[p].abs(), ay_g[i].abs());
