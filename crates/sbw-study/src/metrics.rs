@@ -227,28 +227,39 @@ fn passage_slope_in(
     keep: impl Fn(usize) -> bool,
     cyclic: bool,
 ) -> Option<f64> {
-    let first_out = (0..x.len()).find(|i| !keep(*i)).unwrap_or(0);
-    let order: Vec<usize> = walk(x.len(), cyclic, first_out).collect();
+    let n = x.len();
+    // `keep` once per sample; the walk of [`walk`] by position
+    let mask: Vec<bool> = (0..n).map(&keep).collect();
+    let first_out = mask.iter().position(|k| !k).unwrap_or(0);
+    let start = if cyclic { first_out } else { 0 };
+    let at = |j: usize| {
+        let k = start + j;
+        if k >= n {
+            k - n
+        } else {
+            k
+        }
+    };
     let (mut num, mut den, mut count) = (0.0, 0.0, 0usize);
     let mut j = 0;
-    while j < order.len() {
-        if !keep(order[j]) {
+    while j < n {
+        if !mask[at(j)] {
             j += 1;
             continue;
         }
-        let start = j;
-        while j < order.len() && keep(order[j]) {
+        let first = j;
+        while j < n && mask[at(j)] {
             j += 1;
         }
-        let run = &order[start..j];
-        let n = run.len() as f64;
-        let mx = run.iter().map(|k| x[*k]).sum::<f64>() / n;
-        let my = run.iter().map(|k| y[*k]).sum::<f64>() / n;
-        for k in run {
-            num += (x[*k] - mx) * (y[*k] - my);
-            den += (x[*k] - mx) * (x[*k] - mx);
+        let len = (j - first) as f64;
+        let mx = (first..j).map(|q| x[at(q)]).sum::<f64>() / len;
+        let my = (first..j).map(|q| y[at(q)]).sum::<f64>() / len;
+        for q in first..j {
+            let k = at(q);
+            num += (x[k] - mx) * (y[k] - my);
+            den += (x[k] - mx) * (x[k] - mx);
         }
-        count += run.len();
+        count += j - first;
     }
     if count < 3 || den <= 1e-300 {
         None
