@@ -1024,6 +1024,77 @@ mod friction {
         p.mass * p.l_r * v * v / (l * p.c_f * (l + k * v * v))
     }
 
+    /// The EPS reference on `passenger-feel` (brush tyre and jacking
+    /// torque, the preset's 1.5 / 1.9 Nm of column friction), let go at 30
+    /// deg at 80 km/h: the friction acts in the nonlinear tyre's branch of
+    /// the model too (the branch was merged beside the friction and needed
+    /// its own subtraction). With friction the wheel stops within the
+    /// friction band and away from centre; without it (the only change) it
+    /// returns to centre. The band is the linear tyre's `F_s / stiffness_c`
+    /// of the test below: the brush tyre has the same small-slip stiffness
+    /// and the jacking torque only adds to it, so the band can only be
+    /// narrower (an upper bound).
+    #[test]
+    fn eps_hands_off_on_the_brush_tyre_sticks_with_friction_and_returns_without() {
+        let p = preset("passenger-feel");
+        let run = |friction: LuGreParams| {
+            let mut e = EpsReference::new(
+                sbw_model::eps::EpsParams { friction, ..p.eps },
+                p.vehicle,
+                p.tire,
+                Operating {
+                    speed: kmh_to_ms(80.0),
+                    mu: 1.0,
+                },
+                DT,
+            )
+            .unwrap();
+            let th = 30f64.to_radians();
+            for k in 0..2000 {
+                let t = k as f64 * DT;
+                let s = (t / 0.5).min(1.0);
+                let ang = th * 0.5 * (1.0 - libm::cos(core::f64::consts::PI * s));
+                e.step(WheelMotion {
+                    angle: ang,
+                    rate: 0.0,
+                    acceleration: 0.0,
+                })
+                .unwrap();
+            }
+            e.let_go(e.last().wheel_angle, 0.0);
+            let mut o = e.last();
+            for _ in 0..6000 {
+                o = e.step_hands_off().unwrap();
+            }
+            o
+        };
+        let with = run(p.eps.friction);
+        let without = run(LuGreParams::NONE);
+        let g = p.eps.steering_ratio;
+        let stiff = p.vehicle.c_f * p.tire.total_trail() * steady_slip_per_steer(80.0) / (g * g);
+        let band = p.eps.friction.stiction / stiff;
+        eprintln!(
+            "passenger-feel EPS let go at 30 deg: column {:.5} rad with friction (band {band:.4}), {:.2e} rad without",
+            with.column_angle, without.column_angle
+        );
+        assert!(
+            with.wheel_rate.abs() < 1e-3,
+            "still moving: {}",
+            with.wheel_rate
+        );
+        assert!(
+            with.column_angle.abs() <= band * 1.05,
+            "{} of {band}",
+            with.column_angle
+        );
+        assert!(
+            with.column_angle.abs() > 100.0 * without.column_angle.abs(),
+            "with friction {} rad, without {} rad",
+            with.column_angle,
+            without.column_angle
+        );
+    }
+
     #[test]
     fn eps_hands_off_with_column_friction_stops_where_friction_holds_it() {
         // Let go at 30 deg at 80 km/h with 1 Nm of column friction (F_s =

@@ -106,7 +106,7 @@ pub struct RackForceParams {
 
 impl Default for RackForceParams {
     /// - `filter_hz` 25: the 20-30 Hz: above the 1-3 Hz of steering
-    ///   and yaw dynamics (about 5 ms of group delay against the 5 Hz
+    ///   and yaw dynamics (a DC group delay of sqrt(2) / w_c = 9 ms against the 5 Hz
     ///   filter's 45 ms), below the observer's own noise.
     /// - `gain` 0.25 at 0, 0.27 at 40, 0.27 at 80, 0.33 at 120 km/h: the
     ///   paper law's steady state is `k/(1+k)` times the pinion torque (its

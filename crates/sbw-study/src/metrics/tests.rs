@@ -440,76 +440,86 @@ fn a_sine_too_short_for_a_steady_cycle_is_read_after_settle_without_harmonics() 
 }
 
 /// Returnability of a wheel released at `tr` from `a0` that then follows
-/// `a0 e^(-s u) cos(w u)`, `u = t - tr`, for the SBW wheel and (hands off)
-/// the EPS reference's. Closed forms: the first extremum past centre is at
-/// `u* = (pi - atan(s / w)) / w` (where the derivative `-s cos - w sin`
-/// vanishes), so the overshoot is `a0 e^(-s u*) |cos(w u*)|`; the run ends
-/// at `a1 = a0 e^(-s U) cos(w U)`. The settling time (last time farther
-/// than 5 % of `a0` from `a1`) lies between the time the envelope
-/// `a0 e^(-s u)` falls to `0.05 a0 - |a1|` less half a period (the last
-/// peak before it) and the time it falls to `0.05 a0 - |a1|`. Sampled at
-/// 1 ms, the overshoot's sampled extremum is within
-/// `a0 (w^2 + s^2) dt^2 / 8` of the true one (curvature times half a step
-/// squared); the release-time sample is exact (the wheel is held).
+/// `c + (a0 - c) e^(-s u) cos(w u)`, `u = t - tr`, for the SBW wheel and
+/// (hands off, at half the rate) the EPS reference's; `c` is where it comes
+/// to rest (0: back at centre; 10 % of `a0`: held off centre, as friction
+/// holds a wheel, beyond the 5 % band). Closed forms: the first extremum
+/// past the rest angle is at `u* = (pi - atan(s / w)) / w` (where the
+/// derivative `-s cos - w sin` vanishes), so the overshoot past centre is
+/// `(a0 - c) e^(-s u*) |cos(w u*)| - c`; the run ends at `a1`, within
+/// `eps = (a0 - c) e^(-s U)` of `c`. Settling (the last time farther than
+/// `b = 5 %` of `a0` from `a1`): not after the envelope `(a0 - c) e^(-s u)`
+/// has fallen to `b - eps`; not before the last extremum whose size (at
+/// least `r = w / sqrt(w^2 + s^2)` of the envelope, the cosine at the
+/// extremum) exceeds `b + eps`, and extrema are `pi / w` apart. Sampled at
+/// 1 ms, the sampled extremum is within `a0 (w^2 + s^2) dt^2 / 8` of the
+/// true one (curvature times half a step squared), a settling time within
+/// one step; the release-time sample is exact (the wheel is held).
 #[test]
 fn returnability_of_a_damped_release_has_its_closed_forms() {
     let (a0, tr, s, w) = (90.0f64.to_radians(), 2.0, 3.0, 10.0);
     let end = 8.0;
-    let angle = |t: f64| {
-        if t <= tr {
-            a0
-        } else {
-            let u = t - tr;
-            a0 * libm::exp(-s * u) * libm::cos(w * u)
-        }
-    };
-    let recs: Vec<TickRecord> = (1..=(end / DT) as u32)
-        .map(|k| {
-            let t = f64::from(k) * DT;
-            let mut r = TickRecord {
-                t,
-                ..Default::default()
-            };
-            r.steering_angle = angle(t);
-            // the EPS wheel returns half as fast, hands off after tr
-            r.eps.wheel_angle = if t <= tr {
+    for c in [0.0, 0.1 * a0] {
+        let angle = |t: f64, rate: f64| {
+            if t <= tr {
                 a0
             } else {
-                angle(tr + 0.5 * (t - tr))
-            };
-            r.eps.hands_off = t > tr;
-            r
-        })
-        .collect();
-    let input = Profile::Release {
-        angle_deg: 90.0,
-        rise_s: 0.5,
-        release_s: tr,
-    };
-    let m = compute(&recs, &input, 0.2);
-    let u_star = (PI - libm::atan(s / w)) / w;
-    let over = a0 * libm::exp(-s * u_star) * libm::cos(w * u_star).abs();
-    let tol = a0 * (w * w + s * s) * DT * DT / 8.0;
-    let a1 = angle(end);
-    assert!((m["angle_at_release_deg"] - 90.0).abs() < 1e-12);
-    assert!((m["returnability_overshoot_deg"].to_radians() - over).abs() <= tol);
-    assert!((m["returnability_overshoot_pct"] - 100.0 * over / a0).abs() <= 100.0 * tol / a0);
-    assert!((m["returnability_residual_deg"].to_radians() - a1).abs() < 1e-12);
-    let envelope = libm::log(a0 / (0.05 * a0 - a1.abs())) / s;
-    let settle = m["returnability_settling_s"];
-    assert!(
-        settle <= envelope + DT && settle >= envelope - PI / w - DT,
-        "settling {settle} s, envelope {envelope} s"
-    );
-    // the EPS's wheel: the same curve at half the rate, so twice the
-    // times and the same overshoot
-    let eps_over = m["eps_returnability_overshoot_deg"].to_radians();
-    assert!((eps_over - over).abs() <= tol);
-    let a1_eps = angle(tr + 0.5 * (end - tr));
-    let eps_envelope = libm::log(a0 / (0.05 * a0 - a1_eps.abs())) / (0.5 * s);
-    let eps_settle = m["eps_returnability_settling_s"];
-    assert!(
-        eps_settle <= eps_envelope + DT && eps_settle >= eps_envelope - 2.0 * PI / w - DT,
-        "EPS settling {eps_settle} s, envelope {eps_envelope} s"
-    );
+                let u = rate * (t - tr);
+                c + (a0 - c) * libm::exp(-s * u) * libm::cos(w * u)
+            }
+        };
+        let recs: Vec<TickRecord> = (1..=(end / DT) as u32)
+            .map(|k| {
+                let t = f64::from(k) * DT;
+                let mut r = TickRecord {
+                    t,
+                    ..Default::default()
+                };
+                r.steering_angle = angle(t, 1.0);
+                // the EPS wheel returns half as fast, hands off after tr
+                r.eps.wheel_angle = angle(t, 0.5);
+                r.eps.hands_off = t > tr;
+                r
+            })
+            .collect();
+        let input = Profile::Release {
+            angle_deg: 90.0,
+            rise_s: 0.5,
+            release_s: tr,
+        };
+        let m = compute(&recs, &input, 0.2);
+        let u_star = (PI - libm::atan(s / w)) / w;
+        let over = (a0 - c) * libm::exp(-s * u_star) * libm::cos(w * u_star).abs() - c;
+        let tol = a0 * (w * w + s * s) * DT * DT / 8.0;
+        let band = 0.05 * a0;
+        let r = w / libm::sqrt(w * w + s * s);
+        // settling bounds of a curve whose time runs at `rate`
+        let bounds = |rate: f64| {
+            let a1 = angle(end, rate);
+            let eps = (a1 - c).abs();
+            let hi = libm::log((a0 - c) / (band - eps)) / (s * rate);
+            let lo = libm::log(r * (a0 - c) / (band + eps)) / (s * rate) - PI / (w * rate);
+            (a1, lo - DT, hi + DT)
+        };
+        for (prefix, rate) in [("", 1.0), ("eps_", 0.5)] {
+            let g = |k: &str| m[format!("{prefix}{k}").as_str()];
+            let (a1, lo, hi) = bounds(rate);
+            assert!((g("angle_at_release_deg") - 90.0).abs() < 1e-12);
+            assert!(
+                (g("returnability_overshoot_deg").to_radians() - over).abs() <= tol,
+                "{prefix}c = {c}: overshoot {} deg, closed form {} deg",
+                g("returnability_overshoot_deg"),
+                over.to_degrees()
+            );
+            assert!(
+                (g("returnability_overshoot_pct") - 100.0 * over / a0).abs() <= 100.0 * tol / a0
+            );
+            assert!((g("returnability_residual_deg").to_radians() - a1).abs() < 1e-12);
+            let settle = g("returnability_settling_s");
+            assert!(
+                settle >= lo && settle <= hi,
+                "{prefix}c = {c}: settling {settle} s, expected in [{lo}, {hi}] s"
+            );
+        }
+    }
 }
