@@ -1024,6 +1024,29 @@ mod friction {
         p.mass * p.l_r * v * v / (l * p.c_f * (l + k * v * v))
     }
 
+    /// Steers the prescribed wheel to 30 deg (a raised cosine over 0.5 s),
+    /// holds it to 2 s, lets go and runs 6 s hands off; the last outputs.
+    fn steer_hold_and_let_go(e: &mut EpsReference) -> sbw_model::eps::EpsOutputs {
+        let th = 30f64.to_radians();
+        for k in 0..2000 {
+            let t = k as f64 * DT;
+            let s = (t / 0.5).min(1.0);
+            let ang = th * 0.5 * (1.0 - libm::cos(core::f64::consts::PI * s));
+            e.step(WheelMotion {
+                angle: ang,
+                rate: 0.0,
+                acceleration: 0.0,
+            })
+            .unwrap();
+        }
+        e.let_go(e.last().wheel_angle, 0.0);
+        let mut o = e.last();
+        for _ in 0..6000 {
+            o = e.step_hands_off().unwrap();
+        }
+        o
+    }
+
     /// The EPS reference on `passenger-feel` (brush tyre and jacking
     /// torque, the preset's 1.5 / 1.9 Nm of column friction), let go at 30
     /// deg at 80 km/h: the friction acts in the nonlinear tyre's branch of
@@ -1049,24 +1072,7 @@ mod friction {
                 DT,
             )
             .unwrap();
-            let th = 30f64.to_radians();
-            for k in 0..2000 {
-                let t = k as f64 * DT;
-                let s = (t / 0.5).min(1.0);
-                let ang = th * 0.5 * (1.0 - libm::cos(core::f64::consts::PI * s));
-                e.step(WheelMotion {
-                    angle: ang,
-                    rate: 0.0,
-                    acceleration: 0.0,
-                })
-                .unwrap();
-            }
-            e.let_go(e.last().wheel_angle, 0.0);
-            let mut o = e.last();
-            for _ in 0..6000 {
-                o = e.step_hands_off().unwrap();
-            }
-            o
+            steer_hold_and_let_go(&mut e)
         };
         let with = run(p.eps.friction);
         let without = run(LuGreParams::NONE);
@@ -1127,23 +1133,7 @@ mod friction {
             },
         );
         // steer to 30 deg and hold 2 s (prescribed), then let go
-        let th = 30f64.to_radians();
-        for k in 0..2000 {
-            let t = k as f64 * DT;
-            let s = (t / 0.5).min(1.0);
-            let ang = th * 0.5 * (1.0 - libm::cos(core::f64::consts::PI * s));
-            e.step(WheelMotion {
-                angle: ang,
-                rate: 0.0,
-                acceleration: 0.0,
-            })
-            .unwrap();
-        }
-        e.let_go(e.last().wheel_angle, 0.0);
-        let mut o = e.last();
-        for _ in 0..6000 {
-            o = e.step_hands_off().unwrap();
-        }
+        let o = steer_hold_and_let_go(&mut e);
         let g = p.eps.steering_ratio;
         let stiff = p.vehicle.c_f * p.tire.total_trail() * steady_slip_per_steer(80.0) / (g * g);
         let band = fr.stiction / stiff;
