@@ -172,6 +172,37 @@ fn step_sim_logged(log: &Path, extra: &[&OsStr]) {
     assert!(o.status.success(), "{}", text(&o.stderr));
 }
 
+/// A log of another format version (an `sbw.run` record with another
+/// `log_format`), or one without the record, is refused before anything is
+/// replayed, the error naming both formats: its messages are another
+/// build's (format 2 logs lack the hand-torque estimate).
+#[test]
+fn a_log_of_another_format_is_refused_naming_both_formats() {
+    let dir = scratch("log-format");
+    for (name, format) in [("old.mcap", Some("2")), ("bare.mcap", None)] {
+        let path = dir.join(name);
+        let mut w = mcap::Writer::new(std::io::BufWriter::new(
+            std::fs::File::create(&path).unwrap(),
+        ))
+        .unwrap();
+        if let Some(f) = format {
+            w.write_metadata(&mcap::records::Metadata {
+                name: "sbw.run".into(),
+                metadata: [("log_format".to_string(), f.to_string())].into(),
+            })
+            .unwrap();
+        }
+        w.finish().unwrap();
+        drop(w);
+        let o = run(sbw().args(["replay"]).arg(&path));
+        let err = text(&o.stderr);
+        assert!(!o.status.success(), "{name}: {err}");
+        let found = format!("log_format {}", format.unwrap_or("none"));
+        let ours = format!("replays log_format {}", sbw_hil::log::LOG_FORMAT);
+        assert!(err.contains(&found) && err.contains(&ours), "{name}: {err}");
+    }
+}
+
 #[test]
 fn a_sim_log_replays_bit_exactly() {
     let d = scratch("log-sim");

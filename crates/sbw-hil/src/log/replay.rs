@@ -58,6 +58,38 @@ pub enum ReplayError {
     /// A design did not build.
     #[error("{0}")]
     Design(String),
+    /// The log is of another format version (its `sbw.run` metadata's
+    /// `log_format`), or has none: its messages are not this build's.
+    #[error(
+        "log_format {found}: this sbw replays log_format {} only (docs/logging.md, \"sbw.run\"); \
+         replay the log with the sbw version that wrote it",
+        super::LOG_FORMAT
+    )]
+    Format {
+        /// What the log says (`none` without an `sbw.run` record).
+        found: String,
+    },
+}
+
+/// The `log_format` of the log `bytes` (its `sbw.run` metadata, written
+/// when each file is opened), `None` if it has none. Walks the file's
+/// top-level records up to it.
+pub fn log_format(bytes: &[u8]) -> Option<String> {
+    let reader = mcap::read::LinearReader::new_with_options(
+        bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    )
+    .ok()?;
+    for rec in reader {
+        match rec {
+            Ok(mcap::records::Record::Metadata(m)) if m.name == super::metadata::RUN => {
+                return m.metadata.get("log_format").cloned();
+            }
+            Err(_) => return None,
+            Ok(_) => {}
+        }
+    }
+    None
 }
 
 /// Sets `control.a.b = value` overrides on a design's control
@@ -135,6 +167,12 @@ fn first_diff(
 /// Replays the log `bytes` (the whole file in memory) with the control
 /// overrides `sets`.
 pub fn replay(bytes: &[u8], sets: &[(String, f64)]) -> Result<ReplayReport, ReplayError> {
+    let format = log_format(bytes);
+    if format.as_deref() != Some(super::LOG_FORMAT.to_string().as_str()) {
+        return Err(ReplayError::Format {
+            found: format.unwrap_or_else(|| "none".to_string()),
+        });
+    }
     let mut designs: BTreeMap<u32, DesignMessage> = BTreeMap::new();
     let mut keyframes: Vec<KeyframeMessage> = Vec::new();
     let mut steps: Vec<StepMessage> = Vec::new();
