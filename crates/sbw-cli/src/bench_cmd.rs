@@ -144,12 +144,15 @@ pub(crate) fn measuring_config() -> sbw_hil::config::DaemonConfig {
 
 /// `cfg` on the real clock for `seconds`, with nothing hooked in but the
 /// statistics callback `on_stats` (events, real-time status, trace,
-/// telemetry and log errors go to the run's report only).
+/// telemetry and log errors go to the run's report only). INT, TERM, HUP
+/// and QUIT end the run early with the daemon's ramp (the report says
+/// `stop_requested`), so a benchmark stopped by hand still cleans up.
 pub(crate) fn run_real_clock(
     cfg: &sbw_hil::config::DaemonConfig,
     seconds: f64,
     on_stats: Option<(f64, sbw_hil::daemon::StatsCallback)>,
 ) -> Result<sbw_hil::daemon::RunReport> {
+    sbw_hil::daemon::install_signal_handlers();
     Ok(sbw_hil::daemon::run(
         cfg,
         Some(seconds),

@@ -61,3 +61,39 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
         );
     }
 }
+
+/// A soak stopped by hand (SIGINT, as Ctrl-C sends) ends early with the
+/// daemon's ramp, still reports, and still removes its own directory.
+#[test]
+fn a_soak_stopped_by_sigint_reports_and_cleans_up() {
+    let dir = scratch("soak-int");
+    let child = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
+        .args(["bench", "soak", "--seconds", "120", "--load-threads", "1"])
+        .arg("--json")
+        .arg("--dir")
+        .arg(&*dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let work = dir.join(format!("sbw-soak-{}", child.id()));
+    // running: its work directory exists (made before the loop starts)
+    let t0 = std::time::Instant::now();
+    while !work.join("logs").exists() {
+        assert!(t0.elapsed().as_secs() < 60, "the soak never started");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let ok = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["reason"]["reason"], "stop_requested", "{r}");
+    assert!(r["ticks"].as_u64().unwrap() < 120_000, "it stopped early");
+    assert!(!work.exists(), "{} left behind", work.display());
+}
