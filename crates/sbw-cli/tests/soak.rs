@@ -81,9 +81,9 @@ fn a_soak_stopped_by_sigint_reports_and_cleans_up() {
     let t0 = std::time::Instant::now();
     while !work.join("logs").exists() {
         assert!(t0.elapsed().as_secs() < 60, "the soak never started");
-        std::thread::sleep(std::time::Duration::from_millis(50));
+        std::thread::sleep(core::time::Duration::from_millis(50));
     }
-    std::thread::sleep(std::time::Duration::from_secs(2));
+    std::thread::sleep(core::time::Duration::from_secs(2));
     let ok = std::process::Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
