@@ -876,11 +876,23 @@ fn the_hand_torque_estimate_is_within_its_designs_bound_of_the_drivers_true_torq
         ..shipped("sine_45.toml", 0)
     };
     let from_s = 0.5;
+    // and the weave on passenger-feel, whose wheel has LuGre friction the
+    // observer's model leaves out: the estimate is the hand torque plus
+    // the friction torque, so that case's bound adds the friction's
+    // static level (in steady sliding and at rest, |friction| <= F_s; the
+    // bristle damping's transients are short)
+    let feel_weave = sbw_study::scenario::RunSpec {
+        name: "weave_passenger_feel".into(),
+        preset: "passenger-feel".into(),
+        ..shipped("weave_100.toml", 0)
+    };
     for spec in [
         torque_programme,
         shipped("sine_45.toml", 0),
         shipped("weave_100.toml", 0),
+        feel_weave,
     ] {
+        let friction = preset(&spec.preset).friction.steering_wheel.stiction;
         let mut cfg = spec.control_config();
         cfg.hand_torque.encoder_counts = spec.encoder_counts;
         let d = *sbw_control::Design::new(&preset(&spec.preset), &cfg, DT)
@@ -896,7 +908,7 @@ fn the_hand_torque_estimate_is_within_its_designs_bound_of_the_drivers_true_torq
             })
             .sum();
         let rms_step = (sum_sq / a.samples as f64).sqrt();
-        let bound = hand_torque_bound(&d, rms_step, spec.duration_s - from_s);
+        let bound = hand_torque_bound(&d, rms_step, spec.duration_s - from_s) + friction;
         println!(
             "{}: hand torque rms {:.3} Nm, estimate error rms {:.3} max {:.3} mean {:.4} Nm \
              (bound {bound:.3}; design sigma {:.3} Nm, tc {:.1} ms)",
