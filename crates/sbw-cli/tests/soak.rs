@@ -78,12 +78,12 @@ fn a_soak_stopped_by_sigint_reports_and_cleans_up() {
         .unwrap();
     let work = dir.join(format!("sbw-soak-{}", child.id()));
     // running: its work directory exists (made before the loop starts)
-    let t0 = std::time::Instant::now();
+    let t0 = sbw_hil::clock::Stopwatch::start();
     while !work.join("logs").exists() {
-        assert!(t0.elapsed().as_secs() < 60, "the soak never started");
-        std::thread::sleep(core::time::Duration::from_millis(50));
+        assert!(t0.elapsed_s() < 60.0, "the soak never started");
+        sbw_hil::clock::idle_ms(50);
     }
-    std::thread::sleep(core::time::Duration::from_secs(2));
+    sbw_hil::clock::idle_ms(2000);
     let ok = std::process::Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
