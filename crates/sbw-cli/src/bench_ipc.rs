@@ -36,6 +36,11 @@ pub(crate) struct IpcArgs {
     /// Microseconds between publishes (1000: the loop's rate).
     #[arg(long, default_value_t = 1000)]
     gap_us: u64,
+    /// Pin the publishing process to CPU 0 and each child (the subscriber,
+    /// the ping-pong's echo) to CPU 1, so that neither end is moved or
+    /// shares its CPU with the other (needs two CPUs).
+    #[arg(long)]
+    pin: bool,
     /// Internal: `subscriber` or `pong` runs the child end.
     #[arg(long, hide = true)]
     role: Option<String>,
@@ -244,14 +249,19 @@ fn ping_pong(
     prefix: &str,
     tp: &iceoryx2::port::publisher::Publisher<ipc::Ipc, TorqueSample, ()>,
     n: usize,
+    pin: bool,
 ) -> Result<(Pct, f64)> {
     let node = ipc::node("sbw-bench-ping")?;
     let back = ipc::stream::<TorqueSample>(&node, prefix, PONG)?
         .subscriber_builder()
         .create()
         .map_err(|e| ipc::IpcError::new("subscriber", e))?;
-    let mut child = Command::new(std::env::current_exe()?)
-        .args(["bench", "ipc", "--role", "pong", "--prefix", prefix])
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.args(["bench", "ipc", "--role", "pong", "--prefix", prefix]);
+    if pin {
+        cmd.arg("--pin");
+    }
+    let mut child = cmd
         .stdout(Stdio::piped())
         .spawn()
         .context("spawn the pong child")?;
@@ -321,6 +331,9 @@ fn with_child(
     cmd.args(["bench", "ipc", "--role", "subscriber", "--prefix", prefix]);
     if use_event {
         cmd.arg("--event");
+    }
+    if a.pin {
+        cmd.arg("--pin");
     }
     let mut child = cmd
         .stdout(Stdio::piped())
@@ -405,6 +418,10 @@ fn row(what: &str, p: &Pct) -> String {
 
 /// `sbw bench ipc`.
 pub(crate) fn run(a: &IpcArgs) -> Result<()> {
+    if a.pin {
+        let cpu = if a.role.is_some() { 1 } else { 0 };
+        sbw_hil::rt::pin_current_thread(cpu).map_err(anyhow::Error::msg)?;
+    }
     match (a.role.as_deref(), a.prefix.as_deref()) {
         (Some("subscriber"), Some(prefix)) => return subscriber(prefix, a.event),
         (Some("pong"), Some(prefix)) => return pong(prefix),
@@ -432,8 +449,14 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
         .create()
         .map_err(|e| ipc::IpcError::new("notifier", e))?;
     let mut s = format!(
-        "sbw bench ipc: {} samples per figure, one every {} us; CLOCK_MONOTONIC\n",
-        a.samples, a.gap_us
+        "sbw bench ipc: {} samples per figure, one every {} us; CLOCK_MONOTONIC; {}\n",
+        a.samples,
+        a.gap_us,
+        if a.pin {
+            "publisher on CPU 0, children on CPU 1"
+        } else {
+            "not pinned"
+        }
     );
     let ports = Ports {
         torque: &tp,
@@ -456,7 +479,7 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
     s += &row("publish AngleSample, 1 subscriber (waiting)", &m2.angle);
     s += &row("notify, 1 listener waiting (wakes it)", &m2.notify);
     s += &row("publish -> receive, event-driven", &evd);
-    let (pp, mean) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10)?;
+    let (pp, mean) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10, a.pin)?;
     s += &row("ping-pong one way (round trip / 2), busy-poll", &pp);
     s += &format!(
         "ping-pong one way, mean (iceoryx2's figure)     {:.0} ns\n",

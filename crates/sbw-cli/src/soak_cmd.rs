@@ -49,6 +49,14 @@ struct Resources {
     fds: u64,
     /// Threads (`Threads`).
     threads: u64,
+    /// Minor page faults of the whole process so far (`getrusage`): pages
+    /// touched for the first time, among them every page the heap grows by.
+    minor_faults: u64,
+    /// Heap obtained from the system, KiB (glibc's `mallinfo2`: arenas
+    /// and separately mapped blocks; 0 without glibc).
+    heap_kib: u64,
+    /// Of it, allocated, KiB.
+    heap_used_kib: u64,
 }
 
 fn status_field(status: &str, key: &str) -> u64 {
@@ -64,7 +72,12 @@ fn status_field(status: &str, key: &str) -> u64 {
 fn resources(t_s: f64) -> Resources {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count() as u64);
+    let minor_faults = sbw_hil::rt::minor_page_faults().unwrap_or(0);
+    let (heap, used) = sbw_hil::rt::heap_usage().unwrap_or((0, 0));
     Resources {
+        minor_faults,
+        heap_kib: (heap / 1024) as u64,
+        heap_used_kib: (used / 1024) as u64,
         t_s,
         rss_kib: status_field(&status, "VmRSS:"),
         // (read_dir's own descriptor is counted in every sample alike)
@@ -160,12 +173,18 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         );
     }
     let watch = sbw_hil::clock::Stopwatch::start();
-    let samples: Arc<Mutex<Vec<Resources>>> = Arc::new(Mutex::new(Vec::new()));
+    // sized for the whole run up front, so that the soak's own record of
+    // its samples does not grow the heap it measures
+    let expected = (a.seconds / a.sample_every).ceil() as usize + 2;
+    let samples: Arc<Mutex<Vec<Resources>>> = Arc::new(Mutex::new(Vec::with_capacity(expected)));
     let s = samples.clone();
     let on_stats: sbw_hil::daemon::StatsCallback = Box::new(move |_| {
         let r = resources(watch.elapsed_s());
         if let Ok(mut v) = s.lock() {
-            v.push(r);
+            // never beyond the capacity reserved (a late sample is dropped)
+            if v.len() < v.capacity() {
+                v.push(r);
+            }
         }
     });
     let before = resources(0.0);
@@ -225,6 +244,10 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         "rss_max_kib": max_rss,
         "fd_growth": last.fds as i64 - first.fds as i64,
         "thread_growth": last.threads as i64 - first.threads as i64,
+        "heap_reserved_kib": r.heap_reserved / 1024,
+        "heap_used_max_kib": samples.iter().map(|x| x.heap_used_kib).max().unwrap_or(0),
+        "heap_growth_kib": last.heap_kib as i64 - first.heap_kib as i64,
+        "minor_faults_during_run": last.minor_faults as i64 - first.minor_faults as i64,
         "samples": samples.len(),
         // RSS at the start, at each quarter of the run and at the end
         "rss_kib_quartiles": (0..=4)
@@ -240,7 +263,8 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
          queues: records high-water {} of {}, dropped {}; publish dropped {}; events dropped {}\n\
          log: {} files, {} records, error: {}\n\
          resources (start -> end of the run, {} samples): RSS {} -> {} KiB ({:+} KiB, max {}), \
-         descriptors {} -> {} ({:+}), threads {} -> {} ({:+})\n",
+         descriptors {} -> {} ({:+}), threads {} -> {} ({:+})\n\
+         heap: reserved {} KiB, obtained {} -> {} KiB, allocated at most {} KiB; minor page faults during the run {}\n",
         a.seconds,
         r.realtime,
         threads,
@@ -272,5 +296,10 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         first.threads,
         last.threads,
         last.threads as i64 - first.threads as i64,
+        r.heap_reserved / 1024,
+        first.heap_kib,
+        last.heap_kib,
+        samples.iter().map(|x| x.heap_used_kib).max().unwrap_or(0),
+        last.minor_faults as i64 - first.minor_faults as i64,
     ))
 }

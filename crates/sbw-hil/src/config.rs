@@ -57,6 +57,14 @@ pub struct RtConfig {
     pub cpu: i32,
     /// Lock all memory (`mlockall`) and prefault the stack.
     pub lock_memory: bool,
+    /// Heap reserved, prefaulted and kept at start, MiB (0-4096; 0: the
+    /// allocator's defaults). With glibc one arena serves every thread,
+    /// large blocks are not mapped on their own and the heap is never
+    /// trimmed, so the non-real-time threads' allocations (the MCAP
+    /// writer's buffers and index, the publisher) reuse pages that are
+    /// already resident: no page faults and no RSS growth while their
+    /// working set fits (`rt::reserve_heap`).
+    pub heap_reserve_mib: u32,
     /// Hold `/dev/cpu_dma_latency` at 0 while running.
     pub dma_latency: bool,
     /// Refuse to run without real-time scheduling.
@@ -69,6 +77,7 @@ impl Default for RtConfig {
             priority: 80,
             cpu: -1,
             lock_memory: true,
+            heap_reserve_mib: 64,
             dma_latency: true,
             require_rt: false,
         }
@@ -791,6 +800,13 @@ impl DaemonConfig {
         range(src, "fade_in_s", self.fade_in_s, 0.0, 10.0)?;
         range(src, "rt.priority", self.rt.priority as f64, 1.0, 99.0)?;
         range(src, "rt.cpu", self.rt.cpu as f64, -1.0, 1023.0)?;
+        range(
+            src,
+            "rt.heap_reserve_mib",
+            self.rt.heap_reserve_mib as f64,
+            0.0,
+            4096.0,
+        )?;
         range(src, "overrun.budget_us", self.overrun.budget_us, 1.0, 1e6)?;
         range(
             src,

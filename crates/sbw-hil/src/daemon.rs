@@ -383,6 +383,9 @@ pub struct RunReport {
     pub realtime: bool,
     /// What the real-time set-up could not do.
     pub rt_problems: Vec<String>,
+    /// The heap reserved at start (`rt.heap_reserve_mib`), bytes; 0 when
+    /// off or refused (the reason then in `rt_problems`).
+    pub heap_reserved: usize,
     /// Every state transition, in order.
     pub events: Vec<Event>,
     /// Telemetry records received by the consumer.
@@ -596,6 +599,7 @@ impl RunReport {
             stats: stats.summary(),
             realtime,
             rt_problems,
+            heap_reserved: 0,
             events,
             telemetry_received,
             telemetry_high_water: 0,
@@ -888,6 +892,10 @@ pub fn run(
     config_file: Option<&std::path::Path>,
     on_log_error: Option<crate::log::OnError>,
 ) -> Result<RunReport, DaemonError> {
+    // before any allocation of the run and before its threads start, so
+    // that the log's and the publisher's memory comes from the reserve
+    let heap = (cfg.rt.heap_reserve_mib > 0)
+        .then(|| crate::rt::reserve_heap((cfg.rt.heap_reserve_mib as usize) << 20));
     let mut trace = open_trace(trace)?;
     let params = crate::load_preset(&cfg.preset)?;
     let plan = cfg.inject_plan("the configuration")?;
@@ -1084,13 +1092,22 @@ pub fn run(
             // releases the consumer thread however this thread ends (an
             // unwinding panic included)
             let _done = SetOnDrop(done_rt.clone());
-            let status = crate::rt::setup_current_thread(&rt_cfg);
+            let mut status = crate::rt::setup_current_thread(&rt_cfg);
+            match &heap {
+                Some(Ok(bytes)) => status.heap_reserved = *bytes,
+                Some(Err(e)) => status.problems.push(format!(
+                    "heap reserve of {} MiB not made ({e}): the allocator's defaults apply",
+                    rt_cfg.heap_reserve_mib
+                )),
+                None => {}
+            }
             if let Err(msg) = on_rt_status(&status) {
                 done_rt.store(true, Ordering::SeqCst);
                 return Err(DaemonError::NoRealTime(msg));
             }
             let realtime = status.is_rt();
             let problems = status.problems.clone();
+            let heap_reserved = status.heap_reserved;
             let stats = stats_rt;
             if let Err(e) = engine.start() {
                 done_rt.store(true, Ordering::SeqCst);
@@ -1100,7 +1117,7 @@ pub fn run(
             run_loop(&mut engine, &mut clock, &Signals, &stats, &mut |_| {});
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);
-            Ok((engine, stats, realtime, problems))
+            Ok((engine, stats, realtime, problems, heap_reserved))
         })
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
@@ -1115,7 +1132,7 @@ pub fn run(
         .map(|h| h.join().unwrap_or_default())
         .unwrap_or_default();
     telemetry_report.tuning_answers_failed = served.answers_failed;
-    let (engine, stats, realtime, rt_problems) = match joined {
+    let (engine, stats, realtime, rt_problems, heap_reserved) = match joined {
         Ok(r) => r?,
         Err(_) => {
             return Err(DaemonError::Thread(std::io::Error::other(
@@ -1124,6 +1141,7 @@ pub fn run(
         }
     };
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
+    report.heap_reserved = heap_reserved;
     report.trace_failed = trace_failed;
     report.telemetry_high_water = high_water;
     report.notify_failed = notify_errors + watchdog_errors;

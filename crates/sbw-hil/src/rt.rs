@@ -17,6 +17,8 @@ pub struct RtStatus {
     pub pinned: bool,
     /// `/dev/cpu_dma_latency` held at 0 (the file stays open while held).
     pub dma_latency: Option<std::fs::File>,
+    /// Bytes of heap reserved at start ([`reserve_heap`]; 0: none).
+    pub heap_reserved: usize,
     /// What failed, in words.
     pub problems: Vec<String>,
 }
@@ -58,21 +60,9 @@ pub fn setup_current_thread(cfg: &RtConfig) -> RtStatus {
         }
     }
     if cfg.cpu >= 0 {
-        // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
-        let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
-        // SAFETY: index checked against the set size by CPU_SET's contract (cpu < 1024).
-        unsafe { libc::CPU_SET(cfg.cpu as usize, &mut set) };
-        // SAFETY: valid set pointer and size; 0 is the calling thread.
-        let rc =
-            unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
-        if rc == 0 {
-            st.pinned = true;
-        } else {
-            st.problems.push(format!(
-                "pinning to CPU {} failed ({})",
-                cfg.cpu,
-                std::io::Error::last_os_error()
-            ));
+        match pin_current_thread(cfg.cpu as usize) {
+            Ok(()) => st.pinned = true,
+            Err(e) => st.problems.push(e),
         }
     }
     let param = libc::sched_param {
@@ -108,6 +98,110 @@ pub fn setup_current_thread(cfg: &RtConfig) -> RtStatus {
         }
     }
     st
+}
+
+/// The process's heap reservation, made once (`reserve_heap`).
+static HEAP_RESERVE: std::sync::OnceLock<Result<usize, String>> = std::sync::OnceLock::new();
+
+/// Reserves `bytes` of heap for the process's non-real-time threads, the
+/// recipe of the Linux real-time wiki ("Dynamic memory allocation"): with
+/// glibc, one arena for every thread (`M_ARENA_MAX` 1: threads started
+/// later allocate from the main heap too), no separate mapping of large
+/// blocks (`M_MMAP_MAX` 0) and no trimming (`M_TRIM_THRESHOLD` off), then
+/// one block of `bytes` allocated, every page of it written, and freed: the
+/// heap keeps it, resident (and locked once `mlockall` runs). Later
+/// allocations (the MCAP writer's buffers and chunk index, the publisher's
+/// and the status output's) come from pages already touched, so a run whose
+/// working set fits causes no page faults and no RSS growth, and the
+/// allocator's dynamic mmap threshold cannot move a buffer between a
+/// mapping and the heap at a log rotation. Process-wide and done once: the
+/// first call's size holds, later calls return its result. Returns the
+/// bytes reserved, or why it could not (not glibc, an option refused, no
+/// memory). The real-time thread allocates nothing, so it never takes the
+/// single arena's lock (`tests/no_alloc.rs` counts its allocations and frees).
+pub fn reserve_heap(bytes: usize) -> Result<usize, String> {
+    HEAP_RESERVE
+        .get_or_init(|| reserve_heap_once(bytes))
+        .clone()
+}
+
+#[cfg(target_env = "gnu")]
+fn reserve_heap_once(bytes: usize) -> Result<usize, String> {
+    for (name, option, value) in [
+        ("M_ARENA_MAX", libc::M_ARENA_MAX, 1),
+        ("M_MMAP_MAX", libc::M_MMAP_MAX, 0),
+        ("M_TRIM_THRESHOLD", libc::M_TRIM_THRESHOLD, -1),
+    ] {
+        // SAFETY: mallopt takes any option and value; 1 is success.
+        if unsafe { libc::mallopt(option, value) } != 1 {
+            return Err(format!("mallopt({name}, {value}) refused"));
+        }
+    }
+    // SAFETY: malloc of a plain size; checked for null below.
+    let p = unsafe { libc::malloc(bytes) } as *mut u8;
+    if p.is_null() {
+        return Err(format!("no memory for a {} MiB heap reserve", bytes >> 20));
+    }
+    for i in (0..bytes).step_by(4096) {
+        // SAFETY: in bounds of the block; volatile so the touch is kept.
+        unsafe { core::ptr::write_volatile(p.add(i), 0) };
+    }
+    // SAFETY: the block from malloc above, freed once.
+    unsafe { libc::free(p as *mut libc::c_void) };
+    Ok(bytes)
+}
+
+#[cfg(not(target_env = "gnu"))]
+fn reserve_heap_once(_bytes: usize) -> Result<usize, String> {
+    Err("a heap reserve needs glibc's allocator".to_string())
+}
+
+/// The heap as glibc's `mallinfo2` reports it: bytes obtained from the
+/// system (`arena`, the main heap and any other arena; with
+/// [`reserve_heap`] the reserve is in it) and bytes allocated
+/// (`uordblks`). `None` without glibc.
+pub fn heap_usage() -> Option<(usize, usize)> {
+    #[cfg(target_env = "gnu")]
+    {
+        // SAFETY: mallinfo2 reads the allocator's counters; no preconditions.
+        let m = unsafe { libc::mallinfo2() };
+        Some((m.arena + m.hblkhd, m.uordblks + m.hblkhd))
+    }
+    #[cfg(not(target_env = "gnu"))]
+    {
+        None
+    }
+}
+
+/// The process's minor page faults so far, all threads (`getrusage`):
+/// pages touched for the first time, each page a heap growth maps among
+/// them.
+pub fn minor_page_faults() -> Option<u64> {
+    // SAFETY: rusage is plain data; all zeroes is a valid value.
+    let mut ru: libc::rusage = unsafe { core::mem::zeroed() };
+    // SAFETY: a valid pointer to it, for getrusage to fill.
+    (unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } == 0).then_some(ru.ru_minflt as u64)
+}
+
+/// Pins the calling thread to `cpu` (below 1024), or says why not.
+pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
+    if cpu >= 1024 {
+        return Err(format!("pinning to CPU {cpu} failed (at most CPU 1023)"));
+    }
+    // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
+    // SAFETY: cpu < 1024, checked above, within the set's size.
+    unsafe { libc::CPU_SET(cpu, &mut set) };
+    // SAFETY: valid set pointer and size; 0 is the calling thread.
+    let rc = unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "pinning to CPU {cpu} failed ({})",
+            std::io::Error::last_os_error()
+        ))
+    }
 }
 
 /// Names the calling thread for `top -H` and `perf` (at most 15 bytes).
