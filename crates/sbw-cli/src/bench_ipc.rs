@@ -243,13 +243,20 @@ fn pong(prefix: &str) -> Result<()> {
     }
 }
 
-/// Ping-pong with the `pong` child, back to back as iceoryx2's own
-/// benchmark does: half of each round trip, per iteration.
+/// Ping-pong with the `pong` child: half of each round trip, per
+/// iteration. `gap_us = None`: back to back, as iceoryx2's own benchmark
+/// does (a closed loop: a stall of either end delays one iteration, then
+/// the next starts after it, so the stall shows in one figure only);
+/// `Some(g)`: one ping every `g` us on `CLOCK_MONOTONIC`, as the loop
+/// publishes (a stall of the echo then delays every ping sent during it,
+/// as a stalled subscriber delays the stream's samples). Each figure
+/// counts from just before the send, as the stream's `published_ns` does.
 fn ping_pong(
     prefix: &str,
     tp: &iceoryx2::port::publisher::Publisher<ipc::Ipc, TorqueSample, ()>,
     n: usize,
     pin: bool,
+    gap_us: Option<u64>,
 ) -> Result<(Pct, f64)> {
     let node = ipc::node("sbw-bench-ping")?;
     let back = ipc::stream::<TorqueSample>(&node, prefix, PONG)?
@@ -278,13 +285,19 @@ fn ping_pong(
         .is_some()
     {}
     let mut half = Vec::with_capacity(n);
-    let warm = 1000;
+    let warm = if gap_us.is_some() { 100 } else { 1000 };
     let start = now();
     let mut timed_start = start;
+    let mut next = start;
     for i in 0..n + warm {
+        if let Some(g) = gap_us {
+            next += g * 1000;
+            pace_until(next);
+        }
         if i == warm {
             timed_start = now();
         }
+        // from just before the send, as the stream's `published_ns`
         let t0 = now();
         tp.send_copy(TorqueSample {
             flags: TIMED,
@@ -479,11 +492,20 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
     s += &row("publish AngleSample, 1 subscriber (waiting)", &m2.angle);
     s += &row("notify, 1 listener waiting (wakes it)", &m2.notify);
     s += &row("publish -> receive, event-driven", &evd);
-    let (pp, mean) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10, a.pin)?;
+    let (pp, mean) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10, a.pin, None)?;
     s += &row("ping-pong one way (round trip / 2), busy-poll", &pp);
     s += &format!(
         "ping-pong one way, mean (iceoryx2's figure)     {:.0} ns\n",
         mean
+    );
+    let (paced, _) = ping_pong(&prefix, &tp, a.samples, a.pin, Some(a.gap_us))?;
+    s += &row("ping-pong one way, one ping per gap (paced)", &paced);
+    // the telemetry issue's goal: publish-to-receive p99 at most 1.5x the
+    // ping-pong's p99, against both ping-pongs
+    s += &format!(
+        "publish -> receive p99 (busy-poll) / ping-pong p99: back to back {:.2}x, paced {:.2}x (goal <= 1.5x)\n",
+        poll.p99_us / pp.p99_us,
+        poll.p99_us / paced.p99_us
     );
     let (off, on) = loop_cost(a.samples.max(10_000) * 3)?;
     s += &row("loop tick, telemetry off", &off);

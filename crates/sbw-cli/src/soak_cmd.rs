@@ -244,6 +244,7 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         "rss_max_kib": max_rss,
         "fd_growth": last.fds as i64 - first.fds as i64,
         "thread_growth": last.threads as i64 - first.threads as i64,
+        "memory_locked": r.memory_locked,
         "heap_reserved_kib": r.heap_reserved / 1024,
         "heap_used_max_kib": samples.iter().map(|x| x.heap_used_kib).max().unwrap_or(0),
         "heap_growth_kib": last.heap_kib as i64 - first.heap_kib as i64,

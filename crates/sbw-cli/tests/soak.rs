@@ -1,8 +1,9 @@
 //! `sbw bench soak`, short: the daemon on the real clock under the
 //! command's own background load (two processes) ends when its duration
 //! elapses, drops no record, holds no more descriptors or threads at the
-//! end than at the start, and removes only the directory it made. The
-//! figures (overruns, latency, RSS) are printed, not asserted:
+//! end than at the start, grows neither its heap nor (with memory locked)
+//! its RSS, touches no new page, and removes only the directory it made.
+//! The timing figures (overruns, latency) are printed, not asserted:
 //! docs/benchmarks.md has a 10-minute run.
 
 use sbw_tests::cli::{scratch, text};
@@ -39,6 +40,27 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
     let (start, end) = (&r["start"], &r["end"]);
     assert_eq!(r["fd_growth"], 0, "descriptors: {start} -> {end}");
     assert_eq!(r["thread_growth"], 0, "threads: {start} -> {end}");
+    // the heap reserve (`rt.heap_reserve_mib`, 64 MiB by default) holds
+    // every allocation of the run: the heap obtained from the system does
+    // not move (the log's buffers and index, the publisher, the samples)
+    assert_eq!(r["heap_reserved_kib"], 64 * 1024);
+    assert_eq!(r["heap_growth_kib"], 0, "heap: {start} -> {end}");
+    if r["memory_locked"] == true {
+        // every mapping populated by mlockall and the heap reserved: no
+        // page is touched for the first time, so RSS cannot move
+        assert_eq!(r["minor_faults_during_run"], 0, "{start} -> {end}");
+        // (RSS may fall, a mapping released: never rise)
+        assert!(
+            r["rss_growth_kib"].as_i64().unwrap() <= 0,
+            "RSS: {start} -> {end}"
+        );
+    } else {
+        eprintln!(
+            "WARNING: memory not locked here (rt_problems: {}): the soak's page faults and RSS \
+             growth are printed above, NOT CHECKED",
+            r["rt_problems"]
+        );
+    }
     // the command removes its own directory and nothing else
     let left: Vec<_> = std::fs::read_dir(&*dir)
         .unwrap()

@@ -386,6 +386,8 @@ pub struct RunReport {
     /// The heap reserved at start (`rt.heap_reserve_mib`), bytes; 0 when
     /// off or refused (the reason then in `rt_problems`).
     pub heap_reserved: usize,
+    /// Whether all memory was locked (`mlockall`, `rt.lock_memory`).
+    pub memory_locked: bool,
     /// Every state transition, in order.
     pub events: Vec<Event>,
     /// Telemetry records received by the consumer.
@@ -600,6 +602,7 @@ impl RunReport {
             realtime,
             rt_problems,
             heap_reserved: 0,
+            memory_locked: false,
             events,
             telemetry_received,
             telemetry_high_water: 0,
@@ -1107,7 +1110,7 @@ pub fn run(
             }
             let realtime = status.is_rt();
             let problems = status.problems.clone();
-            let heap_reserved = status.heap_reserved;
+            let (heap_reserved, memory_locked) = (status.heap_reserved, status.locked);
             let stats = stats_rt;
             if let Err(e) = engine.start() {
                 done_rt.store(true, Ordering::SeqCst);
@@ -1117,7 +1120,14 @@ pub fn run(
             run_loop(&mut engine, &mut clock, &Signals, &stats, &mut |_| {});
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);
-            Ok((engine, stats, realtime, problems, heap_reserved))
+            Ok((
+                engine,
+                stats,
+                realtime,
+                problems,
+                heap_reserved,
+                memory_locked,
+            ))
         })
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
@@ -1132,7 +1142,7 @@ pub fn run(
         .map(|h| h.join().unwrap_or_default())
         .unwrap_or_default();
     telemetry_report.tuning_answers_failed = served.answers_failed;
-    let (engine, stats, realtime, rt_problems, heap_reserved) = match joined {
+    let (engine, stats, realtime, rt_problems, heap_reserved, memory_locked) = match joined {
         Ok(r) => r?,
         Err(_) => {
             return Err(DaemonError::Thread(std::io::Error::other(
@@ -1142,6 +1152,7 @@ pub fn run(
     };
     let mut report = RunReport::of(&engine, &stats, realtime, rt_problems, events, received);
     report.heap_reserved = heap_reserved;
+    report.memory_locked = memory_locked;
     report.trace_failed = trace_failed;
     report.telemetry_high_water = high_water;
     report.notify_failed = notify_errors + watchdog_errors;
