@@ -26,6 +26,9 @@ use std::process::{Command, Stdio};
 const TIMED: u32 = 0x7113;
 /// The end marker in `TorqueSample::flags`.
 const END: u32 = 0xE0D;
+/// `TorqueSample::flags` of a stream sample interleaved with the pings
+/// (the `pong` child stamps its receive instead of echoing it).
+const STREAM: u32 = 0x7115;
 
 /// Arguments of `sbw bench ipc`.
 #[derive(Debug, clap::Args)]
@@ -211,8 +214,10 @@ fn subscriber(prefix: &str, use_event: bool) -> Result<()> {
 /// The service the `pong` child answers on.
 const PONG: &str = "bench-pong";
 
-/// The ping-pong child: echoes every torque sample back on [`PONG`],
-/// busy-polling, until the end marker.
+/// The ping-pong child: echoes every timed torque sample back on
+/// [`PONG`], busy-polling, until the end marker; samples flagged
+/// [`STREAM`] it stamps instead (publish to receive, as the subscriber
+/// does), and prints their percentiles as JSON at the end.
 fn pong(prefix: &str) -> Result<()> {
     let node = ipc::node("sbw-bench-pong")?;
     let sub = ipc::stream::<TorqueSample>(&node, prefix, service::TORQUE)?
@@ -225,14 +230,21 @@ fn pong(prefix: &str) -> Result<()> {
         .map_err(|e| ipc::IpcError::new("publisher", e))?;
     crate::emit("ready\n")?;
     let mut seen = false;
+    let mut lat = Vec::with_capacity(100_000);
     loop {
         if let Some(s) = sub
             .receive()
             .map_err(|e| ipc::IpcError::new("receive", e))?
         {
+            let t = now();
             let p = *s.payload();
             if p.flags == END && seen {
-                return Ok(());
+                let p = pct(&mut lat);
+                return crate::emit(&format!("{}\n", serde_json::to_string(&p)?));
+            }
+            if p.flags == STREAM {
+                seen = true;
+                lat.push(t.saturating_sub(p.published_ns));
             }
             if p.flags == TIMED {
                 seen = true;
@@ -251,13 +263,20 @@ fn pong(prefix: &str) -> Result<()> {
 /// publishes (a stall of the echo then delays every ping sent during it,
 /// as a stalled subscriber delays the stream's samples). Each figure
 /// counts from just before the send, as the stream's `published_ns` does.
+/// With `interleave` (and a gap) every other send is a stream sample
+/// instead of a ping, which the child stamps on receipt: the stream's
+/// publish to receive and the ping-pong in the same window, between the
+/// same two processes, over the same service, so that only the thing
+/// compared differs. Returns the ping-pong's figure, the mean one way,
+/// and with `interleave` the stream's figure.
 fn ping_pong(
     prefix: &str,
     tp: &iceoryx2::port::publisher::Publisher<ipc::Ipc, TorqueSample, ()>,
     n: usize,
     pin: bool,
     gap_us: Option<u64>,
-) -> Result<(Pct, f64)> {
+    interleave: bool,
+) -> Result<(Pct, f64, Option<Pct>)> {
     let node = ipc::node("sbw-bench-ping")?;
     let back = ipc::stream::<TorqueSample>(&node, prefix, PONG)?
         .subscriber_builder()
@@ -297,6 +316,16 @@ fn ping_pong(
         if i == warm {
             timed_start = now();
         }
+        if interleave && i % 2 == 1 {
+            tp.send_copy(TorqueSample {
+                flags: if i >= warm { STREAM } else { 0 },
+                tick: i as u64,
+                published_ns: now(),
+                ..TorqueSample::default()
+            })
+            .map_err(|e| ipc::IpcError::new("send", e))?;
+            continue;
+        }
         // from just before the send, as the stream's `published_ns`
         let t0 = now();
         tp.send_copy(TorqueSample {
@@ -324,11 +353,25 @@ fn ping_pong(
         ..TorqueSample::default()
     })
     .map_err(|e| ipc::IpcError::new("send", e))?;
+    line.clear();
+    out.read_line(&mut line)?;
     let status = child.wait()?;
     if !status.success() {
         bail!("pong child exited with {status}");
     }
-    Ok((pct(&mut half), mean_ns))
+    let stream = if interleave {
+        let p: serde_json::Value = serde_json::from_str(line.trim()).context("pong report")?;
+        let get = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
+        Some(Pct {
+            n: p["n"].as_u64().unwrap_or(0) as usize,
+            p50_us: get("p50_us"),
+            p99_us: get("p99_us"),
+            max_us: get("max_us"),
+        })
+    } else {
+        None
+    };
+    Ok((pct(&mut half), mean_ns, stream))
 }
 
 /// Runs one child subscriber over `samples` publishes.
@@ -492,20 +535,27 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
     s += &row("publish AngleSample, 1 subscriber (waiting)", &m2.angle);
     s += &row("notify, 1 listener waiting (wakes it)", &m2.notify);
     s += &row("publish -> receive, event-driven", &evd);
-    let (pp, mean) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10, a.pin, None)?;
+    let (pp, mean, _) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10, a.pin, None, false)?;
     s += &row("ping-pong one way (round trip / 2), busy-poll", &pp);
     s += &format!(
         "ping-pong one way, mean (iceoryx2's figure)     {:.0} ns\n",
         mean
     );
-    let (paced, _) = ping_pong(&prefix, &tp, a.samples, a.pin, Some(a.gap_us))?;
+    let (paced, _, _) = ping_pong(&prefix, &tp, a.samples, a.pin, Some(a.gap_us), false)?;
     s += &row("ping-pong one way, one ping per gap (paced)", &paced);
+    let (inter_pp, _, inter_stream) =
+        ping_pong(&prefix, &tp, 2 * a.samples, a.pin, Some(a.gap_us), true)?;
+    let inter_stream = inter_stream.context("the interleaved stream's figure")?;
+    s += &row("interleaved: publish -> receive, busy-poll", &inter_stream);
+    s += &row("interleaved: ping-pong one way", &inter_pp);
     // the telemetry issue's goal: publish-to-receive p99 at most 1.5x the
     // ping-pong's p99, against both ping-pongs
     s += &format!(
-        "publish -> receive p99 (busy-poll) / ping-pong p99: back to back {:.2}x, paced {:.2}x (goal <= 1.5x)\n",
+        "publish -> receive p99 (busy-poll) / ping-pong p99: back to back {:.2}x, paced {:.2}x, \
+         interleaved {:.2}x (goal <= 1.5x)\n",
         poll.p99_us / pp.p99_us,
-        poll.p99_us / paced.p99_us
+        poll.p99_us / paced.p99_us,
+        inter_stream.p99_us / inter_pp.p99_us
     );
     let (off, on) = loop_cost(a.samples.max(10_000) * 3)?;
     s += &row("loop tick, telemetry off", &off);
