@@ -721,3 +721,42 @@ fn a_second_daemon_on_a_taken_prefix_runs_without_telemetry() {
     assert_eq!(report["telemetry"]["enabled"], false);
     assert_eq!(report["telemetry"]["published"]["records"], 0);
 }
+
+/// `sbw bench ipc` runs every measurement end to end between real
+/// processes (subscriber, back-to-back, paced and interleaved ping-pong,
+/// the loop's cost) and prints each with its sample count and the goal's
+/// ratios; its figures are printed, never asserted (docs/benchmarks.md).
+#[test]
+fn bench_ipc_runs_every_measurement_between_real_processes() {
+    let out = sbw()
+        .args(["bench", "ipc", "--samples", "200", "--gap-us", "200"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let s = text(&out.stdout);
+    for (row, n) in [
+        ("publish -> receive, busy-poll ", 200),
+        ("publish -> receive, event-driven", 200),
+        ("ping-pong one way (round trip / 2), busy-poll", 100_000),
+        ("ping-pong one way, one ping per gap (paced)", 200),
+        ("interleaved: publish -> receive, busy-poll", 200),
+        ("interleaved: ping-pong one way", 200),
+    ] {
+        let line = s
+            .lines()
+            .find(|l| l.starts_with(row))
+            .unwrap_or_else(|| panic!("no row {row:?} in\n{s}"));
+        assert!(line.contains(&format!("n={n} ")), "{line}");
+    }
+    let ratios = s
+        .lines()
+        .find(|l| l.starts_with("publish -> receive p99 (busy-poll) / ping-pong p99"))
+        .unwrap_or_else(|| panic!("no ratio line in\n{s}"));
+    let xs: Vec<f64> = ratios
+        .split_whitespace()
+        .filter_map(|w| w.trim_end_matches(',').strip_suffix('x'))
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    assert_eq!(xs.len(), 3, "{ratios}");
+    assert!(xs.iter().all(|x| x.is_finite() && *x > 0.0), "{ratios}");
+}
