@@ -1500,8 +1500,13 @@ fn a_partial_control_section_keeps_the_defaults_of_the_keys_it_does_not_give() {
 #[test]
 fn configuration_errors_name_file_key_value_and_range() {
     let base = sbw_hil::config::DEFAULT_CONFIG;
-    let edits: [(&str, &str, &[&str]); 8] = [
+    let edits: [(&str, &str, &[&str]); 9] = [
         ("speed_kmh = 80.0", "speed_kmh = 300.0", &["x.toml", "speed_kmh", "300", "120"]),
+        (
+            "heap_reserve_mib = 64",
+            "heap_reserve_mib = 5000",
+            &["rt.heap_reserve_mib", "5000", "[0, 1024]"],
+        ),
         ("period_ms = 1.0", "period_ms = 0.0", &["period_ms", "0", "[0.1, 20]"]),
         ("priority = 80", "priority = 120", &["rt.priority", "120", "99"]),
         ("mu = 1.0", "mu = 1.0\nfriction = 2", &["friction"]),

@@ -33,7 +33,8 @@ const STREAM: u32 = 0x7115;
 /// Arguments of `sbw bench ipc`.
 #[derive(Debug, clap::Args)]
 pub(crate) struct IpcArgs {
-    /// Samples per measurement.
+    /// Samples per measurement (100-1000000; the back-to-back ping-pong
+    /// takes 10 times as many, the loop's cost 3 times as many ticks).
     #[arg(long, default_value_t = 10_000)]
     samples: usize,
     /// Microseconds between publishes (1000: the loop's rate).
@@ -211,6 +212,10 @@ fn subscriber(prefix: &str, use_event: bool) -> Result<()> {
     crate::emit(&format!("{}\n", serde_json::to_string(&p)?))
 }
 
+/// A child silent this long (ns) ends a measurement with an error: a lost
+/// echo or a dead child must not hang the benchmark.
+const STALL_NS: u64 = 5_000_000_000;
+
 /// The service the `pong` child answers on.
 const PONG: &str = "bench-pong";
 
@@ -256,19 +261,18 @@ fn pong(prefix: &str) -> Result<()> {
 }
 
 /// Ping-pong with the `pong` child: half of each round trip, per
-/// iteration. `gap_us = None`: back to back, as iceoryx2's own benchmark
-/// does (a closed loop: a stall of either end delays one iteration, then
-/// the next starts after it, so the stall shows in one figure only);
-/// `Some(g)`: one ping every `g` us on `CLOCK_MONOTONIC`, as the loop
-/// publishes (a stall of the echo then delays every ping sent during it,
-/// as a stalled subscriber delays the stream's samples). Each figure
-/// counts from just before the send, as the stream's `published_ns` does.
-/// With `interleave` (and a gap) every other send is a stream sample
-/// instead of a ping, which the child stamps on receipt: the stream's
-/// publish to receive and the ping-pong in the same window, between the
-/// same two processes, over the same service, so that only the thing
-/// compared differs. Returns the ping-pong's figure, the mean one way,
-/// and with `interleave` the stream's figure.
+/// iteration, counted from just before the send. `gap_us = None`: back to
+/// back, as iceoryx2's own benchmark does (a closed loop: a stall of either
+/// end delays one iteration and the next starts after it, so the stall
+/// shows in one figure only). `Some(g)`: an open loop, one send every `g` us
+/// on `CLOCK_MONOTONIC` whatever the echoes, as the loop publishes (a stall
+/// of the echo delays every ping sent during it, as a stalled subscriber
+/// delays the stream's samples). With `interleave` (and a gap) every other
+/// send is a stream sample instead of a ping, which the child stamps on
+/// receipt: the stream's publish to receive and the ping-pong in the same
+/// window, between the same two processes, over the same service. Returns
+/// the ping-pong's figure, the mean one way (of the back-to-back loop), and
+/// with `interleave` the stream's figure.
 fn ping_pong(
     prefix: &str,
     tp: &iceoryx2::port::publisher::Publisher<ipc::Ipc, TorqueSample, ()>,
@@ -305,46 +309,78 @@ fn ping_pong(
     {}
     let mut half = Vec::with_capacity(n);
     let warm = if gap_us.is_some() { 100 } else { 1000 };
+    let total = n + warm;
     let start = now();
     let mut timed_start = start;
-    let mut next = start;
-    for i in 0..n + warm {
-        if let Some(g) = gap_us {
-            next += g * 1000;
-            pace_until(next);
-        }
-        if i == warm {
-            timed_start = now();
-        }
-        if interleave && i % 2 == 1 {
-            tp.send_copy(TorqueSample {
-                flags: if i >= warm { STREAM } else { 0 },
-                tick: i as u64,
-                published_ns: now(),
-                ..TorqueSample::default()
-            })
-            .map_err(|e| ipc::IpcError::new("send", e))?;
-            continue;
-        }
-        // from just before the send, as the stream's `published_ns`
-        let t0 = now();
-        tp.send_copy(TorqueSample {
-            flags: TIMED,
-            tick: i as u64,
-            ..TorqueSample::default()
-        })
-        .map_err(|e| ipc::IpcError::new("send", e))?;
-        loop {
-            match back
-                .receive()
-                .map_err(|e| ipc::IpcError::new("receive", e))?
-            {
-                Some(s) if s.payload().tick == i as u64 => break,
-                _ => core::hint::spin_loop(),
+    let receive = |back: &iceoryx2::port::subscriber::Subscriber<ipc::Ipc, TorqueSample, ()>| {
+        back.receive()
+            .map_err(|e| ipc::IpcError::new("receive", e))
+            .map(|s| s.map(|s| (now(), *s.payload())))
+    };
+    match gap_us {
+        None => {
+            for i in 0..total {
+                if i == warm {
+                    timed_start = now();
+                }
+                let t0 = now();
+                tp.send_copy(TorqueSample {
+                    flags: TIMED,
+                    tick: i as u64,
+                    ..TorqueSample::default()
+                })
+                .map_err(|e| ipc::IpcError::new("send", e))?;
+                let t1 = loop {
+                    match receive(&back)? {
+                        Some((t, p)) if p.tick == i as u64 => break t,
+                        _ if now() - t0 > STALL_NS => bail!("no echo from the pong child for 5 s"),
+                        _ => core::hint::spin_loop(),
+                    }
+                };
+                if i >= warm {
+                    half.push((t1 - t0) / 2);
+                }
             }
         }
-        if i >= warm {
-            half.push((now() - t0) / 2);
+        Some(g) => {
+            // an open loop: every send on its schedule, whatever the echoes;
+            // each echo is taken as it arrives and carries its send time
+            let is_stream = |i: usize| interleave && i % 2 == 1;
+            let pings = (warm..total).filter(|&i| !is_stream(i)).count();
+            let (mut i, mut next, mut heard) = (0, start, start);
+            while i < total || half.len() < pings {
+                while let Some((t, p)) = receive(&back)? {
+                    if p.flags == TIMED && p.tick >= warm as u64 {
+                        half.push((t - p.published_ns) / 2);
+                    }
+                    heard = t;
+                }
+                let t = now();
+                if i < total && t >= next {
+                    if i == warm {
+                        timed_start = t;
+                    }
+                    let flags = match (is_stream(i), i >= warm) {
+                        (true, true) => STREAM,
+                        (true, false) => 0,
+                        (false, _) => TIMED,
+                    };
+                    tp.send_copy(TorqueSample {
+                        flags,
+                        tick: i as u64,
+                        // read just before the send, as the stream's
+                        published_ns: now(),
+                        ..TorqueSample::default()
+                    })
+                    .map_err(|e| ipc::IpcError::new("send", e))?;
+                    i += 1;
+                    next += g * 1000;
+                } else if t - heard > STALL_NS {
+                    bail!("no echo from the pong child for 5 s");
+                } else {
+                    core::hint::spin_loop();
+                }
+            }
         }
     }
     let mean_ns = (now() - timed_start) as f64 / (2.0 * n as f64);
@@ -487,6 +523,18 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
         ),
         (None, _) => {}
     }
+    if !(100..=1_000_000).contains(&a.samples) {
+        bail!(
+            "--samples: value {} is out of range: expected an integer in [100, 1000000]",
+            a.samples
+        );
+    }
+    if !(1..=1_000_000).contains(&a.gap_us) {
+        bail!(
+            "--gap-us: value {} is out of range: expected an integer in [1, 1000000]",
+            a.gap_us
+        );
+    }
     let prefix = format!("sbw/bench-ipc-{}", std::process::id());
     let node = ipc::node("sbw-bench-pub")?;
     let ts = ipc::stream::<TorqueSample>(&node, &prefix, service::TORQUE)?;
@@ -535,7 +583,7 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
     s += &row("publish AngleSample, 1 subscriber (waiting)", &m2.angle);
     s += &row("notify, 1 listener waiting (wakes it)", &m2.notify);
     s += &row("publish -> receive, event-driven", &evd);
-    let (pp, mean, _) = ping_pong(&prefix, &tp, a.samples.max(10_000) * 10, a.pin, None, false)?;
+    let (pp, mean, _) = ping_pong(&prefix, &tp, a.samples * 10, a.pin, None, false)?;
     s += &row("ping-pong one way (round trip / 2), busy-poll", &pp);
     s += &format!(
         "ping-pong one way, mean (iceoryx2's figure)     {:.0} ns\n",
@@ -557,7 +605,7 @@ pub(crate) fn run(a: &IpcArgs) -> Result<()> {
         poll.p99_us / paced.p99_us,
         inter_stream.p99_us / inter_pp.p99_us
     );
-    let (off, on) = loop_cost(a.samples.max(10_000) * 3)?;
+    let (off, on) = loop_cost(a.samples * 3)?;
     s += &row("loop tick, telemetry off", &off);
     s += &row("loop tick, telemetry on (record + events queued)", &on);
     s += &format!(

@@ -1,10 +1,11 @@
 //! `sbw bench soak`: the daemon on the real clock for a long time, with
 //! telemetry, live tuning and the MCAP log on, under a background load it
 //! generates (CPU, memory churn and file writes in processes of normal
-//! priority, so that what is measured is the daemon's own); reports overruns, skipped ticks, the record queue's
-//! high-water mark, drops, and the process's RSS, open file descriptors
-//! and threads at the start and at the end of the run. Figures, not
-//! assertions (docs/benchmarks.md).
+//! priority, so that what is measured is the daemon's own); reports
+//! overruns, skipped ticks, the record queue's high-water mark, drops, and
+//! the process's RSS, open file descriptors, threads, heap (`mallinfo2`)
+//! and minor page faults at the start and at the end of the run. Figures,
+//! not assertions (docs/benchmarks.md).
 
 use anyhow::{Context, Result};
 use core::sync::atomic::{AtomicBool, Ordering};
@@ -20,9 +21,17 @@ pub(crate) struct SoakArgs {
     /// Background load processes (0-64; default: one per CPU).
     #[arg(long)]
     load_threads: Option<usize>,
-    /// How often to sample RSS, descriptors and threads, s (0.1-3600).
+    /// How often to sample RSS, descriptors, threads, the heap and page
+    /// faults, s (0.1-3600; at most 1,000,000 samples in a run).
     #[arg(long, default_value_t = 1.0)]
     sample_every: f64,
+    /// Log rotation period, s (1-3600).
+    #[arg(long, default_value_t = 60.0)]
+    rotate_s: f64,
+    /// The daemon's heap reserve, MiB (0-1024; `rt.heap_reserve_mib`, 0:
+    /// glibc's defaults).
+    #[arg(long, default_value_t = 64)]
+    heap_reserve_mib: u32,
     /// Directory in which a fresh `sbw-soak-<pid>` directory holds the
     /// logs and the load's files (that one removed afterwards, nothing
     /// else).
@@ -146,6 +155,16 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     };
     check("--seconds", a.seconds, 1.0, 604_800.0)?;
     check("--sample-every", a.sample_every, 0.1, 3600.0)?;
+    check("--rotate-s", a.rotate_s, 1.0, 3600.0)?;
+    check("--heap-reserve-mib", a.heap_reserve_mib as f64, 0.0, 1024.0)?;
+    let expected = (a.seconds / a.sample_every).ceil() as usize + 2;
+    if expected > 1_000_002 {
+        anyhow::bail!(
+            "--seconds {} / --sample-every {}: {expected} samples; at most 1000000 (sample less often)",
+            a.seconds,
+            a.sample_every
+        );
+    }
     let cpus = std::thread::available_parallelism().map_or(1, usize::from);
     let threads = a.load_threads.unwrap_or(cpus);
     check("--load-threads", threads as f64, 0.0, 64.0)?;
@@ -157,8 +176,10 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
     cfg.telemetry.prefix = format!("sbw/bench-soak-{}", std::process::id());
     cfg.log.enabled = true;
     cfg.log.path = work.join("logs").display().to_string();
-    // a new file every minute: rotation is part of what runs for long
-    cfg.log.rotate_s = 60.0;
+    // a new file every minute by default: rotation is part of what runs
+    // for long
+    cfg.log.rotate_s = a.rotate_s;
+    cfg.rt.heap_reserve_mib = a.heap_reserve_mib;
     let exe = std::env::current_exe().context("the sbw executable")?;
     let mut workers = Vec::new();
     for i in 0..threads {
@@ -173,9 +194,9 @@ pub(crate) fn run(a: &SoakArgs) -> Result<()> {
         );
     }
     let watch = sbw_hil::clock::Stopwatch::start();
-    // sized for the whole run up front, so that the soak's own record of
-    // its samples does not grow the heap it measures
-    let expected = (a.seconds / a.sample_every).ceil() as usize + 2;
+    // sized for the whole run up front (before the daemon's heap reserve),
+    // so that the soak's own record of its samples does not grow the heap
+    // it measures
     let samples: Arc<Mutex<Vec<Resources>>> = Arc::new(Mutex::new(Vec::with_capacity(expected)));
     let s = samples.clone();
     let on_stats: sbw_hil::daemon::StatsCallback = Box::new(move |_| {

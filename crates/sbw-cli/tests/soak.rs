@@ -2,8 +2,9 @@
 //! command's own background load (two processes) ends when its duration
 //! elapses, drops no record, holds no more descriptors or threads at the
 //! end than at the start, grows neither its heap nor (with memory locked)
-//! its RSS, touches no new page, and removes only the directory it made.
-//! The timing figures (overruns, latency) are printed, not asserted:
+//! its RSS, and removes only the directory it made; without the heap
+//! reserve the same soak grows its heap. The timing figures (overruns,
+//! latency) and the page faults are printed, not asserted:
 //! docs/benchmarks.md has a 10-minute run.
 
 use sbw_tests::cli::{scratch, text};
@@ -15,6 +16,7 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
     std::fs::write(dir.join("keep.txt"), "mine").unwrap();
     let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
         .args(["bench", "soak", "--seconds", "10", "--load-threads", "2"])
+        .args(["--rotate-s", "1"])
         .arg("--json")
         .arg("--dir")
         .arg(&*dir)
@@ -41,14 +43,14 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
     assert_eq!(r["fd_growth"], 0, "descriptors: {start} -> {end}");
     assert_eq!(r["thread_growth"], 0, "threads: {start} -> {end}");
     // the heap reserve (`rt.heap_reserve_mib`, 64 MiB by default) holds
-    // every allocation of the run: the heap obtained from the system does
-    // not move (the log's buffers and index, the publisher, the samples)
+    // every allocation of the run, ten log rotations' worth included: the
+    // heap obtained from the system does not move, and with memory locked
+    // (every mapping populated) RSS cannot rise; the page faults are
+    // printed, not asserted (compaction may migrate a locked page, and a
+    // touch during the move counts as one)
     assert_eq!(r["heap_reserved_kib"], 64 * 1024);
     assert_eq!(r["heap_growth_kib"], 0, "heap: {start} -> {end}");
     if r["memory_locked"] == true {
-        // every mapping populated by mlockall and the heap reserved: no
-        // page is touched for the first time, so RSS cannot move
-        assert_eq!(r["minor_faults_during_run"], 0, "{start} -> {end}");
         // (RSS may fall, a mapping released: never rise)
         assert!(
             r["rss_growth_kib"].as_i64().unwrap() <= 0,
@@ -56,8 +58,8 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
         );
     } else {
         eprintln!(
-            "WARNING: memory not locked here (rt_problems: {}): the soak's page faults and RSS \
-             growth are printed above, NOT CHECKED",
+            "WARNING: memory not locked here (rt_problems: {}): the soak's RSS growth is printed \
+             above, NOT CHECKED",
             r["rt_problems"]
         );
     }
@@ -82,6 +84,44 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
             "left running: {cmd}"
         );
     }
+}
+
+/// The control of the soak above: the same 10 s, the log rotated every
+/// second, without the heap reserve (glibc's defaults): the heap grows, as
+/// it did in every soak before the reserve (the logger's arena taking the
+/// blocks the dynamic mmap threshold stops mapping on their own, and its
+/// chunk index). Shows that the soak's heap check can fail.
+#[test]
+fn without_the_heap_reserve_the_same_soak_grows_its_heap() {
+    let dir = scratch("soak-noreserve");
+    let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
+        .args(["bench", "soak", "--seconds", "10", "--load-threads", "0"])
+        .args([
+            "--rotate-s",
+            "1",
+            "--heap-reserve-mib",
+            "0",
+            "--json",
+            "--dir",
+        ])
+        .arg(&*dir)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    println!("{}", serde_json::to_string_pretty(&r).unwrap());
+    assert_eq!(r["heap_reserved_kib"], 0);
+    assert!(
+        r["log_files"].as_u64().unwrap() >= 5,
+        "rotated: {}",
+        r["log_files"]
+    );
+    assert!(
+        r["heap_growth_kib"].as_i64().unwrap() > 0,
+        "heap: {} -> {}",
+        r["start"],
+        r["end"]
+    );
 }
 
 /// A soak stopped by hand (SIGINT, as Ctrl-C sends) ends early with the

@@ -737,7 +737,7 @@ fn bench_ipc_runs_every_measurement_between_real_processes() {
     for (row, n) in [
         ("publish -> receive, busy-poll ", 200),
         ("publish -> receive, event-driven", 200),
-        ("ping-pong one way (round trip / 2), busy-poll", 100_000),
+        ("ping-pong one way (round trip / 2), busy-poll", 2_000),
         ("ping-pong one way, one ping per gap (paced)", 200),
         ("interleaved: publish -> receive, busy-poll", 200),
         ("interleaved: ping-pong one way", 200),
@@ -759,4 +759,15 @@ fn bench_ipc_runs_every_measurement_between_real_processes() {
         .collect();
     assert_eq!(xs.len(), 3, "{ratios}");
     assert!(xs.iter().all(|x| x.is_finite() && *x > 0.0), "{ratios}");
+    // a count out of range is refused, naming the flag, value and range
+    let bad = sbw()
+        .args(["bench", "ipc", "--samples", "50"])
+        .output()
+        .unwrap();
+    assert_ne!(bad.status.code(), Some(0));
+    let e = text(&bad.stderr);
+    assert!(
+        e.contains("--samples") && e.contains("50") && e.contains("[100, 1000000]"),
+        "{e}"
+    );
 }

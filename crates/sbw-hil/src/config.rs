@@ -57,7 +57,7 @@ pub struct RtConfig {
     pub cpu: i32,
     /// Lock all memory (`mlockall`) and prefault the stack.
     pub lock_memory: bool,
-    /// Heap reserved, prefaulted and kept at start, MiB (0-4096; 0: the
+    /// Heap reserved, prefaulted and kept at start, MiB (0-1024; 0: the
     /// allocator's defaults). With glibc one arena serves every thread,
     /// large blocks are not mapped on their own and the heap is never
     /// trimmed, so the non-real-time threads' allocations (the MCAP
@@ -805,7 +805,7 @@ impl DaemonConfig {
             "rt.heap_reserve_mib",
             self.rt.heap_reserve_mib as f64,
             0.0,
-            4096.0,
+            1024.0,
         )?;
         range(src, "overrun.budget_us", self.overrun.budget_us, 1.0, 1e6)?;
         range(

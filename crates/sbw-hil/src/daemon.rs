@@ -897,8 +897,12 @@ pub fn run(
 ) -> Result<RunReport, DaemonError> {
     // before any allocation of the run and before its threads start, so
     // that the log's and the publisher's memory comes from the reserve
-    let heap = (cfg.rt.heap_reserve_mib > 0)
-        .then(|| crate::rt::reserve_heap((cfg.rt.heap_reserve_mib as usize) << 20));
+    let heap = (cfg.rt.heap_reserve_mib > 0).then(|| {
+        (cfg.rt.heap_reserve_mib as usize)
+            .checked_mul(1 << 20)
+            .ok_or_else(|| "larger than the address space".to_string())
+            .and_then(crate::rt::reserve_heap)
+    });
     let mut trace = open_trace(trace)?;
     let params = crate::load_preset(&cfg.preset)?;
     let plan = cfg.inject_plan("the configuration")?;

@@ -105,20 +105,28 @@ static HEAP_RESERVE: std::sync::OnceLock<Result<usize, String>> = std::sync::Onc
 
 /// Reserves `bytes` of heap for the process's non-real-time threads, the
 /// recipe of the Linux real-time wiki ("Dynamic memory allocation"): with
-/// glibc, one arena for every thread (`M_ARENA_MAX` 1: threads started
-/// later allocate from the main heap too), no separate mapping of large
-/// blocks (`M_MMAP_MAX` 0) and no trimming (`M_TRIM_THRESHOLD` off), then
-/// one block of `bytes` allocated, every page of it written, and freed: the
-/// heap keeps it, resident (and locked once `mlockall` runs). Later
-/// allocations (the MCAP writer's buffers and chunk index, the publisher's
-/// and the status output's) come from pages already touched, so a run whose
-/// working set fits causes no page faults and no RSS growth, and the
-/// allocator's dynamic mmap threshold cannot move a buffer between a
-/// mapping and the heap at a log rotation. Process-wide and done once: the
-/// first call's size holds, later calls return its result. Returns the
-/// bytes reserved, or why it could not (not glibc, an option refused, no
-/// memory). The real-time thread allocates nothing, so it never takes the
-/// single arena's lock (`tests/no_alloc.rs` counts its allocations and frees).
+/// glibc, one arena (`M_ARENA_MAX` 1), no separate mapping of large blocks
+/// (`M_MMAP_MAX` 0) and no trimming (`M_TRIM_THRESHOLD` off), then one block
+/// of `bytes` allocated, every page of it written, and freed: the main heap
+/// keeps it, resident (and locked once `mlockall` runs). Later allocations
+/// (the MCAP writer's buffers and chunk index, the publisher's, the status
+/// output's) come from pages already touched, so a run whose working set
+/// fits causes no page faults and no RSS growth, and the allocator's
+/// dynamic mmap threshold cannot move a buffer between a mapping and the
+/// heap at a log rotation.
+///
+/// Call it from the main thread before any other thread has allocated (the
+/// daemon calls it first thing in [`crate::daemon::run`]): `M_ARENA_MAX`
+/// only limits arenas made from then on, so a thread that already has an
+/// arena of its own keeps it, and a block requested from such a thread
+/// would not land in the main heap. The result is checked: the main heap
+/// must have grown by `bytes` and no block may have been mapped on its own,
+/// or it is an error. Process-wide and done once: the first call's size
+/// holds, later calls return its result. Returns the bytes reserved, or why
+/// not (not glibc, an option refused, no memory, the block not in the main
+/// heap). The loop itself allocates and frees nothing (`tests/no_alloc.rs`),
+/// so it never takes the one arena's lock while it runs (its thread's
+/// set-up before the loop and its report after it do allocate).
 pub fn reserve_heap(bytes: usize) -> Result<usize, String> {
     HEAP_RESERVE
         .get_or_init(|| reserve_heap_once(bytes))
@@ -137,6 +145,8 @@ fn reserve_heap_once(bytes: usize) -> Result<usize, String> {
             return Err(format!("mallopt({name}, {value}) refused"));
         }
     }
+    // SAFETY: mallinfo2 reads the allocator's counters; no preconditions.
+    let before = unsafe { libc::mallinfo2() };
     // SAFETY: malloc of a plain size; checked for null below.
     let p = unsafe { libc::malloc(bytes) } as *mut u8;
     if p.is_null() {
@@ -146,8 +156,24 @@ fn reserve_heap_once(bytes: usize) -> Result<usize, String> {
         // SAFETY: in bounds of the block; volatile so the touch is kept.
         unsafe { core::ptr::write_volatile(p.add(i), 0) };
     }
+    // SAFETY: mallinfo2 as above.
+    let held = unsafe { libc::mallinfo2() };
     // SAFETY: the block from malloc above, freed once.
     unsafe { libc::free(p as *mut libc::c_void) };
+    // SAFETY: mallinfo2 as above.
+    let after = unsafe { libc::mallinfo2() };
+    // in the heap (not mapped on its own), and kept there after the free
+    if held.hblkhd != before.hblkhd || after.arena < before.arena + bytes {
+        return Err(format!(
+            "the {} MiB block did not stay in the main heap (heap {} -> {} bytes, mapped blocks {} -> {}): \
+             reserve from the main thread before other threads allocate",
+            bytes >> 20,
+            before.arena,
+            after.arena,
+            before.hblkhd,
+            held.hblkhd
+        ));
+    }
     Ok(bytes)
 }
 

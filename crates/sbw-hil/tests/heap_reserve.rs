@@ -3,7 +3,10 @@
 //! thread started after the reserve obtains no memory from the system and
 //! touches no new page, where the same pattern in a process without the
 //! reserve does both (the control, run in a child process of this test so
-//! that the reserve, process-wide, is not yet made there).
+//! that the reserve, process-wide, is not yet made there). The control
+//! also asks for a reserve from a thread that has an arena of its own:
+//! the block cannot stay in the main heap, and it is refused, not
+//! reported as made.
 //!
 //! No test harness (`harness = false`): the reserve must be made before
 //! any other thread has an arena of its own, as `sbw daemon` makes it
@@ -61,8 +64,23 @@ fn measured_churn() -> (usize, usize, u64) {
 
 fn main() {
     if std::env::args().any(|a| a == "--control") {
+        // no transparent huge pages here, so that each new page of the
+        // churn is one fault whatever the system's THP setting
+        // SAFETY: prctl with constant arguments.
+        let rc = unsafe { libc::prctl(libc::PR_SET_THP_DISABLE, 1, 0, 0, 0) };
+        assert_eq!(rc, 0, "PR_SET_THP_DISABLE");
         let (before, peak, faults) = measured_churn();
         println!("{} {faults}", peak.saturating_sub(before));
+        // then a reserve asked for from a thread with an arena of its own
+        // (the churn thread's, free again): the block cannot stay in the
+        // main heap, and the reserve says so instead of reporting success
+        let answer = std::thread::spawn(|| {
+            core::hint::black_box(Box::new([1u8; 64]));
+            sbw_hil::rt::reserve_heap(RESERVE)
+        })
+        .join()
+        .expect("the reserving thread");
+        println!("{answer:?}");
         return;
     }
     // libtest's flags (--list, --format, a filter) are accepted and ignored
@@ -80,8 +98,16 @@ fn main() {
     assert!(out.status.success(), "control: {out:?}");
     let text = String::from_utf8_lossy(&out.stdout);
     let mut it = text
+        .lines()
+        .next()
+        .expect("the control's figures")
         .split_whitespace()
         .map(|w| w.parse::<u64>().expect("a figure"));
+    let answer = text.lines().nth(1).expect("the control's reserve answer");
+    assert!(
+        answer.starts_with("Err(") && answer.contains("did not stay in the main heap"),
+        "a reserve from a thread with its own arena: {answer}"
+    );
     let (c_growth, c_faults) = (it.next().expect("growth"), it.next().expect("faults"));
     println!(
         "heap_reserve: with a {} MiB reserve the churn obtained {} bytes and faulted {faults} pages; \
@@ -92,13 +118,15 @@ fn main() {
     // the control: the churn holds at least its payloads, a 4 MiB buffer
     // and 20,000 entries of 200 bytes, all new memory, all written
     let payload = (4u64 << 20) + 20_000 * 200;
+    // SAFETY: sysconf with a constant name.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) } as u64;
     assert!(
         c_growth >= payload,
         "control obtained only {c_growth} bytes"
     );
     assert!(
-        c_faults >= payload / 4096,
-        "control faulted only {c_faults} pages"
+        c_faults >= payload / page,
+        "control faulted only {c_faults} pages of {page} bytes"
     );
     // with the reserve: nothing obtained, no page touched for the first time
     assert_eq!(peak, before, "the reserved heap grew during the churn");
