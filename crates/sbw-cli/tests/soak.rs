@@ -9,22 +9,36 @@
 
 use sbw_tests::cli::{scratch, text};
 
-#[test]
-fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_its_own_files() {
-    let dir = scratch("soak");
-    // a file of the user's in --dir: the soak removes only its own
-    std::fs::write(dir.join("keep.txt"), "mine").unwrap();
+/// `sbw bench soak` for 10 s in `dir` with the log rotated every second
+/// and `extra` arguments: its JSON report (printed), after exit code 0.
+fn soak_10s(dir: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-        .args(["bench", "soak", "--seconds", "10", "--load-threads", "2"])
-        .args(["--rotate-s", "1"])
-        .arg("--json")
+        .args([
+            "bench",
+            "soak",
+            "--seconds",
+            "10",
+            "--rotate-s",
+            "1",
+            "--json",
+        ])
+        .args(extra)
         .arg("--dir")
-        .arg(&*dir)
+        .arg(dir)
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     println!("{}", serde_json::to_string_pretty(&r).unwrap());
+    r
+}
+
+#[test]
+fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_its_own_files() {
+    let dir = scratch("soak");
+    // a file of the user's in --dir: the soak removes only its own
+    std::fs::write(dir.join("keep.txt"), "mine").unwrap();
+    let r = soak_10s(&dir, &["--load-threads", "2"]);
     assert_eq!(r["reason"]["reason"], "duration_elapsed");
     // 10 s of 1 ms deadlines: each a tick or skipped (a late wake-up
     // skips, it never catches up), and the stop ramp's ticks after them
@@ -94,22 +108,7 @@ fn a_short_soak_under_load_ends_on_time_without_drops_or_leaks_and_removes_only_
 #[test]
 fn without_the_heap_reserve_the_same_soak_grows_its_heap() {
     let dir = scratch("soak-noreserve");
-    let out = sbw_tests::cli::sbw(env!("CARGO_BIN_EXE_sbw"))
-        .args(["bench", "soak", "--seconds", "10", "--load-threads", "0"])
-        .args([
-            "--rotate-s",
-            "1",
-            "--heap-reserve-mib",
-            "0",
-            "--json",
-            "--dir",
-        ])
-        .arg(&*dir)
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    println!("{}", serde_json::to_string_pretty(&r).unwrap());
+    let r = soak_10s(&dir, &["--load-threads", "0", "--heap-reserve-mib", "0"]);
     assert_eq!(r["heap_reserved_kib"], 0);
     assert!(
         r["log_files"].as_u64().unwrap() >= 5,
