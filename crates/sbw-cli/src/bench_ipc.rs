@@ -212,6 +212,19 @@ fn subscriber(prefix: &str, use_event: bool) -> Result<()> {
     crate::emit(&format!("{}\n", serde_json::to_string(&p)?))
 }
 
+/// A child's report line (the JSON of its [`Pct`]; an empty figure's
+/// percentiles, NaN, arrive as null and come back as NaN).
+fn child_pct(line: &str) -> Result<Pct> {
+    let p: serde_json::Value = serde_json::from_str(line.trim()).context("child report")?;
+    let get = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
+    Ok(Pct {
+        n: p["n"].as_u64().unwrap_or(0) as usize,
+        p50_us: get("p50_us"),
+        p99_us: get("p99_us"),
+        max_us: get("max_us"),
+    })
+}
+
 /// A child silent this long (ns) ends a measurement with an error: a lost
 /// echo or a dead child must not hang the benchmark.
 const STALL_NS: u64 = 5_000_000_000;
@@ -396,14 +409,7 @@ fn ping_pong(
         bail!("pong child exited with {status}");
     }
     let stream = if interleave {
-        let p: serde_json::Value = serde_json::from_str(line.trim()).context("pong report")?;
-        let get = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
-        Some(Pct {
-            n: p["n"].as_u64().unwrap_or(0) as usize,
-            p50_us: get("p50_us"),
-            p99_us: get("p99_us"),
-            max_us: get("max_us"),
-        })
+        Some(child_pct(&line)?)
     } else {
         None
     };
@@ -449,17 +455,7 @@ fn with_child(
     if !status.success() {
         bail!("subscriber exited with {status}");
     }
-    let p: serde_json::Value = serde_json::from_str(line.trim()).context("child report")?;
-    let get = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
-    Ok((
-        m,
-        Pct {
-            n: p["n"].as_u64().unwrap_or(0) as usize,
-            p50_us: get("p50_us"),
-            p99_us: get("p99_us"),
-            max_us: get("max_us"),
-        },
-    ))
+    Ok((m, child_pct(&line)?))
 }
 
 /// The loop's added cost of telemetry: two engines of the default

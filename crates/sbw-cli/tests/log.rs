@@ -265,17 +265,23 @@ fn log_plot_draws_the_sim_figures_from_a_log_and_refuses_bad_arguments() {
     assert!(text(&o.stderr).contains(".png or .svg"));
 }
 
+/// `sbw daemon --sim-clock --for SECONDS --config CFG --log LOG`, which
+/// must succeed.
+fn sim_daemon_logging(cfg: &Path, seconds: &str, log: &Path) {
+    let o = run(sbw()
+        .args(["daemon", "--sim-clock", "--for", seconds, "--config"])
+        .arg(cfg)
+        .arg("--log")
+        .arg(log));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+}
+
 #[test]
 fn rotated_files_each_replay_alone() {
     let d = scratch("log-rotate");
     let (cfg, _) = config(&d, "rotate", false, "rotate_s = 1.0\n");
     let log = d.join("rot.mcap");
-    let o = run(sbw()
-        .args(["daemon", "--sim-clock", "--for", "3.5", "--config"])
-        .arg(&cfg)
-        .arg("--log")
-        .arg(&log));
-    assert!(o.status.success(), "{}", text(&o.stderr));
+    sim_daemon_logging(&cfg, "3.5", &log);
     let files: Vec<PathBuf> = (0..4)
         .map(|i| {
             if i == 0 {
@@ -301,12 +307,7 @@ fn every_chunk_holds_whole_records() {
     let d = scratch("log-chunks");
     let (cfg, _) = config(&d, "chunks", false, "chunk_kib = 4\n");
     let log = d.join("chunks.mcap");
-    let o = run(sbw()
-        .args(["daemon", "--sim-clock", "--for", "3", "--config"])
-        .arg(&cfg)
-        .arg("--log")
-        .arg(&log));
-    assert!(o.status.success(), "{}", text(&o.stderr));
+    sim_daemon_logging(&cfg, "3", &log);
     let bytes = std::fs::read(&log).unwrap();
     let mut topics = std::collections::BTreeMap::new();
     let mut chunks = Vec::new();

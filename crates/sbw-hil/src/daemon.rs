@@ -903,6 +903,12 @@ pub fn run(
             .ok_or_else(|| "larger than the address space".to_string())
             .and_then(crate::rt::reserve_heap)
     });
+    // the real-time thread reports a refusal with its other set-up problems
+    let (heap_reserved, heap_refused) = match heap {
+        Some(Ok(bytes)) => (bytes, None),
+        Some(Err(e)) => (0, Some(e)),
+        None => (0, None),
+    };
     let mut trace = open_trace(trace)?;
     let params = crate::load_preset(&cfg.preset)?;
     let plan = cfg.inject_plan("the configuration")?;
@@ -1100,13 +1106,11 @@ pub fn run(
             // unwinding panic included)
             let _done = SetOnDrop(done_rt.clone());
             let mut status = crate::rt::setup_current_thread(&rt_cfg);
-            match &heap {
-                Some(Ok(bytes)) => status.heap_reserved = *bytes,
-                Some(Err(e)) => status.problems.push(format!(
+            if let Some(e) = heap_refused {
+                status.problems.push(format!(
                     "heap reserve of {} MiB not made ({e}): the allocator's defaults apply",
                     rt_cfg.heap_reserve_mib
-                )),
-                None => {}
+                ));
             }
             if let Err(msg) = on_rt_status(&status) {
                 done_rt.store(true, Ordering::SeqCst);
@@ -1114,7 +1118,7 @@ pub fn run(
             }
             let realtime = status.is_rt();
             let problems = status.problems.clone();
-            let (heap_reserved, memory_locked) = (status.heap_reserved, status.locked);
+            let memory_locked = status.locked;
             let stats = stats_rt;
             if let Err(e) = engine.start() {
                 done_rt.store(true, Ordering::SeqCst);
@@ -1124,14 +1128,7 @@ pub fn run(
             run_loop(&mut engine, &mut clock, &Signals, &stats, &mut |_| {});
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);
-            Ok((
-                engine,
-                stats,
-                realtime,
-                problems,
-                heap_reserved,
-                memory_locked,
-            ))
+            Ok((engine, stats, realtime, problems, memory_locked))
         })
         .map_err(DaemonError::Thread)?;
     let joined = rt.join();
@@ -1146,7 +1143,7 @@ pub fn run(
         .map(|h| h.join().unwrap_or_default())
         .unwrap_or_default();
     telemetry_report.tuning_answers_failed = served.answers_failed;
-    let (engine, stats, realtime, rt_problems, heap_reserved, memory_locked) = match joined {
+    let (engine, stats, realtime, rt_problems, memory_locked) = match joined {
         Ok(r) => r?,
         Err(_) => {
             return Err(DaemonError::Thread(std::io::Error::other(

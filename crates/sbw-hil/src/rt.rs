@@ -17,8 +17,6 @@ pub struct RtStatus {
     pub pinned: bool,
     /// `/dev/cpu_dma_latency` held at 0 (the file stays open while held).
     pub dma_latency: Option<std::fs::File>,
-    /// Bytes of heap reserved at start ([`reserve_heap`]; 0: none).
-    pub heap_reserved: usize,
     /// What failed, in words.
     pub problems: Vec<String>,
 }
@@ -183,9 +181,10 @@ fn reserve_heap_once(_bytes: usize) -> Result<usize, String> {
 }
 
 /// The heap as glibc's `mallinfo2` reports it: bytes obtained from the
-/// system (`arena`, the main heap and any other arena; with
-/// [`reserve_heap`] the reserve is in it) and bytes allocated
-/// (`uordblks`). `None` without glibc.
+/// system (`arena`, the main heap and any other arena, with [`reserve_heap`]
+/// the reserve in it, plus `hblkhd`, the blocks mapped on their own) and
+/// bytes allocated (`uordblks` plus the same mapped blocks). `None` without
+/// glibc.
 pub fn heap_usage() -> Option<(usize, usize)> {
     #[cfg(target_env = "gnu")]
     {
