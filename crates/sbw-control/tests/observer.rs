@@ -1270,3 +1270,221 @@ proptest! {
         }
     }
 }
+
+/// Joint state of the shipped loop with the road-torque feed-forward:
+/// `[plant (9), tyre slips (2), sample (angle, current) measured at the
+/// previous tick, filter state (7), previous torque sample, z, filtered
+/// road torque, previous command]`.
+const NF: usize = 24;
+
+/// The daemon's default loop in its linear regime around straight-ahead:
+/// the plant (`sbw_model::plant::RoadWheelPlant`, linearized at rest: the
+/// preset's tyre, relaxation lag and jacking torque; no friction, which is
+/// in the simulated axle, not in the plant), the drive delivering the whole
+/// sample one tick late, the observer (delay 1, the torque-sample rule of
+/// its design) and wheel sync with or without the feed-forward, each as its
+/// module doc states it (independent of the code: written from the docs).
+struct FeedforwardLoop {
+    od: ObserverDesign,
+    wd: WheelSyncDesign,
+    /// Plant step `(x, slips) -> (x, slips)` under a command, linearized.
+    plant_a: SMatrix<f64, 11, 11>,
+    plant_b: SVector<f64, 11>,
+    motor_constant: f64,
+    kmh: f64,
+    feedforward: bool,
+    /// Road-torque filter coefficient per period (1: unfiltered).
+    alpha: f64,
+}
+
+impl FeedforwardLoop {
+    fn new(name: &str, mode: Actuation, kmh: f64, feedforward: bool) -> Self {
+        let p = preset(name);
+        let od = observer::design(&p.front_axle, &ObserverTuning::default(), DT).expect("observer");
+        assert_eq!(
+            od.delay_ticks, 1,
+            "the shipped observer: the sample one tick old"
+        );
+        let tuning = WheelSyncTuning {
+            road_torque_feedforward: feedforward,
+            ..Default::default()
+        };
+        let wd = wheel_sync::design(&p.front_axle, &p.vehicle, &p.tire, &tuning, mode, DT)
+            .expect("wheel sync");
+        let op = Operating {
+            speed: sbw_model::kmh_to_ms(kmh),
+            mu: 1.0,
+        };
+        let k = p.front_axle.motor.motor_constant;
+        let mut plant =
+            sbw_model::plant::RoadWheelPlant::new(p.front_axle, p.vehicle, p.tire, op, DT)
+                .expect("plant");
+        // The plant's step as a function of (state, slips, command). In
+        // torque mode the simulated drive's current loop (the daemon's
+        // `voltage_for_current`, crates/sbw-hil/src/backend/sim): the
+        // voltage that brings the current to `tau / k` by the period's end
+        // on the exact electrical model, back-EMF at the present rate
+        // (unclamped: the linear regime), so the current moves across the
+        // period and the observer's `Mean` rule fits it.
+        let m = p.front_axle.motor;
+        let decay = (-m.resistance * DT / m.inductance).exp();
+        let gain = (1.0 - decay) / m.resistance;
+        let step = |plant: &mut sbw_model::plant::RoadWheelPlant,
+                    s: &SVector<f64, 11>,
+                    u: f64|
+         -> SVector<f64, 11> {
+            let x = SVector::<f64, 9>::from_fn(|i, _| s[i]);
+            plant.set_state(x);
+            plant.set_tire_slip([s[9], s[10]]);
+            let voltage = match mode {
+                Actuation::Voltage => u,
+                Actuation::Torque => (u / k - decay * x[2]) / gain + k * x[1],
+            };
+            plant.step(voltage, 0.0).expect("plant step");
+            let mut out = SVector::<f64, 11>::zeros();
+            out.fixed_rows_mut::<9>(0).copy_from(plant.state());
+            let slip = plant.tire_slip();
+            out[9] = slip[0];
+            out[10] = slip[1];
+            out
+        };
+        // Central differences: the plant is linear plus the tyre's
+        // difference, C1 at zero slip with an O(h) second-order part
+        // (brush), so a step of 1e-7 of each state's scale gives the
+        // Jacobian to about 1e-7 relative.
+        let (mut plant_a, mut plant_b) =
+            (SMatrix::<f64, 11, 11>::zeros(), SVector::<f64, 11>::zeros());
+        let zero = SVector::<f64, 11>::zeros();
+        let h = 1e-7;
+        for j in 0..11 {
+            let e = unit::<11>(j) * h;
+            let col = (step(&mut plant, &e, 0.0) - step(&mut plant, &(-e), 0.0)) / (2.0 * h);
+            plant_a.set_column(j, &col);
+        }
+        let hu = 1e-6;
+        plant_b.copy_from(
+            &((step(&mut plant, &zero, hu) - step(&mut plant, &zero, -hu)) / (2.0 * hu)),
+        );
+        let alpha = wd.road_torque_alpha;
+        FeedforwardLoop {
+            od,
+            wd,
+            plant_a,
+            plant_b,
+            motor_constant: k,
+            kmh,
+            feedforward,
+            alpha,
+        }
+    }
+
+    fn joint(&self, xi: &SVector<f64, NF>, r: f64) -> SVector<f64, NF> {
+        let (od, wd, k) = (&self.od, &self.wd, self.motor_constant);
+        let xp = xi.fixed_rows::<11>(0).into_owned();
+        let (angle1, current1) = (xi[11], xi[12]);
+        let xh = xi.fixed_rows::<NO>(13).into_owned();
+        let (last_torque, z, dist, tau1) = (xi[20], xi[21], xi[22], xi[23]);
+        // what the drive measures this tick (delivered at the next)
+        let current_now = match self.wd.mode {
+            Actuation::Voltage => xp[2],
+            Actuation::Torque => xp[2],
+        };
+        // the observer on the delivered sample
+        let tau = k * current1;
+        let u_obs = od.end_weight * tau + (1.0 - od.end_weight) * last_torque;
+        let pred = od.ad * xh + od.bd * u_obs;
+        let est = pred + od.m * (angle1 - (od.c * pred)[0]);
+        let hold = match self.wd.mode {
+            Actuation::Voltage => tau,
+            // the command the drive holds over the coming period
+            Actuation::Torque => tau1,
+        };
+        let now = od.ad * est + od.bd * hold;
+        let x7 = [now[0], now[1], current1, now[2], now[3], now[4], now[5]];
+        // wheel sync
+        let (n_x, n_u) = wd.feedforward(self.kmh);
+        let mut dist_next = 0.0;
+        let mut u = n_u * r - wd.k[(0, NX)] * z;
+        let mut shift = SVector::<f64, NX>::zeros();
+        if self.feedforward {
+            let (c_ss, n_xd, n_ud) = wd.disturbance_feedforward(self.kmh);
+            dist_next = dist + self.alpha * (now[6] + c_ss * x7[5] - dist);
+            u += n_ud * dist_next;
+            shift = n_xd * dist_next;
+        }
+        for i in 0..NX {
+            u -= wd.k[(0, i)] * (x7[i] - n_x[i] * r - shift[i]);
+        }
+        let mut out = SVector::<f64, NF>::zeros();
+        out.fixed_rows_mut::<11>(0)
+            .copy_from(&(self.plant_a * xp + self.plant_b * u));
+        out[11] = xp[0];
+        out[12] = current_now;
+        out.fixed_rows_mut::<NO>(13).copy_from(&est);
+        out[20] = tau;
+        out[21] = z + DT * (x7[5] - r);
+        out[22] = dist_next;
+        out[23] = u;
+        out
+    }
+
+    fn spectral_radius(&self) -> f64 {
+        spectral_radius(&linearize::<NF>(|xi, r| self.joint(xi, r)).0).expect("eigenvalues")
+    }
+}
+
+#[test]
+fn road_torque_feedforward_keeps_the_observed_loop_stable() {
+    // The shipped loops: voltage actuation (configs/default.toml) on every
+    // preset, torque actuation (configs/can.toml, on the simulated drive)
+    // on `passenger` (the `paper` axle cannot hold the road in torque
+    // mode, see above), at the speeds the fixtures run, around
+    // straight-ahead on dry road. The margin the assertion needs is far
+    // above the Jacobian's error (about 1e-7 relative, see
+    // FeedforwardLoop::new): the radii with the loop stable are 0.98-0.997.
+    let cases: [(&str, Actuation); 4] = [
+        ("paper", Actuation::Voltage),
+        ("passenger", Actuation::Voltage),
+        ("passenger-feel", Actuation::Voltage),
+        ("passenger", Actuation::Torque),
+    ];
+    for (name, mode) in cases {
+        for kmh in [10.0, 20.0, 40.0, 60.0, 80.0, 100.0, 120.0] {
+            let off = FeedforwardLoop::new(name, mode, kmh, false);
+            let on = FeedforwardLoop::new(name, mode, kmh, true);
+            let mut raw = FeedforwardLoop::new(name, mode, kmh, true);
+            raw.alpha = 1.0;
+            let (rho_off, rho_on, rho_raw) = (
+                off.spectral_radius(),
+                on.spectral_radius(),
+                raw.spectral_radius(),
+            );
+            println!(
+                "{name} {mode:?} {kmh} km/h: joint spectral radius without the feed-forward \
+                 {rho_off:.6}, with it (30 ms filter) {rho_on:.6}, unfiltered {rho_raw:.6}"
+            );
+            if name == "paper" {
+                // A known difference, kept checked: the paper's Table 2
+                // axle on the observer's estimate is the bang-bang of
+                // docs/reproduction.md (Fig. 11, paper preset), with or
+                // without the feed-forward. If it becomes stable, that
+                // table and tests/scenarios/step_15.toml are out of date.
+                assert!(
+                    rho_off > 1.0,
+                    "paper {kmh} km/h: now stable ({rho_off}): news"
+                );
+                continue;
+            }
+            assert!(
+                rho_off < 1.0,
+                "{name} {mode:?} {kmh} km/h without: {rho_off}"
+            );
+            assert!(rho_on < 1.0, "{name} {mode:?} {kmh} km/h with: {rho_on}");
+            if name == "passenger" && mode == Actuation::Voltage && kmh >= 80.0 {
+                // docs/control.md: unfiltered, the passenger step at
+                // 80 km/h was unstable; the linear loop says why
+                assert!(rho_raw > 1.0, "{kmh} km/h unfiltered: {rho_raw}");
+            }
+        }
+    }
+}
