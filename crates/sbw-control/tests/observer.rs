@@ -1327,7 +1327,7 @@ impl FeedforwardLoop {
         // (unclamped: the linear regime), so the current moves across the
         // period and the observer's `Mean` rule fits it.
         let m = p.front_axle.motor;
-        let decay = (-m.resistance * DT / m.inductance).exp();
+        let decay = libm::exp(-m.resistance * DT / m.inductance);
         let gain = (1.0 - decay) / m.resistance;
         let step = |plant: &mut sbw_model::plant::RoadWheelPlant,
                     s: &SVector<f64, 11>,
