@@ -1520,11 +1520,15 @@ fn configuration_errors_name_file_key_value_and_range() {
         // the old key: encoder counts moved to [sim.steering_wheel]
         ("zeta = 0.9", "zeta = 0.9\nencoder_counts = 2000", &["encoder_counts", "driver"]),
     ];
-    let appended: [(&str, &[&str]); 12] = [
+    let appended: [(&str, &[&str]); 13] = [
         (
             // unfiltered, the feed-forward's loop was unstable
             "[control.wheel_sync]\nroad_torque_feedforward = true\nroad_torque_filter_s = 0.0",
             &["wheel_sync.road_torque_filter_s", "0", "[0.03, 1]"],
+        ),
+        (
+            "[control.wheel_sync]\nroad_torque_feedforward = true\nroad_torque_deadband_nm = -5.0",
+            &["wheel_sync.road_torque_deadband_nm", "-5", "[0, 200]"],
         ),
         (
             "[health]\nstale_after_ticks = 0",

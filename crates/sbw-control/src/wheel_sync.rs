@@ -121,6 +121,14 @@ pub struct WheelSyncTuning {
     /// and 20 ms a 15 deg step on `passenger-feel` oscillated or ended
     /// outside +/-0.5 % of its target (docs/control.md).
     pub road_torque_filter_s: f64,
+    /// Dead band on that torque before the filter, Nm at the road wheels:
+    /// the feed-forward holds only the part beyond +/- this (`d -
+    /// clamp(d, -b, b)`). 0 by default (none); allowed 0-200. Set it to the
+    /// rack's sliding friction at the kingpins (`passenger-feel`: 150 N
+    /// times the 0.12 m steering arm, 18 Nm): the observer's road torque
+    /// includes the friction, and feeding it forward made the on-centre
+    /// feel erratic (docs/control.md, "Road-torque feed-forward").
+    pub road_torque_deadband_nm: f64,
 }
 
 impl Default for WheelSyncTuning {
@@ -135,6 +143,7 @@ impl Default for WheelSyncTuning {
             mu_design: 1.0,
             road_torque_feedforward: false,
             road_torque_filter_s: 0.03,
+            road_torque_deadband_nm: 0.0,
         }
     }
 }
@@ -175,6 +184,12 @@ impl WheelSyncTuning {
             self.road_torque_filter_s,
             0.03,
             1.0,
+        )?;
+        E::range(
+            "wheel_sync.road_torque_deadband_nm",
+            self.road_torque_deadband_nm,
+            0.0,
+            200.0,
         )?;
         Ok(())
     }
@@ -219,6 +234,8 @@ pub struct WheelSyncDesign {
     pub road_torque_alpha: f64,
     /// [`WheelSyncTuning::road_torque_filter_s`], s.
     pub road_torque_filter_s: f64,
+    /// [`WheelSyncTuning::road_torque_deadband_nm`], Nm.
+    pub road_torque_deadband: f64,
     /// Reference filter coefficient `1 - exp(-dt / reference_time)` for one
     /// period.
     pub reference_alpha: f64,
@@ -477,6 +494,7 @@ pub fn design(
         road_torque_feedforward: tuning.road_torque_feedforward,
         road_torque_alpha: reference_alpha(tuning.road_torque_filter_s, dt),
         road_torque_filter_s: tuning.road_torque_filter_s,
+        road_torque_deadband: tuning.road_torque_deadband_nm,
         integral_band: tuning.integral_band_deg.to_radians(),
         reference_alpha: reference_alpha(tuning.reference_time, dt),
         reference_time: tuning.reference_time,
@@ -594,7 +612,19 @@ impl WheelSync {
         let mut u = n_u * target;
         if let (true, Some(tau)) = (d.road_torque_feedforward, road_torque) {
             let (c_ss, n_xd, n_ud) = d.disturbance_at(at);
-            let raw = tau + c_ss * x[5];
+            let d_all = tau + c_ss * x[5];
+            // the part beyond the dead band (the rack friction's level)
+            let b = d.road_torque_deadband;
+            // (comparisons, not `clamp`, which panics on a NaN bound)
+            let raw = if d_all > b {
+                d_all - b
+            } else if d_all < -b {
+                d_all + b
+            } else if d_all.is_finite() {
+                0.0
+            } else {
+                d_all
+            };
             // the filter over the time since the previous step (after
             // skipped deadlines, several periods; none for a zero dt)
             let a = if dt == d.dt {
@@ -894,5 +924,35 @@ mod tests {
         c.step_with_road_torque(&on, &x, 0.01, 80.0, lim, 0.0, Some(-200.0));
         c.step_with_road_torque(&on, &x, 0.01, 80.0, lim, f64::NAN, Some(-200.0));
         assert_eq!(c.dist, before);
+    }
+
+    #[test]
+    fn the_dead_band_holds_only_the_road_torque_beyond_it() {
+        let p = preset("passenger");
+        let tuning = |b: f64| WheelSyncTuning {
+            road_torque_feedforward: true,
+            road_torque_deadband_nm: b,
+            ..WheelSyncTuning::default()
+        };
+        let (plain, banded) = (
+            torque_design(&p, &tuning(0.0)),
+            torque_design(&p, &tuning(18.0)),
+        );
+        let lim = plain.command_limit();
+        let x = SVector::<f64, NX>::zeros();
+        // x = 0: d is the road torque itself (c_ss x[5] = 0)
+        for (tau, beyond) in [(10.0, 0.0), (-18.0, 0.0), (30.0, 12.0), (-50.0, -32.0)] {
+            let (mut a, mut b) = (WheelSync::default(), WheelSync::default());
+            let got = a.step_with_road_torque(&banded, &x, 0.0, 80.0, lim, 1e-3, Some(tau));
+            let want = b.step_with_road_torque(&plain, &x, 0.0, 80.0, lim, 1e-3, Some(beyond));
+            assert_eq!(got, want, "{tau} Nm");
+            assert_eq!(a.dist, b.dist, "{tau} Nm");
+        }
+        // a non-finite torque is refused as without the band
+        let mut a = WheelSync::default();
+        a.step_with_road_torque(&banded, &x, 0.0, 80.0, lim, 1e-3, Some(f64::NAN));
+        assert_eq!(a.dist, 0.0);
+        assert!(tuning(-1.0).validate().is_err() && tuning(201.0).validate().is_err());
+        assert!(tuning(200.0).validate().is_ok());
     }
 }
