@@ -1673,7 +1673,11 @@ fn the_coarsest_encoder_the_angle_jump_check_allows_runs_a_fast_turn_and_a_coars
 #[test]
 fn shipped_configs_check() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
-    for f in ["default.toml", "paper.toml", "wheel-sync-feedforward.toml"] {
+    for f in [
+        "default.toml",
+        "paper.toml",
+        "wheel-sync-no-feedforward.toml",
+    ] {
         DaemonConfig::load(&dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
     }
     // both axes on CAN, one bus each, within the budget

@@ -93,11 +93,12 @@ fn the_loop_allocates_nothing_on_any_path() {
     // 1b. the same clean run with the rack_force law and the hand-torque
     //     observer on passenger-feel (brush tyre, relaxation, jacking
     //     torque, LuGre friction on the wheel, the rack and the EPS column)
-    //     and wheel sync's road-torque feed-forward
+    //     and wheel sync without its road-torque feed-forward (on by
+    //     default, so run 1 has it)
     let mut feel = cfg.clone();
     feel.preset = "passenger-feel".to_string();
     feel.control.law = sbw_control::config::Law::RackForce;
-    feel.control.wheel_sync.road_torque_feedforward = true;
+    feel.control.wheel_sync.road_torque_feedforward = false;
     let (w, a) = injected(&feel, &sbw_hil::inject::Plan::default());
     let (mut e, _c) = engine_over(&feel, Some(run), w, a);
     e.start().unwrap();

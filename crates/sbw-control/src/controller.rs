@@ -262,7 +262,11 @@ impl Design {
             &params.front_axle,
             &params.vehicle,
             &params.tire,
-            &cfg.wheel_sync,
+            &wheel_sync::resolve_deadband(
+                &cfg.wheel_sync,
+                params.friction.rack.coulomb,
+                params.front_axle.steering_arm,
+            ),
             cfg.front_axle_actuation,
             dt,
         )

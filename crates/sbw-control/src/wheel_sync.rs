@@ -42,11 +42,17 @@
 //! the `passenger-feel` preset's brush tyre, whose aligning torque near
 //! the limit is below the design's linear one, the road wheels run about
 //! 0.6 deg past the target through a 120 km/h lane change (docs/control.md,
-//! "Integral separation and loads the model does not know"). An option,
-//! off by default ([`WheelSyncTuning::road_torque_feedforward`],
+//! "Integral separation and loads the model does not know") without the
+//! road-torque feed-forward. That feed-forward, on by default
+//! ([`WheelSyncTuning::road_torque_feedforward`],
 //! [`WheelSync::step_with_road_torque`]), holds against the road torque
-//! the tables do not explain, from the front-axle observer's estimate:
-//! `u += N_ud(V) d_f`, the feedback on `x - N_x(V) d* - N_xd(V) d_f`.
+//! the tables do not explain, from the front-axle observer's estimate,
+//! beyond a dead band at the rack friction's level:
+//! `u += N_ud(V) d_f`, the feedback on `x - N_x(V) d* - N_xd(V) d_f`. The
+//! loop with it, the observer and the drive's one-tick delay is checked
+//! stable around straight-ahead by its linearization
+//! (`crates/sbw-control/tests/observer.rs`,
+//! `road_torque_feedforward_keeps_the_observed_loop_stable`).
 //!
 //! with `u` the voltage or the torque, `dt` the time since the previous
 //! step (a multiple of the period after skipped deadlines), and `d*` the
@@ -113,7 +119,8 @@ pub struct WheelSyncTuning {
     pub mu_design: f64,
     /// Feed the road torque the tables do not explain forward (see
     /// [`WheelSync::step_with_road_torque`]; docs/control.md, "Road-torque
-    /// feed-forward"). Default `false`: an option, not the default.
+    /// feed-forward"). Default `true`; `false` is wheel sync on its
+    /// tables and integrator alone (configs/wheel-sync-no-feedforward.toml).
     pub road_torque_feedforward: bool,
     /// Time constant of the first-order filter on that torque, s: 0.03 by
     /// default; allowed 0.03-1. Unfiltered (the front-axle observer's
@@ -123,12 +130,15 @@ pub struct WheelSyncTuning {
     pub road_torque_filter_s: f64,
     /// Dead band on that torque before the filter, Nm at the road wheels:
     /// the feed-forward holds only the part beyond +/- this (`d -
-    /// clamp(d, -b, b)`). 0 by default (none); allowed 0-200. Set it to the
-    /// rack's sliding friction at the kingpins (`passenger-feel`: 150 N
-    /// times the 0.12 m steering arm, 18 Nm): the observer's road torque
-    /// includes the friction, and feeding it forward made the on-centre
-    /// feel erratic (docs/control.md, "Road-torque feed-forward").
-    pub road_torque_deadband_nm: f64,
+    /// clamp(d, -b, b)`); allowed 0-200. Not given (the default): the
+    /// preset's rack sliding friction at the kingpins
+    /// (`friction.rack.coulomb` times `front_axle.steering_arm`;
+    /// `passenger-feel`: 150 N times 0.12 m, 18 Nm; 0 without friction),
+    /// set by the controller's design ([`resolve_deadband`]). The
+    /// observer's road torque includes the friction, and feeding it
+    /// forward made the on-centre feel erratic (docs/control.md, "Friction
+    /// and the dead band").
+    pub road_torque_deadband_nm: Option<f64>,
 }
 
 impl Default for WheelSyncTuning {
@@ -141,9 +151,9 @@ impl Default for WheelSyncTuning {
             integral_band_deg: 0.1,
             max_current_fraction: 1.0,
             mu_design: 1.0,
-            road_torque_feedforward: false,
+            road_torque_feedforward: true,
             road_torque_filter_s: 0.03,
-            road_torque_deadband_nm: 0.0,
+            road_torque_deadband_nm: None,
         }
     }
 }
@@ -185,12 +195,9 @@ impl WheelSyncTuning {
             0.03,
             1.0,
         )?;
-        E::range(
-            "wheel_sync.road_torque_deadband_nm",
-            self.road_torque_deadband_nm,
-            0.0,
-            200.0,
-        )?;
+        if let Some(b) = self.road_torque_deadband_nm {
+            E::range("wheel_sync.road_torque_deadband_nm", b, 0.0, 200.0)?;
+        }
         Ok(())
     }
 }
@@ -494,7 +501,7 @@ pub fn design(
         road_torque_feedforward: tuning.road_torque_feedforward,
         road_torque_alpha: reference_alpha(tuning.road_torque_filter_s, dt),
         road_torque_filter_s: tuning.road_torque_filter_s,
-        road_torque_deadband: tuning.road_torque_deadband_nm,
+        road_torque_deadband: tuning.road_torque_deadband_nm.unwrap_or(0.0),
         integral_band: tuning.integral_band_deg.to_radians(),
         reference_alpha: reference_alpha(tuning.reference_time, dt),
         reference_time: tuning.reference_time,
@@ -502,6 +509,22 @@ pub fn design(
         motor_constant: k_m,
         dt,
     })
+}
+
+/// `tuning` with its road-torque dead band set: as given, or (not given)
+/// the rack's sliding friction at the kingpins, `coulomb` (N) times the
+/// steering arm (m): the level of the friction the observer's road-torque
+/// estimate carries.
+pub fn resolve_deadband(
+    tuning: &WheelSyncTuning,
+    rack_coulomb_n: f64,
+    steering_arm_m: f64,
+) -> WheelSyncTuning {
+    let mut t = *tuning;
+    if t.road_torque_deadband_nm.is_none() {
+        t.road_torque_deadband_nm = Some(rack_coulomb_n * steering_arm_m);
+    }
+    t
 }
 
 /// `1 - exp(-dt / time)`, 1 without a filter.
@@ -891,11 +914,15 @@ mod tests {
     #[test]
     fn without_the_option_the_road_torque_changes_nothing_and_reset_clears_its_filter() {
         let p = preset("passenger");
-        let off = torque_design(&p, &WheelSyncTuning::default());
-        let on_tuning = WheelSyncTuning {
-            road_torque_feedforward: true,
-            ..WheelSyncTuning::default()
-        };
+        let off = torque_design(
+            &p,
+            &WheelSyncTuning {
+                road_torque_feedforward: false,
+                ..WheelSyncTuning::default()
+            },
+        );
+        let on_tuning = WheelSyncTuning::default();
+        assert!(on_tuning.road_torque_feedforward, "on by default");
         let on = torque_design(&p, &on_tuning);
         let lim = off.command_limit();
         let (mut a, mut b, mut c) = (
@@ -931,7 +958,7 @@ mod tests {
         let p = preset("passenger");
         let tuning = |b: f64| WheelSyncTuning {
             road_torque_feedforward: true,
-            road_torque_deadband_nm: b,
+            road_torque_deadband_nm: Some(b),
             ..WheelSyncTuning::default()
         };
         let (plain, banded) = (
