@@ -1390,3 +1390,29 @@ fn a_rack_force_run_replays_bit_for_bit_from_its_tick_records() {
     }
     assert!(n > 5000 && returned, "{n} {returned}");
 }
+
+/// Wheel sync's road-torque dead band, not given, is the preset's rack
+/// sliding friction at the kingpins (coulomb, N, times the steering arm,
+/// m): 150 N x 0.12 m on passenger-feel, 0 on the frictionless passenger;
+/// a given value is kept; the feed-forward is on by default.
+#[test]
+fn the_road_torque_dead_band_defaults_to_the_presets_rack_friction() {
+    let cfg = ControlConfig::default();
+    assert!(cfg.wheel_sync.road_torque_feedforward);
+    for name in ["passenger-feel", "passenger"] {
+        let p = preset(name);
+        let want = p.friction.rack.coulomb * p.front_axle.steering_arm;
+        let d = sbw_control::Design::new(&p, &cfg, DT).unwrap();
+        assert_eq!(d.wheel_sync_design().road_torque_deadband, want, "{name}");
+    }
+    assert_eq!(
+        preset("passenger-feel").friction.rack.coulomb
+            * preset("passenger-feel").front_axle.steering_arm,
+        150.0 * 0.12
+    );
+    assert_eq!(preset("passenger").friction.rack.coulomb, 0.0);
+    let mut given = cfg.clone();
+    given.wheel_sync.road_torque_deadband_nm = Some(5.0);
+    let d = sbw_control::Design::new(&preset("passenger-feel"), &given, DT).unwrap();
+    assert_eq!(d.wheel_sync_design().road_torque_deadband, 5.0);
+}
