@@ -1411,7 +1411,7 @@ fn the_road_torque_dead_band_defaults_to_the_presets_rack_friction() {
         150.0 * 0.12
     );
     assert_eq!(preset("passenger").friction.rack.coulomb, 0.0);
-    let mut given = cfg.clone();
+    let mut given = cfg;
     given.wheel_sync.road_torque_deadband_nm = Some(5.0);
     let d = sbw_control::Design::new(&preset("passenger-feel"), &given, DT).unwrap();
     assert_eq!(d.wheel_sync_design().road_torque_deadband, 5.0);
