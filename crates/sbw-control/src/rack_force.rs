@@ -17,7 +17,7 @@
 //! tau_rack   = g(V) LP(-tau_d) / N               rack force at the wheel (N: steering ratio)
 //! tau_map    = T_s tanh(k_c(V) delta / T_s)      linear on centre, slope k_c(V), saturating at T_s
 //! tau_damp   = c(V) w
-//! tau_fric   = F_c tanh(w / w_s)                 smooth Coulomb
+//! tau_fric   = (1 - h_o (1 - f_o)) F_c tanh(w / w_s)   smooth Coulomb; h_o fades 0 <-> 1 with the hands
 //! tau_return = h r(V) tanh(delta / delta_r)      active return; h fades 0 <-> 1 with the hands
 //! tau_total  = tau_rack + tau_map + tau_damp + tau_fric + tau_return
 //! ```
@@ -28,7 +28,9 @@
 //! moves towards 1 while the hands are off (hand-torque observer,
 //! [`crate::hand_torque`]) and towards `return_hands_on` while on, by at
 //! most `dt / return_fade_s` per tick, so the return fades in and out
-//! without a step.
+//! without a step. `h_o` moves the same way between 0 (hands on) and 1
+//! (off): the friction feel fades to `f_o` (`friction_hands_off`, 0 by
+//! default) of its level while the hands are off.
 
 use crate::filter::{LowPass2Coeffs, LowPass2State};
 use sbw_model::ParamError;
@@ -102,6 +104,11 @@ pub struct RackForceParams {
     pub return_hands_on: f64,
     /// Time for the return's weight to go from 0 to 1, s.
     pub return_fade_s: f64,
+    /// The friction feel's weight while the hands are off (1: as hands
+    /// on; 0: none), reached with the return's fade. Default 0: the
+    /// friction is rendered for the driver's hands, and held a released
+    /// wheel off centre (docs/control.md, "Returnability").
+    pub friction_hands_off: f64,
 }
 
 impl Default for RackForceParams {
@@ -137,6 +144,11 @@ impl Default for RackForceParams {
     /// - `return_hands_on` 0: the driver is not pushed while holding.
     /// - `return_fade_s` 0.3: well above the envelope's slew time for 1.5
     ///   Nm, and short against a release's return.
+    /// - `friction_hands_off` 0: the friction feel is for the driver's
+    ///   hands; with them off it only holds the wheel off centre (the
+    ///   calibrated law's released wheel crept back for 1.1 s with it, 0.7 s
+    ///   without it: docs/control.md, "Returnability"). The wheel's own
+    ///   friction stays.
     fn default() -> Self {
         RackForceParams {
             filter_hz: 25.0,
@@ -150,6 +162,7 @@ impl Default for RackForceParams {
             return_angle_deg: 30.0,
             return_hands_on: 0.0,
             return_fade_s: 0.3,
+            friction_hands_off: 0.0,
         }
     }
 }
@@ -195,6 +208,12 @@ impl RackForceParams {
         )?;
         // 5 Nm of friction is a seized column
         ParamError::range("rack_force.friction_nm", self.friction_nm, 0.0, 5.0)?;
+        ParamError::range(
+            "rack_force.friction_hands_off",
+            self.friction_hands_off,
+            0.0,
+            1.0,
+        )?;
         // 1 mrad/s is below any encoder's rate resolution; 10 rad/s is no
         // longer friction but damping
         ParamError::range(
@@ -289,6 +308,9 @@ impl RackForceDesign {
 pub struct RackForceState {
     lp: LowPass2State,
     weight: f64,
+    /// 0 with the hands on, 1 off, faded as the return's weight.
+    #[cfg_attr(feature = "serde", serde(default))]
+    hands: f64,
 }
 
 impl RackForceState {
@@ -296,6 +318,7 @@ impl RackForceState {
     pub fn reset(&mut self) {
         self.lp.unprime();
         self.weight = 0.0;
+        self.hands = 0.0;
     }
 
     /// One tick: `road_torque` the observer's `tau_d` (Nm), `angle` and
@@ -318,10 +341,14 @@ impl RackForceState {
         let tau_rack = -lookup(&p.gain, v_kmh) * tau_d / d.ratio;
         let tau_map = p.map_torque(v_kmh, angle);
         let tau_damp = lookup(&p.damping_nm_s_per_rad, v_kmh) * rate;
-        let tau_friction = p.friction_nm * libm::tanh(rate / p.friction_rate_rad_s);
         let target = if hands_off { 1.0 } else { p.return_hands_on };
         let step = d.fade_step * f64::from(n.max(1));
         self.weight += (target - self.weight).clamp(-step, step);
+        let hands = if hands_off { 1.0 } else { 0.0 };
+        self.hands += (hands - self.hands).clamp(-step, step);
+        let friction_weight = 1.0 - self.hands * (1.0 - p.friction_hands_off);
+        let tau_friction =
+            friction_weight * p.friction_nm * libm::tanh(rate / p.friction_rate_rad_s);
         let delta_r = p.return_angle_deg.to_radians();
         let tau_return = self.weight * lookup(&p.return_nm, v_kmh) * libm::tanh(angle / delta_r);
         RackForceTerms {
@@ -357,6 +384,62 @@ mod tests {
         ] {
             assert_eq!(lookup(&t, v), want, "{v}");
         }
+    }
+
+    #[test]
+    fn the_friction_feel_fades_to_its_hands_off_weight_with_the_returns_fade() {
+        // a rate of 10 w_s: the smooth Coulomb term is F_c tanh(10)
+        let p = RackForceParams::default();
+        assert_eq!(p.friction_hands_off, 0.0);
+        for f_o in [0.0, 0.5, 1.0] {
+            let p = RackForceParams {
+                friction_hands_off: f_o,
+                ..p
+            };
+            let d = RackForceDesign::new(p, 15.0, 1e-3).unwrap();
+            let full = p.friction_nm * libm::tanh(10.0);
+            let rate = 10.0 * p.friction_rate_rad_s;
+            let mut s = RackForceState::default();
+            // hands on: the full term, bit for bit
+            for _ in 0..10 {
+                let t = s.step(&d, 0.0, 0.0, rate, 80.0, false, 1);
+                assert_eq!(t.tau_friction, full);
+            }
+            // hands off: after one tick it has moved by dt / fade_s of the
+            // way, after the fade it holds f_o of the level
+            let t = s.step(&d, 0.0, 0.0, rate, 80.0, true, 1);
+            let one = 1.0 - (1e-3 / p.return_fade_s) * (1.0 - f_o);
+            assert!((t.tau_friction - one * full).abs() <= 1e-15, "{f_o}");
+            let ticks = (p.return_fade_s / 1e-3) as usize + 1;
+            let mut t = t;
+            for _ in 0..ticks {
+                t = s.step(&d, 0.0, 0.0, rate, 80.0, true, 1);
+            }
+            assert!(
+                (t.tau_friction - f_o * full).abs() <= 1e-15,
+                "{f_o}: {}",
+                t.tau_friction
+            );
+            // and back with the hands on, then reset restarts it
+            for _ in 0..ticks {
+                t = s.step(&d, 0.0, 0.0, rate, 80.0, false, 1);
+            }
+            assert_eq!(t.tau_friction, full);
+            s.step(&d, 0.0, 0.0, rate, 80.0, true, 1);
+            s.reset();
+            assert_eq!(
+                s.step(&d, 0.0, 0.0, rate, 80.0, false, 1).tau_friction,
+                full
+            );
+        }
+        let bad = RackForceParams {
+            friction_hands_off: 1.5,
+            ..p
+        };
+        assert_eq!(
+            bad.validate().map_err(|e| e.field).err(),
+            Some("rack_force.friction_hands_off")
+        );
     }
 
     #[test]
