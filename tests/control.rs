@@ -1099,8 +1099,13 @@ fn the_rack_force_damping_and_friction_resist_the_rate_by_their_size() {
     // after 0.8 s). So tau_damp = c(V) w and tau_friction = F_c
     // tanh(w / w_s) to roundoff, both with the sign of w (reaction sense:
     // the motor pushes against the motion).
+    // No motor current: the hand-torque observer reads the hands off, so
+    // the friction keeps its hands-on level here (friction_hands_off = 1;
+    // its fade is rack_force.rs's
+    // the_friction_feel_fades_to_its_hands_off_weight_with_the_returns_fade).
     let p = preset("passenger");
-    let cfg = rack_cfg();
+    let mut cfg = rack_cfg();
+    cfg.rack_force.friction_hands_off = 1.0;
     let r = &cfg.rack_force;
     for (kmh, c_v) in [(0.0, 0.30), (40.0, 0.40), (60.0, 0.425), (120.0, 0.50)] {
         for w in [0.5, -2.0] {
@@ -1415,4 +1420,14 @@ fn the_road_torque_dead_band_defaults_to_the_presets_rack_friction() {
     given.wheel_sync.road_torque_deadband_nm = Some(5.0);
     let d = sbw_control::Design::new(&preset("passenger-feel"), &given, DT).unwrap();
     assert_eq!(d.wheel_sync_design().road_torque_deadband, 5.0);
+    // a resolved band beyond the allowed range is refused like a given one
+    let mut heavy = preset("passenger-feel");
+    heavy.friction.rack.coulomb = 2000.0;
+    heavy.friction.rack.stiction = 2500.0;
+    let e = sbw_control::Design::new(&heavy, &cfg, DT)
+        .unwrap_err()
+        .to_string();
+    for n in ["wheel_sync.road_torque_deadband_nm", "240", "[0, 200]"] {
+        assert!(e.contains(n), "`{n}` missing in: {e}");
+    }
 }

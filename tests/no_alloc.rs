@@ -93,21 +93,24 @@ fn the_loop_allocates_nothing_on_any_path() {
     // 1b. the same clean run with the rack_force law and the hand-torque
     //     observer on passenger-feel (brush tyre, relaxation, jacking
     //     torque, LuGre friction on the wheel, the rack and the EPS column)
-    //     and wheel sync without its road-torque feed-forward (on by
-    //     default, so run 1 has it)
-    let mut feel = cfg.clone();
-    feel.preset = "passenger-feel".to_string();
-    feel.control.law = sbw_control::config::Law::RackForce;
-    feel.control.wheel_sync.road_torque_feedforward = false;
-    let (w, a) = injected(&feel, &sbw_hil::inject::Plan::default());
-    let (mut e, _c) = engine_over(&feel, Some(run), w, a);
-    e.start().unwrap();
-    assert_eq!(
-        counted(&mut e, &mut SimClock::new(), &NoStop),
-        0,
-        "clean run, rack_force law and road-torque feed-forward on passenger-feel"
-    );
-    assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+    //     and wheel sync's road-torque feed-forward with its dead band at
+    //     the preset's rack friction (18 Nm; the default); then the same
+    //     without the feed-forward
+    for feedforward in [true, false] {
+        let mut feel = cfg.clone();
+        feel.preset = "passenger-feel".to_string();
+        feel.control.law = sbw_control::config::Law::RackForce;
+        feel.control.wheel_sync.road_torque_feedforward = feedforward;
+        let (w, a) = injected(&feel, &sbw_hil::inject::Plan::default());
+        let (mut e, _c) = engine_over(&feel, Some(run), w, a);
+        e.start().unwrap();
+        assert_eq!(
+            counted(&mut e, &mut SimClock::new(), &NoStop),
+            0,
+            "clean run, rack_force law on passenger-feel, road-torque feed-forward {feedforward}"
+        );
+        assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
+    }
 
     // 2. compute over budget every tick (0.5 ms per clock read: latency
     //    plus compute 1 ms > 0.9 ms): overrun escalation, fault, ramp; and

@@ -140,6 +140,14 @@ fn a_sim_clock_daemon_log_replays_bit_exactly_and_a_changed_gain_is_found() {
         out.contains(&format!("DIFFERS at tick {}: {signal}", diff["tick"])),
         "{out}"
     );
+    // an optional number the log holds as not given (the road-torque dead
+    // band, resolved from the preset at design) can be set too
+    let (o, v) = replay(
+        &log,
+        &["--set", "control.wheel_sync.road_torque_deadband_nm=5"],
+    );
+    assert!(matches!(o.status.code(), Some(0) | Some(8)), "{v}");
+    assert!(v["compared"].as_u64().unwrap() > 0, "{v}");
     // a key that is not a control value is refused
     let (o, _) = (
         run(sbw()

@@ -258,15 +258,20 @@ impl Design {
             cfg.torque_loop.integral_time,
         )
         .map_err(lqr_err("torque_loop.fixed"))?;
+        // the road-torque dead band, not given, from the preset's friction:
+        // checked as a given value would be (a preset whose friction is
+        // beyond its range must set it)
+        let sync_tuning = wheel_sync::resolve_deadband(
+            &cfg.wheel_sync,
+            params.friction.rack.coulomb,
+            params.front_axle.steering_arm,
+        );
+        sync_tuning.validate()?;
         let sync = wheel_sync::design(
             &params.front_axle,
             &params.vehicle,
             &params.tire,
-            &wheel_sync::resolve_deadband(
-                &cfg.wheel_sync,
-                params.friction.rack.coulomb,
-                params.front_axle.steering_arm,
-            ),
+            &sync_tuning,
             cfg.front_axle_actuation,
             dt,
         )

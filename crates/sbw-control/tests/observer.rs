@@ -1384,11 +1384,10 @@ impl FeedforwardLoop {
         let (angle1, current1) = (xi[11], xi[12]);
         let xh = xi.fixed_rows::<NO>(13).into_owned();
         let (last_torque, z, dist, tau1) = (xi[20], xi[21], xi[22], xi[23]);
-        // what the drive measures this tick (delivered at the next)
-        let current_now = match self.wd.mode {
-            Actuation::Voltage => xp[2],
-            Actuation::Torque => xp[2],
-        };
+        // what the drive measures this tick (delivered at the next): in
+        // both modes the winding's current (in torque mode the simulated
+        // drive's current loop holds it)
+        let current_now = xp[2];
         // the observer on the delivered sample
         let tau = k * current1;
         let u_obs = od.end_weight * tau + (1.0 - od.end_weight) * last_torque;
@@ -1487,4 +1486,72 @@ fn road_torque_feedforward_keeps_the_observed_loop_stable() {
             }
         }
     }
+}
+
+/// The harness's wheel-sync step (`FeedforwardLoop::joint`, written from
+/// the docs) against the code's `WheelSync::step_with_road_torque`, from a
+/// fresh state (integrator and filter at 0, as the harness's state vector
+/// sets them here) over states, targets and road torques: the same command
+/// and the same filtered torque, so the stability check's loop is the
+/// shipped law's (the observer's part is checked by the estimate tests
+/// above).
+#[test]
+fn the_stability_harness_computes_the_shipped_wheel_sync_command() {
+    let mut rng = Rng(11);
+    let mut inside = 0;
+    for (name, mode) in [
+        ("passenger", Actuation::Voltage),
+        ("passenger", Actuation::Torque),
+    ] {
+        let l = FeedforwardLoop::new(name, mode, 80.0, true);
+        for _ in 0..200 {
+            let mut xi = SVector::<f64, NF>::zeros();
+            for i in 0..NF {
+                xi[i] = 1e-3 * rng.normal();
+            }
+            xi[21] = 0.0; // z
+            xi[22] = 0.0; // filtered road torque
+            let r = 1e-3 * rng.normal();
+            let out = l.joint(&xi, r);
+            // the estimate the harness forms, as the controller passes it
+            let (od, k) = (&l.od, l.motor_constant);
+            let tau = k * xi[12];
+            let xh = xi.fixed_rows::<NO>(13).into_owned();
+            let u_obs = od.end_weight * tau + (1.0 - od.end_weight) * xi[20];
+            let pred = od.ad * xh + od.bd * u_obs;
+            let est = pred + od.m * (xi[11] - (od.c * pred)[0]);
+            let hold = if mode == Actuation::Voltage {
+                tau
+            } else {
+                xi[23]
+            };
+            let now = od.ad * est + od.bd * hold;
+            let x7 =
+                SVector::<f64, NX>::from([now[0], now[1], xi[12], now[2], now[3], now[4], now[5]]);
+            let mut ws = WheelSync::default();
+            let (u, sat) =
+                ws.step_with_road_torque(&l.wd, &x7, r, l.kmh, f64::INFINITY, DT, Some(now[6]));
+            assert!(!sat);
+            // the same terms summed in another order: rounding only, about
+            // 2 N eps (N = 16 terms) times the largest term; the bound
+            // allows terms up to about 1e2 times the command
+            assert!(
+                (u - out[23]).abs() <= 1e-12 * (1.0 + u.abs()),
+                "{name} {mode:?}: code {u}, harness {}",
+                out[23]
+            );
+            // the integrator: the harness is the linear regime, inside the
+            // integral band (outside it the code holds z: separation)
+            if (x7[5] - r).abs() <= l.wd.integral_band {
+                inside += 1;
+                assert!(
+                    (ws.integral() - out[21]).abs() <= 1e-18,
+                    "{name} {mode:?}: z"
+                );
+            } else {
+                assert_eq!(ws.integral(), 0.0);
+            }
+        }
+    }
+    assert!(inside >= 100, "{inside} of 400 inside the band");
 }

@@ -115,7 +115,9 @@ fn apply_overrides(d: &mut DesignMessage, sets: &[(String, f64)]) -> Result<(), 
                 ))
             })?;
         }
-        if !at.is_number() {
+        // a number, or an optional number not given (null: the design's
+        // default, such as wheel_sync.road_torque_deadband_nm)
+        if !(at.is_number() || at.is_null()) {
             return Err(ReplayError::Override(format!(
                 "--set {key}: not a number ({at})"
             )));
