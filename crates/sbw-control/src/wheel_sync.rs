@@ -49,10 +49,12 @@
 //! the tables do not explain, from the front-axle observer's estimate,
 //! beyond a dead band at the rack friction's level:
 //! `u += N_ud(V) d_f`, the feedback on `x - N_x(V) d* - N_xd(V) d_f`. The
-//! loop with it, the observer and the drive's one-tick delay is checked
-//! stable around straight-ahead by its linearization
+//! loop with it, the observer and the drive's one-tick delay, and the loop
+//! without it (inside the dead band), are each stable around
+//! straight-ahead in their linearization
 //! (`crates/sbw-control/tests/observer.rs`,
-//! `road_torque_feedforward_keeps_the_observed_loop_stable`).
+//! `road_torque_feedforward_keeps_the_observed_loop_stable`); the switched
+//! loop between them, saturation and the friction are covered by runs only.
 //!
 //! with `u` the voltage or the torque, `dt` the time since the previous
 //! step (a multiple of the period after skipped deadlines), and `d*` the
@@ -912,7 +914,7 @@ mod tests {
     }
 
     #[test]
-    fn without_the_option_the_road_torque_changes_nothing_and_reset_clears_its_filter() {
+    fn without_the_feed_forward_the_road_torque_changes_nothing_and_reset_clears_its_filter() {
         let p = preset("passenger");
         let off = torque_design(
             &p,
@@ -938,7 +940,7 @@ mod tests {
             assert_eq!(plain, given, "step {k}");
             c.step_with_road_torque(&on, &x, 0.01, 80.0, lim, 1e-3, Some(-200.0));
         }
-        assert_ne!(c.dist, 0.0, "the option filtered the torque");
+        assert_ne!(c.dist, 0.0, "the feed-forward filtered the torque");
         c.reset();
         let mut fresh = WheelSync::default();
         let x = SVector::<f64, NX>::zeros();
