@@ -189,6 +189,14 @@ pub(crate) fn run(a: &GainsArgs) -> Result<()> {
     );
     lqr(&mut out, &rep.fixed);
     let _ = writeln!(out, "\n== wheel synchronization (front axle)");
+    let rt = &rep.wheel_sync_road_torque;
+    let _ = writeln!(
+        out,
+        "    road-torque feed-forward: {}, filter {} s, dead band {} Nm",
+        if rt.feedforward { "on" } else { "off" },
+        rt.filter_s,
+        rt.deadband_nm
+    );
     lqr(&mut out, &rep.wheel_sync);
     crate::emit(&out)
 }

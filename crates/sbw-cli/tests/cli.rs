@@ -575,6 +575,23 @@ fn model_and_gains_json_have_the_documented_keys() {
             assert!(!b[k].is_null(), "band {k}");
         }
     }
+    // wheel sync's road-torque feed-forward as designed: on by default,
+    // its dead band resolved from the preset's rack friction (passenger:
+    // none; passenger-feel: 150 N x 0.12 m)
+    let rt = &v["wheel_sync_road_torque"];
+    assert_eq!(rt["feedforward"], true, "{rt}");
+    assert_eq!(rt["filter_s"], 0.03, "{rt}");
+    assert_eq!(rt["deadband_nm"], 0.0, "{rt}");
+    let out = sbw()
+        .args(["gains", "--json", "--preset", "passenger-feel"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        v["wheel_sync_road_torque"]["deadband_nm"].as_f64(),
+        Some(150.0 * 0.12)
+    );
 }
 
 /// `sbw gains --calibrate-k-feel`: bands 1 and 2 at a ratio within the

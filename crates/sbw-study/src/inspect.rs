@@ -372,6 +372,21 @@ pub struct GainsReport {
     pub fixed: LqrReport,
     /// The wheel-synchronization design.
     pub wheel_sync: LqrReport,
+    /// Wheel sync's road-torque feed-forward: on, its filter's time
+    /// constant (s) and its dead band as designed (Nm; resolved from the
+    /// preset's rack friction when the configuration does not give it).
+    pub wheel_sync_road_torque: RoadTorqueReport,
+}
+
+/// Wheel sync's road-torque feed-forward as designed.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RoadTorqueReport {
+    /// On.
+    pub feedforward: bool,
+    /// Filter time constant, s.
+    pub filter_s: f64,
+    /// Dead band, Nm at the road wheels.
+    pub deadband_nm: f64,
 }
 
 fn lqr_report<const N: usize>(
@@ -467,6 +482,11 @@ pub fn gains_report(
         period_ms: dt * 1e3,
         bands,
         fixed: torque_loop_report(c.fixed_torque_loop_design())?,
+        wheel_sync_road_torque: RoadTorqueReport {
+            feedforward: ws.road_torque_feedforward,
+            filter_s: ws.road_torque_filter_s,
+            deadband_nm: ws.road_torque_deadband,
+        },
         wheel_sync: lqr_report(
             &[
                 PLANT_STATES[0],
