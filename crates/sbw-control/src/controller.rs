@@ -570,6 +570,9 @@ impl Controller {
             s.observer.reset();
             s.hand.reset();
             s.rack.reset();
+            // the re-primed observer's road torque: the feed-forward's
+            // filter starts at it, not from the value before the gap
+            s.sync.restart_road_torque();
         }
         // sub-steps that bridge a gap (none on a first step or a restart)
         let sub = if !s.stepped || restarted { 1 } else { n };

@@ -568,9 +568,22 @@ pub struct WheelSync {
     /// the feed-forward off).
     #[cfg_attr(feature = "serde", serde(default))]
     dist: f64,
+    /// The next step starts the road-torque filter at its input instead of
+    /// filtering towards it ([`WheelSync::restart_road_torque`]).
+    #[cfg_attr(feature = "serde", serde(default))]
+    reprime: bool,
 }
 
 impl WheelSync {
+    /// After the observer restarts (a gap in the samples longer than the
+    /// controller bridges): the filtered road torque from before the gap is
+    /// stale, so the next step starts the filter at the road torque it is
+    /// given, as a freshly primed filter does. The integrator and the
+    /// reference are kept.
+    pub fn restart_road_torque(&mut self) {
+        self.reprime = true;
+    }
+
     /// One tick: the front-axle command for road-wheel target `raw_target`
     /// (rad) at speed `v_kmh`, given the front-axle state `x` (measured or
     /// estimated; index 2, the current, is unused in torque mode) and the
@@ -658,7 +671,12 @@ impl WheelSync {
                 reference_alpha(d.road_torque_filter_s, dt)
             };
             if raw.is_finite() {
-                self.dist += a * (raw - self.dist);
+                if self.reprime {
+                    self.dist = raw;
+                    self.reprime = false;
+                } else {
+                    self.dist += a * (raw - self.dist);
+                }
             }
             xt -= n_xd * self.dist;
             u += n_ud * self.dist;
@@ -690,6 +708,7 @@ impl WheelSync {
         self.z = 0.0;
         self.primed = false;
         self.dist = 0.0;
+        self.reprime = false;
     }
 
     /// The filtered road-wheel target, rad.
@@ -953,6 +972,31 @@ mod tests {
         c.step_with_road_torque(&on, &x, 0.01, 80.0, lim, 0.0, Some(-200.0));
         c.step_with_road_torque(&on, &x, 0.01, 80.0, lim, f64::NAN, Some(-200.0));
         assert_eq!(c.dist, before);
+    }
+
+    #[test]
+    fn a_restart_starts_the_road_torque_filter_at_its_input() {
+        let p = preset("passenger");
+        let d = torque_design(&p, &WheelSyncTuning::default());
+        assert!(d.road_torque_feedforward && d.road_torque_alpha < 1.0);
+        let lim = d.command_limit();
+        let x = SVector::<f64, NX>::zeros();
+        let mut a = WheelSync::default();
+        for _ in 0..5 {
+            a.step_with_road_torque(&d, &x, 0.0, 80.0, lim, 1e-3, Some(-100.0));
+        }
+        let (z, before) = (a.integral(), a.dist);
+        assert!(before < 0.0 && before > -100.0, "filtering: {before}");
+        a.restart_road_torque();
+        // a non-finite torque does not use up the restart
+        a.step_with_road_torque(&d, &x, 0.0, 80.0, lim, 1e-3, Some(f64::NAN));
+        assert_eq!(a.dist, before);
+        a.step_with_road_torque(&d, &x, 0.0, 80.0, lim, 1e-3, Some(40.0));
+        assert_eq!(a.dist, 40.0, "started at its input");
+        assert_eq!(a.integral(), z, "the integrator kept (zero error here)");
+        // and filters again from there
+        a.step_with_road_torque(&d, &x, 0.0, 80.0, lim, 1e-3, Some(0.0));
+        assert_eq!(a.dist, 40.0 - d.road_torque_alpha * 40.0);
     }
 
     #[test]
