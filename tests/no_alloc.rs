@@ -43,6 +43,22 @@ fn counted<W: Drive, A: Drive>(
     allocations(|| run_loop(e, clock, stop, &stats, &mut |_| {})).1
 }
 
+/// A run of `cfg` over the drives `w`, `a` for `run` s from its start:
+/// no allocation, and it ends for `want` (`what` names the case).
+fn allocation_free_until<W: Drive, A: Drive>(
+    cfg: &DaemonConfig,
+    run: f64,
+    (w, a): (W, A),
+    what: &str,
+    want: Reason,
+) -> Engine<W, A> {
+    let (mut e, _c) = engine_over(cfg, Some(run), w, a);
+    e.start().unwrap();
+    assert_eq!(counted(&mut e, &mut SimClock::new(), &NoStop), 0, "{what}");
+    assert_eq!(e.exit_reason(), Some(want), "{what}");
+    e
+}
+
 /// The records of ticks `at..` still in the (full) queue, after counting.
 fn record_at(c: &mut Consumers, tick: u64) -> sbw_hil::engine::TickRecord {
     loop {
@@ -101,15 +117,15 @@ fn the_loop_allocates_nothing_on_any_path() {
         feel.preset = "passenger-feel".to_string();
         feel.control.law = sbw_control::config::Law::RackForce;
         feel.control.wheel_sync.road_torque_feedforward = feedforward;
-        let (w, a) = injected(&feel, &sbw_hil::inject::Plan::default());
-        let (mut e, _c) = engine_over(&feel, Some(run), w, a);
-        e.start().unwrap();
-        assert_eq!(
-            counted(&mut e, &mut SimClock::new(), &NoStop),
-            0,
-            "clean run, rack_force law on passenger-feel, road-torque feed-forward {feedforward}"
+        allocation_free_until(
+            &feel,
+            run,
+            injected(&feel, &sbw_hil::inject::Plan::default()),
+            &format!(
+                "clean run, rack_force law on passenger-feel, road-torque feed-forward {feedforward}"
+            ),
+            Reason::DurationElapsed,
         );
-        assert_eq!(e.exit_reason(), Some(Reason::DurationElapsed));
     }
 
     // 2. compute over budget every tick (0.5 ms per clock read: latency
@@ -217,15 +233,8 @@ fn the_loop_allocates_nothing_on_any_path() {
         ),
     ];
     for (fault, want) in cases {
-        let (w, a) = injected(&cfg, &plan(&format!("[[inject]]\n{fault}\nat_s = 2.0")));
-        let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
-        e.start().unwrap();
-        assert_eq!(
-            counted(&mut e, &mut SimClock::new(), &NoStop),
-            0,
-            "{want:?}"
-        );
-        assert_eq!(e.exit_reason(), Some(want));
+        let drives = injected(&cfg, &plan(&format!("[[inject]]\n{fault}\nat_s = 2.0")));
+        let e = allocation_free_until(&cfg, run, drives, &format!("{want:?}"), want);
         assert_eq!(e.state(), State::Stopped);
     }
 
@@ -245,29 +254,25 @@ fn the_loop_allocates_nothing_on_any_path() {
         let glitch = plan(&format!(
             "[[inject]]\n{glitch}\ntarget = 'steering_wheel'\nat_s = 3.0\nfor_s = 0.001"
         ));
-        let (w, a) = injected(&cfg, &glitch);
-        let (mut e, _c) = engine_over(&cfg, Some(run), w, a);
-        e.start().unwrap();
-        assert_eq!(
-            counted(&mut e, &mut SimClock::new(), &NoStop),
-            0,
-            "{want:?}"
+        allocation_free_until(
+            &cfg,
+            run,
+            injected(&cfg, &glitch),
+            &format!("{want:?}"),
+            want,
         );
-        assert_eq!(e.exit_reason(), Some(want));
     }
 
     // 7. the handshake never completes: enable timeout
     let mut slow = cfg.clone();
     slow.sim.front_axle.enable_ticks = 1001;
-    let (w, a) = drives(&slow);
-    let (mut e, _c) = engine_over(&slow, Some(run), w, a);
-    e.start().unwrap();
-    assert_eq!(
-        counted(&mut e, &mut SimClock::new(), &NoStop),
-        0,
-        "enable timeout"
+    allocation_free_until(
+        &slow,
+        run,
+        drives(&slow),
+        "enable timeout",
+        Reason::EnableTimeout,
     );
-    assert_eq!(e.exit_reason(), Some(Reason::EnableTimeout));
 
     // 8. one stop request (clean stop with ramp); then one followed by a
     //    second three ticks later (immediate stop)

@@ -145,10 +145,10 @@ impl Default for RackForceParams {
     /// - `return_fade_s` 0.3: well above the envelope's slew time for 1.5
     ///   Nm, and short against a release's return.
     /// - `friction_hands_off` 0: the friction feel is for the driver's
-    ///   hands; with them off it only holds the wheel off centre (the
-    ///   calibrated law's released wheel crept back for 1.1 s with it, 0.7 s
-    ///   without it: docs/control.md, "Returnability"). The wheel's own
-    ///   friction stays.
+    ///   hands; with them off it only holds the wheel off centre (on
+    ///   `passenger-feel` the calibrated law's released wheel settled in
+    ///   1.096 s with it held, 0.866 s with it faded: docs/control.md,
+    ///   "Returnability"). The wheel's own friction stays.
     fn default() -> Self {
         RackForceParams {
             filter_hz: 25.0,

@@ -360,6 +360,19 @@ impl WheelSyncDesign {
         self.limit
     }
 
+    /// A first-order filter's coefficient over `dt`: `per_period` (the
+    /// designed `1 - exp(-period / time)`) for one period, computed for any
+    /// other elapsed time (after skipped deadlines; with a filter, 0 for a
+    /// zero `dt`).
+    #[inline]
+    fn alpha_over(&self, per_period: f64, time: f64, dt: f64) -> f64 {
+        if dt == self.dt {
+            per_period
+        } else {
+            reference_alpha(time, dt)
+        }
+    }
+
     /// Interpolated `(c_ss, N_xd, N_ud)` at `v_kmh`: the steady aligning
     /// stiffness the tables assume and the equilibrium shift per Nm of road
     /// torque they do not explain.
@@ -637,11 +650,7 @@ impl WheelSync {
             self.reference = raw_target;
             self.primed = true;
         }
-        let alpha = if dt == d.dt {
-            d.reference_alpha
-        } else {
-            reference_alpha(d.reference_time, dt)
-        };
+        let alpha = d.alpha_over(d.reference_alpha, d.reference_time, dt);
         self.reference += alpha * (raw_target - self.reference);
         let target = self.reference;
         let at = speed_point(v_kmh);
@@ -651,26 +660,21 @@ impl WheelSync {
         if let (true, Some(tau)) = (d.road_torque_feedforward, road_torque) {
             let (c_ss, n_xd, n_ud) = d.disturbance_at(at);
             let d_all = tau + c_ss * x[5];
-            // the part beyond the dead band (the rack friction's level)
-            let b = d.road_torque_deadband;
-            // (comparisons, not `clamp`, which panics on a NaN bound)
-            let raw = if d_all > b {
-                d_all - b
-            } else if d_all < -b {
-                d_all + b
-            } else if d_all.is_finite() {
-                0.0
-            } else {
-                d_all
-            };
-            // the filter over the time since the previous step (after
-            // skipped deadlines, several periods; none for a zero dt)
-            let a = if dt == d.dt {
-                d.road_torque_alpha
-            } else {
-                reference_alpha(d.road_torque_filter_s, dt)
-            };
-            if raw.is_finite() {
+            // a non-finite estimate holds the filter
+            if d_all.is_finite() {
+                // the part beyond the dead band (the rack friction's level;
+                // comparisons, not `clamp`, which panics on a NaN bound)
+                let b = d.road_torque_deadband;
+                let raw = if d_all > b {
+                    d_all - b
+                } else if d_all < -b {
+                    d_all + b
+                } else {
+                    0.0
+                };
+                // the filter over the time since the previous step (after
+                // skipped deadlines, several periods; none for a zero dt)
+                let a = d.alpha_over(d.road_torque_alpha, d.road_torque_filter_s, dt);
                 if self.reprime {
                     self.dist = raw;
                     self.reprime = false;

@@ -1378,17 +1378,15 @@ impl FeedforwardLoop {
         }
     }
 
-    fn joint(&self, xi: &SVector<f64, NF>, r: f64) -> SVector<f64, NF> {
-        let (od, wd, k) = (&self.od, &self.wd, self.motor_constant);
-        let xp = xi.fixed_rows::<11>(0).into_owned();
+    /// The observer's step on the sample the joint state `xi` holds: the
+    /// filter's new state (at the sample's time), the estimate at the
+    /// tick's time (the road torque at index 6), and the front-axle state
+    /// wheel sync is given (the delivered current at index 2).
+    fn observe(&self, xi: &SVector<f64, NF>) -> (SVector<f64, NO>, SVector<f64, NO>, [f64; NX]) {
+        let (od, k) = (&self.od, self.motor_constant);
         let (angle1, current1) = (xi[11], xi[12]);
         let xh = xi.fixed_rows::<NO>(13).into_owned();
-        let (last_torque, z, dist, tau1) = (xi[20], xi[21], xi[22], xi[23]);
-        // what the drive measures this tick (delivered at the next): in
-        // both modes the winding's current (in torque mode the simulated
-        // drive's current loop holds it)
-        let current_now = xp[2];
-        // the observer on the delivered sample
+        let (last_torque, tau1) = (xi[20], xi[23]);
         let tau = k * current1;
         let u_obs = od.end_weight * tau + (1.0 - od.end_weight) * last_torque;
         let pred = od.ad * xh + od.bd * u_obs;
@@ -1400,6 +1398,20 @@ impl FeedforwardLoop {
         };
         let now = od.ad * est + od.bd * hold;
         let x7 = [now[0], now[1], current1, now[2], now[3], now[4], now[5]];
+        (est, now, x7)
+    }
+
+    fn joint(&self, xi: &SVector<f64, NF>, r: f64) -> SVector<f64, NF> {
+        let wd = &self.wd;
+        let xp = xi.fixed_rows::<11>(0).into_owned();
+        let (z, dist) = (xi[21], xi[22]);
+        // what the drive measures this tick (delivered at the next): in
+        // both modes the winding's current (in torque mode the simulated
+        // drive's current loop holds it)
+        let current_now = xp[2];
+        // the observer on the delivered sample
+        let tau = self.motor_constant * xi[12];
+        let (est, now, x7) = self.observe(xi);
         // wheel sync
         let (n_x, n_u) = wd.feedforward(self.kmh);
         let mut dist_next = 0.0;
@@ -1514,20 +1526,8 @@ fn the_stability_harness_computes_the_shipped_wheel_sync_command() {
             let r = 1e-3 * rng.normal();
             let out = l.joint(&xi, r);
             // the estimate the harness forms, as the controller passes it
-            let (od, k) = (&l.od, l.motor_constant);
-            let tau = k * xi[12];
-            let xh = xi.fixed_rows::<NO>(13).into_owned();
-            let u_obs = od.end_weight * tau + (1.0 - od.end_weight) * xi[20];
-            let pred = od.ad * xh + od.bd * u_obs;
-            let est = pred + od.m * (xi[11] - (od.c * pred)[0]);
-            let hold = if mode == Actuation::Voltage {
-                tau
-            } else {
-                xi[23]
-            };
-            let now = od.ad * est + od.bd * hold;
-            let x7 =
-                SVector::<f64, NX>::from([now[0], now[1], xi[12], now[2], now[3], now[4], now[5]]);
+            let (_, now, x7) = l.observe(&xi);
+            let x7 = SVector::<f64, NX>::from(x7);
             let mut ws = WheelSync::default();
             let (u, sat) =
                 ws.step_with_road_torque(&l.wd, &x7, r, l.kmh, f64::INFINITY, DT, Some(now[6]));
