@@ -876,7 +876,9 @@ pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 /// deadlines to publish what the loop queued). `on_event` is called from
 /// the consumer thread for every transition (it may print);
 /// `on_stats = Some((every_s, f))` calls `f` with the live timing figures
-/// every `every_s` seconds, read lock-free from the loop's histograms;
+/// every `every_s` seconds, read lock-free from the loop's histograms, and
+/// only while the loop runs (never in the consumer thread's last pass,
+/// after the loop ended: tests/stats_callback.rs);
 /// `on_telemetry` is called once, before the loop starts, with the
 /// telemetry's state (a publisher that could not open is reported there
 /// and the run goes on without telemetry). With `[log] enabled` the
@@ -1051,7 +1053,9 @@ pub fn run(
             };
             loop {
                 let finished = done.load(Ordering::SeqCst);
-                if let (Some(t), Some((every, f))) = (next_report, &on_stats) {
+                // live figures only: once the loop has ended (its thread,
+                // the publisher's and the tuning thread's going) no call
+                if let (Some(t), Some((every, f)), false) = (next_report, &on_stats, finished) {
                     if watch.elapsed_s() >= t {
                         f(&stats.summary());
                         next_report = Some(t + every);
