@@ -877,8 +877,10 @@ pub type StatsCallback = Box<dyn Fn(&StatsSummary) + Send>;
 /// the consumer thread for every transition (it may print);
 /// `on_stats = Some((every_s, f))` calls `f` with the live timing figures
 /// every `every_s` seconds, read lock-free from the loop's histograms, and
-/// only while the loop runs (never in the consumer thread's last pass,
-/// after the loop ended: tests/stats_callback.rs);
+/// only while the loop runs: never once it has ended, nor while it ends
+/// (the loop thread, after its last tick, waits for a call in progress
+/// before it releases its set-up and lets the other threads go;
+/// tests/stats_callback.rs);
 /// `on_telemetry` is called once, before the loop starts, with the
 /// telemetry's state (a publisher that could not open is reported there
 /// and the run goes on without telemetry). With `[log] enabled` the
@@ -923,6 +925,12 @@ pub fn run(
     let designs_unlogged = std::sync::Arc::new(core::sync::atomic::AtomicU64::new(0));
     let design_tx = log.is_some().then(|| (design_tx, designs_unlogged.clone()));
     let done = std::sync::Arc::new(core::sync::atomic::AtomicBool::new(false));
+    // held by the consumer thread while it takes a statistics sample, and
+    // by the loop thread, after its last tick, while it ends the run (its
+    // real-time set-up released, `done` set): a sample sees the run whole
+    // or not at all, never its threads and descriptors going
+    let sampling = std::sync::Arc::new(std::sync::Mutex::new(()));
+    let sampling_rt = sampling.clone();
     let stats = std::sync::Arc::new(LoopStats::default());
     let mut telemetry_report = TelemetryReport {
         enabled: cfg.telemetry.enabled,
@@ -1057,7 +1065,11 @@ pub fn run(
                 // the publisher's and the tuning thread's going) no call
                 if let (Some(t), Some((every, f)), false) = (next_report, &on_stats, finished) {
                     if watch.elapsed_s() >= t {
-                        f(&stats.summary());
+                        // (a poisoned lock: a sample panicked; go on)
+                        let _live = sampling.lock().unwrap_or_else(|e| e.into_inner());
+                        if !done.load(Ordering::SeqCst) {
+                            f(&stats.summary());
+                        }
                         next_report = Some(t + every);
                     }
                 }
@@ -1130,6 +1142,10 @@ pub fn run(
             }
             let mut clock = InjectClock::new(crate::clock::RealClock, &plan);
             run_loop(&mut engine, &mut clock, &Signals, &stats, &mut |_| {});
+            // after the last tick (no tick waits on this lock): a
+            // statistics sample in progress ends first, none starts
+            // until `done` is set
+            let _ending = sampling_rt.lock().unwrap_or_else(|e| e.into_inner());
             drop(status); // releases /dev/cpu_dma_latency
             done_rt.store(true, Ordering::SeqCst);
             Ok((engine, stats, realtime, problems, memory_locked))

@@ -4,7 +4,11 @@
 //! loop set `done`) would see them gone or going, and `sbw bench soak`,
 //! which compares its first and last samples, would count their exit as
 //! a change of the run's threads and descriptors (as a loaded CI machine
-//! once did: 41 -> 25 descriptors, 5 -> 4 threads).
+//! once did: 41 -> 25 descriptors, 5 -> 4 threads). The loop thread, after
+//! its last tick, takes the lock the consumer thread holds while it
+//! samples, so a sample cannot overlap the run's end either; this test
+//! sees the last-pass case (it failed on the last call without the fix)
+//! and cannot force the overlap, a window of one sample's duration.
 //!
 //! The callback is asked for at every pass of the consumer thread (every
 //! 1 ms: more often than it wakes), so a call in the last pass, if the
