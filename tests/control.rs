@@ -1276,17 +1276,29 @@ fn the_torque_and_status_streams_carry_the_hand_torque_and_the_hands_off_flag() 
 
 #[test]
 fn the_torque_stream_carries_the_demand_and_terms_of_the_law_in_force() {
+    // Under `reference_model` every stepped sample has REFERENCE_MODEL_LAW
+    // set and `tau_demand` is that law's total, to the bit.
     // Under `rack_force` every stepped sample has RACK_FORCE_LAW set,
     // `tau_demand` is the law's total and the rack_force fields its terms,
     // to the bit (the release run: hands off, so the active return acts
     // too); under `paper` the flag is clear, `tau_demand` is eq. (24)'s
     // `tau_total` and the rack_force fields are 0.
     use sbw_control::Law;
-    use sbw_msg::torque_flags::RACK_FORCE_LAW;
-    for law in [Law::Paper, Law::RackForce] {
-        let (mut rack_on, mut return_on) = (0, 0);
+    use sbw_msg::torque_flags::{RACK_FORCE_LAW, REFERENCE_MODEL_LAW};
+    for law in [Law::Paper, Law::RackForce, Law::ReferenceModel] {
+        let (mut rack_on, mut return_on, mut column_on) = (0, 0, 0);
         let stepped = release_through_converter(law, |r, conv| {
             let t = conv.torque(r, 0);
+            let m = &r.outputs.reference_model;
+            if law == Law::ReferenceModel {
+                assert_ne!(t.flags & REFERENCE_MODEL_LAW, 0);
+                assert_eq!(t.flags & RACK_FORCE_LAW, 0);
+                assert_eq!(t.tau_demand.to_bits(), m.tau_total.to_bits());
+                column_on += usize::from(m.tau_total != 0.0 && m.column_angle != 0.0);
+                return;
+            }
+            assert_eq!(t.flags & REFERENCE_MODEL_LAW, 0);
+            assert_eq!(*m, Default::default(), "zero under {law:?}");
             let (k, paper) = (&r.outputs.rack_force, &r.outputs.terms);
             let fields = [
                 t.tau_rack,
@@ -1319,6 +1331,9 @@ fn the_torque_stream_carries_the_demand_and_terms_of_the_law_in_force() {
         assert!(stepped > 5000, "{stepped}");
         if law == Law::RackForce {
             assert!(rack_on > 5000 && return_on > 100, "{rack_on} {return_on}");
+        }
+        if law == Law::ReferenceModel {
+            assert!(column_on > 5000, "{column_on}");
         }
     }
 }

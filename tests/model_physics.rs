@@ -377,6 +377,120 @@ fn eps_rk4_matches_fine_step_reference() {
     }
 }
 
+/// The EPS column alone (`EpsParams::column_step`, the `reference_model`
+/// law's column), without assist and friction, is linear: against the
+/// exact zero-order-hold solution of its two-state model (`expm`, inputs
+/// held over each period: the wheel at rest at a square-wave angle, the
+/// road torque a square wave of another period), 4 s. The bound is RK4's:
+/// a local error of `(rho h)^5 / 120` of the state per sub-step (`rho` the
+/// eigenvalues' magnitude, `h` 0.5 ms), summed over the sub-steps, on the
+/// state scaled to `[angle, rate / rho]` (where the model's matrix is
+/// nearly normal: damping ratio 0.07), times 10 for the inputs' share and
+/// the eigenvectors' conditioning.
+#[test]
+fn eps_column_alone_matches_the_exact_solution_of_its_linear_model() {
+    let p = preset("passenger");
+    let mut eps = p.eps;
+    eps.assist_gain = 0.0;
+    eps.friction = Default::default();
+    assert!(!eps.friction.is_active());
+    let (k, c, j, b, g) = (
+        eps.torsion_bar_stiffness,
+        eps.torsion_bar_damping,
+        eps.column_inertia,
+        eps.column_damping,
+        eps.steering_ratio,
+    );
+    let ss = StateSpace::<2, 2> {
+        a: nalgebra::Matrix2::new(0.0, 1.0, -k / j, -(c + b) / j),
+        b: nalgebra::Matrix2::new(0.0, 0.0, k / j, 1.0 / (g * j)),
+    };
+    let zoh = ss.discretize(DT).unwrap();
+    let rho = libm::sqrt(k / j);
+    let h = sbw_model::eps::MAX_SUBSTEP;
+    let ticks = 4000;
+    let substeps = ticks as f64 * libm::ceil(DT / h);
+    let mut s = sbw_model::eps::ColumnState::default();
+    let mut x = Vector2::zeros();
+    let (mut worst, mut peak) = (0.0f64, 0.0f64);
+    for t in 0..ticks {
+        let angle = if (t / 150) % 2 == 0 { 0.2 } else { -0.1 };
+        let road = if (t / 410) % 2 == 0 { -40.0 } else { 25.0 };
+        let m = WheelMotion {
+            angle,
+            rate: 0.0,
+            acceleration: 0.0,
+        };
+        eps.column_step(&mut s, m, road, 22.2, DT).unwrap();
+        x = zoh.ad * x + zoh.bd * Vector2::new(angle, road);
+        let e = (s.angle - x[0]).abs().max((s.rate - x[1]).abs() / rho);
+        worst = worst.max(e);
+        peak = peak.max(x[0].abs().max(x[1].abs() / rho));
+    }
+    let bound = 10.0 * substeps * libm::pow(rho * h, 5.0) / 120.0 * peak;
+    println!("column vs exact ZOH: worst {worst:.3e} (scaled), bound {bound:.3e}, peak {peak:.3}");
+    assert!(worst <= bound, "{worst} > {bound}");
+    // the control: the same run with the road torque's sign flipped is far
+    // from the exact solution (the test sees the road torque's effect)
+    let mut s2 = sbw_model::eps::ColumnState::default();
+    let mut x2 = Vector2::zeros();
+    let mut off = 0.0f64;
+    for t in 0..ticks {
+        let angle = if (t / 150) % 2 == 0 { 0.2 } else { -0.1 };
+        let road = if (t / 410) % 2 == 0 { -40.0 } else { 25.0 };
+        let m = WheelMotion {
+            angle,
+            rate: 0.0,
+            acceleration: 0.0,
+        };
+        eps.column_step(&mut s2, m, -road, 22.2, DT).unwrap();
+        x2 = zoh.ad * x2 + zoh.bd * Vector2::new(angle, road);
+        off = off.max((s2.angle - x2[0]).abs());
+    }
+    assert!(off > 1000.0 * bound, "{off}");
+}
+
+/// `EpsParams::column_at_rest` is the column's equilibrium under a steady
+/// road torque, the assist on (its nonlinear boost curve at 80 km/h) and
+/// no friction: stepping from it with the same inputs does not move it
+/// beyond rounding (1e-12 rad over 1 s), and its torsion-bar torque with
+/// the assist balances the road torque through the ratio.
+#[test]
+fn eps_column_at_rest_is_the_columns_equilibrium() {
+    let p = preset("passenger");
+    let mut eps = p.eps;
+    eps.friction = Default::default();
+    let v = kmh_to_ms(80.0);
+    for road in [-60.0, -3.0, 0.0, 0.5, 45.0] {
+        let angle = 0.3;
+        let rest = eps.column_at_rest(angle, road, v);
+        let mut s = rest;
+        let mut out = Default::default();
+        for _ in 0..1000 {
+            out = eps
+                .column_step(
+                    &mut s,
+                    WheelMotion {
+                        angle,
+                        rate: 0.0,
+                        acceleration: 0.0,
+                    },
+                    road,
+                    v,
+                    DT,
+                )
+                .unwrap();
+        }
+        let out: sbw_model::eps::ColumnOutputs = out;
+        assert!(
+            (s.angle - rest.angle).abs() < 1e-12,
+            "{road}: {s:?} from {rest:?}"
+        );
+        let balance = out.torsion_bar_torque + out.assist_torque + road / eps.steering_ratio;
+        assert!(balance.abs() < 1e-9, "{road}: {balance}");
+    }
+}
+
 #[test]
 fn eps_linear_stiffness_matches_static_closed_form() {
     // Static balance written out by hand: the steady-state front slip per

@@ -43,6 +43,7 @@ SLEW_LIMITED = 1 << 3
 RAMPING = 1 << 4
 HANDS_OFF = 1 << 5
 RACK_FORCE_LAW = 1 << 6
+REFERENCE_MODEL_LAW = 1 << 7
 # bits of AngleSample.flags
 PLANT_TRUTH = 1 << 0
 ROAD_WHEEL_SENSOR = 1 << 1

@@ -874,7 +874,11 @@ mod tests {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         let study =
             sbw_study::scenario::Study::load(&root.join("tests/scenarios/step_15.toml")).unwrap();
-        for law in [sbw_control::Law::Paper, sbw_control::Law::RackForce] {
+        for law in [
+            sbw_control::Law::Paper,
+            sbw_control::Law::RackForce,
+            sbw_control::Law::ReferenceModel,
+        ] {
             let mut spec = study.runs[0].clone();
             spec.control_base = Some(sbw_control::ControlConfig {
                 law,
@@ -902,6 +906,7 @@ mod tests {
             let demand = match law {
                 sbw_control::Law::Paper => rec.control.terms.tau_total,
                 sbw_control::Law::RackForce => rec.control.rack_force.tau_total,
+                sbw_control::Law::ReferenceModel => rec.control.reference_model.tau_total,
             };
             assert_eq!(row.steering_torque.to_bits(), demand.to_bits(), "tick {i}");
             assert_eq!(

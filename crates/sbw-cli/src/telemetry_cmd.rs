@@ -592,6 +592,13 @@ fn live_view(
                 fmt_f(t.tau_friction),
                 fmt_f(t.tau_return),
             );
+        } else if t.flags & sbw_msg::torque_flags::REFERENCE_MODEL_LAW != 0 {
+            v += &format!(
+                "\ntorque (Nm)  command {}  measured {}  demand {}  reference_model law (the EPS column's torsion bar)\n",
+                fmt_f(t.tau_command),
+                fmt_f(t.tau_measured),
+                fmt_f(t.tau_demand),
+            );
         } else {
             v += &format!(
                 "\ntorque (Nm)  command {}  measured {}  total {}  map {}  damp {}  inertia {}  k_feel {}\n",

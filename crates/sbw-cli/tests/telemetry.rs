@@ -171,7 +171,8 @@ for suffix, cls in m.STREAMS.items():
 for k in ["VERSION", "SUBSCRIBER_BUFFER", "HISTORY", "MAX_SUBSCRIBERS", "MAX_PUBLISHERS", "MAX_NODES",
           "MAX_LISTENERS", "MAX_NOTIFIERS", "EVENT_ID_MAX", "STATE_BASE", "FAULT_BASE", "NEW_SAMPLES",
           "STEPPED", "MEASURED_BY_DRIVE", "SATURATED", "SLEW_LIMITED", "RAMPING", "PLANT_TRUTH",
-          "ROAD_WHEEL_SENSOR", "AXLE_FRESH", "LOGGING", "LOG_STOPPED", "HANDS_OFF", "STATUS_HANDS_OFF", "RACK_FORCE_LAW"]:
+          "ROAD_WHEEL_SENSOR", "AXLE_FRESH", "LOGGING", "LOG_STOPPED", "HANDS_OFF", "STATUS_HANDS_OFF", "RACK_FORCE_LAW",
+          "REFERENCE_MODEL_LAW"]:
     out["consts"][k] = getattr(m, k)
 out["names"] = {"state": m.STATE_NAMES, "health": m.HEALTH_NAMES,
                 "suffix": [m.TORQUE, m.ANGLE, m.STATUS, m.EVENTS, m.SAMPLES]}
@@ -227,6 +228,7 @@ print(json.dumps(out))
         ("HANDS_OFF", t::HANDS_OFF as usize),
         ("STATUS_HANDS_OFF", f::HANDS_OFF as usize),
         ("RACK_FORCE_LAW", t::RACK_FORCE_LAW as usize),
+        ("REFERENCE_MODEL_LAW", t::REFERENCE_MODEL_LAW as usize),
     ] {
         assert_eq!(c[k], want, "{k}");
     }

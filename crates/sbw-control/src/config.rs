@@ -4,8 +4,8 @@
 
 use crate::{
     envelope::EnvelopeParams, feedback::CompensationParams, hand_torque::HandTorqueTuning,
-    observer::ObserverTuning, rack_force::RackForceParams, schedule::Schedule,
-    torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
+    observer::ObserverTuning, rack_force::RackForceParams, reference_model::ReferenceModelParams,
+    schedule::Schedule, torque_map::TorqueMapParams, wheel_sync::WheelSyncTuning,
 };
 use sbw_model::ParamError;
 
@@ -39,6 +39,10 @@ pub enum Law {
     /// observer's road-torque estimate, a linear-on-centre map, damping,
     /// friction and active return.
     RackForce,
+    /// The reference-model law ([`crate::reference_model`]): the preset's
+    /// EPS column rendered on the wheel, driven by the front-axle
+    /// observer's road-torque estimate.
+    ReferenceModel,
 }
 
 /// Which gains the controller uses.
@@ -184,6 +188,8 @@ pub struct ControlConfig {
     pub hand_torque: HandTorqueTuning,
     /// The `rack_force` law's parameters (unused by the `paper` law).
     pub rack_force: RackForceParams,
+    /// The `reference_model` law's parameters (unused by the others).
+    pub reference_model: ReferenceModelParams,
 }
 
 /// The largest `max_current` a configuration may set, A: a plausibility
@@ -213,6 +219,7 @@ impl Default for ControlConfig {
             max_current: 500.0,
             hand_torque: HandTorqueTuning::default(),
             rack_force: RackForceParams::default(),
+            reference_model: ReferenceModelParams::default(),
         }
     }
 }
@@ -259,6 +266,7 @@ impl ControlConfig {
         ParamError::range("max_current", self.max_current, 1.0, MAX_PLAUSIBLE_CURRENT)?;
         self.hand_torque.validate()?;
         self.rack_force.validate()?;
+        self.reference_model.validate()?;
         Ok(())
     }
 }

@@ -30,6 +30,7 @@ use crate::{
     lqr::LqrError,
     observer::{self, Estimate, Observer, ObserverDesign, ObserverError},
     rack_force::{RackForceDesign, RackForceState, RackForceTerms},
+    reference_model::{ReferenceModelDesign, ReferenceModelState, ReferenceModelTerms},
     schedule::CELLS,
     torque_loop::{self, TorqueLoop, TorqueLoopGains},
     wheel_sync::{self, WheelSync, WheelSyncDesign, WheelSyncError, NX},
@@ -209,6 +210,10 @@ pub struct Outputs {
     /// used.
     #[cfg_attr(feature = "serde", serde(default))]
     pub rack_force: RackForceTerms,
+    /// The `reference_model` law's terms (zero under the other laws); its
+    /// `tau_total` is the demand then.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub reference_model: ReferenceModelTerms,
 }
 
 /// Everything designed from the parameters and the configuration.
@@ -225,6 +230,7 @@ pub struct Design {
     envelope: Envelope,
     hand: HandTorqueDesign,
     rack: RackForceDesign,
+    reference: ReferenceModelDesign,
 }
 
 fn lqr_err(stage: &'static str) -> impl Fn(LqrError) -> DesignError {
@@ -298,6 +304,12 @@ impl Design {
             e => DesignError::HandTorque(e),
         })?;
         let rack = RackForceDesign::new(cfg.rack_force, params.steering_ratio, dt)?;
+        let reference = ReferenceModelDesign::new(
+            cfg.reference_model,
+            params.eps,
+            dt,
+            cfg.law == Law::ReferenceModel,
+        )?;
         Ok(Design {
             cfg: *cfg,
             params: *params,
@@ -310,12 +322,18 @@ impl Design {
             envelope: Envelope::new(cfg.envelope, dt)?,
             hand,
             rack,
+            reference,
         })
     }
 
     /// The hand-torque observer design.
     pub fn hand_torque_design(&self) -> &HandTorqueDesign {
         &self.hand
+    }
+
+    /// The `reference_model` law's design.
+    pub fn reference_model_design(&self) -> &ReferenceModelDesign {
+        &self.reference
     }
 
     /// The `rack_force` law's design.
@@ -388,6 +406,8 @@ pub struct ControllerState {
     hand: HandTorqueObserver,
     #[cfg_attr(feature = "serde", serde(default))]
     rack: RackForceState,
+    #[cfg_attr(feature = "serde", serde(default))]
+    reference: ReferenceModelState,
 }
 
 impl ControllerState {
@@ -406,6 +426,7 @@ impl ControllerState {
             axle_command: 0.0,
             hand: HandTorqueObserver::default(),
             rack: RackForceState::default(),
+            reference: ReferenceModelState::default(),
         }
     }
 
@@ -547,6 +568,7 @@ impl Controller {
         s.envelope.reset();
         s.hand.reset();
         s.rack.reset();
+        s.reference.reset();
     }
 
     /// One period. O(1) (at most [`MAX_GAP_TICKS`] filter sub-steps),
@@ -570,6 +592,7 @@ impl Controller {
             s.observer.reset();
             s.hand.reset();
             s.rack.reset();
+            s.reference.reset();
             // the re-primed observer's road torque: the feed-forward's
             // filter starts at it, not from the value before the gap
             s.sync.restart_road_torque();
@@ -676,22 +699,41 @@ impl Controller {
             terms.tau_total = 0.0;
         }
         let mut rack = RackForceTerms::default();
+        let mut reference = ReferenceModelTerms::default();
         let mut demand = terms.tau_total;
-        if d.cfg.law == Law::RackForce {
-            rack = s.rack.step(
-                &d.rack,
-                estimate.road_torque,
-                inp.steering_angle,
-                dr.rate,
-                v,
-                hand.hands_off,
-                sub,
-            );
-            if !rack.tau_total.is_finite() {
-                s.faults.insert(Faults::NON_FINITE);
-                rack.tau_total = 0.0;
+        match d.cfg.law {
+            Law::Paper => {}
+            Law::RackForce => {
+                rack = s.rack.step(
+                    &d.rack,
+                    estimate.road_torque,
+                    inp.steering_angle,
+                    dr.rate,
+                    v,
+                    hand.hands_off,
+                    sub,
+                );
+                if !rack.tau_total.is_finite() {
+                    s.faults.insert(Faults::NON_FINITE);
+                    rack.tau_total = 0.0;
+                }
+                demand = rack.tau_total;
             }
-            demand = rack.tau_total;
+            Law::ReferenceModel => {
+                reference = s.reference.step(
+                    &d.reference,
+                    estimate.road_torque,
+                    inp.steering_angle,
+                    dr.rate,
+                    v,
+                    elapsed,
+                );
+                if !reference.tau_total.is_finite() {
+                    s.faults.insert(Faults::NON_FINITE);
+                    reference.tau_total = 0.0;
+                }
+                demand = reference.tau_total;
+            }
         }
         if inp.ramp_down {
             s.faults.insert(Faults::RAMP_REQUESTED);
@@ -752,6 +794,7 @@ impl Controller {
             end_stop: stop,
             hand_torque: hand,
             rack_force: rack,
+            reference_model: reference,
         };
         &self.last
     }

@@ -6,7 +6,9 @@
 //! solver ([`lqr`]); the 5 Hz current filter and the filtered differentiator
 //! ([`filter`]); the torque map ([`torque_map`]); the Table 4 gain schedule
 //! ([`schedule`]); the force-feedback torque law of eq. (24) ([`feedback`]);
-//! the `rack_force` law beyond the paper ([`rack_force`]); the driver's
+//! the `rack_force` law beyond the paper ([`rack_force`]); the
+//! `reference_model` law, the EPS reference's column rendered on the wheel
+//! ([`reference_model`]); the driver's
 //! hand-torque observer and hands-off detection ([`hand_torque`]);
 //! the steering-wheel torque (current) loop ([`torque_loop`]); wheel
 //! synchronization of the front axle ([`wheel_sync`]); the output safety
@@ -33,6 +35,7 @@ pub mod hand_torque;
 pub mod lqr;
 pub mod observer;
 pub mod rack_force;
+pub mod reference_model;
 pub mod schedule;
 pub mod torque_loop;
 pub mod torque_map;

@@ -45,7 +45,7 @@ use crate::{
     vehicle::VehicleParams,
     ParamError, StepError,
 };
-use nalgebra::{SVector, Vector4};
+use nalgebra::{SVector, Vector2, Vector4};
 
 /// Parameters of the EPS reference model.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -649,5 +649,146 @@ impl EpsReference {
         let x = ss.a.lu().solve(&(-ss.b.column(0)))?;
         // tau_tb = k_tb (1 - th_c) per unit wheel angle
         Some(self.p.torsion_bar_stiffness * (1.0 - x[0]))
+    }
+}
+
+/// The EPS column on its own, as a law renders it on the SBW wheel
+/// (`sbw-control`'s `reference_model` law): the column equation of the
+/// module doc, with the driver's angle the SBW wheel's measured one and
+/// the road torque about the kingpins given (an estimate) instead of the
+/// model's tyres and vehicle. State: the column angle and rate and the
+/// column friction's bristle deflection; the parameters are passed to
+/// every step ([`EpsParams::column_step`]), so the state holds dynamic
+/// values only.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct ColumnState {
+    /// Column (pinion) angle `th_c`, rad.
+    pub angle: f64,
+    /// Column rate `w_c`, rad/s.
+    pub rate: f64,
+    /// The column friction's bristle deflection `z`, rad.
+    pub bristle: f64,
+}
+
+/// What [`EpsParams::column_step`] returns, at the end of the period.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ColumnOutputs {
+    /// Torsion-bar torque `tau_tb`, Nm: what the EPS driver holds against
+    /// (less the rim's own inertia and damping).
+    pub torsion_bar_torque: f64,
+    /// Assist torque at the column, Nm.
+    pub assist_torque: f64,
+    /// Column friction held over the last sub-step, Nm.
+    pub friction_torque: f64,
+}
+
+impl EpsParams {
+    /// Advances the column `s` one period of `dt` seconds (RK4 on the
+    /// reference's sub-steps, at most [`MAX_SUBSTEP`]) from the driver's
+    /// motion `m` (the angle moves at `m.rate` through the period, as in
+    /// [`EpsReference::step`]) with the road torque `road_torque` (Nm about
+    /// the kingpins, the sense of [`EpsOutputs::aligning_torque`]: it acts
+    /// on the column as `road_torque / G`) held and the assist at speed
+    /// `speed` (m/s). The same column equation as [`EpsReference`]'s; its
+    /// vehicle and tyres are replaced by `road_torque`.
+    ///
+    /// A non-finite input is refused ([`StepError::NonFiniteInput`]) and a
+    /// state that would leave the model's bound ([`StepError::Diverged`])
+    /// is not taken; either way `s` is unchanged.
+    pub fn column_step(
+        &self,
+        s: &mut ColumnState,
+        m: WheelMotion,
+        road_torque: f64,
+        speed: f64,
+        dt: f64,
+    ) -> Result<ColumnOutputs, StepError> {
+        if !(m.angle.is_finite()
+            && m.rate.is_finite()
+            && road_torque.is_finite()
+            && speed.is_finite()
+            && dt.is_finite()
+            && dt > 0.0)
+        {
+            return Err(StepError::NonFiniteInput);
+        }
+        let (deadband, gain) = (self.assist_deadband_at(speed), self.assist_gain_at(speed));
+        // the same sub-step rule as the reference's (at most MAX_SUBSTEP)
+        let substeps = libm::ceil(dt / MAX_SUBSTEP).max(1.0);
+        let h = dt / substeps;
+        let road = road_torque / self.steering_ratio;
+        let derivative = |x: &Vector2<f64>, th_sw: f64, friction: f64| {
+            let tb = self.torsion_bar_stiffness * (th_sw - x[0])
+                + self.torsion_bar_damping * (m.rate - x[1]);
+            let ta = self.assist_torque_with(tb, deadband, gain);
+            Vector2::new(
+                x[1],
+                (tb + ta - self.column_damping * x[1] + road - friction) / self.column_inertia,
+            )
+        };
+        let mut x = Vector2::new(s.angle, s.rate);
+        let mut bristle = LuGreState { z: s.bristle };
+        let mut friction = 0.0;
+        for k in 0..substeps as u32 {
+            friction = if self.friction.is_active() {
+                bristle.step(&self.friction, x[1], h)
+            } else {
+                0.0
+            };
+            let th0 = m.angle + m.rate * (k as f64 * h);
+            let k1 = derivative(&x, th0, friction);
+            let k2 = derivative(&(x + k1 * (h / 2.0)), th0 + m.rate * h / 2.0, friction);
+            let k3 = derivative(&(x + k2 * (h / 2.0)), th0 + m.rate * h / 2.0, friction);
+            let k4 = derivative(&(x + k3 * h), th0 + m.rate * h, friction);
+            x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
+        }
+        if !(x
+            .iter()
+            .all(|v| v.is_finite() && v.abs() < crate::motor::STATE_BOUND)
+            && bristle.z.is_finite())
+        {
+            return Err(StepError::Diverged);
+        }
+        *s = ColumnState {
+            angle: x[0],
+            rate: x[1],
+            bristle: bristle.z,
+        };
+        let th_end = m.angle + m.rate * dt;
+        let tb = self.torsion_bar_stiffness * (th_end - x[0])
+            + self.torsion_bar_damping * (m.rate - x[1]);
+        Ok(ColumnOutputs {
+            torsion_bar_torque: tb,
+            assist_torque: self.assist_torque_with(tb, deadband, gain),
+            friction_torque: friction,
+        })
+    }
+
+    /// The column at rest under a steady road torque with the wheel held at
+    /// `angle` (rad) and no friction: the column angle where the torsion
+    /// bar and the assist balance `road_torque / G`
+    /// (`tau_tb + T_a(tau_tb) = -road_torque / G`, solved by bisection on
+    /// the monotone boost curve), for priming. `speed` in m/s.
+    pub fn column_at_rest(&self, angle: f64, road_torque: f64, speed: f64) -> ColumnState {
+        let (deadband, gain) = (self.assist_deadband_at(speed), self.assist_gain_at(speed));
+        let want = -road_torque / self.steering_ratio;
+        // tau + T_a(tau) is increasing; T_a is bounded by T_max
+        let reach = libm::fabs(want) + 1.0;
+        let (mut lo, mut hi) = (-reach, reach);
+        for _ in 0..80 {
+            let mid = 0.5 * (lo + hi);
+            if mid + self.assist_torque_with(mid, deadband, gain) < want {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let tb = 0.5 * (lo + hi);
+        ColumnState {
+            angle: angle - tb / self.torsion_bar_stiffness,
+            rate: 0.0,
+            bristle: 0.0,
+        }
     }
 }

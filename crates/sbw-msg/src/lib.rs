@@ -159,6 +159,11 @@ pub mod torque_flags {
     /// in force. Clear: the `paper` law, whose total `tau_demand` equals
     /// `tau_total`, and whose `rack_force` fields are 0.
     pub const RACK_FORCE_LAW: u32 = 1 << 6;
+    /// The `reference_model` law is in force: `tau_demand` is its total
+    /// (the rendered EPS column's torsion-bar torque); the eq. (24) fields
+    /// are the paper law's, computed alongside and not in force, and the
+    /// `rack_force` fields are 0.
+    pub const REFERENCE_MODEL_LAW: u32 = 1 << 7;
 }
 
 /// Bits of [`AngleSample::flags`].

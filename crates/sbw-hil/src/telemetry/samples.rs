@@ -10,7 +10,7 @@ use super::{Event, TickRecord};
 use crate::backend::Health;
 use crate::daemon::StatsSummary;
 use crate::engine::{Reason, State};
-use sbw_control::Outputs;
+use sbw_control::{Law, Outputs};
 use sbw_msg::{angle_flags, torque_flags, AngleSample, StatusSample, TorqueSample};
 
 /// `sbw_msg::HEALTH_NAMES`' index of a health.
@@ -37,10 +37,11 @@ pub struct Converter {
     /// The vehicle speed, km/h (the record's inputs carry it only on
     /// stepped ticks).
     pub speed_kmh: f64,
-    /// The `rack_force` law is in force (its total is the demand; the
-    /// samples say so with `RACK_FORCE_LAW`). The law is fixed for a run:
-    /// live tuning does not change it.
-    pub rack_force_law: bool,
+    /// The law in force (the `rack_force` and `reference_model` laws'
+    /// totals are the demand, and the samples say so with
+    /// `RACK_FORCE_LAW` / `REFERENCE_MODEL_LAW`). The law is fixed for a
+    /// run: live tuning does not change it.
+    pub law: Law,
     last: Outputs,
     reason: Option<Reason>,
 }
@@ -48,15 +49,11 @@ pub struct Converter {
 impl Converter {
     /// A converter for a plant with steering-wheel motor constant
     /// `wheel_motor_constant` (Nm/A) at `speed_kmh`, under `law`.
-    pub fn new(
-        wheel_motor_constant: f64,
-        speed_kmh: f64,
-        law: sbw_control::config::Law,
-    ) -> Converter {
+    pub fn new(wheel_motor_constant: f64, speed_kmh: f64, law: Law) -> Converter {
         Converter {
             wheel_motor_constant,
             speed_kmh,
-            rack_force_law: law == sbw_control::config::Law::RackForce,
+            law,
             last: Outputs::default(),
             reason: None,
         }
@@ -102,11 +99,16 @@ impl Converter {
             flags |= torque_flags::HANDS_OFF;
         }
         let rack = &o.rack_force;
-        let demand = if self.rack_force_law {
-            flags |= torque_flags::RACK_FORCE_LAW;
-            rack.tau_total
-        } else {
-            t.tau_total
+        let demand = match self.law {
+            Law::Paper => t.tau_total,
+            Law::RackForce => {
+                flags |= torque_flags::RACK_FORCE_LAW;
+                rack.tau_total
+            }
+            Law::ReferenceModel => {
+                flags |= torque_flags::REFERENCE_MODEL_LAW;
+                o.reference_model.tau_total
+            }
         };
         let tau_measured = match r.wheel.torque {
             Some(tau) => {

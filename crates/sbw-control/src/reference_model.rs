@@ -1,0 +1,271 @@
+//! The `reference_model` law, beyond the paper: a chosen steering system's
+//! model rendered on the SBW wheel. The system is the EPS reference the
+//! studies compare against (`sbw_model::eps`, the preset's `[eps]`): its
+//! column (torsion bar, assist boost curve, column inertia, damping and
+//! friction) is stepped inside the controller, driven by the SBW wheel's
+//! measured angle and rate and, in place of the EPS model's own tyres, by
+//! the front-axle observer's road-torque estimate through a low-pass
+//! filter. The wheel's feedback torque is the column's torsion-bar torque:
+//! what the driver of that EPS would hold against.
+//!
+//! ```text
+//! tau_d'    = LP(tau_d)                          observer road torque, 2nd-order Butterworth at road_torque_filter_hz
+//! th_c, w_c = column(th_sw, w_sw, tau_d', V)     EpsParams::column_step (RK4, sub-steps <= 0.5 ms)
+//! tau_total = k_tb (th_sw - th_c) + c_tb (w_sw - w_c)
+//! ```
+//!
+//! In the reaction sense of `feedback.rs` (positive resists a positive
+//! steer; the motor torque is its negative), through the controller's
+//! envelope and end stop like every law. What the rendering leaves out:
+//! the EPS rim's inertia and damping are the SBW wheel's own (the driver
+//! holds the SBW wheel, not a model of the EPS rim), and the road torque is
+//! the SBW axle's, through its rack friction and the observer's lag, not
+//! the EPS model's tyre at the column's angle. Hands off, nothing changes:
+//! the torsion bar pulls the free wheel towards the column, which the road
+//! torque returns, as the EPS reference's own hands-off mode does.
+//!
+//! It owns the law's parameters, their validation, the design and one
+//! step; it never allocates, never panics, does no I/O and never reads a
+//! clock.
+
+use crate::filter::{LowPass2Coeffs, LowPass2State};
+use sbw_model::{
+    eps::{ColumnState, EpsParams, WheelMotion, MAX_SUBSTEP},
+    friction_fields, ParamError,
+};
+
+/// The `reference_model` law's parameters (`[control.reference_model]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(deny_unknown_fields, default)
+)]
+pub struct ReferenceModelParams {
+    /// Cut-off of the road-torque low-pass, Hz (second-order Butterworth).
+    pub road_torque_filter_hz: f64,
+}
+
+impl Default for ReferenceModelParams {
+    /// `road_torque_filter_hz` 25: the `rack_force` law's, the issue's
+    /// 20-30 Hz, above the 1-3 Hz of steering and the column's own mode
+    /// (about 6 Hz on the shipped presets), below the observer's noise.
+    fn default() -> Self {
+        ReferenceModelParams {
+            road_torque_filter_hz: 25.0,
+        }
+    }
+}
+
+impl ReferenceModelParams {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        ParamError::range(
+            "reference_model.road_torque_filter_hz",
+            self.road_torque_filter_hz,
+            1.0,
+            200.0,
+        )
+    }
+}
+
+/// The law's design: its parameters, the rendered system's parameters and
+/// the filter's coefficients.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceModelDesign {
+    p: ReferenceModelParams,
+    eps: EpsParams,
+    lp: LowPass2Coeffs,
+}
+
+impl ReferenceModelDesign {
+    /// Designs the law rendering `eps` at period `dt`. `check_coupling`:
+    /// also refuse a column friction too stiff for the sub-step (the EPS
+    /// reference's own check; the controller asks for it when this law is
+    /// the one chosen).
+    pub fn new(
+        p: ReferenceModelParams,
+        eps: EpsParams,
+        dt: f64,
+        check_coupling: bool,
+    ) -> Result<Self, ParamError> {
+        p.validate()?;
+        if check_coupling {
+            eps.validate()?;
+            let substeps = libm::ceil(dt / MAX_SUBSTEP).max(1.0);
+            eps.friction.check_coupling(
+                &friction_fields!("eps.friction"),
+                eps.column_inertia,
+                dt / substeps,
+            )?;
+        }
+        Ok(ReferenceModelDesign {
+            p,
+            eps,
+            lp: LowPass2Coeffs::new(
+                p.road_torque_filter_hz,
+                dt,
+                "reference_model.road_torque_filter_hz",
+            )?,
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &ReferenceModelParams {
+        &self.p
+    }
+
+    /// The rendered system's parameters.
+    pub fn eps(&self) -> &EpsParams {
+        &self.eps
+    }
+}
+
+/// The law's state: the filter and the column.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct ReferenceModelState {
+    lp: LowPass2State,
+    column: ColumnState,
+    primed: bool,
+}
+
+/// What the law made this tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct ReferenceModelTerms {
+    /// The feedback torque, reaction sense, Nm: the torsion-bar torque
+    /// (NaN when the column refused the step: the controller faults and
+    /// reports 0).
+    pub tau_total: f64,
+    /// The rendered assist torque at the column, Nm.
+    pub assist_torque: f64,
+    /// The column angle, rad.
+    pub column_angle: f64,
+}
+
+impl ReferenceModelState {
+    /// Restarts the filter and the column (both prime on the next step).
+    pub fn reset(&mut self) {
+        self.lp.unprime();
+        self.primed = false;
+    }
+
+    /// The column's state.
+    pub fn column(&self) -> &ColumnState {
+        &self.column
+    }
+
+    /// One step over `elapsed` seconds (one period, or the periods of a
+    /// gap): `road_torque` the observer's `tau_d` (Nm), `angle` and `rate`
+    /// the steering wheel's at the tick (rad, rad/s), `v_kmh` the speed.
+    /// A fresh (or reset) state primes the column at rest under the
+    /// filtered road torque with the wheel where it is: no start-up jolt.
+    pub fn step(
+        &mut self,
+        d: &ReferenceModelDesign,
+        road_torque: f64,
+        angle: f64,
+        rate: f64,
+        v_kmh: f64,
+        elapsed: f64,
+    ) -> ReferenceModelTerms {
+        let tau_d = self.lp.step(&d.lp, road_torque);
+        let v = v_kmh / 3.6;
+        if !self.primed {
+            self.column = d.eps.column_at_rest(angle, tau_d, v);
+            self.primed = true;
+        }
+        // the period's motion: from where the rate says the wheel was, to
+        // the angle measured now
+        let m = WheelMotion {
+            angle: angle - rate * elapsed,
+            rate,
+            acceleration: 0.0,
+        };
+        match d.eps.column_step(&mut self.column, m, tau_d, v, elapsed) {
+            Ok(o) => ReferenceModelTerms {
+                tau_total: o.torsion_bar_torque,
+                assist_torque: o.assist_torque,
+                column_angle: self.column.angle,
+            },
+            Err(_) => ReferenceModelTerms {
+                tau_total: f64::NAN,
+                assist_torque: 0.0,
+                column_angle: self.column.angle,
+            },
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn eps() -> EpsParams {
+        // the `passenger` preset's [eps] (configs/presets/passenger.toml)
+        EpsParams {
+            steering_ratio: 15.0,
+            wheel_inertia: 0.04,
+            wheel_damping: 0.02,
+            torsion_bar_stiffness: 115.0,
+            torsion_bar_damping: 0.05,
+            column_inertia: 0.09,
+            column_damping: 0.4,
+            assist_gain: 8.0,
+            assist_speed_ref_kmh: 40.0,
+            assist_deadband: 0.3,
+            assist_limit: 60.0,
+            assist_deadband_speed_rise: 0.0,
+            friction: Default::default(),
+        }
+    }
+
+    /// Held at a steer against a road torque that resists it (the
+    /// aligning torque of a positive steer is negative), the law resists
+    /// the steer: a positive reaction torque, the torsion bar's balance of
+    /// the road torque through the ratio and the assist; with no road
+    /// torque it renders nothing once the column has caught up.
+    #[test]
+    fn a_resisting_road_torque_gives_a_resisting_feedback_torque() {
+        let d =
+            ReferenceModelDesign::new(ReferenceModelParams::default(), eps(), 1e-3, true).unwrap();
+        let mut s = ReferenceModelState::default();
+        let mut t = ReferenceModelTerms::default();
+        for _ in 0..2000 {
+            t = s.step(&d, -60.0, 0.5, 0.0, 80.0, 1e-3);
+        }
+        assert!(t.tau_total > 0.0, "{t:?}");
+        let e = d.eps();
+        let balance = t.tau_total + t.assist_torque - 60.0 / e.steering_ratio;
+        assert!(balance.abs() < 1e-9, "{t:?}: {balance}");
+        let mut s = ReferenceModelState::default();
+        for _ in 0..2000 {
+            t = s.step(&d, 0.0, 0.5, 0.0, 80.0, 1e-3);
+        }
+        assert!(t.tau_total.abs() < 1e-12, "{t:?}");
+    }
+
+    #[test]
+    fn bad_parameters_name_their_field() {
+        let mut p = ReferenceModelParams::default();
+        for v in [0.5, 250.0, f64::NAN] {
+            p.road_torque_filter_hz = v;
+            let e = ReferenceModelDesign::new(p, eps(), 1e-3, true).unwrap_err();
+            assert_eq!(e.field, "reference_model.road_torque_filter_hz");
+            assert!(e.value.is_nan() || e.value == v);
+        }
+        // the rendered column's friction is checked as the EPS reference
+        // checks it, only when asked (the law chosen)
+        let mut e = eps();
+        e.friction.coulomb = 2.0;
+        e.friction.stiction = 2.5;
+        e.friction.stribeck_velocity = 0.01;
+        e.friction.bristle_stiffness = 1e9;
+        e.friction.bristle_damping = 1.0;
+        assert!(ReferenceModelDesign::new(ReferenceModelParams::default(), e, 1e-3, false).is_ok());
+        let err =
+            ReferenceModelDesign::new(ReferenceModelParams::default(), e, 1e-3, true).unwrap_err();
+        assert!(err.field.starts_with("eps.friction."), "{err:?}");
+    }
+}
