@@ -402,15 +402,19 @@ proptest! {
         preset_ix in 0usize..2,
         wheel_mode in 0usize..2,
         axle_mode in 0usize..2,
-        law_ix in 0usize..2,
+        law_ix in 0usize..3,
     ) {
         let p = preset(["passenger", "paper"][preset_ix]);
         let modes = [Actuation::Voltage, Actuation::Torque];
         let cfg = ControlConfig {
             actuation: modes[wheel_mode],
             front_axle_actuation: modes[axle_mode],
-            // both laws through the same envelope
-            law: [sbw_control::Law::Paper, sbw_control::Law::RackForce][law_ix],
+            // every law through the same envelope
+            law: [
+                sbw_control::Law::Paper,
+                sbw_control::Law::RackForce,
+                sbw_control::Law::ReferenceModel,
+            ][law_ix],
             ..Default::default()
         };
         let mut c = Controller::new(&p, &cfg, DT).unwrap();
@@ -428,6 +432,7 @@ proptest! {
                 o.front_axle_command,
                 o.terms.tau_total,
                 o.rack_force.tau_total,
+                o.reference_model.tau_total,
                 o.hand_torque.torque,
             ] {
                 prop_assert!(v.is_finite());
@@ -942,7 +947,11 @@ fn hands_off_is_detected_after_a_release_and_never_while_steering() {
     // an upper one for the noise alone, see `hand_torque_bound`); the
     // first k at which their sum is under
     // the threshold bounds the detection's lag.
-    for law in [sbw_control::Law::Paper, sbw_control::Law::RackForce] {
+    for law in [
+        sbw_control::Law::Paper,
+        sbw_control::Law::RackForce,
+        sbw_control::Law::ReferenceModel,
+    ] {
         let spec = shipped("release.toml", 0);
         let mut cfg = spec.control_config();
         cfg.law = law;
@@ -1387,11 +1396,44 @@ fn a_rack_force_run_replays_bit_for_bit_from_its_tick_records() {
     // the rack_force filter and return weight): every stepped record's
     // `before` and `inputs` give its `outputs` to the bit, on the release
     // (hands off, the return fading in) at 20 km/h.
+    let (n, returned) = replay_release(&rack_cfg(), "rack-force-release", |o| {
+        o.rack_force.tau_return.abs() > 0.1
+    });
+    assert!(n > 5000 && returned, "{n} {returned}");
+}
+
+#[test]
+fn a_reference_model_run_replays_bit_for_bit_from_its_tick_records() {
+    // The same with the reference_model law's state (its filter and the
+    // rendered column, friction included, on passenger-feel)
+    let cfg = ControlConfig {
+        law: sbw_control::Law::ReferenceModel,
+        ..Default::default()
+    };
+    let (n, turned) = replay_release(&cfg, "passenger-feel", |o| {
+        o.reference_model.column_angle.abs() > 0.1
+    });
+    assert!(n > 5000 && turned, "{n} {turned}");
+}
+
+/// The release at 20 km/h under `cfg` (on `passenger-feel` when
+/// `which` says so, else the fixture's preset): replays every stepped
+/// record from its `before` and `inputs` and checks the outputs to the
+/// bit; returns the records replayed and whether `seen` held on one.
+fn replay_release(
+    cfg: &ControlConfig,
+    which: &str,
+    seen: impl Fn(&sbw_control::Outputs) -> bool,
+) -> (usize, bool) {
     let spec = shipped("release.toml", 0);
-    let p = preset(&spec.preset);
+    let p = if which == "passenger-feel" {
+        preset("passenger-feel")
+    } else {
+        preset(&spec.preset)
+    };
     let mut o = SimOptions::new(20.0, spec.mu, spec.period_ms * 1e-3);
     o.sensors.steering_wheel.sensors.encoder_counts = spec.encoder_counts;
-    let mut sim = Simulation::new(&p, &rack_cfg(), spec.input.clone(), o).unwrap();
+    let mut sim = Simulation::new(&p, cfg, spec.input.clone(), o).unwrap();
     let design = *sim.engine().controller().design();
     let mut recs = Vec::new();
     sim.run_with(spec.ticks(), |_, r| recs.push(*r)).unwrap();
@@ -1405,10 +1447,10 @@ fn a_rack_force_run_replays_bit_for_bit_from_its_tick_records() {
             "tick {}",
             r.tick
         );
-        returned |= r.outputs.rack_force.tau_return.abs() > 0.1;
+        returned |= seen(&r.outputs);
         n += 1;
     }
-    assert!(n > 5000 && returned, "{n} {returned}");
+    (n, returned)
 }
 
 /// Wheel sync's road-torque dead band, not given, is the preset's rack
@@ -1445,4 +1487,33 @@ fn the_road_torque_dead_band_defaults_to_the_presets_rack_friction() {
     for n in ["wheel_sync.road_torque_deadband_nm", "240", "[0, 200]"] {
         assert!(e.contains(n), "`{n}` missing in: {e}");
     }
+}
+
+#[test]
+fn the_reference_model_law_does_not_step_the_torque_by_an_encoder_count() {
+    // The rendered torsion bar is stiff: driven by the raw encoder sample,
+    // each count of the 2000-count wheel encoder (the fixtures') stepped
+    // its torque by k_tb 2 pi / 2000 (0.36 Nm on passenger-feel, the
+    // largest tick-to-tick change of the weave's motor torque then). Driven
+    // by the hand-torque observer's angle and rate, no tick of the weave's
+    // steady cycles changes the motor torque by half a count's torque.
+    let spec = shipped("feel_weave.toml", 4);
+    assert_eq!(spec.name, "refmodel_weave");
+    assert_eq!(spec.encoder_counts, 2000);
+    let cfg = spec.control_config();
+    assert_eq!(cfg.law, sbw_control::Law::ReferenceModel);
+    let p = preset(&spec.preset);
+    let count = p.eps.torsion_bar_stiffness * 2.0 * core::f64::consts::PI / 2000.0;
+    let recs = run_spec(&spec, &cfg);
+    let steady: Vec<f64> = recs
+        .iter()
+        .filter(|r| r.t > 5.5)
+        .map(|r| r.control.motor_torque)
+        .collect();
+    let worst = steady
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0f64, f64::max);
+    println!("largest step {worst:.4} Nm, a count's torque {count:.4} Nm");
+    assert!(worst < 0.5 * count, "{worst} Nm against {count} Nm a count");
 }

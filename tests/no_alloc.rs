@@ -128,6 +128,20 @@ fn the_loop_allocates_nothing_on_any_path() {
         );
     }
 
+    // 1c. the reference_model law on passenger-feel: the EPS column (RK4
+    //     sub-steps, its LuGre friction as rendered) stepped inside the
+    //     controller every tick
+    let mut refm = cfg.clone();
+    refm.preset = "passenger-feel".to_string();
+    refm.control.law = sbw_control::config::Law::ReferenceModel;
+    allocation_free_until(
+        &refm,
+        run,
+        injected(&refm, &sbw_hil::inject::Plan::default()),
+        "clean run, reference_model law on passenger-feel",
+        Reason::DurationElapsed,
+    );
+
     // 2. compute over budget every tick (0.5 ms per clock read: latency
     //    plus compute 1 ms > 0.9 ms): overrun escalation, fault, ramp; and
     //    a 19.5 ms stall, 19 skipped deadlines escalating at once; and 2 ms

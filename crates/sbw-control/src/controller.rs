@@ -307,6 +307,8 @@ impl Design {
         let reference = ReferenceModelDesign::new(
             cfg.reference_model,
             params.eps,
+            &params.friction.rack,
+            params.front_axle.steering_arm,
             dt,
             cfg.law == Law::ReferenceModel,
         )?;
@@ -720,14 +722,17 @@ impl Controller {
                 demand = rack.tau_total;
             }
             Law::ReferenceModel => {
-                reference = s.reference.step(
-                    &d.reference,
-                    estimate.road_torque,
-                    inp.steering_angle,
-                    dr.rate,
-                    v,
-                    elapsed,
-                );
+                // the rendered torsion bar is stiff (115 Nm/rad on the
+                // presets: 0.36 Nm a count of a 2000-count encoder), so
+                // it is driven by the hand-torque observer's angle and
+                // rate, not the raw sample's counts
+                let (angle, rate) = s
+                    .hand
+                    .angle_and_rate()
+                    .unwrap_or((inp.steering_angle, dr.rate));
+                reference =
+                    s.reference
+                        .step(&d.reference, estimate.road_torque, angle, rate, v, elapsed);
                 if !reference.tau_total.is_finite() {
                     s.faults.insert(Faults::NON_FINITE);
                     reference.tau_total = 0.0;

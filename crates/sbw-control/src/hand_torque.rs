@@ -465,6 +465,15 @@ impl HandTorqueObserver {
         &self.x
     }
 
+    /// The observer's estimate of the steering wheel's angle and rate
+    /// (rad, rad/s) after the last step, None until primed: the model's
+    /// prediction corrected by each sample, between the encoder's counts
+    /// where the sample alone steps by one count.
+    pub fn angle_and_rate(&self) -> Option<(f64, f64)> {
+        self.primed
+            .then(|| (self.x[hidx::ANGLE], self.x[hidx::RATE]))
+    }
+
     /// The present output.
     pub fn output(&self) -> HandTorque {
         HandTorque {

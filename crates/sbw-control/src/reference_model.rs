@@ -3,8 +3,10 @@
 //! studies compare against (`sbw_model::eps`, the preset's `[eps]`): its
 //! column (torsion bar, assist boost curve, column inertia, damping and
 //! friction) is stepped inside the controller, driven by the SBW wheel's
-//! measured angle and rate and, in place of the EPS model's own tyres, by
-//! the front-axle observer's road-torque estimate through a low-pass
+//! angle and rate (the controller passes the hand-torque observer's
+//! estimate: the rendered torsion bar is too stiff for the raw encoder
+//! counts, docs/control.md) and, in place of the EPS model's own tyres,
+//! by the front-axle observer's road-torque estimate through a low-pass
 //! filter. The wheel's feedback torque is the column's torsion-bar torque:
 //! what the driver of that EPS would hold against.
 //!
@@ -31,8 +33,44 @@
 use crate::filter::{LowPass2Coeffs, LowPass2State};
 use sbw_model::{
     eps::{ColumnState, EpsParams, WheelMotion, MAX_SUBSTEP},
+    friction::LuGreParams,
     friction_fields, ParamError,
 };
+
+/// The column friction the law renders: the EPS column's (which lumps the
+/// column's, the pinion's and the rack's, `[eps.friction]`) less the SBW
+/// rack's own friction reflected to the column (`[friction.rack]` times
+/// the steering arm over the ratio, N to Nm), never below zero. The SBW
+/// rack's friction is in the road torque the observer estimates (a
+/// disturbance like any other load), so rendering the EPS's whole column
+/// friction on top would count the rack's twice: on `passenger-feel`'s
+/// weave that showed as 3.2 Nm of torque hysteresis at 0 deg against the
+/// reference's 1.1 (1.2 with the SBW rack's friction set to 0; docs/control.md).
+/// With no Coulomb level left there is no friction element (a LuGre
+/// element needs one); the viscous term is kept.
+pub fn rendered_friction(
+    column: &LuGreParams,
+    rack: &LuGreParams,
+    steering_arm: f64,
+    ratio: f64,
+) -> LuGreParams {
+    let reflect = steering_arm / ratio;
+    let coulomb = column.coulomb - rack.coulomb * reflect;
+    let mut f = *column;
+    if coulomb > 0.0 {
+        f.coulomb = coulomb;
+        let stiction = column.stiction - rack.stiction * reflect;
+        f.stiction = if stiction > coulomb {
+            stiction
+        } else {
+            coulomb
+        };
+    } else {
+        f.coulomb = 0.0;
+        f.stiction = 0.0;
+    }
+    f
+}
 
 /// The `reference_model` law's parameters (`[control.reference_model]`).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -79,17 +117,21 @@ pub struct ReferenceModelDesign {
 }
 
 impl ReferenceModelDesign {
-    /// Designs the law rendering `eps` at period `dt`. `check_coupling`:
-    /// also refuse a column friction too stiff for the sub-step (the EPS
-    /// reference's own check; the controller asks for it when this law is
-    /// the one chosen).
+    /// Designs the law rendering `eps` at period `dt`, its column friction
+    /// less the SBW rack's (`rack`, N, through `steering_arm`, m;
+    /// [`rendered_friction`]). `check_coupling`: also refuse a column
+    /// friction too stiff for the sub-step (the EPS reference's own check;
+    /// the controller asks for it when this law is the one chosen).
     pub fn new(
         p: ReferenceModelParams,
-        eps: EpsParams,
+        mut eps: EpsParams,
+        rack: &LuGreParams,
+        steering_arm: f64,
         dt: f64,
         check_coupling: bool,
     ) -> Result<Self, ParamError> {
         p.validate()?;
+        eps.friction = rendered_friction(&eps.friction, rack, steering_arm, eps.steering_ratio);
         if check_coupling {
             eps.validate()?;
             let substeps = libm::ceil(dt / MAX_SUBSTEP).max(1.0);
@@ -115,7 +157,8 @@ impl ReferenceModelDesign {
         &self.p
     }
 
-    /// The rendered system's parameters.
+    /// The rendered system's parameters (its column friction as rendered:
+    /// [`rendered_friction`]).
     pub fn eps(&self) -> &EpsParams {
         &self.eps
     }
@@ -202,6 +245,53 @@ impl ReferenceModelState {
 mod tests {
     use super::*;
 
+    /// No rack friction.
+    const NONE: LuGreParams = LuGreParams {
+        coulomb: 0.0,
+        stiction: 0.0,
+        stribeck_velocity: 0.0,
+        bristle_stiffness: 0.0,
+        bristle_damping: 0.0,
+        viscous: 0.0,
+    };
+
+    /// The rendered friction is the column's less the rack's reflected
+    /// share (`passenger-feel`: 1.5 / 1.9 Nm less 150 / 200 N through
+    /// 0.12 m / 15, 1.2 / 1.6 Nm: 0.3 / 0.3 Nm); none left, no element;
+    /// the other fields kept.
+    #[test]
+    fn the_rendered_friction_leaves_out_the_racks_share() {
+        let column = LuGreParams {
+            coulomb: 1.5,
+            stiction: 1.9,
+            stribeck_velocity: 0.01,
+            bristle_stiffness: 1000.0,
+            bristle_damping: 1.0,
+            viscous: 0.02,
+        };
+        let rack = LuGreParams {
+            coulomb: 150.0,
+            stiction: 200.0,
+            ..column
+        };
+        let f = rendered_friction(&column, &rack, 0.12, 15.0);
+        assert!((f.coulomb - 0.3).abs() < 1e-12, "{f:?}");
+        assert!((f.stiction - 0.3).abs() < 1e-12, "{f:?}");
+        assert_eq!(
+            (f.stribeck_velocity, f.bristle_stiffness, f.viscous),
+            (0.01, 1000.0, 0.02)
+        );
+        // no rack friction: the column's, unchanged
+        assert_eq!(rendered_friction(&column, &NONE, 0.12, 15.0), column);
+        // a rack whose share exceeds the column's: no element left
+        let big = LuGreParams {
+            coulomb: 300.0,
+            ..rack
+        };
+        let f = rendered_friction(&column, &big, 0.12, 15.0);
+        assert_eq!((f.coulomb, f.stiction, f.viscous), (0.0, 0.0, 0.02));
+    }
+
     fn eps() -> EpsParams {
         // the `passenger` preset's [eps] (configs/presets/passenger.toml)
         EpsParams {
@@ -228,8 +318,15 @@ mod tests {
     /// torque it renders nothing once the column has caught up.
     #[test]
     fn a_resisting_road_torque_gives_a_resisting_feedback_torque() {
-        let d =
-            ReferenceModelDesign::new(ReferenceModelParams::default(), eps(), 1e-3, true).unwrap();
+        let d = ReferenceModelDesign::new(
+            ReferenceModelParams::default(),
+            eps(),
+            &NONE,
+            0.12,
+            1e-3,
+            true,
+        )
+        .unwrap();
         let mut s = ReferenceModelState::default();
         let mut t = ReferenceModelTerms::default();
         for _ in 0..2000 {
@@ -251,7 +348,7 @@ mod tests {
         let mut p = ReferenceModelParams::default();
         for v in [0.5, 250.0, f64::NAN] {
             p.road_torque_filter_hz = v;
-            let e = ReferenceModelDesign::new(p, eps(), 1e-3, true).unwrap_err();
+            let e = ReferenceModelDesign::new(p, eps(), &NONE, 0.12, 1e-3, true).unwrap_err();
             assert_eq!(e.field, "reference_model.road_torque_filter_hz");
             assert!(e.value.is_nan() || e.value == v);
         }
@@ -263,9 +360,18 @@ mod tests {
         e.friction.stribeck_velocity = 0.01;
         e.friction.bristle_stiffness = 1e9;
         e.friction.bristle_damping = 1.0;
-        assert!(ReferenceModelDesign::new(ReferenceModelParams::default(), e, 1e-3, false).is_ok());
+        assert!(ReferenceModelDesign::new(
+            ReferenceModelParams::default(),
+            e,
+            &NONE,
+            0.12,
+            1e-3,
+            false
+        )
+        .is_ok());
         let err =
-            ReferenceModelDesign::new(ReferenceModelParams::default(), e, 1e-3, true).unwrap_err();
+            ReferenceModelDesign::new(ReferenceModelParams::default(), e, &NONE, 0.12, 1e-3, true)
+                .unwrap_err();
         assert!(err.field.starts_with("eps.friction."), "{err:?}");
     }
 }
