@@ -1496,7 +1496,10 @@ fn the_reference_model_law_does_not_step_the_torque_by_an_encoder_count() {
     // its torque by k_tb 2 pi / 2000 (0.36 Nm on passenger-feel, the
     // largest tick-to-tick change of the weave's motor torque then). Driven
     // by the hand-torque observer's angle and rate, no tick of the weave's
-    // steady cycles changes the motor torque by half a count's torque.
+    // steady cycles changes the motor torque by half a count's torque. Half
+    // a count separates the two: a law stepping on counts steps by a whole
+    // count's torque, where the weave's own torque (about 3 Nm at 0.2 Hz)
+    // changes by under 0.005 Nm a tick.
     let spec = shipped("feel_weave.toml", 4);
     assert_eq!(spec.name, "refmodel_weave");
     assert_eq!(spec.encoder_counts, 2000);
@@ -1510,10 +1513,9 @@ fn the_reference_model_law_does_not_step_the_torque_by_an_encoder_count() {
         .filter(|r| r.t > 5.5)
         .map(|r| r.control.motor_torque)
         .collect();
-    let worst = steady
-        .windows(2)
-        .map(|w| (w[1] - w[0]).abs())
-        .fold(0.0f64, f64::max);
-    println!("largest step {worst:.4} Nm, a count's torque {count:.4} Nm");
+    let steps: Vec<f64> = steady.windows(2).map(|w| w[1] - w[0]).collect();
+    let worst = steps.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+    let rms = (steps.iter().map(|d| d * d).sum::<f64>() / steps.len() as f64).sqrt();
+    println!("largest step {worst:.4} Nm, RMS step {rms:.4} Nm, a count's torque {count:.4} Nm");
     assert!(worst < 0.5 * count, "{worst} Nm against {count} Nm a count");
 }

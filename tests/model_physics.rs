@@ -383,10 +383,12 @@ fn eps_rk4_matches_fine_step_reference() {
 /// held over each period: the wheel at rest at a square-wave angle, the
 /// road torque a square wave of another period), 4 s. The bound is RK4's:
 /// a local error of `(rho h)^5 / 120` of the state per sub-step (`rho` the
-/// eigenvalues' magnitude, `h` 0.5 ms), summed over the sub-steps, on the
-/// state scaled to `[angle, rate / rho]` (where the model's matrix is
-/// nearly normal: damping ratio 0.07), times 10 for the inputs' share and
-/// the eigenvectors' conditioning.
+/// eigenvalues' magnitude, `h` 0.5 ms; the leading term of `e^z - R(z)`),
+/// summed over the sub-steps (the model is stable: an error carried on
+/// does not grow), on the state scaled to `[angle, rate / rho]`, where the
+/// model's matrix is nearly normal (damping ratio 0.07, so the
+/// eigenvectors' conditioning is about 1). Held inputs add no error of
+/// their own (the model is affine in them).
 #[test]
 fn eps_column_alone_matches_the_exact_solution_of_its_linear_model() {
     let p = preset("passenger");
@@ -427,9 +429,36 @@ fn eps_column_alone_matches_the_exact_solution_of_its_linear_model() {
         worst = worst.max(e);
         peak = peak.max(x[0].abs().max(x[1].abs() / rho));
     }
-    let bound = 10.0 * substeps * libm::pow(rho * h, 5.0) / 120.0 * peak;
+    let bound = substeps * libm::pow(rho * h, 5.0) / 120.0 * peak;
     println!("column vs exact ZOH: worst {worst:.3e} (scaled), bound {bound:.3e}, peak {peak:.3}");
     assert!(worst <= bound, "{worst} > {bound}");
+    // and against RK4's own propagator for this affine model, two 0.5 ms
+    // sub-steps a tick (x+ = R(Ah) x + h S(Ah) B u, R = 1 + z + z^2/2 +
+    // z^3/6 + z^4/24, S = 1 + z/2 + z^2/6 + z^3/24): the same to rounding
+    // (1e-12 of the peak), which pins the sub-step count and the RK4 stages
+    // (one 1 ms sub-step differs by about 1e-8 here)
+    let z = ss.a * h;
+    let i2 = nalgebra::Matrix2::identity();
+    let r = i2 + z + z * z / 2.0 + z * z * z / 6.0 + z * z * z * z / 24.0;
+    let sh = (i2 + z / 2.0 + z * z / 6.0 + z * z * z / 24.0) * h;
+    let mut s3 = sbw_model::eps::ColumnState::default();
+    let mut x3 = Vector2::zeros();
+    let mut far = 0.0f64;
+    for t in 0..ticks {
+        let angle = if (t / 150) % 2 == 0 { 0.2 } else { -0.1 };
+        let road = if (t / 410) % 2 == 0 { -40.0 } else { 25.0 };
+        let m = WheelMotion {
+            angle,
+            rate: 0.0,
+            acceleration: 0.0,
+        };
+        eps.column_step(&mut s3, m, road, 22.2, DT).unwrap();
+        for _ in 0..2 {
+            x3 = r * x3 + sh * (ss.b * Vector2::new(angle, road));
+        }
+        far = far.max((s3.angle - x3[0]).abs().max((s3.rate - x3[1]).abs() / rho));
+    }
+    assert!(far <= 1e-12 * peak, "against RK4's propagator: {far}");
     // the control: the same run with the road torque's sign flipped is far
     // from the exact solution (the test sees the road torque's effect)
     let mut s2 = sbw_model::eps::ColumnState::default();

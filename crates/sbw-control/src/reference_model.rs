@@ -46,8 +46,10 @@ use sbw_model::{
 /// friction on top would count the rack's twice: on `passenger-feel`'s
 /// weave that showed as 3.2 Nm of torque hysteresis at 0 deg against the
 /// reference's 1.1 (1.2 with the SBW rack's friction set to 0; docs/control.md).
-/// With no Coulomb level left there is no friction element (a LuGre
-/// element needs one); the viscous term is kept.
+/// With no Coulomb level left (below 1e-9 Nm: rounding) there is no
+/// friction element (a LuGre element needs one); the viscous term is
+/// kept, and the rack's viscous term is not subtracted (0 on every shipped
+/// preset).
 pub fn rendered_friction(
     column: &LuGreParams,
     rack: &LuGreParams,
@@ -57,7 +59,7 @@ pub fn rendered_friction(
     let reflect = steering_arm / ratio;
     let coulomb = column.coulomb - rack.coulomb * reflect;
     let mut f = *column;
-    if coulomb > 0.0 {
+    if coulomb > 1e-9 {
         f.coulomb = coulomb;
         let stiction = column.stiction - rack.stiction * reflect;
         f.stiction = if stiction > coulomb {
@@ -134,11 +136,12 @@ impl ReferenceModelDesign {
         eps.friction = rendered_friction(&eps.friction, rack, steering_arm, eps.steering_ratio);
         if check_coupling {
             eps.validate()?;
-            let substeps = libm::ceil(dt / MAX_SUBSTEP).max(1.0);
+            // at the longest sub-step any step takes (a gap's included:
+            // `column_step` never steps more than MAX_SUBSTEP)
             eps.friction.check_coupling(
                 &friction_fields!("eps.friction"),
                 eps.column_inertia,
-                dt / substeps,
+                MAX_SUBSTEP.min(dt),
             )?;
         }
         Ok(ReferenceModelDesign {
