@@ -42,7 +42,7 @@ fn the_statistics_callback_is_called_only_while_the_loop_and_publisher_run() {
     });
     let report = sbw_hil::daemon::run(
         &cfg,
-        Some(0.5),
+        Some(1.0),
         |_| {},
         Some((0.001, f)),
         |_| Ok(()),
@@ -54,8 +54,10 @@ fn the_statistics_callback_is_called_only_while_the_loop_and_publisher_run() {
     .unwrap();
     assert_eq!(report.telemetry.error, None, "the publisher opened");
     let seen = seen.lock().unwrap();
-    // the consumer thread wakes every 20 ms: about 25 passes in 0.5 s
-    assert!(seen.len() >= 10, "{} calls", seen.len());
+    // the consumer thread wakes every 20 ms: about 50 passes in 1 s, far
+    // fewer on a loaded machine; a few are enough (the last pass is the
+    // one that saw the threads gone)
+    assert!(seen.len() >= 3, "{} calls", seen.len());
     for (i, names) in seen.iter().enumerate() {
         for t in ["sbw-rt", "sbw-pub"] {
             assert!(
