@@ -198,5 +198,18 @@ pub(crate) fn run(a: &GainsArgs) -> Result<()> {
         rt.deadband_nm
     );
     lqr(&mut out, &rep.wheel_sync);
+    let rm = &rep.reference_model;
+    let _ = writeln!(
+        out,
+        "\n== reference_model law (used when `[control] law = \"reference_model\"`)\n    \
+         the preset's EPS column rendered; road-torque filter {} Hz; column friction \
+         rendered {} / {} Nm sliding / breakaway (the EPS column's {} / {} Nm less the SBW \
+         rack's share)",
+        rm.road_torque_filter_hz,
+        rm.column_friction_coulomb_nm,
+        rm.column_friction_stiction_nm,
+        rm.eps_column_friction_nm[0],
+        rm.eps_column_friction_nm[1],
+    );
     crate::emit(&out)
 }

@@ -592,6 +592,32 @@ fn model_and_gains_json_have_the_documented_keys() {
         v["wheel_sync_road_torque"]["deadband_nm"].as_f64(),
         Some(150.0 * 0.12)
     );
+    // the reference_model law's rendered column friction: the preset's EPS
+    // column's (1.5 / 1.9 Nm) less its rack's (150 / 200 N) through the
+    // 0.12 m steering arm over the ratio 15: 0.3 / 0.3 Nm
+    let rm = &v["reference_model"];
+    assert_eq!(rm["road_torque_filter_hz"], 25.0, "{rm}");
+    assert_eq!(
+        rm["eps_column_friction_nm"],
+        serde_json::json!([1.5, 1.9]),
+        "{rm}"
+    );
+    for (k, want) in [
+        ("column_friction_coulomb_nm", 1.5 - 150.0 * 0.12 / 15.0),
+        ("column_friction_stiction_nm", 1.9 - 200.0 * 0.12 / 15.0),
+    ] {
+        let got = rm[k].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-12, "{k}: {got} against {want}");
+    }
+    let out = sbw()
+        .args(["gains", "--preset", "passenger-feel"])
+        .output()
+        .unwrap();
+    assert!(
+        text(&out.stdout).contains("== reference_model law"),
+        "{}",
+        text(&out.stdout)
+    );
 }
 
 /// `sbw gains --calibrate-k-feel`: bands 1 and 2 at a ratio within the

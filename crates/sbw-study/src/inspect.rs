@@ -376,6 +376,23 @@ pub struct GainsReport {
     /// constant (s) and its dead band as designed (Nm; resolved from the
     /// preset's rack friction when the configuration does not give it).
     pub wheel_sync_road_torque: RoadTorqueReport,
+    /// The `reference_model` law as designed (whichever law is chosen).
+    pub reference_model: ReferenceModelReport,
+}
+
+/// The `reference_model` law as designed: its road-torque filter and the
+/// column friction it renders (the EPS column's less the SBW rack's share).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ReferenceModelReport {
+    /// Road-torque low-pass cut-off, Hz.
+    pub road_torque_filter_hz: f64,
+    /// Rendered column friction, sliding (Coulomb) level, Nm.
+    pub column_friction_coulomb_nm: f64,
+    /// Rendered column friction, breakaway (static) level, Nm.
+    pub column_friction_stiction_nm: f64,
+    /// The preset's EPS column friction before the SBW rack's share is
+    /// taken out, sliding / breakaway, Nm.
+    pub eps_column_friction_nm: [f64; 2],
 }
 
 /// Wheel sync's road-torque feed-forward as designed.
@@ -486,6 +503,16 @@ pub fn gains_report(
             feedforward: ws.road_torque_feedforward,
             filter_s: ws.road_torque_filter_s,
             deadband_nm: ws.road_torque_deadband,
+        },
+        reference_model: {
+            let r = c.design().reference_model_design();
+            let f = &r.eps().friction;
+            ReferenceModelReport {
+                road_torque_filter_hz: r.params().road_torque_filter_hz,
+                column_friction_coulomb_nm: f.coulomb,
+                column_friction_stiction_nm: f.stiction,
+                eps_column_friction_nm: [p.eps.friction.coulomb, p.eps.friction.stiction],
+            }
         },
         wheel_sync: lqr_report(
             &[
