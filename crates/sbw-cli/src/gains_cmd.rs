@@ -203,8 +203,8 @@ pub(crate) fn run(a: &GainsArgs) -> Result<()> {
         out,
         "\n== reference_model law (used when `[control] law = \"reference_model\"`)\n    \
          the preset's EPS column rendered; road-torque filter {} Hz; column friction \
-         rendered {} / {} Nm sliding / breakaway (the EPS column's {} / {} Nm less the SBW \
-         rack's share)",
+         rendered {:.3} / {:.3} Nm sliding / breakaway (the EPS column's {:.3} / {:.3} Nm \
+         less the SBW rack's share; --json has every digit)",
         rm.road_torque_filter_hz,
         rm.column_friction_coulomb_nm,
         rm.column_friction_stiction_nm,
