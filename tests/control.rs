@@ -1519,3 +1519,47 @@ fn the_reference_model_law_does_not_step_the_torque_by_an_encoder_count() {
     println!("largest step {worst:.4} Nm, RMS step {rms:.4} Nm, a count's torque {count:.4} Nm");
     assert!(worst < 0.5 * count, "{worst} Nm against {count} Nm a count");
 }
+
+#[test]
+fn a_design_swap_steps_as_a_controller_built_from_the_new_design_and_the_state() {
+    // The controller keeps the front-axle observer's `Ad x` between steps
+    // (one 7x7 product fewer a tick). A design whose observer model differs
+    // (a stiffer pinion) swapped in must step from its own `Ad`: after the
+    // swap the controller gives, to the bit, what a controller built from
+    // the new design and the same state gives (a replay's
+    // `from_parts`), tick after tick. Also across a gap (sub-steps) and a
+    // stale sample (prediction only).
+    let p = preset("passenger");
+    let cfg = ControlConfig::default();
+    let mut c = Controller::new(&p, &cfg, DT).unwrap();
+    let load = |k: usize| {
+        let mut i = inputs(0.8 + 1e-3 * k as f64, 80.0, 0.0, 15.0 + 0.01 * k as f64);
+        i.front_axle.motor_angle = 0.8 * 15.0 + 1e-3 * (k % 7) as f64;
+        i
+    };
+    for k in 0..3000 {
+        c.step(&load(k));
+    }
+    let mut stiff = p;
+    stiff.front_axle.pinion_stiffness *= 1.5;
+    let new = sbw_control::Design::new(&stiff, &cfg, DT).unwrap();
+    assert_ne!(
+        new.observer_design().ad,
+        c.design().observer_design().ad,
+        "the observer's model differs"
+    );
+    c.swap_design(new).unwrap();
+    let mut fresh = Controller::from_parts(new, *c.state());
+    for k in 3000..3200 {
+        let mut i = load(k);
+        if k % 50 == 7 {
+            i.elapsed_ticks = 3;
+        }
+        if k % 50 == 20 {
+            i.front_axle.status = AxleStatus::Stale;
+        }
+        let a = c.step(&i);
+        let b = fresh.step(&i);
+        assert_eq!(format!("{a:?}"), format!("{b:?}"), "tick {k}");
+    }
+}

@@ -459,6 +459,11 @@ pub struct Controller {
     design: Design,
     state: ControllerState,
     last: Outputs,
+    /// The front-axle observer's `Ad x` from the last step, for the next
+    /// (`Observer::advance_cached`): derived from the design and the state,
+    /// so not part of either; emptied whenever one of them is replaced or
+    /// the observer reset.
+    observer_ad_x: Option<SVector<f64, { observer::NO }>>,
 }
 
 impl Controller {
@@ -485,6 +490,7 @@ impl Controller {
             design,
             state,
             last: Outputs::default(),
+            observer_ad_x: None,
         }
     }
 
@@ -514,6 +520,7 @@ impl Controller {
         if new.cfg.front_axle_actuation != old.cfg.front_axle_actuation {
             return Err(DesignError::Incompatible("front_axle_actuation"));
         }
+        self.observer_ad_x = None;
         Ok(core::mem::replace(&mut self.design, new))
     }
 
@@ -571,6 +578,7 @@ impl Controller {
         s.hand.reset();
         s.rack.reset();
         s.reference.reset();
+        self.observer_ad_x = None;
     }
 
     /// One period. O(1) (at most [`MAX_GAP_TICKS`] filter sub-steps),
@@ -589,9 +597,11 @@ impl Controller {
         let inp = sanitize(d, s, raw);
         let n = raw.elapsed_ticks.max(1);
         let restarted = s.stepped && n > MAX_GAP_TICKS;
+        let ad_x = &mut self.observer_ad_x;
         if restarted {
             s.law.reset();
             s.observer.reset();
+            *ad_x = None;
             s.hand.reset();
             s.rack.reset();
             s.reference.reset();
@@ -667,20 +677,24 @@ impl Controller {
         let (estimate, usable) = match inp.front_axle.status {
             AxleStatus::Fresh => {
                 for _ in 1..sub {
-                    s.observer.predict_with_hold(&d.observer, torque_prev, hold);
+                    s.observer
+                        .advance_cached(&d.observer, torque_prev, None, hold, ad_x);
                 }
-                let e = s.observer.step_with_hold(
+                let e = s.observer.advance_cached(
                     &d.observer,
                     torque_now,
-                    inp.front_axle.motor_angle,
+                    Some(inp.front_axle.motor_angle),
                     hold,
+                    ad_x,
                 );
                 (e, true)
             }
             AxleStatus::Stale if s.observer.is_primed() => {
                 let mut e = s.observer.estimate();
                 for _ in 0..sub {
-                    e = s.observer.predict_with_hold(&d.observer, torque_prev, hold);
+                    e = s
+                        .observer
+                        .advance_cached(&d.observer, torque_prev, None, hold, ad_x);
                 }
                 (e, true)
             }

@@ -619,7 +619,7 @@ impl Observer {
         motor_torque: f64,
         measured_motor_angle: f64,
     ) -> Estimate {
-        self.advance(d, motor_torque, Some(measured_motor_angle), None)
+        self.advance(d, motor_torque, Some(measured_motor_angle), None, &mut None)
     }
 
     /// [`Observer::step`] with the motor torque over the period from the
@@ -645,6 +645,32 @@ impl Observer {
             motor_torque,
             Some(measured_motor_angle),
             Some(hold_torque),
+            &mut None,
+        )
+    }
+
+    /// [`Observer::step_with_hold`] (`measured_motor_angle` Some) or
+    /// [`Observer::predict_with_hold`] (None) with the caller's cache of
+    /// `Ad x`: the product of the design's `Ad` and the filter's state,
+    /// which the forward prediction to the tick's time computes and the next
+    /// step's prediction needs again. The same bits as without the cache,
+    /// one 7x7 product fewer a tick. The caller keeps the cache with this
+    /// observer and this design only, and empties it (`None`) whenever
+    /// either may have changed (a new design, a reset, a replayed state).
+    pub(crate) fn advance_cached(
+        &mut self,
+        d: &ObserverDesign,
+        motor_torque: f64,
+        measured_motor_angle: Option<f64>,
+        hold_torque: f64,
+        ad_x: &mut Option<SVector<f64, NO>>,
+    ) -> Estimate {
+        self.advance(
+            d,
+            motor_torque,
+            measured_motor_angle,
+            Some(hold_torque),
+            ad_x,
         )
     }
 
@@ -656,7 +682,7 @@ impl Observer {
     /// new one). Refusals as in [`Observer::step`]; an unprimed observer
     /// stays unprimed.
     pub fn predict(&mut self, d: &ObserverDesign, motor_torque: f64) -> Estimate {
-        self.advance(d, motor_torque, None, None)
+        self.advance(d, motor_torque, None, None, &mut None)
     }
 
     /// [`Observer::predict`] with the torque of the forward prediction
@@ -667,7 +693,7 @@ impl Observer {
         motor_torque: f64,
         hold_torque: f64,
     ) -> Estimate {
-        self.advance(d, motor_torque, None, Some(hold_torque))
+        self.advance(d, motor_torque, None, Some(hold_torque), &mut None)
     }
 
     /// The latest estimate, at the tick's time.
@@ -705,7 +731,10 @@ impl Observer {
         motor_torque: f64,
         angle: Option<f64>,
         hold: Option<f64>,
+        ad_x: &mut Option<SVector<f64, NO>>,
     ) -> Estimate {
+        // `Ad x` of the state this step starts from, if the caller kept it
+        let cached = ad_x.take();
         let torque_ok = motor_torque.is_finite();
         let angle_ok = angle.is_none_or(f64::is_finite);
         let hold_ok = d.delay_ticks == 0 || hold.is_none_or(f64::is_finite);
@@ -734,7 +763,7 @@ impl Observer {
             self.last_torque
         };
         let u = d.end_weight * tau + (1.0 - d.end_weight) * self.last_torque;
-        let predicted = d.ad * self.x + d.bd * u;
+        let predicted = cached.unwrap_or_else(|| d.ad * self.x) + d.bd * u;
         let (x, innovation, measured) = match angle {
             Some(y) if angle_ok => {
                 let mut c_x = 0.0;
@@ -748,19 +777,21 @@ impl Observer {
         };
         // to the tick's time: one period forward, the torque sample (or the
         // caller's torque) held
-        let now = if d.delay_ticks == 0 {
-            x
+        let (now, next_ad_x) = if d.delay_ticks == 0 {
+            (x, None)
         } else {
             let held = match hold {
                 Some(h) if h.is_finite() => h,
                 _ => tau,
             };
-            d.ad * x + d.bd * held
+            let ax = d.ad * x;
+            (ax + d.bd * held, Some(ax))
         };
         if x.iter().all(|v| v.is_finite())
             && now.iter().all(|v| v.is_finite())
             && innovation.is_finite()
         {
+            *ad_x = next_ad_x;
             self.x = x;
             self.now = now;
             self.last_torque = tau;
