@@ -412,38 +412,19 @@ fn eps_column_alone_matches_the_exact_solution_of_its_linear_model() {
     let h = sbw_model::eps::MAX_SUBSTEP;
     let ticks = 4000;
     let substeps = ticks as f64 * libm::ceil(DT / h);
-    let mut s = sbw_model::eps::ColumnState::default();
-    let mut x = Vector2::zeros();
-    let (mut worst, mut peak) = (0.0f64, 0.0f64);
-    for t in 0..ticks {
-        let angle = if (t / 150) % 2 == 0 { 0.2 } else { -0.1 };
-        let road = if (t / 410) % 2 == 0 { -40.0 } else { 25.0 };
-        let m = WheelMotion {
-            angle,
-            rate: 0.0,
-            acceleration: 0.0,
-        };
-        eps.column_step(&mut s, m, road, 22.2, DT).unwrap();
-        x = zoh.ad * x + zoh.bd * Vector2::new(angle, road);
-        let e = (s.angle - x[0]).abs().max((s.rate - x[1]).abs() / rho);
-        worst = worst.max(e);
-        peak = peak.max(x[0].abs().max(x[1].abs() / rho));
-    }
-    let bound = substeps * libm::pow(rho * h, 5.0) / 120.0 * peak;
-    println!("column vs exact ZOH: worst {worst:.3e} (scaled), bound {bound:.3e}, peak {peak:.3}");
-    assert!(worst <= bound, "{worst} > {bound}");
-    // and against RK4's own propagator for this affine model, two 0.5 ms
-    // sub-steps a tick (x+ = R(Ah) x + h S(Ah) B u, R = 1 + z + z^2/2 +
-    // z^3/6 + z^4/24, S = 1 + z/2 + z^2/6 + z^3/24): the same to rounding
-    // (1e-12 of the peak), which pins the sub-step count and the RK4 stages
-    // (one 1 ms sub-step differs by about 1e-8 here)
+    // RK4's own propagator for this affine model, two 0.5 ms sub-steps a
+    // tick (x+ = R(Ah) x + h S(Ah) B u, R = 1 + z + z^2/2 + z^3/6 +
+    // z^4/24, S = 1 + z/2 + z^2/6 + z^3/24)
     let z = ss.a * h;
     let i2 = nalgebra::Matrix2::identity();
     let r = i2 + z + z * z / 2.0 + z * z * z / 6.0 + z * z * z * z / 24.0;
     let sh = (i2 + z / 2.0 + z * z / 6.0 + z * z * z / 24.0) * h;
-    let mut s3 = sbw_model::eps::ColumnState::default();
-    let mut x3 = Vector2::zeros();
-    let mut far = 0.0f64;
+    // three columns on the same inputs: against the exact solution, against
+    // RK4's propagator, and (the control) with the road torque's sign
+    // flipped against the exact solution
+    let mut col = [sbw_model::eps::ColumnState::default(); 3];
+    let (mut exact, mut rk4) = (Vector2::zeros(), Vector2::zeros());
+    let (mut worst, mut peak, mut far, mut off) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     for t in 0..ticks {
         let angle = if (t / 150) % 2 == 0 { 0.2 } else { -0.1 };
         let road = if (t / 410) % 2 == 0 { -40.0 } else { 25.0 };
@@ -452,30 +433,31 @@ fn eps_column_alone_matches_the_exact_solution_of_its_linear_model() {
             rate: 0.0,
             acceleration: 0.0,
         };
-        eps.column_step(&mut s3, m, road, 22.2, DT).unwrap();
-        for _ in 0..2 {
-            x3 = r * x3 + sh * (ss.b * Vector2::new(angle, road));
+        for (c, sign) in col.iter_mut().zip([1.0, 1.0, -1.0]) {
+            eps.column_step(c, m, sign * road, 22.2, DT).unwrap();
         }
-        far = far.max((s3.angle - x3[0]).abs().max((s3.rate - x3[1]).abs() / rho));
-    }
-    assert!(far <= 1e-12 * peak, "against RK4's propagator: {far}");
-    // the control: the same run with the road torque's sign flipped is far
-    // from the exact solution (the test sees the road torque's effect)
-    let mut s2 = sbw_model::eps::ColumnState::default();
-    let mut x2 = Vector2::zeros();
-    let mut off = 0.0f64;
-    for t in 0..ticks {
-        let angle = if (t / 150) % 2 == 0 { 0.2 } else { -0.1 };
-        let road = if (t / 410) % 2 == 0 { -40.0 } else { 25.0 };
-        let m = WheelMotion {
-            angle,
-            rate: 0.0,
-            acceleration: 0.0,
+        let u = Vector2::new(angle, road);
+        exact = zoh.ad * exact + zoh.bd * u;
+        for _ in 0..2 {
+            rk4 = r * rk4 + sh * (ss.b * u);
+        }
+        let err = |c: &sbw_model::eps::ColumnState, x: &Vector2<f64>| {
+            (c.angle - x[0]).abs().max((c.rate - x[1]).abs() / rho)
         };
-        eps.column_step(&mut s2, m, -road, 22.2, DT).unwrap();
-        x2 = zoh.ad * x2 + zoh.bd * Vector2::new(angle, road);
-        off = off.max((s2.angle - x2[0]).abs());
+        worst = worst.max(err(&col[0], &exact));
+        peak = peak.max(exact[0].abs().max(exact[1].abs() / rho));
+        far = far.max(err(&col[1], &rk4));
+        off = off.max((col[2].angle - exact[0]).abs());
     }
+    let bound = substeps * libm::pow(rho * h, 5.0) / 120.0 * peak;
+    println!("column vs exact ZOH: worst {worst:.3e} (scaled), bound {bound:.3e}, peak {peak:.3}");
+    assert!(worst <= bound, "{worst} > {bound}");
+    // the same to rounding (1e-12 of the peak) as RK4's propagator, which
+    // pins the sub-step count and the RK4 stages (one 1 ms sub-step
+    // differs by about 1e-8 here)
+    assert!(far <= 1e-12 * peak, "against RK4's propagator: {far}");
+    // the control: the sign-flipped road torque is far from the exact
+    // solution (the test sees the road torque's effect)
     assert!(off > 1000.0 * bound, "{off}");
 }
 

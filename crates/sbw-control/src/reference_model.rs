@@ -249,14 +249,7 @@ mod tests {
     use super::*;
 
     /// No rack friction.
-    const NONE: LuGreParams = LuGreParams {
-        coulomb: 0.0,
-        stiction: 0.0,
-        stribeck_velocity: 0.0,
-        bristle_stiffness: 0.0,
-        bristle_damping: 0.0,
-        viscous: 0.0,
-    };
+    const NONE: LuGreParams = LuGreParams::NONE;
 
     /// The rendered friction is the column's less the rack's reflected
     /// share (`passenger-feel`: 1.5 / 1.9 Nm less 150 / 200 N through

@@ -47,6 +47,40 @@ use crate::{
 };
 use nalgebra::{SVector, Vector2, Vector4};
 
+/// One RK4 sub-step of `h` seconds of a state `x` driven by the driver's
+/// angle, which is `th0` at the sub-step's start and moves at `rate`
+/// through it: `rk4_ramped!(x, th0, rate, h, |s, th| derivative)`, the
+/// derivative an expression of the stage's state `s` and angle `th`. The
+/// stages are evaluated explicitly (the angle at each stage's time). A
+/// macro rather than a function taking a closure: the derivative is
+/// expanded in place, where a closure called 8 times a tick was not
+/// inlined (about 200 instructions a tick more for the EPS reference; with the
+/// macro `sine_45` costs 19 more than the code it replaced, 6533).
+macro_rules! rk4_ramped {
+    ($x:expr, $th0:expr, $rate:expr, $h:expr, |$s:ident, $th:ident| $f:expr) => {{
+        let (x0, th0, rate, h) = ($x, $th0, $rate, $h);
+        let k1 = {
+            let ($s, $th) = (&x0, th0);
+            $f
+        };
+        let k2 = {
+            let ($s, $th) = (&(x0 + k1 * (h / 2.0)), th0 + rate * h / 2.0);
+            $f
+        };
+        let k3 = {
+            let ($s, $th) = (&(x0 + k2 * (h / 2.0)), th0 + rate * h / 2.0);
+            $f
+        };
+        let k4 = {
+            let ($s, $th) = (&(x0 + k3 * h), th0 + rate * h);
+            $f
+        };
+        let mut x = x0;
+        x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
+        x
+    }};
+}
+
 /// Parameters of the EPS reference model.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(
@@ -376,20 +410,18 @@ impl EpsReference {
     #[inline(always)]
     fn derivative(&self, x: &Vector4<f64>, th_sw: f64, w_sw: f64, friction: f64) -> Vector4<f64> {
         let p = &self.p;
-        let tb = p.torsion_bar_stiffness * (th_sw - x[0]) + p.torsion_bar_damping * (w_sw - x[1]);
+        let tb = p.torsion_bar(th_sw, w_sw, x[0], x[1]);
         let ta = p.assist_torque_with(tb, self.assist_deadband, self.assist_gain);
         let delta = x[0] / p.steering_ratio;
         let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
         if self.nonlinear {
             let (sat, r_dot, beta_dot) = self.nonlinear_vehicle(x, alpha, delta);
-            let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio - friction)
-                / p.column_inertia;
+            let wdot = p.column_acceleration(tb, ta, x[1], sat / p.steering_ratio, friction);
             return Vector4::new(x[1], wdot, r_dot, beta_dot);
         }
         let sat = self.c_align * alpha;
         // `- friction` is `- 0.0` without friction: the same bits
-        let wdot = (tb + ta - p.column_damping * x[1] + sat / p.steering_ratio - friction)
-            / p.column_inertia;
+        let wdot = p.column_acceleration(tb, ta, x[1], sat / p.steering_ratio, friction);
         let a = &self.vm.a;
         let b = &self.vm.b;
         Vector4::new(
@@ -406,20 +438,9 @@ impl EpsReference {
         let p = &self.p;
         let c = Vector4::new(x[0], x[1], x[2], x[3]);
         let d = self.derivative(&c, x[4], x[5], friction);
-        let tb = p.torsion_bar_stiffness * (x[4] - x[0]) + p.torsion_bar_damping * (x[5] - x[1]);
+        let tb = p.torsion_bar(x[4], x[5], x[0], x[1]);
         let wheel_acc = (-tb - p.wheel_damping * x[5]) / p.wheel_inertia;
         SVector::<f64, 6>::from([d[0], d[1], d[2], d[3], x[5], wheel_acc])
-    }
-
-    /// The column friction for the sub-step that starts at column rate
-    /// `w_c`, advancing the bristle copy `b` (0 and untouched without
-    /// friction).
-    fn column_friction(&self, b: &mut LuGreState, w_c: f64, h: f64) -> f64 {
-        if self.p.friction.is_active() {
-            b.step(&self.p.friction, w_c, h)
-        } else {
-            0.0
-        }
     }
 
     /// The tyres' road torque on the wheels (aligning and jacking torque),
@@ -441,7 +462,7 @@ impl EpsReference {
     fn outputs(&self, th_sw: f64, m: &WheelMotion) -> EpsOutputs {
         let p = &self.p;
         let x = &self.x;
-        let tb = p.torsion_bar_stiffness * (th_sw - x[0]) + p.torsion_bar_damping * (m.rate - x[1]);
+        let tb = p.torsion_bar(th_sw, m.rate, x[0], x[1]);
         let delta = x[0] / p.steering_ratio;
         let alpha = tire::front_slip_angle(x[3], x[2], self.vehicle.l_f, self.speed, delta);
         let (aligning_torque, lateral_acceleration) = if self.nonlinear {
@@ -493,32 +514,12 @@ impl EpsReference {
         let mut bristle = self.bristle;
         let mut friction = 0.0;
         for k in 0..self.substeps {
-            let t0 = k as f64 * h;
-            friction = self.column_friction(&mut bristle, x[1], h);
-            // The derivative closure sees the angle at the start of the sub-step
-            // plus the rate times the RK4 stage offset: evaluate stages explicitly.
-            let th0 = m.angle + m.rate * t0;
-            let k1 = self.derivative(&x, th0, m.rate, friction);
-            let k2 = self.derivative(
-                &(x + k1 * (h / 2.0)),
-                th0 + m.rate * h / 2.0,
-                m.rate,
-                friction,
-            );
-            let k3 = self.derivative(
-                &(x + k2 * (h / 2.0)),
-                th0 + m.rate * h / 2.0,
-                m.rate,
-                friction,
-            );
-            let k4 = self.derivative(&(x + k3 * h), th0 + m.rate * h, m.rate, friction);
-            x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
+            friction = self.p.column_friction(&mut bristle, x[1], h);
+            let th0 = m.angle + m.rate * (k as f64 * h);
+            x = rk4_ramped!(x, th0, m.rate, h, |s, th| self
+                .derivative(s, th, m.rate, friction));
         }
-        if !(x
-            .iter()
-            .all(|s| s.is_finite() && s.abs() < crate::motor::STATE_BOUND)
-            && bristle.z.is_finite())
-        {
+        if !within_bound(&x, &bristle) {
             return Err(StepError::Diverged);
         }
         self.x = x;
@@ -545,14 +546,10 @@ impl EpsReference {
         let mut bristle = self.bristle;
         let mut friction = 0.0;
         for _ in 0..self.substeps {
-            friction = self.column_friction(&mut bristle, x[1], h);
+            friction = self.p.column_friction(&mut bristle, x[1], h);
             x = crate::linear::rk4_step(&x, h, |s| self.derivative_hands_off(s, friction));
         }
-        if !(x
-            .iter()
-            .all(|s| s.is_finite() && s.abs() < crate::motor::STATE_BOUND)
-            && bristle.z.is_finite())
-        {
+        if !within_bound(&x, &bristle) {
             return Err(StepError::Diverged);
         }
         self.x = Vector4::new(x[0], x[1], x[2], x[3]);
@@ -684,14 +681,40 @@ pub struct ColumnOutputs {
 }
 
 impl EpsParams {
+    /// The torsion-bar torque `k_tb (th_sw - th_c) + c_tb (w_sw - w_c)`, Nm.
+    #[inline(always)]
+    fn torsion_bar(&self, th_sw: f64, w_sw: f64, th_c: f64, w_c: f64) -> f64 {
+        self.torsion_bar_stiffness * (th_sw - th_c) + self.torsion_bar_damping * (w_sw - w_c)
+    }
+
+    /// The column equation of the module doc solved for `w_c'`: torsion
+    /// bar `tb`, assist `ta`, damping at rate `w_c`, the road torque at the
+    /// column `road` (`tau_a / G`) and the friction held over the sub-step.
+    #[inline(always)]
+    fn column_acceleration(&self, tb: f64, ta: f64, w_c: f64, road: f64, friction: f64) -> f64 {
+        (tb + ta - self.column_damping * w_c + road - friction) / self.column_inertia
+    }
+
+    /// The column friction for the sub-step that starts at column rate
+    /// `w_c`, advancing the bristle copy `b` (0 and untouched without
+    /// friction).
+    fn column_friction(&self, b: &mut LuGreState, w_c: f64, h: f64) -> f64 {
+        if self.friction.is_active() {
+            b.step(&self.friction, w_c, h)
+        } else {
+            0.0
+        }
+    }
+
     /// Advances the column `s` one period of `dt` seconds (RK4 on the
     /// reference's sub-steps, at most [`MAX_SUBSTEP`]) from the driver's
     /// motion `m` (the angle moves at `m.rate` through the period, as in
     /// [`EpsReference::step`]) with the road torque `road_torque` (Nm about
     /// the kingpins, the sense of [`EpsOutputs::aligning_torque`]: it acts
     /// on the column as `road_torque / G`) held and the assist at speed
-    /// `speed` (m/s). The same column equation as [`EpsReference`]'s; its
-    /// vehicle and tyres are replaced by `road_torque`.
+    /// `speed` (m/s). The same column equation, friction and RK4 sub-step
+    /// as [`EpsReference`]'s (the functions both call); its vehicle and
+    /// tyres are replaced by `road_torque`.
     ///
     /// A non-finite input is refused ([`StepError::NonFiniteInput`]) and a
     /// state that would leave the model's bound ([`StepError::Diverged`])
@@ -718,36 +741,19 @@ impl EpsParams {
         let substeps = libm::ceil(dt / MAX_SUBSTEP).max(1.0);
         let h = dt / substeps;
         let road = road_torque / self.steering_ratio;
-        let derivative = |x: &Vector2<f64>, th_sw: f64, friction: f64| {
-            let tb = self.torsion_bar_stiffness * (th_sw - x[0])
-                + self.torsion_bar_damping * (m.rate - x[1]);
-            let ta = self.assist_torque_with(tb, deadband, gain);
-            Vector2::new(
-                x[1],
-                (tb + ta - self.column_damping * x[1] + road - friction) / self.column_inertia,
-            )
-        };
         let mut x = Vector2::new(s.angle, s.rate);
         let mut bristle = LuGreState { z: s.bristle };
         let mut friction = 0.0;
         for k in 0..substeps as u32 {
-            friction = if self.friction.is_active() {
-                bristle.step(&self.friction, x[1], h)
-            } else {
-                0.0
-            };
+            friction = self.column_friction(&mut bristle, x[1], h);
             let th0 = m.angle + m.rate * (k as f64 * h);
-            let k1 = derivative(&x, th0, friction);
-            let k2 = derivative(&(x + k1 * (h / 2.0)), th0 + m.rate * h / 2.0, friction);
-            let k3 = derivative(&(x + k2 * (h / 2.0)), th0 + m.rate * h / 2.0, friction);
-            let k4 = derivative(&(x + k3 * h), th0 + m.rate * h, friction);
-            x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
+            x = rk4_ramped!(x, th0, m.rate, h, |s, th_sw| {
+                let tb = self.torsion_bar(th_sw, m.rate, s[0], s[1]);
+                let ta = self.assist_torque_with(tb, deadband, gain);
+                Vector2::new(s[1], self.column_acceleration(tb, ta, s[1], road, friction))
+            });
         }
-        if !(x
-            .iter()
-            .all(|v| v.is_finite() && v.abs() < crate::motor::STATE_BOUND)
-            && bristle.z.is_finite())
-        {
+        if !within_bound(&x, &bristle) {
             return Err(StepError::Diverged);
         }
         *s = ColumnState {
@@ -755,9 +761,7 @@ impl EpsParams {
             rate: x[1],
             bristle: bristle.z,
         };
-        let th_end = m.angle + m.rate * dt;
-        let tb = self.torsion_bar_stiffness * (th_end - x[0])
-            + self.torsion_bar_damping * (m.rate - x[1]);
+        let tb = self.torsion_bar(m.angle + m.rate * dt, m.rate, x[0], x[1]);
         Ok(ColumnOutputs {
             torsion_bar_torque: tb,
             assist_torque: self.assist_torque_with(tb, deadband, gain),
@@ -791,4 +795,12 @@ impl EpsParams {
             bristle: 0.0,
         }
     }
+}
+
+/// A stepped state the model may take: every value finite and inside
+/// [`crate::motor::STATE_BOUND`], the friction's bristle finite.
+fn within_bound<const N: usize>(x: &SVector<f64, N>, bristle: &LuGreState) -> bool {
+    x.iter()
+        .all(|v| v.is_finite() && v.abs() < crate::motor::STATE_BOUND)
+        && bristle.z.is_finite()
 }
